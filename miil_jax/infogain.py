@@ -1,0 +1,162 @@
+"""Expected information gain of every candidate push (paper III-C/E; MODEL-NOTES section 5).
+
+Pushing ``v`` (assumed to move), segment ``i`` moves with ``r_vi = q_vi theta_10 +
+(1 - q_vi) theta_00``, independently. The score is ``E_o[sum_{i<j} KL(q'_ij || q_ij)]``
+with ``q'`` the edge posterior after the count update, parameters held fixed.
+
+Every hypothetical update shifts an edge's log-odds by a constant (``model.log_odds`` is
+affine in the counts), so each KL term is an elementwise function of the current
+log-odds, and the expectation over all ``2^(K-1)`` outcomes collapses to
+
+    IG_v = sum_j [r_vj P1_vj + (1 - r_vj) P0_vj]                    (edges at v)
+         + (S * (R @ A)).sum(1)[v]                                   (one of i, j moved)
+         + 0.5 (R * (R @ B)).sum(1)[v]                               (both moved)
+
+with ``R[v, v] = 0`` and ``S = 1 - R`` off the diagonal (zero on it): one
+``(K, K) @ (K, 2K)`` product for all candidates. (MODEL-NOTES writes the same sum with
+``C = B - 2A``; that form subtracts large terms and loses float32 precision.) ``expected_info_gain_mc`` is the
+paper's sampled estimate, the baseline this closed form must agree with.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+
+from miil_jax import _checks, model
+from miil_jax.model import Params
+
+
+def bernoulli_kl_logits(new_logit: jax.Array, old_logit: jax.Array) -> jax.Array:
+    """``KL(Bern(sigmoid(a)) || Bern(sigmoid(b)))`` in nats, stable for any finite logits."""
+    p = jax.nn.sigmoid(new_logit)
+    log_p, log_1mp = jax.nn.log_sigmoid(new_logit), jax.nn.log_sigmoid(-new_logit)
+    log_q, log_1mq = jax.nn.log_sigmoid(old_logit), jax.nn.log_sigmoid(-old_logit)
+    kl = p * (log_p - log_q) + (1 - p) * (log_1mp - log_1mq)
+    return jnp.maximum(kl, 0.0)  # rounding can leave a tiny negative
+
+
+def move_probabilities(q: jax.Array, theta: jax.Array) -> jax.Array:
+    """``R[v, i] = q_vi theta_10 + (1 - q_vi) theta_00``: ``i`` moves when ``v`` is pushed.
+
+    The diagonal is set to zero (the pushed segment is assumed to move; its own edges
+    are scored separately).
+    """
+    r = q * theta[1, 0] + (1 - q) * theta[0, 0]
+    return jnp.where(jnp.eye(q.shape[0], dtype=bool), 0.0, r)
+
+
+def info_gain_terms(counts: jax.Array, params: Params):
+    """The ``O(K^2)`` pieces of the closed form.
+
+    Returns:
+      ``(R, P1, P0, A, B)``, each ``(K, K)`` with zero diagonal: move probabilities, the
+      KL of a pushed edge when the other end moved / stayed, and the KL of an unpushed
+      edge when one / both of its ends moved.
+    """
+    K = counts.shape[0]
+    w, b = model.log_odds_weights(params)
+    logit = counts @ w + b  # (K, K)
+    off = ~jnp.eye(K, dtype=bool)
+
+    def kl_after(shift):
+        return jnp.where(off, bernoulli_kl_logits(logit + shift, logit), 0.0)
+
+    p1 = kl_after(w[0] + w[1])  # N + 1, n + 1
+    p0 = kl_after(w[1])  # N + 1
+    a = kl_after(w[3])  # M + 1
+    b_ = kl_after(w[2] + w[3])  # M + 1, m + 1
+    r = move_probabilities(jax.nn.sigmoid(logit), params.theta)
+    return r, p1, p0, a, b_
+
+
+def _info_gain(counts, params, precision):
+    r, p1, p0, a, b = info_gain_terms(counts, params)
+    pushed = jnp.sum(r * p1 + (1 - r) * p0, axis=1)
+    # Unpushed edges, summed over ordered pairs with r_v = 0 removing those at v:
+    #   one moved:  sum_{i != j} r_i (1 - r_j) A_ij = (S * (R @ A)).sum(1), S = 1 - R off v
+    #   both moved: 0.5 sum_{i != j} r_i r_j B_ij  = 0.5 (R * (R @ B)).sum(1)
+    # Every term is non-negative, so float32 loses nothing to cancellation (the
+    # equivalent C = B - 2A form of MODEL-NOTES does). One product: R @ [A | B].
+    K = r.shape[0]
+    s = jnp.where(jnp.eye(K, dtype=bool), 0.0, 1 - r)
+    rab = jnp.matmul(r, jnp.concatenate([a, b], axis=1), precision=precision)
+    one_moved = jnp.sum(s * rab[:, :K], axis=1)
+    both_moved = 0.5 * jnp.sum(r * rab[:, K:], axis=1)
+    return pushed + one_moved + both_moved
+
+
+@partial(jax.jit, static_argnames=("precision",))
+def _info_gain_jit(counts, params, precision):
+    return _info_gain(counts, params, precision)
+
+
+def expected_info_gain(counts: jax.Array, params: Params, *, precision: str = "highest") -> jax.Array:
+    """Exact expected information gain of pushing each segment (MODEL-NOTES section 5).
+
+    Args:
+      counts: ``(K, K, 4)`` counts ``(n, N, m, M)``.
+      params: ``Params``, held fixed over the look-ahead.
+      precision: ``jax.lax.Precision`` name of the matrix product (``"highest"`` is full
+        float32; ``"default"`` lets GPUs use TF32).
+
+    Returns:
+      ``(K,)`` expected KL in nats, one per candidate push. ``O(K^3)``; jit/vmap-able.
+    """
+    _checks.check_counts(counts)
+    params = model.as_params(params)
+    return _info_gain_jit(jnp.asarray(counts, params.pi.dtype), params, precision)
+
+
+def sampled_info_gain(counts: jax.Array, params: Params, key: jax.Array, num_samples: int) -> jax.Array:
+    """The sampled estimate for every candidate, traceable core of ``expected_info_gain_mc``.
+
+    For each candidate ``v``: draw ``o_i ~ Bern(r_vi)`` with ``o_v = 1``, apply the
+    count update, recompute the edge posterior and sum the edge KLs; average over
+    samples. Costs ``O(num_samples K^3)``.
+    """
+    K = counts.shape[0]
+    q = jax.nn.sigmoid(model.log_odds(counts, params))
+    r = move_probabilities(q, params.theta)
+    old_logit = model.log_odds(counts, params)
+    upper = jnp.triu(jnp.ones((K, K), bool), k=1)
+
+    def one_candidate(v, key):
+        moved = jax.random.bernoulli(key, r[v], (num_samples, K)).at[:, v].set(True)
+
+        def kl_sum(o):
+            new = counts + model._count_increments(v, o, K).astype(counts.dtype)
+            kl = bernoulli_kl_logits(model.log_odds(new, params), old_logit)
+            return jnp.sum(jnp.where(upper, kl, 0.0))
+
+        return jnp.mean(jax.lax.map(kl_sum, moved, batch_size=min(num_samples, 64)))
+
+    keys = jax.random.split(key, K)
+    return jax.lax.map(lambda a: one_candidate(*a), (jnp.arange(K), keys))
+
+
+@partial(jax.jit, static_argnames=("num_samples",))
+def _sampled_jit(counts, params, key, num_samples):
+    return sampled_info_gain(counts, params, key, num_samples)
+
+
+def expected_info_gain_mc(counts: jax.Array, params: Params, key: jax.Array, num_samples: int) -> jax.Array:
+    """The paper's Monte-Carlo estimate of the expected information gain (III-E).
+
+    Args:
+      counts: ``(K, K, 4)``.
+      params: ``Params``.
+      key: a ``jax.random`` key.
+      num_samples: outcomes sampled per candidate.
+
+    Returns:
+      ``(K,)`` estimates; unbiased for ``expected_info_gain``, with standard error
+      ``O(1 / sqrt(num_samples))``.
+    """
+    _checks.check_counts(counts)
+    params = model.as_params(params)
+    if int(num_samples) != num_samples or num_samples < 1:
+        raise ValueError(f"num_samples must be a positive integer; got {num_samples!r}")
+    return _sampled_jit(jnp.asarray(counts, params.pi.dtype), params, key, int(num_samples))

@@ -1,0 +1,162 @@
+"""The maximally informative interaction loop as pure functions (Algorithm 1).
+
+    state = planner.init(K)
+    loop:
+        v = planner.select(state, key, feasible)      # line 4: arg-max expected gain
+        moved = robot.push(v)                         # lines 5-7: act and observe
+        state = planner.observe(state, v, moved)      # update counts, re-estimate (line 3)
+
+``select`` and ``observe`` are traceable: a batch of trials is ``jax.vmap`` over a
+leading axis, and the drivers (``sims``, ``hw``) jit them. Nothing here knows whether
+``moved`` came from a simulator or a camera.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from miil_jax import _checks, em, infogain, model
+from miil_jax.model import Params
+
+POLICIES = ("informed", "random")
+
+
+class PlannerState(NamedTuple):
+    """What the robot knows after ``num_actions`` pushes.
+
+    Attributes:
+      counts: ``(K, K, 4)`` counts ``(n, N, m, M)``.
+      params: current ``Params`` estimate.
+      num_actions: ``()`` int32, pushes observed so far.
+    """
+
+    counts: jax.Array
+    params: Params
+    num_actions: jax.Array
+
+
+def init(K: int, params: Params | None = None) -> PlannerState:
+    """A planner for ``K`` segments with no observations."""
+    params = model.default_params() if params is None else model.as_params(params)
+    return PlannerState(model.empty_counts(K, params.pi.dtype), params, jnp.zeros((), jnp.int32))
+
+
+def choose(scores: jax.Array, key: jax.Array, feasible: jax.Array | None = None, *, rtol: float = 1e-5):
+    """Arg-max of ``scores`` over feasible candidates, ties broken uniformly at random.
+
+    Scores within ``rtol`` (relative to the largest) of the best count as ties: at the
+    start every push is equally informative up to rounding. Returns ``-1`` when no
+    candidate is feasible (``select`` raises instead when its inputs are concrete).
+    """
+    K = scores.shape[0]
+    feasible = jnp.ones(K, bool) if feasible is None else feasible.astype(bool)
+    best = jnp.max(jnp.where(feasible, scores, -jnp.inf))
+    ties = feasible & (scores >= best - rtol * jnp.abs(best))
+    noise = jax.random.uniform(key, (K,))
+    pick = jnp.argmax(jnp.where(ties, noise, -1.0)).astype(jnp.int32)
+    return jnp.where(jnp.any(feasible), pick, -1)
+
+
+def choose_random(key: jax.Array, feasible: jax.Array) -> jax.Array:
+    """A uniformly random feasible candidate (the paper's baseline); ``-1`` if none."""
+    return choose(jnp.zeros(feasible.shape[0]), key, feasible)
+
+
+def scores(state: PlannerState) -> jax.Array:
+    """``(K,)`` expected information gain of every push under the current estimate."""
+    return infogain._info_gain(state.counts, state.params, "highest")
+
+
+def select_traced(state, key, feasible, policy: str = "informed", warmup: int = 0):
+    """``select`` without input checks, for use inside a caller's ``jit``."""
+    K = state.counts.shape[0]
+    feasible = jnp.ones(K, bool) if feasible is None else feasible
+    key_random, key_ties = jax.random.split(key)
+    random_pick = choose_random(key_random, feasible)
+    if policy == "random":
+        return random_pick
+    informed_pick = choose(scores(state), key_ties, feasible)
+    return jnp.where(state.num_actions < warmup, random_pick, informed_pick)
+
+
+_select_jit = jax.jit(select_traced, static_argnames=("policy", "warmup"))
+
+
+def select(
+    state: PlannerState,
+    key: jax.Array,
+    feasible: jax.Array | None = None,
+    *,
+    policy: str = "informed",
+    warmup: int = 0,
+) -> jax.Array:
+    """Chooses the next push (Algorithm 1, line 4; paper III-F).
+
+    Args:
+      state: the current ``PlannerState``.
+      key: randomness for tie-breaking (informed) or the choice itself (random).
+      feasible: optional ``(K,)`` bool; infeasible pushes are never chosen.
+      policy: ``"informed"`` (maximum expected information gain) or ``"random"``.
+      warmup: the first ``warmup`` actions are random, the paper's suggested cure for
+        its bootstrapping problem.
+
+    Returns:
+      int32 index of the segment to push.
+    """
+    if policy not in POLICIES:
+        raise ValueError(f"policy must be one of {POLICIES}; got {policy!r}")
+    if int(warmup) != warmup or warmup < 0:
+        raise ValueError(f"warmup must be a non-negative integer; got {warmup!r}")
+    K = _checks.check_counts(state.counts, "state.counts")
+    model.as_params(state.params)
+    if feasible is not None:
+        _checks.check_mask(feasible, K, "feasible")
+        f = _checks.concrete(feasible)
+        if f is not None and not f.any():
+            raise ValueError("feasible allows no push: at least one segment must be feasible")
+        feasible = jnp.asarray(feasible, bool)
+    return _select_jit(state, key, feasible, policy, int(warmup))
+
+
+def observe_traced(state, pushed, moved, prior=None, num_iters: int = 100, tol: float = 1e-6):
+    """``observe`` without input checks, for use inside a caller's ``jit``."""
+    counts = state.counts + model._count_increments(pushed, moved, state.counts.shape[0]).astype(
+        state.counts.dtype
+    )
+    params = em._fit(counts, state.params, prior, num_iters, jnp.asarray(tol, state.params.pi.dtype))
+    return PlannerState(counts, params, state.num_actions + 1)
+
+
+_observe_jit = jax.jit(observe_traced, static_argnames=("num_iters",))
+
+
+def observe(
+    state: PlannerState,
+    pushed,
+    moved: jax.Array,
+    *,
+    prior: em.BetaPrior | None = None,
+    num_iters: int = 100,
+    tol: float = 1e-6,
+) -> PlannerState:
+    """Adds one push's outcome and re-estimates the parameters (Algorithm 1, lines 3 and 7).
+
+    EM is warm-started from ``state.params``. ``prior``, ``num_iters`` and ``tol`` are
+    passed to ``em.fit``.
+    """
+    K = _checks.check_counts(state.counts, "state.counts")
+    _checks.check_segment(pushed, K)
+    _checks.check_mask(moved, K, "moved")
+    model.as_params(state.params)
+    if prior is not None:
+        em._check_prior(prior)
+    return _observe_jit(state, jnp.asarray(pushed, jnp.int32), jnp.asarray(moved, bool), prior, int(num_iters), tol)
+
+
+def posterior(state: PlannerState) -> jax.Array:
+    """``(K, K)`` edge posterior ``q`` of the current state."""
+    return model._edge_posterior(state.counts, state.params)
+
