@@ -1,0 +1,94 @@
+"""The ``miil`` command line.
+
+    miil study [--sim abstract|physics] [options]   the paper's study (Fig. 5/6, t-test)
+    miil validate [options]                         approximation vs exact inference
+    miil view [options]                             PNGs of a simulated scene
+
+Each command writes its results (CSV, NPZ, JSON, PNG) to ``--out`` and prints the
+summary's headline to standard output.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+import time
+
+SIMS = {"abstract": "sims.abstract_study", "physics": "sims.physics.study"}
+COMMANDS = {"validate": "miil_jax.validate", "view": "sims.physics.view"}
+
+
+def _study_parser(sim: str) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="miil study",
+        description=(
+            "Paired trials of maximally informative vs uniformly random pushes "
+            "(van Hoof et al. 2012, section IV). Writes curves.csv, curves.npz, summary.json "
+            "and errors.png to --out."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    parser.add_argument("--sim", choices=sorted(SIMS), default="abstract",
+                        help="abstract: the paper's bit-flip simulation; physics: MuJoCo MJX arm and camera")
+    parser.add_argument("--trials", type=int, default=100, help="paired trials per policy")
+    parser.add_argument("--actions", type=int, default=30, help="pushes per trial")
+    parser.add_argument("--objects", type=int, default=8, help="objects per scene")
+    parser.add_argument("--segments", type=int, default=60, help="segments per scene (K)")
+    parser.add_argument("--flip", type=float, default=0.1, help="probability that an observed bit is flipped")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (scenes, noise, tie-breaking)")
+    parser.add_argument("--out", default=f"results/study-{sim}", help="output folder")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    importlib.import_module(SIMS[sim]).add_arguments(parser)
+    return parser
+
+
+def _print_headline(summary: dict, out: str, seconds: float) -> None:
+    t = summary.get("paired_ttest", {})
+    final = summary.get("final_error", {})
+    print(f"wrote {out} in {seconds:.1f} s")
+    if final:
+        print("final average error per edge: " + ", ".join(f"{p} {v:.4g}" for p, v in final.items() if v is not None))
+    if t.get("t") is not None:
+        print(f"paired t-test, {t['random_actions']} random vs {t['informed_actions']} informed actions: "
+              f"t({t['df']}) = {t['t']:.3f}, p = {t['p']:.3g}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    commands = ["study", *COMMANDS]
+    if not argv or argv[0] in ("-h", "--help"):
+        print(__doc__.strip())
+        print("\nRun `miil COMMAND --help` for a command's options.")
+        return 0
+    command, rest = argv[0], argv[1:]
+    if command not in commands:
+        print(f"miil: unknown command {command!r}; choose one of {', '.join(commands)}", file=sys.stderr)
+        return 2
+    if command == "study":
+        pre = argparse.ArgumentParser(add_help=False)
+        pre.add_argument("--sim", choices=sorted(SIMS), default="abstract")
+        known, _ = pre.parse_known_args(rest)
+        parser = _study_parser(known.sim)
+        module = importlib.import_module(SIMS[known.sim])
+    else:
+        module = importlib.import_module(COMMANDS[command])
+        parser = argparse.ArgumentParser(prog=f"miil {command}", description=module.__doc__.strip().splitlines()[0],
+                                         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        module.add_arguments(parser)
+    args = parser.parse_args(rest)
+    start = time.perf_counter()
+    try:
+        summary = module.run(args)
+    except ValueError as e:
+        parser.error(str(e))
+    if isinstance(summary, dict):
+        _print_headline(summary, args.out, time.perf_counter() - start)
+        if getattr(args, "json", False):
+            print(json.dumps(summary, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

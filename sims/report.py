@@ -1,0 +1,144 @@
+"""Study outputs shared by every simulation: CSV, NPZ, summary JSON and a Fig. 5/6-style plot.
+
+Statistics follow the paper (section IV-B): the mean and standard error of the average
+error per edge after each action, and paired two-tailed t-tests between the policies,
+which saw the same scenes and noise.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+from scipy import stats
+
+POLICIES = ("informed", "random")
+
+
+def _finite(x):
+    """A JSON-safe float (NaN and infinities become None)."""
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def paired_ttest(informed: np.ndarray, random: np.ndarray) -> dict:
+    """Paired two-tailed t-test of ``informed - random`` over trials.
+
+    Returns ``t``, ``p``, ``df``, ``mean_difference`` (negative: informed lower) and
+    ``n``. ``t`` and ``p`` are None when every difference is the same (no variance).
+    """
+    diff = np.asarray(informed, float) - np.asarray(random, float)
+    n = diff.size
+    if n < 2:
+        return {"t": None, "p": None, "df": n - 1, "mean_difference": _finite(diff.mean()), "n": n}
+    if np.allclose(diff, diff[0]):
+        t = p = None
+    else:
+        res = stats.ttest_rel(informed, random)
+        t, p = _finite(res.statistic), _finite(res.pvalue)
+    return {"t": t, "p": p, "df": n - 1, "mean_difference": _finite(diff.mean()), "n": n}
+
+
+def actions_to_match(informed_mean: np.ndarray, random_mean: np.ndarray) -> list:
+    """For each ``n``, the fewest random actions whose mean error is at most the mean
+    error after ``n`` informed actions (None if random never gets there)."""
+    out = []
+    for target in informed_mean:
+        hits = np.nonzero(random_mean <= target)[0]
+        out.append(int(hits[0]) if hits.size else None)
+    return out
+
+
+def summarise(errors: dict, config: dict, ttest_actions: tuple[int, int] = (8, 6)) -> dict:
+    """The summary dict written to ``summary.json``.
+
+    Args:
+      errors: ``{"informed": (trials, A + 1), "random": (trials, A + 1)}``.
+      config: the study's settings, copied into the summary.
+      ttest_actions: ``(random_n, informed_n)`` of the headline test (the paper's 8 vs 6).
+    """
+    num_actions = errors["informed"].shape[1] - 1
+    trials = errors["informed"].shape[0]
+    mean = {p: errors[p].mean(0) for p in POLICIES}
+    se = {p: errors[p].std(0, ddof=1) / np.sqrt(trials) if trials > 1 else np.zeros_like(mean[p]) for p in POLICIES}
+    random_n, informed_n = ttest_actions
+    if max(random_n, informed_n) <= num_actions:
+        headline = paired_ttest(errors["informed"][:, informed_n], errors["random"][:, random_n])
+    else:
+        headline = {"t": None, "p": None, "df": trials - 1, "mean_difference": None, "n": trials,
+                    "note": f"needs at least {max(random_n, informed_n)} actions"}
+    headline.update(random_actions=random_n, informed_actions=informed_n)
+    equal = [dict(action=a, **paired_ttest(errors["informed"][:, a], errors["random"][:, a]))
+             for a in range(1, num_actions + 1)]
+    lower = [a for a in range(1, num_actions + 1) if mean["informed"][a] < mean["random"][a]]
+    return {
+        "config": config,
+        "trials": trials,
+        "actions": num_actions,
+        "mean_error": {p: [_finite(x) for x in mean[p]] for p in POLICIES},
+        "standard_error": {p: [_finite(x) for x in se[p]] for p in POLICIES},
+        "paired_ttest": headline,
+        "paired_ttest_equal_actions": equal,
+        "random_actions_to_match_informed": actions_to_match(mean["informed"], mean["random"]),
+        "informed_lower_at_actions": lower,
+        "final_error": {p: _finite(mean[p][-1]) for p in POLICIES},
+    }
+
+
+def plot_curves(errors: dict, path: Path, title: str) -> None:
+    """Mean and standard error of the average error per edge against actions, log scale."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 4.0), dpi=120)
+    styles = {"informed": ("tab:blue", "maximally informative"), "random": ("tab:red", "random")}
+    trials = errors["informed"].shape[0]
+    for p in POLICIES:
+        e = errors[p]
+        mean = e.mean(0)
+        se = e.std(0, ddof=1) / np.sqrt(trials) if trials > 1 else np.zeros_like(mean)
+        x = np.arange(e.shape[1])
+        color, label = styles[p]
+        ax.plot(x, mean, color=color, label=label)
+        ax.fill_between(x, np.maximum(mean - se, 1e-12), mean + se, color=color, alpha=0.25, lw=0)
+    ax.set_yscale("log")
+    ax.set_xlabel("number of actions")
+    ax.set_ylabel("average error per edge")
+    ax.set_title(f"{title} (mean ± s.e., {trials} trials)", fontsize=9)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def write_study_outputs(out_dir, errors: dict, config: dict, *, title: str = "study",
+                        ttest_actions: tuple[int, int] = (8, 6), extra_arrays: dict | None = None) -> dict:
+    """Writes ``curves.csv``, ``curves.npz``, ``summary.json`` and ``errors.png`` to ``out_dir``.
+
+    Returns the summary dict.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    summary = summarise(errors, config, ttest_actions)
+    with open(out / "curves.csv", "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["actions"] + [f"{p}_{s}" for p in POLICIES for s in ("mean", "se")])
+        for a in range(errors["informed"].shape[1]):
+            row = [a]
+            for p in POLICIES:
+                row += [f"{summary['mean_error'][p][a]:.8g}", f"{summary['standard_error'][p][a]:.8g}"]
+            writer.writerow(row)
+    arrays = {p: np.asarray(errors[p]) for p in POLICIES}
+    arrays.update(extra_arrays or {})
+    np.savez_compressed(out / "curves.npz", **arrays)
+    summary["files"] = ["curves.csv", "curves.npz", "summary.json", "errors.png"]
+    with open(out / "summary.json", "w") as f:
+        json.dump(summary, f, indent=2)
+    plot_curves(errors, out / "errors.png", title)
+    return summary
