@@ -1,0 +1,200 @@
+"""Over-segmentation by k-means on colour and position, and tracking by warm starts.
+
+Section III-A: points are clustered by k-means on six-dimensional features, CIELAB colour
+and position, as SLIC does for image pixels. Section III-G: the next observation is
+clustered starting from the previous centres (Heisele et al.), so segment ``i`` stays
+segment ``i`` and its centre's displacement is the observed movement.
+
+Distance between a point and a centre, with SLIC's compactness ``m`` and spacing ``S``:
+
+    D^2 = |lab_p - lab_c|^2 + (m / S)^2 |x_p - x_c|^2
+
+so a displacement of ``S`` metres costs as much as a colour difference of ``m`` CIELAB
+units. It is implemented by scaling positions by ``spatial_weight = m / S`` (CIELAB units
+per metre) and running plain k-means on ``(L*, a*, b*, w x, w y, w z)``.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from miil_jax.perception.cloud import Cloud
+from miil_jax.perception.color import lab_from_rgb
+
+
+class Segmentation(NamedTuple):
+    """An over-segmentation of one cloud into ``K`` segments; a pytree of fixed shapes.
+
+    A segment with no points is *empty* (``valid`` False); its centre keeps its last
+    position so that tracking can pick it up again, but it must not be used.
+    """
+
+    labels: jax.Array  # (P,) int32 segment of each point; -1 for invalid points
+    centers: jax.Array  # (K, 3) mean position of each segment's points, metres
+    counts: jax.Array  # (K,) int32 points per segment
+    lab: jax.Array  # (K, 3) mean CIELAB colour
+    normals: jax.Array  # (K, 3) unit surface normal (least-variance axis), oriented up / to the viewer
+    active: jax.Array  # (K,) bool the centre was seeded (False only when K exceeds the distinct points)
+    valid: jax.Array  # (K,) bool at least one point
+    reliable: jax.Array  # (K,) bool at least ``min_points`` points
+    spatial_weight: jax.Array  # () CIELAB units per metre, m / S, reused by tracking
+
+
+def _mix(h):
+    # murmur3's 32-bit finaliser: a cheap, well-spread hash.
+    h = h ^ (h >> 16)
+    h = h * jnp.uint32(0x85EBCA6B)
+    h = h ^ (h >> 13)
+    h = h * jnp.uint32(0xC2B2AE35)
+    return h ^ (h >> 16)
+
+
+def _point_hashes(points, colors, key):
+    """Per-point uint32 hashes of the point's own values and the key, ``(P,)``.
+
+    Seeding draws from these instead of from point indices, so the seeds (and hence the
+    whole clustering) do not depend on the order of the points.
+    """
+    seed = jax.random.bits(key, (2,), jnp.uint32)
+    bits = lax.bitcast_convert_type(jnp.concatenate([points, colors], -1).astype(jnp.float32), jnp.uint32)
+    h = jnp.broadcast_to(seed[0], bits.shape[:1])
+    for column in range(bits.shape[1]):
+        h = _mix(h ^ (bits[:, column] + jnp.uint32(0x9E3779B9)))
+    return h ^ seed[1]
+
+
+def _gumbel(hashes, step):
+    step = jnp.asarray(step).astype(jnp.uint32)
+    h = _mix(hashes ^ _mix(step * jnp.uint32(0x9E3779B9) + jnp.uint32(1)))
+    u = (h >> 8).astype(jnp.float32) * (2.0**-24) + 2.0**-25  # in (0, 1)
+    return -jnp.log(-jnp.log(u))
+
+
+def kmeans_plus_plus(features, valid, hashes, num_segments: int):
+    """k-means++ seeding (Arthur & Vassilvitskii 2007) with order-free randomness.
+
+    Each seed is drawn with probability proportional to the squared distance to the
+    nearest seed so far, by the Gumbel-max trick with per-point hashed noise.
+
+    Args:
+      features: ``(P, F)`` clustering features.
+      valid: ``(P,)`` bool.
+      hashes: ``(P,)`` uint32 from :func:`_point_hashes`.
+      num_segments: ``K`` (static).
+
+    Returns:
+      ``(centers (K, F), active (K,) bool)``; a seed is inactive when every valid point
+      already coincides with a seed (fewer distinct points than ``K``).
+    """
+    num, dim = features.shape
+    dtype = features.dtype
+
+    def body(j, state):
+        centers, active, d2 = state
+        score = jnp.where(j == 0, 0.0, jnp.log(jnp.where(d2 > 0, d2, 1.0)))
+        logits = jnp.where(valid & ((d2 > 0) | (j == 0)), score + _gumbel(hashes, j).astype(dtype), -jnp.inf)
+        pick = jnp.argmax(logits)
+        ok = jnp.isfinite(logits[pick])
+        center = features[pick]
+        dist = jnp.sum((features - center) ** 2, -1)
+        d2 = jnp.where(ok, jnp.where(j == 0, dist, jnp.minimum(d2, dist)), d2)
+        return centers.at[j].set(jnp.where(ok, center, 0.0)), active.at[j].set(ok), d2
+
+    init = (jnp.zeros((num_segments, dim), dtype), jnp.zeros((num_segments,), bool), jnp.ones((num,), dtype))
+    centers, active, _ = lax.fori_loop(0, num_segments, body, init)
+    return centers, active
+
+
+def _assign(features, valid, centers, active):
+    d2 = jnp.sum((features[:, None, :] - centers[None, :, :]) ** 2, -1)  # (P, K)
+    d2 = jnp.where(active[None, :], d2, jnp.inf)
+    labels = jnp.argmin(d2, axis=1).astype(jnp.int32)
+    return jnp.where(valid, labels, centers.shape[0])  # invalid points go to a dropped bin
+
+
+def lloyd(features, valid, centers, active, iterations: int):
+    """Runs ``iterations`` Lloyd steps; a centre that loses all its points stays where it was.
+
+    Returns:
+      ``(centers (K, F), labels (P,))`` with labels in ``[0, K]``, ``K`` for invalid points.
+    """
+    k = centers.shape[0]
+
+    def body(_, centers):
+        labels = _assign(features, valid, centers, active)
+        sums = jax.ops.segment_sum(features, labels, k + 1)[:k]
+        counts = jax.ops.segment_sum(jnp.ones_like(labels, features.dtype), labels, k + 1)[:k]
+        return jnp.where(counts[:, None] > 0, sums / jnp.maximum(counts, 1.0)[:, None], centers)
+
+    centers = lax.fori_loop(0, iterations, body, centers)
+    return centers, _assign(features, valid, centers, active)
+
+
+def segment_statistics(cloud: Cloud, lab, labels, centers_feat, active, weight, min_points, up, viewpoint):
+    """Per-segment position, colour, normal and flags from final labels ``(P,)`` in ``[0, K]``."""
+    k = centers_feat.shape[0]
+    dtype = cloud.points.dtype
+    counts = jax.ops.segment_sum(jnp.ones_like(labels), labels, k + 1)[:k]
+    denom = jnp.maximum(counts, 1).astype(dtype)[:, None]
+    pos = jax.ops.segment_sum(cloud.points, labels, k + 1)[:k] / denom
+    col = jax.ops.segment_sum(lab, labels, k + 1)[:k] / denom
+    has = counts > 0
+    centers = jnp.where(has[:, None], pos, centers_feat[:, 3:] / weight)
+    col = jnp.where(has[:, None], col, centers_feat[:, :3])
+    offset = cloud.points - centers[jnp.minimum(labels, k - 1)]
+    outer = jnp.where(cloud.valid[:, None, None], offset[:, :, None] * offset[:, None, :], 0.0)
+    scatter = jax.ops.segment_sum(outer, labels, k + 1)[:k]
+    _, vecs = jnp.linalg.eigh(scatter)
+    normal = vecs[..., 0]  # least-variance axis of a surface patch
+    up = jnp.asarray(up, dtype)
+    # Away from the table; a near-vertical face is turned towards the viewer when known.
+    toward = jnp.sum(normal * up, -1)
+    if viewpoint is not None:
+        view = jnp.sum(normal * (jnp.asarray(viewpoint, dtype) - centers), -1)
+        toward = jnp.where(jnp.abs(toward) >= 0.5, toward, view)
+    normal = normal * jnp.where(toward < 0, -1.0, 1.0)[:, None]
+    normal = jnp.where((counts >= 3)[:, None], normal, up)
+    full = jnp.where(labels < k, labels, -1)
+    return Segmentation(
+        labels=full,
+        centers=centers,
+        counts=counts.astype(jnp.int32),
+        lab=col,
+        normals=normal,
+        active=active,
+        valid=has,
+        reliable=counts >= min_points,
+        spatial_weight=jnp.asarray(weight, dtype),
+    )
+
+
+def _features(cloud: Cloud, weight):
+    lab = lab_from_rgb(cloud.colors)
+    return lab, jnp.concatenate([lab, cloud.points * weight], -1)
+
+
+@functools.partial(jax.jit, static_argnames=("num_segments", "iterations"))
+def oversegment_cloud(cloud, key, weight, min_points, up, viewpoint, *, num_segments, iterations):
+    """Traceable core of :func:`oversegment`: k-means++ seeds, then Lloyd steps."""
+    weight = jnp.asarray(weight, cloud.points.dtype)
+    lab, feats = _features(cloud, weight)
+    hashes = _point_hashes(cloud.points, cloud.colors, key)
+    seeds, active = kmeans_plus_plus(feats, cloud.valid, hashes, num_segments)
+    centers, labels = lloyd(feats, cloud.valid, seeds, active, iterations)
+    return segment_statistics(cloud, lab, labels, centers, active, weight, min_points, up, viewpoint)
+
+
+@functools.partial(jax.jit, static_argnames=("iterations",))
+def track_cloud(cloud, previous: Segmentation, min_points, up, viewpoint, *, iterations):
+    """Traceable core of :func:`track`: Lloyd steps started from ``previous``'s centres."""
+    dtype = cloud.points.dtype
+    weight = previous.spatial_weight.astype(dtype)
+    lab, feats = _features(cloud, weight)
+    start = jnp.concatenate([previous.lab.astype(dtype), previous.centers.astype(dtype) * weight], -1)
+    centers, labels = lloyd(feats, cloud.valid, start, previous.active, iterations)
+    return segment_statistics(cloud, lab, labels, centers, previous.active, weight, min_points, up, viewpoint)
