@@ -115,7 +115,8 @@ def _check_cloud(points, colors, valid, leading: tuple[int, ...] = ()) -> int:
             ok &= np.asarray(valid, bool)
         if np.any((c[ok] < -1e-6) | (c[ok] > 1 + 1e-6)):
             raise ValueError(
-                f"colors must be sRGB in [0, 1] (got [{c[ok].min():g}, {c[ok].max():g}]); divide 8-bit colours by 255"
+                f"colors must be sRGB in [0, 1] (got [{c[ok].min():g}, {c[ok].max():g}]); "
+                "divide 8-bit colours by 255"
             )
     return shape[-2]
 
