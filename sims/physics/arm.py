@@ -73,26 +73,88 @@ def set_arm(data: mjx.Data, q: jax.Array, index: ArmIndex) -> mjx.Data:
     )
 
 
-def forward_kinematics(model: mjx.Model, data: mjx.Data, q: jax.Array, index: ArmIndex):
-    """Site poses of the arm at joint angles `q`.
+def _quat_to_mat(q):
+    w, x, y, z = q
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
-    Args:
-      model, data: an MJX model containing the arm and any data for it (objects are left as they are).
-      q: (7,) joint angles in radians.
-      index: from `arm_index`.
+
+class Chain(NamedTuple):
+    """The arm's kinematic chain read from a compiled model (numpy constants).
+
+    Body k (k = 0..7: link1..link7, then the tool) sits at `offsets[k]` with rotation `rotations[k]`
+    in its parent's frame and turns about `axes[k]` by joint k (the tool has no joint).
+    """
+
+    base_pos: np.ndarray  # (3,)
+    base_rot: np.ndarray  # (3, 3)
+    offsets: np.ndarray  # (8, 3)
+    rotations: np.ndarray  # (8, 3, 3)
+    axes: np.ndarray  # (7, 3)
+    sites: dict  # name -> (3,) position in the tool frame
+
+
+def arm_chain(model: mujoco.MjModel) -> Chain:
+    """Reads the arm's chain (link offsets, joint axes, tool sites) from a compiled MuJoCo model."""
+    names = [f"link{i}" for i in range(1, NUM_JOINTS + 1)] + ["tool"]
+    bodies = [model.body(n) for n in names]
+    base = model.body("base")
+    sites = {}
+    for site in ("flange", "rod_tip", "camera_site", "ft_site"):
+        s = model.site(site)
+        pos = np.array(s.pos)
+        if int(s.bodyid[0]) == bodies[6].id:  # on link7: express in the tool frame
+            pos = pos - np.array(bodies[7].pos)
+        sites[site.removesuffix("_site")] = pos
+    return Chain(
+        base_pos=np.array(base.pos),
+        base_rot=_quat_to_mat(np.array(base.quat)),
+        offsets=np.array([b.pos for b in bodies]),
+        rotations=np.array([_quat_to_mat(np.array(b.quat)) for b in bodies]),
+        axes=np.array([model.jnt_axis[model.joint(n).id] for n in JOINT_NAMES]),
+        sites=sites,
+    )
+
+
+def _axis_rotation(axis, angle):
+    """Rodrigues' rotation matrix about a unit `axis` (3,) by `angle` ()."""
+    k = jnp.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    return jnp.eye(3) + jnp.sin(angle) * k + (1.0 - jnp.cos(angle)) * (k @ k)
+
+
+def tool_pose(chain: Chain, q: jax.Array):
+    """Forward kinematics of the tool frame: world position (3,) and rotation (3, 3).
+
+    The same chain as MuJoCo's kinematics (tests compare the two), written out so that IK's
+    Jacobian is a cheap `jax.jacfwd` of a 7-joint product instead of a whole-model pass.
+    """
+    pos = jnp.asarray(chain.base_pos, q.dtype)
+    rot = jnp.asarray(chain.base_rot, q.dtype)
+    for k in range(NUM_JOINTS + 1):
+        pos = pos + rot @ jnp.asarray(chain.offsets[k], q.dtype)
+        rot = rot @ jnp.asarray(chain.rotations[k], q.dtype)
+        if k < NUM_JOINTS:
+            rot = rot @ _axis_rotation(jnp.asarray(chain.axes[k], q.dtype), q[k])
+    return pos, rot
+
+
+def forward_kinematics(chain: Chain, q: jax.Array):
+    """Site poses of the arm at joint angles `q` (7,).
 
     Returns:
-      dict with `flange`, `rod_tip`, `camera`: (3,) world positions, and `tool_axis` (3,), the
-      world direction of the rod (the flange z axis, also the camera's optical axis).
+      dict with `flange`, `rod_tip`, `camera`, `ft`: (3,) world positions; `tool_axis` (3,), the
+      world direction of the rod (also the camera's optical axis); `tool_rot` (3, 3).
     """
-    d = mjx.kinematics(model, set_arm(data, q, index))
-    return {
-        "flange": d.site_xpos[index.flange],
-        "rod_tip": d.site_xpos[index.rod_tip],
-        "camera": d.site_xpos[index.camera],
-        "tool_axis": d.site_xmat[index.flange][:, 2],
-        "camera_xmat": d.site_xmat[index.camera],
-    }
+    pos, rot = tool_pose(chain, q)
+    out = {name: pos + rot @ jnp.asarray(p, q.dtype) for name, p in chain.sites.items()}
+    out["tool_axis"] = rot[:, 2]
+    out["tool_rot"] = rot
+    return out
 
 
 class IKResult(NamedTuple):
@@ -103,15 +165,14 @@ class IKResult(NamedTuple):
 
 
 def solve_ik(
-    model: mjx.Model,
-    data: mjx.Data,
+    chain: Chain,
     q0: jax.Array,
     target_pos: jax.Array,
     target_axis: jax.Array,
     index: ArmIndex,
     *,
     site: str = "rod_tip",
-    iterations: int = 60,
+    iterations: int = 40,
     damping: float = 1e-2,
     null_gain: float = 0.05,
     position_tol: float = 1e-3,
@@ -119,46 +180,48 @@ def solve_ik(
 ) -> IKResult:
     """Damped least-squares IK for a site position and the tool axis direction (5 task dimensions).
 
-    Each iteration: kinematics at q, MJX Jacobians (`mjx.jac`) of the site, the step
-    `dq = J^T (J J^T + damping^2 I)^-1 e` with `e = [p* - p, a x a*]`, a null-space pull towards
-    `REST_POSTURE`, and clipping to the joint limits. The roll about the tool axis is free.
+    Each iteration: the task error `e = [p* - p, a x a*]`, its Jacobian `J` (6, 7) (positional
+    part by `jax.jacfwd` of the chain, rotational part from the joint axes), the step
+    `dq = J^T (J J^T + damping^2 I)^-1 e`, a null-space pull towards `REST_POSTURE`, and clipping to
+    the joint limits. The roll about the tool axis is left free.
 
     Args:
-      q0: (7,) start; target_pos: (3,) world position of the site; target_axis: (3,) unit direction
-        the tool axis should point along.
+      chain: from `arm_chain`; q0: (7,) start; target_pos: (3,) world position of the site;
+        target_axis: (3,) direction the tool axis should point along.
+      index: from `arm_index` (joint limits).
       site: "rod_tip", "flange" or "camera".
 
     Returns:
       IKResult; `reached` is False for targets outside the workspace or the joint limits.
     """
-    site_id = getattr(index, site)
     target_axis = target_axis / jnp.linalg.norm(target_axis)
     rest = jnp.asarray(REST_POSTURE, q0.dtype)
     lower, upper = jnp.asarray(index.lower, q0.dtype), jnp.asarray(index.upper, q0.dtype)
+    eye6, eye7 = jnp.eye(6, dtype=q0.dtype), jnp.eye(NUM_JOINTS, dtype=q0.dtype)
 
-    def errors(q):
-        d = mjx.kinematics(model, set_arm(data, q, index))
-        pos = d.site_xpos[site_id]
-        axis = d.site_xmat[index.flange][:, 2]
-        return d, pos, axis
+    def task(q):
+        fk = forward_kinematics(chain, q)
+        return jnp.concatenate([fk[site], fk["tool_axis"]])
 
     def body(_, q):
-        d, pos, axis = errors(q)
-        jacp, jacr = mjx.jac(model, d, pos, jnp.asarray(index.tool_body))
-        jac = jnp.concatenate([jacp[index.dof].T, jacr[index.dof].T], axis=0)  # (6, 7)
+        y, jac_y = task(q), jax.jacfwd(task)(q)
+        pos, axis = y[:3], y[3:]
+        # d(axis)/dq = w x axis, so the angular velocity part of a x a* is -[a]x d(axis)/dq.
+        jac_rot = jnp.cross(axis[:, None], jac_y[3:], axis=0)
+        jac = jnp.concatenate([jac_y[:3], jac_rot], axis=0)  # (6, 7)
         err = jnp.concatenate([target_pos - pos, jnp.cross(axis, target_axis)])
-        jjt = jac @ jac.T + damping**2 * jnp.eye(6, dtype=q.dtype)
+        jjt = jac @ jac.T + damping**2 * eye6
         dq = jac.T @ jnp.linalg.solve(jjt, err)
         pinv = jac.T @ jnp.linalg.solve(jjt, jac)
-        dq = dq + null_gain * (jnp.eye(NUM_JOINTS, dtype=q.dtype) - pinv) @ (rest - q)
-        # Limit the step so that linearisation holds far from the solution.
+        dq = dq + null_gain * (eye7 - pinv) @ (rest - q)
+        # Limit the step so that the linearisation holds far from the solution.
         dq = dq * jnp.minimum(1.0, 0.5 / (jnp.max(jnp.abs(dq)) + 1e-9))
         return jnp.clip(q + dq, lower, upper)
 
     q = jax.lax.fori_loop(0, iterations, body, jnp.clip(q0, lower, upper))
-    _, pos, axis = errors(q)
-    position_error = jnp.linalg.norm(target_pos - pos)
-    axis_error = jnp.arccos(jnp.clip(jnp.dot(axis, target_axis), -1.0, 1.0))
+    y = task(q)
+    position_error = jnp.linalg.norm(target_pos - y[:3])
+    axis_error = jnp.arccos(jnp.clip(jnp.dot(y[3:], target_axis), -1.0, 1.0))
     reached = (position_error < position_tol) & (axis_error < axis_tol)
     return IKResult(q, position_error, axis_error, reached)
 
@@ -194,7 +257,7 @@ def push_waypoints(contact, direction, *, pre_distance, push_distance, approach_
     return jnp.concatenate([above[None], start[None], along], axis=0)
 
 
-def plan_push(model, data, q0, contact, direction, index, **options) -> PushPath:
+def plan_push(chain, q0, contact, direction, index, **options) -> PushPath:
     """IK for every waypoint of a push, each warm-started from the previous one.
 
     Args: as `push_waypoints` (options `pre_distance`, `push_distance`, `approach_height`,
@@ -204,7 +267,7 @@ def plan_push(model, data, q0, contact, direction, index, **options) -> PushPath
     down = jnp.array([0.0, 0.0, -1.0], contact.dtype)
 
     def solve(q, tip):
-        result = solve_ik(model, data, q, tip, down, index)
+        result = solve_ik(chain, q, tip, down, index)
         return result.q, (result.q, result.reached)
 
     _, (qs, reached) = jax.lax.scan(solve, q0, tips)

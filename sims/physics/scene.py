@@ -1,0 +1,269 @@
+"""Scenes: the PA-10, a table and `objects` multi-part objects, randomised per scene from a key.
+
+The model structure (which bodies, geoms and joints exist) depends only on the number of objects,
+so every scene of a batch shares one compiled model. Randomisation changes positions, yaw,
+colours, friction and masses: fields of `mjx.Model` / `mjx.Data` that batch under `vmap`
+(`SceneParams`, applied with `apply_params`). Part sizes are fixed per object kind, because
+changing `geom_size` would also need the bounding radii and inertias recomputed.
+
+Object kinds (cycled over the objects): a two-part stack, a three-part rigid object (box, lying
+capsule, sphere on top), a single box, and a two-part object whose parts are joined by a soft
+hinge (spring and damper about the vertical axis): the non-rigid kind.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from sims.physics import arm
+
+# Part: (geom type, size, position in the object frame, colour slot, child-of-hinge flag).
+KINDS = {
+    "stack": [
+        ("box", (0.04, 0.03, 0.025), (0.0, 0.0, 0.025), 0),
+        ("box", (0.025, 0.022, 0.022), (0.0, 0.0, 0.072), 1),
+    ],
+    "triple": [
+        ("box", (0.032, 0.035, 0.03), (0.0, 0.0, 0.03), 0),
+        ("capsule", (0.015, 0.028), (0.047, 0.0, 0.015), 1),  # lying along y, touching the box
+        ("sphere", (0.022,), (0.0, 0.0, 0.082), 2),
+    ],
+    "single": [("box", (0.03, 0.045, 0.04), (0.0, 0.0, 0.04), 0)],
+    "hinged": [
+        ("box", (0.04, 0.025, 0.02), (-0.042, 0.0, 0.02), 0),
+        ("box", (0.04, 0.025, 0.02), (0.042, 0.0, 0.02), 1),  # on a child body, hinged at x = 0
+    ],
+}
+KIND_ORDER = ("stack", "triple", "single", "hinged")
+SLOT_SPACING = (0.16, 0.18)
+WORKSPACE_CENTER = (0.6, 0.0)
+TABLE_COLOR = (0.55, 0.52, 0.48, 1.0)
+
+
+class SceneInfo(NamedTuple):
+    """Static (numpy) facts about a compiled scene model."""
+
+    num_objects: int
+    kinds: tuple  # (objects,) kind names
+    geom_object: np.ndarray  # (ngeom,) 0 table, 1..objects, -1 arm
+    geom_part: np.ndarray  # (ngeom,) part index over the scene, -1 for table and arm
+    part_body: np.ndarray  # (parts,) body id of each part
+    part_object: np.ndarray  # (parts,) object (1-based) of each part
+    object_qpos: np.ndarray  # (objects,) qpos address of each object's free joint
+    object_dof: np.ndarray  # (objects,) dof address of each object's free joint
+    object_bodies: np.ndarray  # (bodies,) ids of all object bodies (for mass randomisation)
+    object_geoms: np.ndarray  # (geoms,) ids of all object geoms
+    hinge_qpos: np.ndarray  # (hinges,) qpos addresses of the soft hinges
+    slots: np.ndarray  # (objects, 2) nominal xy of each placement slot
+    table_geom: int
+    arm: arm.ArmIndex
+
+
+def slot_positions(num_objects: int) -> np.ndarray:
+    """Nominal xy positions of the objects: a tight grid in front of the arm, (objects, 2)."""
+    cols = math.ceil(math.sqrt(num_objects))
+    rows = math.ceil(num_objects / cols)
+    xs = WORKSPACE_CENTER[0] + SLOT_SPACING[0] * (np.arange(rows) - (rows - 1) / 2)
+    ys = WORKSPACE_CENTER[1] + SLOT_SPACING[1] * (np.arange(cols) - (cols - 1) / 2)
+    grid = np.array([(x, y) for x in xs for y in ys])
+    return grid[:num_objects]
+
+
+def _geom_xml(name, kind, size, pos, extra=""):
+    if kind == "capsule":
+        r, half = size
+        x, y, z = pos
+        return (
+            f'<geom name="{name}" type="capsule" size="{r}" fromto="{x} {y - half} {z} {x} {y + half} {z}"'
+            f' class="object"{extra}/>'
+        )
+    size_s = " ".join(str(s) for s in size)
+    pos_s = " ".join(str(p) for p in pos)
+    return f'<geom name="{name}" type="{kind}" size="{size_s}" pos="{pos_s}" class="object"{extra}/>'
+
+
+def scene_xml(num_objects: int) -> str:
+    """MJCF of the arm, the table and `num_objects` objects (structure only; see `randomize`)."""
+    if not isinstance(num_objects, int) or num_objects < 1 or num_objects > 16:
+        raise ValueError(f"objects must be an int in [1, 16], got {num_objects!r}")
+    bodies = []
+    for o in range(num_objects):
+        kind = KIND_ORDER[o % len(KIND_ORDER)]
+        parts = KINDS[kind]
+        name = f"object{o + 1}"
+        geoms = [_geom_xml(f"{name}_part{p + 1}", *part[:3]) for p, part in enumerate(parts)]
+        if kind == "hinged":
+            child = (
+                f'<body name="{name}_b"><joint name="{name}_hinge" type="hinge" axis="0 0 1" range="-70 70"'
+                f' stiffness="0.3" damping="0.02"/>{geoms[1]}</body>'
+            )
+            inner = geoms[0] + child
+        else:
+            inner = "".join(geoms)
+        bodies.append(f'<body name="{name}" pos="0 0 0"><freejoint name="{name}_free"/>{inner}</body>')
+    with open(arm.ASSET) as f:
+        xml = f.read()
+    defaults = (
+        '<default class="object"><geom contype="1" conaffinity="1" group="0" condim="3"'
+        ' friction="0.6 0.005 0.0001" material="object" solref="0.005 1"/></default>'
+    )
+    xml = xml.replace("<default>", "<default>" + defaults, 1)
+    xml = xml.replace(
+        "</asset>",
+        '<material name="object" rgba="1 1 1 1"/><material name="table" rgba="1 1 1 1"/></asset>',
+        1,
+    )
+    table = (
+        '<light pos="0.6 0 2.0" dir="0 0 -1" directional="true"/>'
+        '<geom name="table" type="plane" size="1.2 1.2 0.05" contype="1" conaffinity="0" group="0"'
+        ' material="table" friction="0.5 0.005 0.0001"/>'
+    )
+    xml = xml.replace("<worldbody>", "<worldbody>" + table, 1)
+    xml = xml.replace("</worldbody>", "".join(bodies) + "</worldbody>", 1)
+    return xml
+
+
+def make_scene(num_objects: int = 4) -> tuple[mujoco.MjModel, SceneInfo]:
+    """Compiles the scene model and its static `SceneInfo`."""
+    model = mujoco.MjModel.from_xml_string(scene_xml(num_objects))
+    kinds = tuple(KIND_ORDER[o % len(KIND_ORDER)] for o in range(num_objects))
+    geom_object = np.full(model.ngeom, -1, np.int32)
+    geom_part = np.full(model.ngeom, -1, np.int32)
+    table = model.geom("table").id
+    geom_object[table] = 0
+    part_body, part_object, object_geoms, object_bodies, hinges = [], [], [], [], []
+    for o in range(num_objects):
+        name = f"object{o + 1}"
+        for p in range(len(KINDS[kinds[o]])):
+            g = model.geom(f"{name}_part{p + 1}").id
+            geom_object[g] = o + 1
+            geom_part[g] = len(part_body)
+            part_body.append(int(model.geom_bodyid[g]))
+            part_object.append(o + 1)
+            object_geoms.append(g)
+        object_bodies.append(model.body(name).id)
+        if kinds[o] == "hinged":
+            object_bodies.append(model.body(f"{name}_b").id)
+            hinges.append(int(model.joint(f"{name}_hinge").qposadr[0]))
+    info = SceneInfo(
+        num_objects=num_objects,
+        kinds=kinds,
+        geom_object=geom_object,
+        geom_part=geom_part,
+        part_body=np.array(part_body),
+        part_object=np.array(part_object),
+        object_qpos=np.array(
+            [int(model.joint(f"object{o + 1}_free").qposadr[0]) for o in range(num_objects)]
+        ),
+        object_dof=np.array([int(model.joint(f"object{o + 1}_free").dofadr[0]) for o in range(num_objects)]),
+        object_bodies=np.array(object_bodies),
+        object_geoms=np.array(object_geoms),
+        hinge_qpos=np.array(hinges, dtype=np.int64),
+        slots=slot_positions(num_objects),
+        table_geom=table,
+        arm=arm.arm_index(model),
+    )
+    return model, info
+
+
+class SceneParams(NamedTuple):
+    """Per-scene randomised fields (a pytree; batch with vmap)."""
+
+    geom_rgba: jax.Array  # (ngeom, 4)
+    geom_friction: jax.Array  # (ngeom, 3)
+    body_mass: jax.Array  # (nbody,)
+    body_inertia: jax.Array  # (nbody, 3)
+    qpos: jax.Array  # (nq,) initial configuration: arm at rest posture, objects placed
+
+
+def _hsv_to_rgb(h, s, v):
+    k = (jnp.array([5.0, 3.0, 1.0]) + h * 6.0) % 6.0
+    return v - v * s * jnp.clip(jnp.minimum(k, 4.0 - k), 0.0, 1.0)
+
+
+def _yaw_quat(yaw):
+    return jnp.stack([jnp.cos(yaw / 2), 0.0 * yaw, 0.0 * yaw, jnp.sin(yaw / 2)], axis=-1)
+
+
+def randomize(
+    key: jax.Array,
+    model,
+    info: SceneInfo,
+    *,
+    jitter=0.008,
+    yaw_range=0.25,
+    mass_range=(0.6, 1.6),
+    friction_range=(0.4, 0.9),
+) -> SceneParams:
+    """Draws one scene: slot permutation, position jitter and yaw, part colours, friction, masses.
+
+    Args:
+      key: PRNG key. model: the `mjx.Model` (or `mujoco.MjModel`) of `make_scene`.
+      jitter: half-width (m) of the uniform xy jitter around each slot; yaw_range: half-width (rad).
+
+    Returns:
+      SceneParams; every part gets a colour whose hue differs from its object's other parts,
+      so that colour segmentation splits objects into several segments.
+    """
+    n = info.num_objects
+    k_perm, k_xy, k_yaw, k_hue, k_sv, k_fric, k_mass = jax.random.split(key, 7)
+    slots = jnp.asarray(info.slots, jnp.float32)[jax.random.permutation(k_perm, n)]
+    xy = slots + jax.random.uniform(k_xy, (n, 2), minval=-jitter, maxval=jitter)
+    yaw = jax.random.uniform(k_yaw, (n,), minval=-yaw_range, maxval=yaw_range)
+    qpos = (
+        jnp.asarray(model.qpos0, jnp.float32)
+        .at[info.arm.qpos]
+        .set(jnp.asarray(arm.REST_POSTURE, jnp.float32))
+    )
+    for o in range(n):
+        a = int(info.object_qpos[o])
+        qpos = qpos.at[a : a + 3].set(jnp.array([xy[o, 0], xy[o, 1], 5e-4]))
+        qpos = qpos.at[a + 3 : a + 7].set(_yaw_quat(yaw[o]))
+
+    parts = len(info.part_body)
+    base_hue = jax.random.uniform(k_hue, (n,))
+    slot = np.array(
+        [KINDS[info.kinds[info.part_object[p] - 1]][p - _first_part(info, p)][3] for p in range(parts)]
+    )
+    hue = (base_hue[info.part_object - 1] + slot / 3.0) % 1.0
+    sv = jax.random.uniform(k_sv, (parts, 2), minval=0.65, maxval=0.95)
+    rgb = jax.vmap(_hsv_to_rgb)(hue, sv[:, 0], sv[:, 1])
+    rgba = jnp.asarray(model.geom_rgba, jnp.float32)
+    rgba = rgba.at[info.object_geoms].set(jnp.concatenate([rgb, jnp.ones((parts, 1))], axis=1))
+    rgba = rgba.at[info.table_geom].set(jnp.asarray(TABLE_COLOR))
+
+    friction = jnp.asarray(model.geom_friction, jnp.float32)
+    mu = jax.random.uniform(k_fric, (n,), minval=friction_range[0], maxval=friction_range[1])
+    friction = friction.at[info.object_geoms, 0].set(mu[info.part_object - 1])
+
+    scale = (
+        jnp.ones(model.nbody)
+        .at[info.object_bodies]
+        .set(
+            jax.random.uniform(k_mass, (len(info.object_bodies),), minval=mass_range[0], maxval=mass_range[1])
+        )
+    )
+    mass = jnp.asarray(model.body_mass, jnp.float32) * scale
+    inertia = jnp.asarray(model.body_inertia, jnp.float32) * scale[:, None]
+    return SceneParams(rgba, friction, mass, inertia, qpos)
+
+
+def _first_part(info: SceneInfo, p: int) -> int:
+    """Index of the first part of part p's object."""
+    return int(np.argmax(info.part_object == info.part_object[p]))
+
+
+def apply_params(model, params: SceneParams):
+    """Returns the `mjx.Model` with the scene's randomised fields."""
+    return model.replace(
+        geom_rgba=params.geom_rgba,
+        geom_friction=params.geom_friction,
+        body_mass=params.body_mass,
+        body_inertia=params.body_inertia,
+    )
