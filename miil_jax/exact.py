@@ -112,7 +112,9 @@ def _combine(m, parts, m_new_chunk, parts_chunk):
     """Streaming log-sum-exp: merges sums ``parts`` taken relative to ``m`` with a chunk's."""
     m_new = jnp.maximum(m, m_new_chunk)
     old, new = jnp.exp(m - m_new), jnp.exp(m_new_chunk - m_new)
-    return m_new, tuple(p * _bcast(old, p) + c * _bcast(new, c) for p, c in zip(parts, parts_chunk, strict=True))
+    return m_new, tuple(
+        p * _bcast(old, p) + c * _bcast(new, c) for p, c in zip(parts, parts_chunk, strict=True)
+    )
 
 
 def _bcast(scale, x):
@@ -189,36 +191,53 @@ def _outcome_weights(counts, params):
 
 
 def info_gain_core(chunks, valid, counts, params, alpha, prior):
-    """Exact expected KL ``(k,)`` of every candidate push (traceable; see ``expected_info_gain``)."""
+    """Exact expected KL ``(k,)`` of every candidate push (traceable; see ``expected_info_gain``).
+
+    Precision: every log weight is taken relative to a reference partition (the MAP),
+    as ``([g, 1 - g] - [g_ref, 1 - g_ref]) @ W``; the difference has few non-zero entries
+    for the partitions that matter, so their relative log weights and log-likelihood
+    changes are small numbers computed without cancellation, and the KL
+    ``E_p'[Delta] - log E_p[exp Delta]`` is a difference of small numbers.
+    """
     k = counts.shape[0]
-    _, log_norm, _, _ = posterior_summary(chunks, valid, counts, params, alpha, prior)
-    a, b, shift = _edge_weights(counts, params, prior)
+    i, j = edge_index(k)
+    ref = posterior_summary(chunks, valid, counts, params, alpha, prior)[3].astype(chunks.dtype)
+    a, b, _ = _edge_weights(counts, params, prior)
     weights = jnp.concatenate([a, b])
+    dtype = weights.dtype
+    g_ref = ref[i] == ref[j]
+    ref_g2 = jnp.concatenate([g_ref, ~g_ref]).astype(dtype)  # (2E,)
+    ref_prior = _partition_log_prior(ref[None], alpha, prior, dtype)[0]
     w_out, c_full, c_push = _outcome_weights(counts, params)
     e2, o = w_out.shape[0], w_out.shape[-1]
     w_out = w_out.reshape(e2, 2 * k * o)
-    dtype = weights.dtype
+    ref_delta = jnp.matmul(ref_g2, w_out, precision=_HIGHEST).reshape(2, k, o)
 
     def body(carry, xs):
-        m, z, y, mp, zp = carry
+        ms, zs, m, z, y, mp, zp = carry
         labels, ok = xs
-        g2, score = _chunk_scores(labels, ok, weights, alpha, prior)
-        log_post = score + shift - log_norm  # (C,) normalised log p(G | D)
-        delta = jnp.matmul(g2, w_out, precision=_HIGHEST).reshape(-1, 2, k, o)
-        x = log_post[:, None, None] + delta[:, 0]
+        g = labels[:, i] == labels[:, j]
+        diff = jnp.concatenate([g, ~g], axis=1).astype(dtype) - ref_g2  # (C, 2E) in {-1, 0, 1}
+        s = jnp.matmul(diff, weights, precision=_HIGHEST)
+        s = jnp.where(ok, s + _partition_log_prior(labels, alpha, prior, dtype) - ref_prior, -jnp.inf)
+        msc = jnp.max(s)
+        ms, (zs,) = _combine(ms, (zs,), msc, (jnp.sum(jnp.exp(s - msc)),))
+        delta = jnp.matmul(diff, w_out, precision=_HIGHEST).reshape(-1, 2, k, o)
+        x = s[:, None, None] + delta[:, 0]
         mc = jnp.max(x, axis=0)
         w = jnp.exp(x - mc)
         m, (z, y) = _combine(m, (z, y), mc, (jnp.sum(w, 0), jnp.sum(w * delta[:, 0], 0)))
-        xp = log_post[:, None, None] + delta[:, 1]
+        xp = s[:, None, None] + delta[:, 1]
         mpc = jnp.max(xp, axis=0)
         mp, (zp,) = _combine(mp, (zp,), mpc, (jnp.sum(jnp.exp(xp - mpc), 0),))
-        return (m, z, y, mp, zp), None
+        return (ms, zs, m, z, y, mp, zp), None
 
-    neg = jnp.full((k, o), -jnp.inf, dtype)
-    zero = jnp.zeros((k, o), dtype)
-    (m, z, y, mp, zp), _ = jax.lax.scan(body, (neg, zero, zero, neg, zero), (chunks, valid))
-    log_p_outcome = mp + jnp.log(zp) + c_push  # (k, O), sums to 1 over O
-    kl = jnp.maximum(y / z - (m + jnp.log(z)), 0.0)
+    neg, zero = jnp.full((k, o), -jnp.inf, dtype), jnp.zeros((k, o), dtype)
+    init = (jnp.asarray(-jnp.inf, dtype), jnp.zeros((), dtype), neg, zero, zero, neg, zero)
+    (ms, zs, m, z, y, mp, zp), _ = jax.lax.scan(body, init, (chunks, valid))
+    log_zs = ms + jnp.log(zs)
+    log_p_outcome = mp + jnp.log(zp) - log_zs + ref_delta[1] + c_push  # (k, O), sums to 1 over O
+    kl = jnp.maximum(y / z - (m + jnp.log(z)) + log_zs, 0.0)
     return jnp.sum(jnp.exp(log_p_outcome) * kl, axis=1)
 
 
@@ -337,7 +356,9 @@ def log_edge_prior_normaliser(pi, k: int):
     return jax.nn.logsumexp(jnp.asarray(log_hist, log_pi.dtype) + s * log_pi + (s[-1] - s) * log_1mpi)
 
 
-def expected_info_gain(counts, params: Params, prior: str = "edge", *, alpha=1.0, chunk_size=None) -> jax.Array:
+def expected_info_gain(
+    counts, params: Params, prior: str = "edge", *, alpha=1.0, chunk_size=None
+) -> jax.Array:
     """Exact expected information gain ``IG*_v`` of pushing each segment (MODEL-NOTES section 6).
 
     ``IG*_v = sum_o p(o | D, v) KL(p(G | D + (v, o)) || p(G | D))`` over all ``2^(k-1)``
