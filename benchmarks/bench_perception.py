@@ -37,7 +37,12 @@ def main(argv=None) -> None:
     parser.add_argument("--segments", type=int, default=30, help="segments (K)")
     parser.add_argument("--max-points", type=int, default=4096, help="rows after voxel downsampling")
     parser.add_argument("--voxel", type=float, default=0.01, help="voxel edge, metres")
-    parser.add_argument("--iterations", type=int, default=10, help="Lloyd iterations when tracking")
+    parser.add_argument(
+        "--iterations",
+        type=int,
+        default=perception.DEFAULT_TRACK_ITERATIONS,
+        help="Lloyd iterations when tracking",
+    )
     parser.add_argument(
         "--table", choices=("fit", "known"), default="fit", help="RANSAC plane or known height"
     )

@@ -85,7 +85,8 @@ __all__ = [
 
 DEFAULT_COMPACTNESS = 10.0  # SLIC's m, CIELAB units
 DEFAULT_SPACING = 0.05  # SLIC's S, metres: the intended segment size
-DEFAULT_ITERATIONS = 10
+DEFAULT_ITERATIONS = 50  # Lloyd steps of a fresh over-segmentation: run it to convergence
+DEFAULT_TRACK_ITERATIONS = 5  # from the previous centres; more steps let unmoved centres drift
 DEFAULT_MIN_POINTS = 5
 
 
@@ -228,7 +229,7 @@ def track(
     previous: Segmentation,
     *,
     valid=None,
-    iterations: int = DEFAULT_ITERATIONS,
+    iterations: int = DEFAULT_TRACK_ITERATIONS,
     min_points=DEFAULT_MIN_POINTS,
     up=(0.0, 0.0, 1.0),
     viewpoint=None,
