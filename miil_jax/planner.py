@@ -31,17 +31,23 @@ class PlannerState(NamedTuple):
       counts: ``(K, K, 4)`` counts ``(n, N, m, M)``.
       params: current ``Params`` estimate.
       num_actions: ``()`` int32, pushes observed so far.
+      em_start: where EM starts after every action unless ``observe(warm_start=True)``.
     """
 
     counts: jax.Array
     params: Params
     num_actions: jax.Array
+    em_start: Params
 
 
 def init(K: int, params: Params | None = None) -> PlannerState:
-    """A planner for ``K`` segments with no observations."""
+    """A planner for ``K`` segments with no observations.
+
+    ``params`` (default ``model.default_params()``) is the estimate before any action and
+    the starting point of EM after each action.
+    """
     params = model.default_params() if params is None else model.as_params(params)
-    return PlannerState(model.empty_counts(K, params.pi.dtype), params, jnp.zeros((), jnp.int32))
+    return PlannerState(model.empty_counts(K, params.pi.dtype), params, jnp.zeros((), jnp.int32), params)
 
 
 def choose(scores: jax.Array, key: jax.Array, feasible: jax.Array | None = None, *, rtol: float = 1e-5):
@@ -121,16 +127,18 @@ def select(
     return _select_jit(state, key, feasible, policy, int(warmup))
 
 
-def observe_traced(state, pushed, moved, prior=None, num_iters: int = 100, tol: float = 1e-6):
+def observe_traced(state, pushed, moved, prior=None, num_iters: int = 100, tol: float = 1e-6,
+                   warm_start: bool = False):
     """``observe`` without input checks, for use inside a caller's ``jit``."""
     counts = state.counts + model._count_increments(pushed, moved, state.counts.shape[0]).astype(
         state.counts.dtype
     )
-    params = em._fit(counts, state.params, prior, num_iters, jnp.asarray(tol, state.params.pi.dtype))
-    return PlannerState(counts, params, state.num_actions + 1)
+    start = state.params if warm_start else state.em_start
+    params = em._fit(counts, start, prior, num_iters, jnp.asarray(tol, state.params.pi.dtype))
+    return state._replace(counts=counts, params=params, num_actions=state.num_actions + 1)
 
 
-_observe_jit = jax.jit(observe_traced, static_argnames=("num_iters",))
+_observe_jit = jax.jit(observe_traced, static_argnames=("num_iters", "warm_start"))
 
 
 def observe(
@@ -141,11 +149,16 @@ def observe(
     prior: em.BetaPrior | None = None,
     num_iters: int = 100,
     tol: float = 1e-6,
+    warm_start: bool = False,
 ) -> PlannerState:
     """Adds one push's outcome and re-estimates the parameters (Algorithm 1, lines 3 and 7).
 
-    EM is warm-started from ``state.params``. ``prior``, ``num_iters`` and ``tol`` are
-    passed to ``em.fit``.
+    ``prior``, ``num_iters`` and ``tol`` are passed to ``em.fit``. EM starts from
+    ``state.em_start`` after every action. ``warm_start=True`` starts it from the previous
+    estimate instead, which is faster but can trap maximum-likelihood EM: after the
+    first push the ML estimate of ``theta[0, 0]`` is often exactly 0 (every co-moving
+    segment explained as the same object), and from ``theta[0, 0] = 0`` EM can never
+    leave (docs/study.md shows the effect on the study).
     """
     K = _checks.check_counts(state.counts, "state.counts")
     _checks.check_segment(pushed, K)
@@ -153,7 +166,8 @@ def observe(
     model.as_params(state.params)
     if prior is not None:
         em._check_prior(prior)
-    return _observe_jit(state, jnp.asarray(pushed, jnp.int32), jnp.asarray(moved, bool), prior, int(num_iters), tol)
+    return _observe_jit(state, jnp.asarray(pushed, jnp.int32), jnp.asarray(moved, bool), prior, int(num_iters), tol,
+                        bool(warm_start))
 
 
 def posterior(state: PlannerState) -> jax.Array:

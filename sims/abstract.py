@@ -29,6 +29,7 @@ class StudyConfig(NamedTuple):
     warmup: int = 0
     map_prior: bool = False
     em_iters: int = 100
+    warm_start: bool = False
 
 
 def sample_scene(key: jax.Array, objects: int, segments: int) -> jax.Array:
@@ -69,7 +70,7 @@ def _make_step(cfg: StudyConfig):
         key_select, key_noise = jax.random.split(key)
         v = planner.select_traced(state, key_select, None, policy, cfg.warmup)
         moved = simulate_push(key_noise, labels, v, cfg.flip)
-        state = planner.observe_traced(state, v, moved, prior, cfg.em_iters)
+        state = planner.observe_traced(state, v, moved, prior, cfg.em_iters, 1e-6, cfg.warm_start)
         return state, v
 
     def step(states, labels, key):

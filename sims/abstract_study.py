@@ -14,12 +14,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--map-prior", action="store_true",
                         help="MAP-EM with em.default_prior() pseudo-counts instead of maximum likelihood")
     parser.add_argument("--em-iters", type=int, default=100, help="maximum EM iterations after each action")
+    parser.add_argument("--warm-start", action="store_true",
+                        help="start EM from the previous estimate instead of the initial parameters (can trap ML-EM)")
 
 
 def config_from_args(args: argparse.Namespace) -> abstract.StudyConfig:
     return abstract.StudyConfig(
         trials=args.trials, actions=args.actions, objects=args.objects, segments=args.segments,
         flip=args.flip, seed=args.seed, warmup=args.warmup, map_prior=args.map_prior, em_iters=args.em_iters,
+        warm_start=args.warm_start,
     )
 
 

@@ -1,0 +1,81 @@
+"""The closed-form expected information gain against enumeration, and the MC estimate."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import loop_info_gain_enumerate, loop_info_gain_per_edge, random_counts, random_params
+
+from miil_jax import infogain, model
+from miil_jax.model import Params
+
+
+@pytest.mark.parametrize("K", [2, 3, 5, 7])
+def test_gain_matches_full_enumeration(rng, K):
+    """Against all 2^(K-1) outcomes of every push, each through the loop count update."""
+    counts = random_counts(rng, K, 6)
+    params = random_params(rng)
+    got = np.asarray(infogain.expected_info_gain(counts, params))
+    np.testing.assert_allclose(got, loop_info_gain_enumerate(counts, params), rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("K", [2, 9, 12])
+def test_gain_matches_per_edge_loop(rng, K):
+    counts = random_counts(rng, K)
+    params = random_params(rng)
+    got = np.asarray(infogain.expected_info_gain(counts, params))
+    np.testing.assert_allclose(got, loop_info_gain_per_edge(counts, params), rtol=1e-4, atol=1e-6)
+
+
+def test_gain_no_data_is_symmetric_and_positive():
+    g = np.asarray(infogain.expected_info_gain(model.empty_counts(6), model.default_params()))
+    assert np.all(g > 0)
+    np.testing.assert_allclose(g, g[0], rtol=1e-5)
+
+
+@pytest.mark.parametrize("theta", [[[0.0, 0.0], [1.0, 1.0]], [[0.0, 1.0], [1.0, 0.0]]])
+def test_gain_finite_at_extremes(rng, theta):
+    params = Params(np.array(theta, np.float32), np.float32(0.5))
+    for counts in (model.empty_counts(5), random_counts(rng, 5), random_counts(rng, 5, 10**6)):
+        g = np.asarray(infogain.expected_info_gain(counts, params))
+        assert np.all(np.isfinite(g)) and np.all(g >= 0)
+
+
+def test_mc_agrees_with_closed_form(rng):
+    """Statistical test. 40 independent MC runs of 100 samples per candidate give a mean
+    and its standard error; each of the 8 candidates must be within z = 4.5 standard
+    errors (two-sided normal tail 6.8e-6 each, so a family-wise failure rate below 1e-4
+    for a correct implementation). Keys are fixed, so the outcome is deterministic."""
+    K, runs = 8, 40
+    counts = random_counts(rng, K, 5)
+    params = random_params(rng)
+    exact = np.asarray(infogain.expected_info_gain(counts, params))
+    keys = jax.random.split(jax.random.PRNGKey(7), runs)
+    est = np.stack([np.asarray(infogain.expected_info_gain_mc(counts, params, k, 100)) for k in keys])
+    mean, se = est.mean(0), est.std(0, ddof=1) / np.sqrt(runs)
+    z = np.abs(mean - exact) / se
+    assert np.all(z < 4.5), (z, mean, exact)
+    # And the test has power: with se below 1% of the value, a 5% error in the closed
+    # form would sit more than 5 standard errors away and fail the check above.
+    assert np.all(se / exact < 0.01), se / exact
+
+
+def test_mc_checks_arguments():
+    with pytest.raises(ValueError, match="num_samples"):
+        infogain.expected_info_gain_mc(model.empty_counts(3), model.default_params(), jax.random.PRNGKey(0), 0)
+
+
+def test_gain_vmap_matches_loop(rng):
+    counts = jnp.asarray(np.stack([random_counts(rng, 6) for _ in range(3)]))
+    params = random_params(rng)
+    batched = jax.jit(jax.vmap(infogain.expected_info_gain, in_axes=(0, None)))(counts, params)
+    for b in range(3):
+        np.testing.assert_allclose(batched[b], infogain.expected_info_gain(counts[b], params), rtol=1e-6)
+
+
+def test_gain_does_not_recompile(rng):
+    params = random_params(rng)
+    infogain.expected_info_gain(random_counts(rng, 6), params)
+    size = infogain._info_gain_jit._cache_size()
+    infogain.expected_info_gain(random_counts(rng, 6), random_params(rng))
+    assert infogain._info_gain_jit._cache_size() == size
