@@ -96,10 +96,14 @@ def bench(kind, k, repeats, chunk_size, actions, seed):
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--gpu", action="store_true", help="GPU sizes: marginals at k=12, gain at k=10")
     parser.add_argument("--gain-k", type=int, default=None, help="k of the gain benchmark (8 CPU, 10 GPU)")
-    parser.add_argument("--marginals-k", type=int, default=None, help="k of the marginals benchmark (10 / 12)")
+    parser.add_argument(
+        "--marginals-k", type=int, default=None, help="k of the marginals benchmark (10 / 12)"
+    )
     parser.add_argument("--repeats", type=int, default=5, help="timed repeats after the first call")
     parser.add_argument("--gain-chunk", type=int, default=None, help="partitions per chunk of the gain pass")
     parser.add_argument("--marginals-chunk", type=int, default=None, help="partitions per chunk, marginals")
