@@ -1,0 +1,139 @@
+"""The end-effector RGB-D camera, by ray casting (`mjx.ray`, vmapped over pixels).
+
+Camera frame: OpenCV convention (x right, y down, z along the optical axis). The camera sits on
+the tool (`camera_site` in `sims/assets/pa10.xml`); its optical axis is the tool axis, its image
+x axis the tool y axis. Only geom group 0 (the table and the objects) is visible: the arm's own
+geoms are in groups 1 and 2, so a viewpoint needs only the camera pose (from the arm's forward
+kinematics at an IK solution), not the arm moved inside the physics state.
+
+Noise: depth noise grows with the square of the depth (structured-light sensors), random holes,
+and no return beyond `max_depth` or where no geom is hit. Every ray's hit geom gives the
+ground-truth object of its point (`sims.physics.scene.SceneInfo.geom_object`).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from mujoco import mjx
+
+from sims.physics import arm
+
+VISIBLE_GROUPS = (1, 0, 0, 0, 0, 0)  # table and objects only
+# Tool frame -> OpenCV camera frame: x_cam = tool y, y_cam = -tool x, z_cam = tool z.
+TOOL_TO_CAMERA = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+
+
+class CameraConfig(NamedTuple):
+    width: int = 64
+    height: int = 48
+    fovy: float = 58.0  # degrees (vertical field of view, as the MJCF camera)
+    depth_noise: float = 0.003  # m of depth standard deviation at 1 m (scales with depth^2)
+    hole_fraction: float = 0.03  # fraction of pixels with no return
+    color_noise: float = 0.02  # standard deviation of each colour channel
+    max_depth: float = 2.0  # m
+
+
+class Image(NamedTuple):
+    """One RGB-D frame; P = height * width pixels, row-major."""
+
+    points: jax.Array  # (P, 3) camera-frame points, metres (NaN where invalid)
+    colors: jax.Array  # (P, 3) sRGB in [0, 1]
+    valid: jax.Array  # (P,) bool: a depth return
+    depth: jax.Array  # (H, W) depth along the optical axis, metres (0 where invalid)
+    geom: jax.Array  # (P,) hit geom id, -1 for none
+    object: jax.Array  # (P,) ground-truth object: 0 table, 1.. objects, -1 none or invalid
+
+
+def pixel_rays(config: CameraConfig) -> np.ndarray:
+    """(H * W, 3) unit ray directions in the camera frame, row-major from the top-left pixel."""
+    if config.width < 1 or config.height < 1:
+        raise ValueError(f"image size must be positive, got {config.width}x{config.height}")
+    f = 0.5 * config.height / np.tan(np.deg2rad(config.fovy) / 2)
+    u = np.arange(config.width) + 0.5 - config.width / 2
+    v = np.arange(config.height) + 0.5 - config.height / 2
+    uu, vv = np.meshgrid(u, v)
+    rays = np.stack([uu / f, vv / f, np.ones_like(uu)], -1).reshape(-1, 3)
+    return rays / np.linalg.norm(rays, axis=1, keepdims=True)
+
+
+def camera_pose(chain: arm.Chain, q: jax.Array) -> jax.Array:
+    """(4, 4) world-from-camera transform of the end-effector camera at arm joints `q` (7,)."""
+    fk = arm.forward_kinematics(chain, q)
+    rot = fk["tool_rot"] @ jnp.asarray(TOOL_TO_CAMERA, q.dtype)
+    top = jnp.concatenate([rot, fk["camera"][:, None]], axis=1)
+    return jnp.concatenate([top, jnp.array([[0.0, 0.0, 0.0, 1.0]], q.dtype)], axis=0)
+
+
+def render(
+    model: mjx.Model, data: mjx.Data, pose: jax.Array, key: jax.Array, geom_object, config: CameraConfig
+):
+    """Ray-casts one noisy RGB-D frame.
+
+    Args:
+      model, data: MJX model and data with current geom poses (`data.geom_xpos`, `geom_xmat`).
+      pose: (4, 4) world-from-camera transform (`camera_pose`).
+      key: PRNG key for the noise.
+      geom_object: (ngeom,) int, object of each geom (`SceneInfo.geom_object`).
+      config: CameraConfig (static).
+
+    Returns:
+      Image.
+    """
+    rays_cam = jnp.asarray(pixel_rays(config), pose.dtype)
+    rays_world = rays_cam @ pose[:3, :3].T
+    origin = pose[:3, 3]
+    dist, geom = jax.vmap(lambda v: mjx.ray(model, data, origin, v, geomgroup=VISIBLE_GROUPS))(rays_world)
+    k_depth, k_hole, k_color = jax.random.split(key, 3)
+    hit = geom >= 0
+    depth = dist * rays_cam[:, 2]
+    noisy = depth + config.depth_noise * depth**2 * jax.random.normal(k_depth, depth.shape, depth.dtype)
+    holes = jax.random.uniform(k_hole, depth.shape) < config.hole_fraction
+    valid = hit & ~holes & (depth > 0) & (depth < config.max_depth)
+    points = rays_cam * (noisy / rays_cam[:, 2])[:, None]
+    points = jnp.where(valid[:, None], points, jnp.nan)
+    rgb = model.geom_rgba[jnp.maximum(geom, 0), :3]
+    rgb = jnp.clip(rgb + config.color_noise * jax.random.normal(k_color, rgb.shape, rgb.dtype), 0.0, 1.0)
+    rgb = jnp.where(valid[:, None], rgb, 0.0)
+    obj = jnp.where(valid, jnp.asarray(geom_object)[jnp.maximum(geom, 0)], -1)
+    return Image(
+        points=points,
+        colors=rgb,
+        valid=valid,
+        depth=jnp.where(valid, noisy, 0.0).reshape(config.height, config.width),
+        geom=jnp.where(hit, geom, -1),
+        object=obj,
+    )
+
+
+def render_views(model, data, poses, key, geom_object, config: CameraConfig) -> Image:
+    """`render` for each of V poses (V, 4, 4); every field gets a leading V axis."""
+    keys = jax.random.split(key, poses.shape[0])
+    return jax.vmap(lambda p, k: render(model, data, p, k, geom_object, config))(poses, keys)
+
+
+def viewpoint_joints(chain: arm.Chain, index: arm.ArmIndex, cameras, target) -> tuple[np.ndarray, np.ndarray]:
+    """IK for camera viewpoints: the camera at each position of `cameras` (V, 3) looking at `target`.
+
+    Returns:
+      (V, 7) joint angles and (V,) bool reached. Computed once per environment (numpy out).
+    """
+    cameras = jnp.asarray(cameras, jnp.float32)
+    target = jnp.asarray(target, jnp.float32)
+
+    def solve(c):
+        return arm.solve_ik(
+            chain,
+            jnp.asarray(arm.REST_POSTURE, jnp.float32),
+            c,
+            target - c,
+            index,
+            site="camera",
+            iterations=80,
+        )
+
+    result = jax.jit(jax.vmap(solve))(cameras)
+    return np.asarray(result.q), np.asarray(result.reached)
