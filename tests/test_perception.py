@@ -235,7 +235,9 @@ def test_segment_that_loses_its_points_is_empty(before):
     np.testing.assert_array_equal(np.asarray(cur.valid), ~on_box)
     np.testing.assert_array_equal(np.asarray(cur.counts)[on_box], 0)
     assert not np.asarray(cur.reliable)[on_box].any()
-    np.testing.assert_allclose(np.asarray(cur.centers)[on_box], np.asarray(before["seg"].centers)[on_box])
+    np.testing.assert_allclose(
+        np.asarray(cur.centers)[on_box], np.asarray(before["seg"].centers)[on_box], atol=1e-6
+    )  # kept where they were
     motion = perception.movement(before["seg"], cur)
     assert not np.asarray(motion.moved).any()
     np.testing.assert_array_equal(np.asarray(motion.reliable), ~on_box)

@@ -56,9 +56,11 @@ __all__ = [
     "Cloud",
     "DEFAULT_APPROACH",
     "DEFAULT_COMPACTNESS",
+    "DEFAULT_MOTION_BANDWIDTH",
     "DEFAULT_MOVE_THRESHOLD",
     "DEFAULT_PUSH_LENGTH",
     "DEFAULT_SPACING",
+    "DEFAULT_TRACK_ITERATIONS",
     "Downsampled",
     "Movement",
     "Observation",
@@ -88,6 +90,7 @@ DEFAULT_SPACING = 0.05  # SLIC's S, metres: the intended segment size
 DEFAULT_ITERATIONS = 50  # Lloyd steps of a fresh over-segmentation: run it to convergence
 DEFAULT_TRACK_ITERATIONS = 5  # from the previous centres; more steps let unmoved centres drift
 DEFAULT_MIN_POINTS = 5
+DEFAULT_MOTION_BANDWIDTH = 20.0  # CIELAB units: 2 x compactness, one segment of the same colour
 
 
 def _check_cloud(points, colors, valid, leading: tuple[int, ...] = ()) -> int:
@@ -233,6 +236,8 @@ def track(
     min_points=DEFAULT_MIN_POINTS,
     up=(0.0, 0.0, 1.0),
     viewpoint=None,
+    propagate: bool = True,
+    bandwidth=DEFAULT_MOTION_BANDWIDTH,
 ) -> Segmentation:
     """Clusters a new observation starting from ``previous``'s centres (section III-G).
 
@@ -240,11 +245,20 @@ def track(
     weight is ``previous.spatial_weight``. A segment that gets no points is empty
     (``valid`` False, ``counts`` 0) and keeps its previous centre; it is never relabelled.
 
+    Plain k-means from the old centres loses segments when an object moves by more than
+    about half a segment: its trailing segments end up empty or half-way. With
+    ``propagate`` (default) a second run starts every centre shifted by the smoothed
+    displacement of its neighbours of similar colour and position from the first run
+    (Gaussian kernel of ``bandwidth`` in units of ``D``), so the segments of a pushed
+    object move together. Cost: twice the Lloyd steps.
+
     Args:
       points: ``(P, 3)`` metres; ``P`` may differ from the previous observation.
       colors: ``(P, 3)`` sRGB in [0, 1].
       previous: the previous :class:`Segmentation`.
       valid, iterations, min_points, up, viewpoint: as in :func:`oversegment`.
+      propagate: run the second, motion-propagated pass (static).
+      bandwidth: kernel width of the propagation, CIELAB units (``D``).
 
     Returns:
       A :class:`Segmentation` with the same ``K``.
@@ -257,7 +271,17 @@ def track(
     if viewpoint is not None:
         _check_vector(viewpoint, "viewpoint")
     cloud = make_cloud(points, colors, valid)
-    return track_cloud(cloud, previous, min_points, up, viewpoint, iterations=int(iterations))
+    _check_positive(bandwidth, "bandwidth")
+    return track_cloud(
+        cloud,
+        previous,
+        min_points,
+        up,
+        viewpoint,
+        bandwidth,
+        iterations=int(iterations),
+        propagate=bool(propagate),
+    )
 
 
 def moved(previous: Segmentation, current: Segmentation, threshold=DEFAULT_MOVE_THRESHOLD):

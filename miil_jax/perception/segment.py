@@ -189,12 +189,40 @@ def oversegment_cloud(cloud, key, weight, min_points, up, viewpoint, *, num_segm
     return segment_statistics(cloud, lab, labels, centers, active, weight, min_points, up, viewpoint)
 
 
-@functools.partial(jax.jit, static_argnames=("iterations",))
-def track_cloud(cloud, previous: Segmentation, min_points, up, viewpoint, *, iterations):
-    """Traceable core of :func:`track`: Lloyd steps started from ``previous``'s centres."""
+def _propagated_motion(start, centers, counts, weight, bandwidth):
+    """Smoothed displacement of every segment from its neighbours in feature space.
+
+    A push moves all segments of an object by about the same amount. When that is more
+    than a segment's size, k-means started at the old centres can leave the trailing
+    segments of the object empty or half-way, while its other segments follow. Averaging
+    the first pass's displacements over neighbours of similar colour and position
+    (Gaussian kernel of ``bandwidth`` in the units of ``D``, zero weight for empty
+    segments) gives each segment a better starting point for a second pass.
+    """
+    shift = (centers[:, 3:] - start[:, 3:]) / weight  # (K, 3) metres
+    d2 = jnp.sum((start[:, None, :] - start[None, :, :]) ** 2, -1)  # (K, K)
+    kernel = jnp.exp(-0.5 * d2 / bandwidth**2) * (counts > 0)[None, :]
+    total = jnp.sum(kernel, 1, keepdims=True)
+    return jnp.where(total > 0, kernel @ shift / jnp.maximum(total, 1e-12), 0.0)
+
+
+@functools.partial(jax.jit, static_argnames=("iterations", "propagate"))
+def track_cloud(
+    cloud, previous: Segmentation, min_points, up, viewpoint, bandwidth=20.0, *, iterations, propagate=True
+):
+    """Traceable core of :func:`track`: Lloyd steps started from ``previous``'s centres.
+
+    With ``propagate``, a second run of Lloyd steps starts from the previous centres
+    shifted by their neighbours' smoothed displacement (:func:`_propagated_motion`).
+    """
     dtype = cloud.points.dtype
     weight = previous.spatial_weight.astype(dtype)
     lab, feats = _features(cloud, weight)
     start = jnp.concatenate([previous.lab.astype(dtype), previous.centers.astype(dtype) * weight], -1)
     centers, labels = lloyd(feats, cloud.valid, start, previous.active, iterations)
+    if propagate:
+        counts = jax.ops.segment_sum(jnp.ones_like(labels), labels, start.shape[0] + 1)[:-1]
+        shift = _propagated_motion(start, centers, counts, weight, jnp.asarray(bandwidth, dtype))
+        moved_start = start.at[:, 3:].add(shift * weight)
+        centers, labels = lloyd(feats, cloud.valid, moved_start, previous.active, iterations)
     return segment_statistics(cloud, lab, labels, centers, previous.active, weight, min_points, up, viewpoint)
