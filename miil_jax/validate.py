@@ -183,6 +183,7 @@ def _run_k(k, args, bar):
             row["err_exact_q"] = float(np.abs(m["q_exact"][b] - m["truth"][b]).mean())
             row["log_p_true"] = float(m["log_p_true"][b])
             row["map_is_true"] = int(m["map_is_true"][b])
+            row["best_exact_gain"] = float(best)
             for s, name in enumerate(SCORES):
                 choice = int(planner.choose(jnp.asarray(all_scores[b, s]), choose_keys[t]))
                 row[f"regret_{name}"] = float(max(0.0, best - ig[choice]))
@@ -231,6 +232,7 @@ def summarise(rows, args) -> dict:
                 "error_approx_planner_exact_marginals": _mean(ra, "err_exact_q"),
                 "p_true_approx_planner": float(np.mean([np.exp(r["log_p_true"]) for r in ra])),
                 "p_true_exact_planner": float(np.mean([np.exp(r["log_p_true"]) for r in re_])),
+                "best_exact_gain": _mean(ra, "best_exact_gain"),
             }
             for name in SCORES:
                 for stat in ("regret", "top1", "spearman"):
@@ -251,6 +253,7 @@ def summarise(rows, args) -> dict:
             "per_action": steps,
             "overall": overall,
             "lowest_regret_cheap_score": min(cheap, key=lambda n: overall[n]["regret"]),
+            "mean_best_exact_gain": _mean(acted, "best_exact_gain"),
             "marg_mean_abs_all_states": _mean(rk, "marg_mean_abs"),
             "marg_max_abs_all_states": float(max(r["marg_max_abs"] for r in rk)),
             "map_is_true_final": {
