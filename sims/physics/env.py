@@ -35,13 +35,13 @@ class EnvConfig:
     pre_distance: float = 0.05  # m of free travel before the contact
     push_distance: float = 0.06  # m past the contact
     min_height: float = 0.012  # lowest rod-tip height above the table, m
-    descend_speed: float = 0.4  # m/s
+    descend_speed: float = 0.3  # m/s
     push_speed: float = 0.15  # m/s
-    retract_time: float = 0.3  # s
+    retract_time: float = 0.4  # s
     settle_time: float = 0.4  # s after the retract
-    reset_settle_time: float = 0.2  # s after placing the objects
+    reset_settle_time: float = 0.0  # s after placing the objects (they are placed at rest)
     push_waypoints: int = 4  # IK points along the push
-    force_limit: float = 40.0  # N, |F - F_tare| that stops a push
+    force_limit: float = 60.0  # N, |F - F_tare| that stops a push
     max_speed: float = 20.0  # |qvel| above this (m/s or rad/s) marks the scene as exploded
 
     def phase_steps(self):
@@ -99,7 +99,10 @@ class PushEnv:
         data = mjx.make_data(model).replace(qpos=params.qpos)
         data = arm.set_arm(data, params.qpos[self.index.qpos], self.index)
         steps = math.ceil(self.config.reset_settle_time / self.config.timestep)
-        data = jax.lax.fori_loop(0, steps, lambda _, d: mjx.step(model, d), data)
+        if steps > 0:
+            data = jax.lax.fori_loop(0, steps, lambda _, d: mjx.step(model, d), data)
+        else:
+            data = mjx.forward(model, data)
         zero = jnp.zeros((), jnp.float32)
         metrics = {
             "reached": jnp.ones((), bool),
