@@ -155,10 +155,10 @@ def observe(
 
     ``prior``, ``num_iters`` and ``tol`` are passed to ``em.fit``. EM starts from
     ``state.em_start`` after every action. ``warm_start=True`` starts it from the previous
-    estimate instead, which is faster but can trap maximum-likelihood EM: after the
-    first push the ML estimate of ``theta[0, 0]`` is often exactly 0 (every co-moving
-    segment explained as the same object), and from ``theta[0, 0] = 0`` EM can never
-    leave (docs/study.md shows the effect on the study).
+    estimate instead, which is faster but can trap maximum-likelihood EM: with few
+    pushes the warm-started estimate of ``theta[0, 0]`` often reaches exactly 0 (every
+    co-moving segment explained as the same object), and ``theta[0, 0] = 0`` is a fixed
+    point of ML-EM on any data (docs/study.md shows the effect on the study).
     """
     K = _checks.check_counts(state.counts, "state.counts")
     _checks.check_segment(pushed, K)

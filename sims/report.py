@@ -109,7 +109,7 @@ def plot_curves(errors: dict, path: Path, title: str) -> None:
     ax.set_yscale("log")
     ax.set_xlabel("number of actions")
     ax.set_ylabel("average error per edge")
-    ax.set_title(f"{title} (mean ± s.e., {trials} trials)", fontsize=9)
+    ax.set_title(f"{title}\nmean ± standard error over {trials} trials", fontsize=9)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
     fig.tight_layout()

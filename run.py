@@ -1,0 +1,58 @@
+#!/usr/bin/env python3
+"""Bootstrap and run miil-jax with nothing but Python 3.11+.
+
+    python3 run.py study [miil study options]   the paper's simulated study -> results/study-abstract/
+    python3 run.py test  [pytest options]       the test suite (what CI runs)
+    python3 run.py miil  COMMAND [options]      any other `miil` command (validate, view, ...)
+
+The first call creates ./.venv and installs the package with its test and physics
+extras; later calls reinstall only when pyproject.toml changes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import subprocess
+import sys
+import venv
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent
+VENV = ROOT / ".venv"
+BIN = VENV / ("Scripts" if os.name == "nt" else "bin")
+STAMP = VENV / ".miil-installed"
+
+
+def ensure_environment() -> None:
+    if sys.version_info < (3, 11):
+        sys.exit(f"miil-jax needs Python 3.11 or newer; this is {sys.version.split()[0]}")
+    want = hashlib.sha256((ROOT / "pyproject.toml").read_bytes()).hexdigest()
+    if STAMP.exists() and STAMP.read_text() == want:
+        return
+    if not (BIN / "python").exists():
+        print(f"creating {VENV}", flush=True)
+        venv.EnvBuilder(with_pip=True).create(VENV)
+    pip = [str(BIN / "python"), "-m", "pip", "install", "--disable-pip-version-check", "-q"]
+    print("installing miil-jax and its dependencies (first run only; a few minutes)", flush=True)
+    subprocess.run([*pip, "-e", f"{ROOT}[test,physics]"], check=True)
+    STAMP.write_text(want)
+
+
+def main(argv: list[str]) -> int:
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in ("study", "test", "miil"):
+        print(__doc__.strip())
+        return 0 if argv and argv[0] in ("-h", "--help") else 2
+    ensure_environment()
+    command, rest = argv[0], argv[1:]
+    if command == "test":
+        cmd = [str(BIN / "python"), "-m", "pytest", *rest]
+    elif command == "study":
+        cmd = [str(BIN / "miil"), "study", *rest]
+    else:
+        cmd = [str(BIN / "miil"), *rest]
+    return subprocess.call(cmd, cwd=ROOT)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))

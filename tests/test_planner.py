@@ -1,0 +1,125 @@
+"""Planner: selection rules, vmap over trials equals a loop, and no recompilation."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from miil_jax import infogain, model, planner
+from sims import abstract
+
+
+def test_choose_breaks_ties_uniformly():
+    """All four tied: each chosen about 1/4 of the time over 4000 fixed keys. A chi-square
+    bound at 3 degrees of freedom and 30 fails with probability 2e-6 for a fair choice."""
+    scores = jnp.array([1.0, 1.0, 0.5, 1.0, 1.0 - 1e-7])
+    keys = jax.random.split(jax.random.PRNGKey(3), 4000)
+    picks = np.asarray(jax.vmap(lambda k: planner.choose(scores, k))(keys))
+    counts = np.bincount(picks, minlength=5)
+    assert counts[2] == 0
+    expected = 1000.0
+    chi2 = ((counts[[0, 1, 3, 4]] - expected) ** 2 / expected).sum()
+    assert chi2 < 30, counts
+
+
+def test_choose_honours_feasibility():
+    scores = jnp.array([5.0, 1.0, 4.0])
+    feasible = jnp.array([False, True, True])
+    assert int(planner.choose(scores, jax.random.PRNGKey(0), feasible)) == 2
+    assert int(planner.choose(scores, jax.random.PRNGKey(0), jnp.zeros(3, bool))) == -1
+    picks = jax.vmap(lambda k: planner.choose_random(k, feasible))(jax.random.split(jax.random.PRNGKey(1), 200))
+    assert set(np.asarray(picks).tolist()) == {1, 2}
+
+
+def test_select_informed_is_argmax(rng):
+    from conftest import random_counts, random_params
+
+    counts = jnp.asarray(random_counts(rng, 9))
+    state = planner.init(9, random_params(rng))._replace(counts=counts)
+    gains = np.asarray(infogain.expected_info_gain(counts, state.params))
+    assert int(planner.select(state, jax.random.PRNGKey(0))) == int(np.argmax(gains))
+    feasible = np.ones(9, bool)
+    feasible[np.argmax(gains)] = False
+    assert int(planner.select(state, jax.random.PRNGKey(0), feasible)) == int(np.argsort(gains)[-2])
+
+
+def test_warmup_uses_random_choices():
+    state = planner.init(6)
+    a = planner.select(state, jax.random.PRNGKey(5), policy="random")
+    b = planner.select(state, jax.random.PRNGKey(5), warmup=1)
+    assert int(a) == int(b)
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [({"policy": "greedy"}, "policy"), ({"warmup": -1}, "warmup"),
+     ({"feasible": np.zeros(4, bool)}, "no push"), ({"feasible": np.ones(3, bool)}, "shape")],
+)
+def test_select_rejects_bad_input(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        planner.select(planner.init(4), jax.random.PRNGKey(0), **kwargs)
+
+
+def test_observe_rejects_bad_input():
+    with pytest.raises(ValueError, match="out of range"):
+        planner.observe(planner.init(4), 9, np.zeros(4, bool))
+
+
+def _trial(labels, key, steps):
+    """One trial in Python, through the public (checked) API."""
+    state = planner.init(labels.shape[0])
+    out = []
+    for t in range(steps):
+        k_sel, k_noise = jax.random.split(jax.random.fold_in(key, t))
+        v = planner.select(state, k_sel)
+        moved = abstract.simulate_push(k_noise, labels, v, 0.1)
+        state = planner.observe(state, v, moved)
+        out.append(int(v))
+    return out, state
+
+
+def test_vmap_over_trials_equals_loop():
+    K, trials, steps = 8, 3, 4
+    labels = jax.vmap(lambda k: abstract.sample_scene(k, 3, K))(jax.random.split(jax.random.PRNGKey(0), trials))
+    keys = jax.random.split(jax.random.PRNGKey(1), trials)
+
+    def step(state, labels, key, t):
+        k_sel, k_noise = jax.random.split(jax.random.fold_in(key, t))
+        v = planner.select_traced(state, k_sel, None)
+        moved = abstract.simulate_push(k_noise, labels, v, 0.1)
+        return planner.observe_traced(state, v, moved), v
+
+    batched = jax.jit(jax.vmap(step, in_axes=(0, 0, 0, None)))
+    states = jax.vmap(lambda _: planner.init(K))(jnp.arange(trials))
+    pushes = []
+    for t in range(steps):
+        states, v = batched(states, labels, keys, t)
+        pushes.append(np.asarray(v))
+    pushes = np.stack(pushes, 1)
+    for b in range(trials):
+        loop_pushes, loop_state = _trial(labels[b], keys[b], steps)
+        assert pushes[b].tolist() == loop_pushes
+        np.testing.assert_array_equal(states.counts[b], loop_state.counts)
+        np.testing.assert_allclose(states.params.theta[b], loop_state.params.theta, atol=1e-5)
+
+
+def test_jitted_step_does_not_recompile():
+    traces = []
+
+    def step(state, key):
+        traces.append(1)
+        v = planner.select_traced(state, key, None)
+        return planner.observe_traced(state, v, jnp.arange(6) < 3)
+
+    step = jax.jit(step)
+    state = planner.init(6)
+    state = step(state, jax.random.PRNGKey(0))
+    state = step(state, jax.random.PRNGKey(1))
+    state = step(state, jax.random.PRNGKey(2))
+    assert len(traces) == 1
+    # The public entry points reuse their compiled cores too.
+    planner.observe(state, 0, np.ones(6, bool))
+    size = planner._observe_jit._cache_size()
+    planner.observe(state, 1, np.zeros(6, bool))
+    assert planner._observe_jit._cache_size() == size
+    assert int(state.num_actions) == 3 and model.edge_posterior(state.counts, state.params).shape == (6, 6)

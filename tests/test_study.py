@@ -1,0 +1,75 @@
+"""The abstract study end to end from the CLI, and its statistics."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from miil_jax import cli
+from sims import abstract, report
+
+
+def test_sample_scene_gives_every_object_a_segment():
+    import jax
+
+    for seed in range(5):
+        labels = np.asarray(abstract.sample_scene(jax.random.PRNGKey(seed), 8, 20))
+        assert sorted(set(labels.tolist())) == list(range(8))
+
+
+def test_simulate_push_without_noise_moves_the_object():
+    import jax
+    import jax.numpy as jnp
+
+    labels = jnp.array([0, 1, 1, 2, 1])
+    moved = abstract.simulate_push(jax.random.PRNGKey(0), labels, 2, 0.0)
+    assert np.asarray(moved).tolist() == [False, True, True, False, True]
+
+
+def test_study_cli_writes_every_output(tmp_path, capsys):
+    out = tmp_path / "study"
+    code = cli.main(["study", "--trials", "4", "--actions", "9", "--objects", "3", "--segments", "8",
+                     "--out", str(out), "--no-progress"])
+    assert code == 0
+    for name in ("curves.csv", "curves.npz", "summary.json", "errors.png"):
+        assert (out / name).stat().st_size > 0, name
+    summary = json.loads((out / "summary.json").read_text())
+    assert len(summary["mean_error"]["informed"]) == 10 and len(summary["mean_error"]["random"]) == 10
+    assert summary["mean_error"]["informed"][0] == pytest.approx(summary["mean_error"]["random"][0])
+    assert set(summary["paired_ttest"]) >= {"t", "p", "df"} and summary["paired_ttest"]["df"] == 3
+    curves = np.load(out / "curves.npz")
+    assert curves["informed"].shape == (4, 10) and curves["pushed_random"].shape == (4, 9)
+    rows = (out / "curves.csv").read_text().strip().splitlines()
+    assert rows[0].startswith("actions,informed_mean") and len(rows) == 11
+    assert "paired t-test" in capsys.readouterr().out
+
+
+def test_study_rejects_bad_options(tmp_path):
+    with pytest.raises(SystemExit):
+        cli.main(["study", "--objects", "9", "--segments", "4", "--out", str(tmp_path), "--no-progress"])
+    with pytest.raises(ValueError, match="flip"):
+        abstract.validate_config(abstract.StudyConfig(flip=0.7))
+
+
+def test_paired_ttest_matches_hand_computation():
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=30), rng.normal(size=30) + 0.5
+    d = a - b
+    t = d.mean() / (d.std(ddof=1) / np.sqrt(d.size))
+    res = report.paired_ttest(a, b)
+    assert res["t"] == pytest.approx(t) and res["df"] == 29 and 0 < res["p"] < 1
+    assert report.paired_ttest(np.ones(5), np.ones(5))["t"] is None
+
+
+def test_actions_to_match():
+    informed = np.array([0.5, 0.3, 0.2, 0.1])
+    random = np.array([0.5, 0.4, 0.3, 0.2])
+    assert report.actions_to_match(informed, random) == [0, 2, 3, None]
+
+
+def test_help_explains_itself():
+    res = subprocess.run([sys.executable, "-m", "miil_jax.cli", "study", "--help"],
+                         capture_output=True, text=True, check=True)
+    assert "--trials" in res.stdout and "--flip" in res.stdout and "informative" in res.stdout
