@@ -1,0 +1,275 @@
+"""``miil study --sim physics``: the paired study with MuJoCo MJX physics and a ray-cast camera.
+
+Paired trials: trial i of both policies starts from the same scene (same key). Both policies run
+in one batch of 2 x trials scenes (the policy is a traced flag), sharded over all local devices
+along the batch axis with `jax.sharding`, so the same command uses one GPU or several. Trials
+whose physics produced NaN or exploding states are reported (`physics.json`) and dropped with their
+pair before the statistics, never averaged in.
+
+Outputs (`--out`): curves.csv, curves.npz, summary.json, errors.png from `sims.report` (the same
+files and keys as the abstract study), physics.json (timings, failures, stopped pushes), and
+frame_*.png of the first informed trial (scene image, segments, chosen push).
+
+`--flip` is used only with `--movement truth`, as the probability of flipping each observed bit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from sims import report
+from sims.physics import camera, env, loop
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Physics-only options; sets the physics defaults of the common options."""
+    parser.set_defaults(objects=4, segments=30, actions=15, trials=100)
+    parser.add_argument(
+        "--movement",
+        choices=("perception", "truth"),
+        default="perception",
+        help="detect movement by tracking segments, or from the simulator's ground truth",
+    )
+    parser.add_argument("--width", type=int, default=64, help="camera image width (pixels)")
+    parser.add_argument("--height", type=int, default=48, help="camera image height (pixels)")
+    parser.add_argument(
+        "--batch", type=int, default=0, help="scenes per device batch (0: all 2 x trials at once)"
+    )
+    parser.add_argument(
+        "--ttest",
+        type=int,
+        nargs=2,
+        default=None,
+        metavar=("RANDOM", "INFORMED"),
+        help="action counts of the headline paired t-test (default: the paper's 8 6, "
+        "scaled down when --actions is smaller)",
+    )
+    parser.add_argument("--frames", type=int, default=3, help="PNG frames of the first informed trial")
+
+
+def configs(args):
+    env_cfg = env.default_config(objects=args.objects)
+    if args.width < 4 or args.height < 4:
+        raise ValueError("--width and --height must be at least 4")
+    if args.trials < 1 or args.actions < 1:
+        raise ValueError("--trials and --actions must be at least 1")
+    flip = args.flip if args.movement == "truth" else 0.0
+    loop_cfg = loop.LoopConfig(
+        segments=args.segments, movement=args.movement, flip=flip,
+        camera=camera.CameraConfig(width=args.width, height=args.height),
+    )  # fmt: skip
+    return env_cfg, loop_cfg
+
+
+def ttest_pair(args) -> tuple[int, int]:
+    if args.ttest is not None:
+        r, i = args.ttest
+    else:
+        r, i = (8, 6) if args.actions >= 8 else (args.actions, max(1, args.actions - 1))
+    if not (0 <= r <= args.actions and 0 <= i <= args.actions):
+        raise ValueError(f"--ttest {r} {i} outside 0..{args.actions}")
+    return int(r), int(i)
+
+
+def _sharding():
+    devices = np.array(jax.devices())
+    return NamedSharding(Mesh(devices, ("batch",)), PartitionSpec("batch")), len(devices)
+
+
+def run_batches(env_obj, loop_cfg, keys, informed, actions, *, progress=True, timings=None):
+    """Runs trials (one per key, `informed` (B,) bool) for `actions` actions.
+
+    Returns:
+      dict of numpy arrays: errors (B, actions + 1), unstable (B,), stopped (B, actions),
+      pushed (B, actions), and `frames` of trial 0 (clouds, labels, actions).
+    """
+    init, act, error = loop.make_loop(env_obj, loop_cfg)
+    sharding, n_dev = _sharding()
+    batch = keys.shape[0]
+    padded = math.ceil(batch / n_dev) * n_dev
+    pad = padded - batch
+    keys = jnp.concatenate([keys, keys[:pad]]) if pad else keys
+    informed = jnp.concatenate([informed, informed[:pad]]) if pad else informed
+    keys, informed = jax.device_put(keys, sharding), jax.device_put(informed, sharding)
+    init_b = jax.jit(jax.vmap(init))
+    act_b = jax.jit(jax.vmap(act))
+    err_b = jax.jit(jax.vmap(error))
+    timings = {} if timings is None else timings
+
+    t0 = time.perf_counter()
+    carry = jax.block_until_ready(init_b(keys))
+    timings["init_s"] = time.perf_counter() - t0
+    errors = [np.asarray(err_b(carry))]
+    frames = [_frame(carry, None, 0)]
+    records = []
+    bar = _progress(actions, progress)
+    for a in range(actions):
+        t0 = time.perf_counter()
+        carry, rec = act_b(carry, informed)
+        rec = jax.block_until_ready(rec)
+        timings.setdefault("action_s", []).append(time.perf_counter() - t0)
+        records.append(jax.tree.map(np.asarray, rec))
+        errors.append(records[-1].error)
+        frames.append(_frame(carry, records[-1], 0))
+        bar.update(1)
+    bar.close()
+    stack = lambda name: np.stack([getattr(r, name) for r in records], 1)[:batch]  # noqa: E731
+    return {
+        "errors": np.stack(errors, 1)[:batch],
+        "unstable": stack("unstable").any(1),
+        "stopped": stack("stopped"),
+        "pushed": stack("pushed"),
+        "feasible": stack("feasible").sum(-1),
+        "frames": frames,
+        "segments_evaluated": np.asarray(carry.evaluated)[:batch].sum(-1),
+    }
+
+
+def _frame(carry, record, i):
+    seg = carry.segmentation
+    return {
+        "centers": np.asarray(seg.centers[i]),
+        "valid": np.asarray(seg.valid[i]),
+        "g": np.asarray(carry.g[i]),
+        "evaluated": np.asarray(carry.evaluated[i]),
+        "action": None if record is None else np.asarray(record.action[i]),
+        "pushed": None if record is None else int(record.pushed[i]),
+        "moved": None if record is None else np.asarray(record.moved[i]),
+    }
+
+
+class _NoBar:
+    def update(self, n):
+        pass
+
+    def close(self):
+        pass
+
+
+def _progress(total, show):
+    if not show:
+        return _NoBar()
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc="physics study (actions)", unit="action")
+
+
+def write_frames(out: Path, frames, count: int, env_obj) -> list[str]:
+    """Top-down PNGs of segment centres (coloured by segment, ringed by true object) and the push."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = []
+    cmap = plt.get_cmap("tab20")
+    for a, f in enumerate(frames[: count + 1]):
+        fig, ax = plt.subplots(figsize=(4, 4))
+        c, ok = f["centers"], f["valid"]
+        ax.scatter(
+            c[ok, 1],
+            c[ok, 0],
+            c=[cmap(i % 20) for i in np.where(ok)[0]],
+            s=60,
+            edgecolors=[plt.get_cmap("Set1")(g % 9) for g in f["g"][ok]],
+            linewidths=2,
+        )
+        if f["moved"] is not None:
+            m = f["moved"] & ok
+            ax.scatter(c[m, 1], c[m, 0], marker="x", c="k", s=30, label="moved")
+        if f["action"] is not None:
+            p, u = f["action"][:3], f["action"][3:]
+            ax.annotate(
+                "",
+                xy=(p[1] + 0.08 * u[1], p[0] + 0.08 * u[0]),
+                xytext=(p[1] - 0.05 * u[1], p[0] - 0.05 * u[0]),
+                arrowprops={"arrowstyle": "->", "lw": 2, "color": "k"},
+            )
+        ax.set_xlabel("y (m)")
+        ax.set_ylabel("x (m)")
+        ax.set_aspect("equal")
+        ax.invert_xaxis()
+        ax.set_title(f"after {a} actions" if a else "initial segments", fontsize=9)
+        name = f"frame_{a:02d}.png"
+        fig.tight_layout()
+        fig.savefig(out / name)
+        plt.close(fig)
+        names.append(name)
+    return names
+
+
+def run(args: argparse.Namespace) -> dict:
+    """Runs the study and writes its outputs to `args.out`; returns the summary."""
+    env_cfg, loop_cfg = configs(args)
+    ttest = ttest_pair(args)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    env_obj = env.PushEnv(env_cfg)
+    keys = jax.random.split(jax.random.key(args.seed), args.trials)
+    keys = jnp.concatenate([keys, keys])  # paired: the same scenes for both policies
+    informed = jnp.arange(2 * args.trials) < args.trials
+    timings = {}
+    result = run_batches(
+        env_obj, loop_cfg, keys, informed, args.actions, progress=not args.no_progress, timings=timings
+    )
+    n = args.trials
+    bad = result["unstable"][:n] | result["unstable"][n:]
+    keep = ~bad
+    errors = {"informed": result["errors"][:n][keep], "random": result["errors"][n:][keep]}
+    config = {
+        "sim": "physics",
+        "trials": n,
+        "actions": args.actions,
+        "objects": args.objects,
+        "segments": args.segments,
+        "movement": args.movement,
+        "flip": loop_cfg.flip,
+        "seed": args.seed,
+        "width": args.width,
+        "height": args.height,
+        "trials_used": int(keep.sum()),
+    }
+    if keep.sum() == 0:
+        raise RuntimeError("every trial produced an unstable physics state; see physics.json")
+    summary = report.write_study_outputs(
+        out,
+        errors,
+        config,
+        title=f"physics simulation: {args.objects} objects, {args.segments} segments",
+        ttest_actions=ttest,
+        extra_arrays={"pushed": result["pushed"], "unstable": result["unstable"]},
+    )
+    frames = write_frames(out, result["frames"], args.frames, env_obj) if args.frames > 0 else []
+    steps_per_action = sum(env_cfg.phase_steps())
+    wall = time.perf_counter() - t_start
+    action_s = timings.get("action_s", [])
+    physics = {
+        "unstable_trials": np.where(result["unstable"])[0].tolist(),
+        "pairs_dropped": int(bad.sum()),
+        "stopped_fraction": float(result["stopped"].mean()),
+        "segments_evaluated_mean": float(result["segments_evaluated"].mean()),
+        "feasible_mean": float(result["feasible"].mean()),
+        "init_s": timings.get("init_s"),
+        "first_action_s (includes compile)": action_s[0] if action_s else None,
+        "action_s_median": float(np.median(action_s[1:])) if len(action_s) > 1 else None,
+        "physics_steps_per_action": steps_per_action,
+        "simulated_steps_per_s": (2 * n * steps_per_action / float(np.median(action_s[1:])))
+        if len(action_s) > 1 else None,
+        "wall_s": wall,
+        "devices": [str(d) for d in jax.devices()],
+        "frames": frames,
+    }  # fmt: skip
+    with open(out / "physics.json", "w") as f:
+        json.dump(physics, f, indent=2)
+    summary["physics"] = {k: physics[k] for k in ("pairs_dropped", "wall_s", "simulated_steps_per_s")}
+    return summary

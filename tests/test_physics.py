@@ -1,0 +1,226 @@
+"""Physics simulation: PA-10 model, IK, pushes, NaN detection, ray-cast camera, a tiny study.
+
+MJX compiles slowly on CPU, so every compiled function is built once per module (fixtures).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+import pytest
+
+mujoco = pytest.importorskip("mujoco")
+mjx = pytest.importorskip("mujoco.mjx")
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+from sims.physics import arm, camera, env, scene  # noqa: E402
+
+LINKS = (0.315, 0.45, 0.5, 0.08)
+
+
+@pytest.fixture(scope="module")
+def arm_model():
+    model = arm.load_arm_model()
+    return model, arm.arm_index(model), arm.arm_chain(model)
+
+
+def test_arm_loads_in_mujoco_and_mjx(arm_model):
+    model, index, _ = arm_model
+    assert [model.joint(i).name for i in range(model.njnt)] == list(arm.JOINT_NAMES)
+    limits = np.rad2deg(index.upper)
+    np.testing.assert_allclose(limits, [177, 94, 174, 137, 255, 165, 255], atol=1e-6)
+    np.testing.assert_allclose(index.lower, -index.upper)
+    masses = [model.body(f"link{i}").mass[0] for i in range(1, 8)]
+    np.testing.assert_allclose(masses, [9.8, 8.4, 3.5, 4.3, 3.5, 1.5, 0.24])
+    m = mjx.put_model(model)
+    d = jax.jit(mjx.kinematics)(m, mjx.make_data(m))
+    np.testing.assert_allclose(d.site_xpos[index.flange], [0, 0, sum(LINKS)], atol=1e-5)
+
+
+@pytest.mark.parametrize(
+    "q, flange",
+    [
+        (np.zeros(7), (0.0, 0.0, sum(LINKS))),
+        # Shoulder pitch 90 degrees: the whole arm horizontal at shoulder height.
+        (np.array([0, np.pi / 2, 0, 0, 0, 0, 0]), (sum(LINKS[1:]), 0.0, LINKS[0])),
+        # Elbow 90 degrees: forearm and flange horizontal at elbow height.
+        (np.array([0, 0, 0, np.pi / 2, 0, 0, 0]), (LINKS[2] + LINKS[3], 0.0, LINKS[0] + LINKS[1])),
+        # Base yaw 90 degrees and shoulder 90 degrees: the arm along +y.
+        (np.array([np.pi / 2, np.pi / 2, 0, 0, 0, 0, 0]), (0.0, sum(LINKS[1:]), LINKS[0])),
+    ],
+)
+def test_forward_kinematics_matches_link_lengths(arm_model, q, flange):
+    _, _, chain = arm_model
+    fk = arm.forward_kinematics(chain, jnp.asarray(q, jnp.float32))
+    np.testing.assert_allclose(fk["flange"], flange, atol=1e-5)
+
+
+def test_chain_matches_mujoco_kinematics(arm_model):
+    model, index, chain = arm_model
+    data = mujoco.MjData(model)
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        q = rng.uniform(index.lower, index.upper)
+        data.qpos[:] = q
+        mujoco.mj_kinematics(model, data)
+        fk = arm.forward_kinematics(chain, jnp.asarray(q, jnp.float32))
+        for name, site in (("flange", "flange"), ("rod_tip", "rod_tip"), ("camera", "camera_site")):
+            np.testing.assert_allclose(fk[name], data.site(site).xpos, atol=2e-5)
+        np.testing.assert_allclose(fk["tool_rot"], data.xmat[model.body("tool").id].reshape(3, 3), atol=2e-5)
+
+
+@pytest.fixture(scope="module")
+def ik(arm_model):
+    _, index, chain = arm_model
+    return jax.jit(lambda p, a: arm.solve_ik(chain, jnp.asarray(arm.REST_POSTURE, jnp.float32), p, a, index))
+
+
+@pytest.mark.parametrize("target", [(0.6, 0.1, 0.03), (0.45, -0.3, 0.05), (0.8, 0.25, 0.2)])
+def test_ik_reaches_reachable_target_to_a_millimetre(arm_model, ik, target):
+    _, _, chain = arm_model
+    down = jnp.array([0.0, 0.0, -1.0])
+    result = ik(jnp.asarray(target), down)
+    assert bool(result.reached)
+    tip = arm.forward_kinematics(chain, result.q)["rod_tip"]
+    assert float(jnp.linalg.norm(tip - jnp.asarray(target))) < 1e-3
+
+
+@pytest.mark.parametrize("target", [(1.6, 0.0, 0.03), (0.0, 0.0, -0.5)])
+def test_ik_reports_unreachable_target(ik, target):
+    result = ik(jnp.asarray(target), jnp.array([0.0, 0.0, -1.0]))
+    assert not bool(result.reached)
+    assert float(result.position_error) > 1e-2
+
+
+# ---------------------------------------------------------------------------------------------
+# Pushes, a batch of two scenes (one compile of the vmapped step).
+
+
+@pytest.fixture(scope="module")
+def push_env():
+    return env.PushEnv(env.default_config(objects=4))
+
+
+@pytest.fixture(scope="module")
+def pushed(push_env):
+    keys = jax.random.split(jax.random.key(3), 2)
+    states = jax.jit(jax.vmap(push_env.reset))(keys)
+    start = np.asarray(states.obs["part_pos"])  # (2, parts, 3)
+    info = push_env.info
+    # Scene 0: push the hinged object's first part from the side facing away from its second part.
+    hinged = info.kinds.index("hinged") + 1
+    parts = np.where(info.part_object == hinged)[0]
+    p0, p1 = start[0, parts[0]], start[0, parts[1]]
+    direction = (p1 - p0) * np.array([1, 1, 0])
+    direction /= np.linalg.norm(direction)
+    contact = p0 - 0.04 * direction + np.array([0, 0, 0.02])
+    actions = np.zeros((2, 6), np.float32)
+    actions[0] = np.concatenate([contact, direction])
+    actions[1] = actions[0]
+    # Scene 1: a corrupted state must be reported as unstable for that scene only.
+    qvel = states.data.qvel.at[1, int(info.object_dof[0])].set(jnp.nan)
+    states = states.replace(data=states.data.replace(qvel=qvel))
+    after = jax.jit(jax.vmap(push_env.step))(states, jnp.asarray(actions))
+    return start, np.asarray(after.obs["part_pos"]), after, hinged
+
+
+def test_push_moves_pushed_object_and_not_a_distant_one(push_env, pushed):
+    start, end, after, hinged = pushed
+    info = push_env.info
+    assert bool(after.metrics["reached"][0])
+    moved = np.linalg.norm(end[0] - start[0], axis=-1)  # (parts,)
+    centre = start[0, info.part_object == hinged].mean(0)
+    far = max(
+        range(1, info.num_objects + 1),
+        key=lambda o: np.linalg.norm(start[0, info.part_object == o][0] - centre),
+    )
+    assert moved[info.part_object == hinged].min() > 0.01
+    assert moved[info.part_object == far].max() < 0.002
+
+
+def test_parts_of_an_object_move_together(push_env, pushed):
+    start, end, _, hinged = pushed
+    info = push_env.info
+    for o in range(1, info.num_objects + 1):
+        idx = np.where(info.part_object == o)[0]
+        if len(idx) < 2:
+            continue
+        d_start = np.linalg.norm(start[0, idx[0]] - start[0, idx[1:]], axis=-1)
+        d_end = np.linalg.norm(end[0, idx[0]] - end[0, idx[1:]], axis=-1)
+        # Rigid parts keep their distances; the hinged pair keeps the distance of its body origins
+        # too (the hinge is at the child body's origin); both parts of the pushed object moved.
+        np.testing.assert_allclose(d_end, d_start, atol=1e-3)
+
+
+def test_unstable_state_is_reported_per_scene(pushed):
+    _, end, after, _ = pushed
+    assert not bool(after.metrics["unstable"][0])
+    assert bool(after.metrics["unstable"][1])
+    assert np.isfinite(end[0]).all()
+
+
+# ---------------------------------------------------------------------------------------------
+# Camera
+
+
+def test_camera_sees_table_and_objects_where_they_are(push_env):
+    cfg = camera.CameraConfig(width=32, height=24, hole_fraction=0.0)
+    info = push_env.info
+    params = scene.randomize(jax.random.key(5), push_env.mj_model, info)
+    model = scene.apply_params(push_env.model, params)
+    data = jax.jit(mjx.kinematics)(model, mjx.make_data(model).replace(qpos=params.qpos))
+    q, reached = camera.viewpoint_joints(push_env.chain, push_env.index, [(0.3, 0.0, 0.6)], (0.6, 0.0, 0.03))
+    assert reached.all()
+    pose = camera.camera_pose(push_env.chain, jnp.asarray(q[0]))
+    image = jax.jit(lambda d, p, k: camera.render(model, d, p, k, info.geom_object, cfg))(
+        data, pose, jax.random.key(0)
+    )
+    obj = np.asarray(image.object)
+    world = np.asarray(image.points) @ np.asarray(pose[:3, :3]).T + np.asarray(pose[:3, 3])
+    assert (obj == 0).mean() > 0.3
+    np.testing.assert_allclose(world[obj == 0, 2], 0.0, atol=0.01)
+    for o in range(1, info.num_objects + 1):
+        seen = obj == o
+        assert seen.sum() >= 3, f"object {o} not seen"
+        xy = np.asarray(data.xpos[info.part_body[info.part_object == o][0]])[:2]
+        assert np.linalg.norm(world[seen, :2].mean(0) - xy) < 0.06
+        assert world[seen, 2].min() > 0.0
+
+
+def test_camera_rejects_empty_image():
+    with pytest.raises(ValueError):
+        camera.pixel_rays(camera.CameraConfig(width=0, height=4))
+
+
+# ---------------------------------------------------------------------------------------------
+# Tiny study end to end
+
+
+def test_tiny_study_end_to_end(tmp_path):
+    from sims.physics import study
+
+    parser = argparse.ArgumentParser()
+    for name, default in (("--trials", 0), ("--actions", 0), ("--objects", 0), ("--segments", 0)):
+        parser.add_argument(name, type=int, default=default)
+    parser.add_argument("--flip", type=float, default=0.1)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default=str(tmp_path))
+    parser.add_argument("--no-progress", action="store_true")
+    study.add_arguments(parser)
+    args = parser.parse_args(
+        ["--trials", "2", "--actions", "2", "--segments", "8", "--width", "16", "--height", "12", "--no-progress",
+         "--frames", "1"]
+    )  # fmt: skip
+    summary = study.run(args)
+    for name in ("curves.csv", "curves.npz", "summary.json", "errors.png", "physics.json", "frame_00.png"):
+        assert (tmp_path / name).exists(), name
+    with open(tmp_path / "summary.json") as f:
+        saved = json.load(f)
+    assert "paired_ttest" in saved and "mean_error" in saved
+    curves = np.load(tmp_path / "curves.npz")
+    assert curves["informed"].shape[1] == 3
+    assert np.isfinite(curves["informed"]).all() and np.isfinite(curves["random"]).all()
+    assert summary["physics"]["pairs_dropped"] == 0
