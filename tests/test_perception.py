@@ -415,3 +415,17 @@ def test_voxel_overflow_warns(before):
             before["points"], before["colors"], table_height=0.0, lower=LOWER, upper=UPPER, max_points=64
         )
     assert int(obs.cloud.valid.sum()) == 64
+
+
+def test_large_push_moves_every_segment_of_the_box(before):
+    """An 8 cm shift, larger than a segment: the propagated second pass keeps all segments on the box."""
+    boxes = DEFAULT_BOXES.copy()
+    boxes[MOVED_BOX, 1] += 0.08
+    points, colors, box = _scene(5, boxes)
+    obs = perception.observe_scene(points, colors, key=jax.random.key(6), **OPTIONS)
+    c = obs.cloud
+    cur = perception.track(c.points, c.colors, before["seg"], valid=c.valid)
+    on_box = np.array([_majority(before["seg"], before["owner"])[k][0] == MOVED_BOX for k in range(K)])
+    np.testing.assert_array_equal(np.asarray(perception.moved(before["seg"], cur)), on_box)
+    majority_after = _majority(cur, _voxel_box(obs, box))
+    assert all(majority_after[k][0] == MOVED_BOX for k in np.flatnonzero(on_box))
