@@ -48,7 +48,9 @@ def test_validate_end_to_end(tmp_path):
         steps = d["per_action"]
         assert len(steps) == 3
         # Step 0 has no data: both planners' states coincide and every regret is finite and >= 0.
-        assert steps[0]["error_approx_planner"] == pytest.approx(steps[0]["error_exact_planner"], abs=1e-6)
+        assert steps[0]["error_approx_planner_exact_marginals"] == pytest.approx(
+            steps[0]["error_exact_planner"], abs=1e-6
+        )
         for e in steps:
             assert 0 <= e["marg_mean_abs"] <= e["marg_max_abs"] <= 1
             assert e["regret_approx"] >= 0 and 0 <= e["top1_approx"] <= 1
