@@ -59,8 +59,13 @@ def bench_small(K: int, samples: int, repeats: int) -> dict:
     t_exact = timed(exact, counts, params, "highest", repeats=repeats)
     mc = jax.jit(infogain.sampled_info_gain, static_argnums=3)
     t_mc = timed(mc, counts, params, jax.random.PRNGKey(0), samples, repeats=3)
-    return {"K": K, "exact_seconds": t_exact, "mc_seconds": t_mc, "mc_samples_per_candidate": samples,
-            "speedup_exact_over_mc": t_mc / t_exact}
+    return {
+        "K": K,
+        "exact_seconds": t_exact,
+        "mc_seconds": t_mc,
+        "mc_samples_per_candidate": samples,
+        "speedup_exact_over_mc": t_mc / t_exact,
+    }
 
 
 def bench_large(K: int, repeats: int) -> dict:
@@ -74,8 +79,13 @@ def bench_large(K: int, repeats: int) -> dict:
         matmul = jax.jit(lambda x, y, p=precision: jnp.matmul(x, y, precision=p))
         t_mm = timed(matmul, r, rhs, repeats=repeats)
         flops = 2.0 * K * K * (2 * K)
-        out[precision] = {"gain_seconds": t, "matmul_seconds": t_mm, "matmul_flops": flops,
-                          "matmul_flop_per_s": flops / t_mm, "matmul_share_of_gain_time": t_mm / t}
+        out[precision] = {
+            "gain_seconds": t,
+            "matmul_seconds": t_mm,
+            "matmul_flops": flops,
+            "matmul_flop_per_s": flops / t_mm,
+            "matmul_share_of_gain_time": t_mm / t,
+        }
         ref = np.asarray(jax.jit(infogain._info_gain, static_argnums=2)(counts, params, "highest"))
         got = np.asarray(gain(counts, params, precision))
         out[precision]["max_relative_difference_to_highest"] = float(np.max(np.abs(got - ref) / np.abs(ref)))
@@ -88,13 +98,19 @@ def bench_study(trials: int, actions: int) -> dict:
     cfg = abstract.StudyConfig(trials=trials, actions=actions)
     start = time.perf_counter()
     abstract.run_study(cfg, progress=False)
-    return {"trials": trials, "actions": actions, "objects": cfg.objects, "segments": cfg.segments,
-            "seconds_including_compile": time.perf_counter() - start}
+    return {
+        "trials": trials,
+        "actions": actions,
+        "objects": cfg.objects,
+        "segments": cfg.segments,
+        "seconds_including_compile": time.perf_counter() - start,
+    }
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
     parser.add_argument("--K", type=int, default=60, help="segments for the exact-vs-MC comparison")
     parser.add_argument("--samples", type=int, default=1000, help="MC samples per candidate")
     parser.add_argument("--repeats", type=int, default=200, help="timed repeats of the closed form")
@@ -104,8 +120,12 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
 
     device = jax.devices()[0]
-    result = {"device": f"{device.platform}:{device.device_kind}", "jax": jax.__version__,
-              "machine": platform.machine(), "cpu_count": __import__("os").cpu_count()}
+    result = {
+        "device": f"{device.platform}:{device.device_kind}",
+        "jax": jax.__version__,
+        "machine": platform.machine(),
+        "cpu_count": __import__("os").cpu_count(),
+    }
     result["small"] = bench_small(args.K, args.samples, args.repeats)
     print(json.dumps(result["small"]), flush=True)
     result["large"] = []

@@ -30,8 +30,12 @@ def _study_parser(sim: str) -> argparse.ArgumentParser:
         ),
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    parser.add_argument("--sim", choices=sorted(SIMS), default="abstract",
-                        help="abstract: the paper's bit-flip simulation; physics: MuJoCo MJX arm and camera")
+    parser.add_argument(
+        "--sim",
+        choices=sorted(SIMS),
+        default="abstract",
+        help="abstract: the paper's bit-flip simulation; physics: MuJoCo MJX arm and camera",
+    )
     parser.add_argument("--trials", type=int, default=100, help="paired trials per policy")
     parser.add_argument("--actions", type=int, default=30, help="pushes per trial")
     parser.add_argument("--objects", type=int, default=8, help="objects per scene")
@@ -49,10 +53,15 @@ def _print_headline(summary: dict, out: str, seconds: float) -> None:
     final = summary.get("final_error", {})
     print(f"wrote {out} in {seconds:.1f} s")
     if final:
-        print("final average error per edge: " + ", ".join(f"{p} {v:.4g}" for p, v in final.items() if v is not None))
+        print(
+            "final average error per edge: "
+            + ", ".join(f"{p} {v:.4g}" for p, v in final.items() if v is not None)
+        )
     if t.get("t") is not None:
-        print(f"paired t-test, {t['random_actions']} random vs {t['informed_actions']} informed actions: "
-              f"t({t['df']}) = {t['t']:.3f}, p = {t['p']:.3g}")
+        print(
+            f"paired t-test, {t['random_actions']} random vs {t['informed_actions']} informed actions: "
+            f"t({t['df']}) = {t['t']:.3f}, p = {t['p']:.3g}"
+        )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -74,8 +83,11 @@ def main(argv: list[str] | None = None) -> int:
         module = importlib.import_module(SIMS[known.sim])
     else:
         module = importlib.import_module(COMMANDS[command])
-        parser = argparse.ArgumentParser(prog=f"miil {command}", description=module.__doc__.strip().splitlines()[0],
-                                         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        parser = argparse.ArgumentParser(
+            prog=f"miil {command}",
+            description=module.__doc__.strip().splitlines()[0],
+            formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        )
         module.add_arguments(parser)
     args = parser.parse_args(rest)
     start = time.perf_counter()

@@ -125,9 +125,7 @@ def log_likelihoods(counts: jax.Array, theta: jax.Array) -> jax.Array:
     """
     log_t, log_1mt = log_prob(theta)  # (2, 2) each
     n, big_n, m, big_m = (counts[..., i, None] for i in range(4))
-    return (
-        n * log_t[:, 0] + (big_n - n) * log_1mt[:, 0] + m * log_t[:, 1] + (big_m - m) * log_1mt[:, 1]
-    )
+    return n * log_t[:, 0] + (big_n - n) * log_1mt[:, 0] + m * log_t[:, 1] + (big_m - m) * log_1mt[:, 1]
 
 
 def log_odds_weights(params: Params) -> tuple[jax.Array, jax.Array]:

@@ -127,8 +127,9 @@ def select(
     return _select_jit(state, key, feasible, policy, int(warmup))
 
 
-def observe_traced(state, pushed, moved, prior=None, num_iters: int = 100, tol: float = 1e-6,
-                   warm_start: bool = False):
+def observe_traced(
+    state, pushed, moved, prior=None, num_iters: int = 100, tol: float = 1e-6, warm_start: bool = False
+):
     """``observe`` without input checks, for use inside a caller's ``jit``."""
     counts = state.counts + model._count_increments(pushed, moved, state.counts.shape[0]).astype(
         state.counts.dtype
@@ -166,11 +167,17 @@ def observe(
     model.as_params(state.params)
     if prior is not None:
         em._check_prior(prior)
-    return _observe_jit(state, jnp.asarray(pushed, jnp.int32), jnp.asarray(moved, bool), prior, int(num_iters), tol,
-                        bool(warm_start))
+    return _observe_jit(
+        state,
+        jnp.asarray(pushed, jnp.int32),
+        jnp.asarray(moved, bool),
+        prior,
+        int(num_iters),
+        tol,
+        bool(warm_start),
+    )
 
 
 def posterior(state: PlannerState) -> jax.Array:
     """``(K, K)`` edge posterior ``q`` of the current state."""
     return model._edge_posterior(state.counts, state.params)
-

@@ -9,19 +9,36 @@ from sims import abstract, report
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of the abstract study beyond the common ones of ``miil study``."""
-    parser.add_argument("--warmup", type=int, default=0,
-                        help="random actions before the informed policy takes over (the paper's bootstrapping cure)")
-    parser.add_argument("--map-prior", action="store_true",
-                        help="MAP-EM with em.default_prior() pseudo-counts instead of maximum likelihood")
+    parser.add_argument(
+        "--warmup",
+        type=int,
+        default=0,
+        help="random actions before the informed policy takes over (the paper's bootstrapping cure)",
+    )
+    parser.add_argument(
+        "--map-prior",
+        action="store_true",
+        help="MAP-EM with em.default_prior() pseudo-counts instead of maximum likelihood",
+    )
     parser.add_argument("--em-iters", type=int, default=100, help="maximum EM iterations after each action")
-    parser.add_argument("--warm-start", action="store_true",
-                        help="start EM from the previous estimate instead of the initial parameters (can trap ML-EM)")
+    parser.add_argument(
+        "--warm-start",
+        action="store_true",
+        help="start EM from the previous estimate instead of the initial parameters (can trap ML-EM)",
+    )
 
 
 def config_from_args(args: argparse.Namespace) -> abstract.StudyConfig:
     return abstract.StudyConfig(
-        trials=args.trials, actions=args.actions, objects=args.objects, segments=args.segments,
-        flip=args.flip, seed=args.seed, warmup=args.warmup, map_prior=args.map_prior, em_iters=args.em_iters,
+        trials=args.trials,
+        actions=args.actions,
+        objects=args.objects,
+        segments=args.segments,
+        flip=args.flip,
+        seed=args.seed,
+        warmup=args.warmup,
+        map_prior=args.map_prior,
+        em_iters=args.em_iters,
         warm_start=args.warm_start,
     )
 
@@ -33,7 +50,9 @@ def run(args: argparse.Namespace) -> dict:
     result = abstract.run_study(cfg, progress=not args.no_progress)
     extra = {k: v for k, v in result.items() if k not in report.POLICIES}
     return report.write_study_outputs(
-        args.out, result, {"sim": "abstract", **cfg._asdict()},
+        args.out,
+        result,
+        {"sim": "abstract", **cfg._asdict()},
         title=f"abstract simulation: {cfg.objects} objects, {cfg.segments} segments, flip {cfg.flip}",
         extra_arrays=extra,
     )

@@ -63,16 +63,27 @@ def summarise(errors: dict, config: dict, ttest_actions: tuple[int, int] = (8, 6
     num_actions = errors["informed"].shape[1] - 1
     trials = errors["informed"].shape[0]
     mean = {p: errors[p].mean(0) for p in POLICIES}
-    se = {p: errors[p].std(0, ddof=1) / np.sqrt(trials) if trials > 1 else np.zeros_like(mean[p]) for p in POLICIES}
+    se = {
+        p: errors[p].std(0, ddof=1) / np.sqrt(trials) if trials > 1 else np.zeros_like(mean[p])
+        for p in POLICIES
+    }
     random_n, informed_n = ttest_actions
     if max(random_n, informed_n) <= num_actions:
         headline = paired_ttest(errors["informed"][:, informed_n], errors["random"][:, random_n])
     else:
-        headline = {"t": None, "p": None, "df": trials - 1, "mean_difference": None, "n": trials,
-                    "note": f"needs at least {max(random_n, informed_n)} actions"}
+        headline = {
+            "t": None,
+            "p": None,
+            "df": trials - 1,
+            "mean_difference": None,
+            "n": trials,
+            "note": f"needs at least {max(random_n, informed_n)} actions",
+        }
     headline.update(random_actions=random_n, informed_actions=informed_n)
-    equal = [dict(action=a, **paired_ttest(errors["informed"][:, a], errors["random"][:, a]))
-             for a in range(1, num_actions + 1)]
+    equal = [
+        dict(action=a, **paired_ttest(errors["informed"][:, a], errors["random"][:, a]))
+        for a in range(1, num_actions + 1)
+    ]
     lower = [a for a in range(1, num_actions + 1) if mean["informed"][a] < mean["random"][a]]
     return {
         "config": config,
@@ -117,8 +128,15 @@ def plot_curves(errors: dict, path: Path, title: str) -> None:
     plt.close(fig)
 
 
-def write_study_outputs(out_dir, errors: dict, config: dict, *, title: str = "study",
-                        ttest_actions: tuple[int, int] = (8, 6), extra_arrays: dict | None = None) -> dict:
+def write_study_outputs(
+    out_dir,
+    errors: dict,
+    config: dict,
+    *,
+    title: str = "study",
+    ttest_actions: tuple[int, int] = (8, 6),
+    extra_arrays: dict | None = None,
+) -> dict:
     """Writes ``curves.csv``, ``curves.npz``, ``summary.json`` and ``errors.png`` to ``out_dir``.
 
     Returns the summary dict.

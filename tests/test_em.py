@@ -105,8 +105,12 @@ def test_fit_is_vmappable(rng):
 
 @pytest.mark.parametrize(
     "kwargs, message",
-    [({"num_iters": -1}, "num_iters"), ({"tol": -1.0}, "tol"), ({"prior": (1, 2)}, "BetaPrior"),
-     ({"prior": em.BetaPrior(np.ones((2, 2)) * 0.5, np.ones((2, 2)), 1.0, 1.0)}, ">= 1")],
+    [
+        ({"num_iters": -1}, "num_iters"),
+        ({"tol": -1.0}, "tol"),
+        ({"prior": (1, 2)}, "BetaPrior"),
+        ({"prior": em.BetaPrior(np.ones((2, 2)) * 0.5, np.ones((2, 2)), 1.0, 1.0)}, ">= 1"),
+    ],
 )
 def test_fit_rejects_bad_options(kwargs, message):
     with pytest.raises(ValueError, match=message):

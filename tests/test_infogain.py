@@ -62,7 +62,9 @@ def test_mc_agrees_with_closed_form(rng):
 
 def test_mc_checks_arguments():
     with pytest.raises(ValueError, match="num_samples"):
-        infogain.expected_info_gain_mc(model.empty_counts(3), model.default_params(), jax.random.PRNGKey(0), 0)
+        infogain.expected_info_gain_mc(
+            model.empty_counts(3), model.default_params(), jax.random.PRNGKey(0), 0
+        )
 
 
 def test_gain_vmap_matches_loop(rng):

@@ -150,4 +150,6 @@ def test_update_counts_under_jit_and_vmap(rng):
     moved = jnp.asarray(rng.random((3, 5)) < 0.5)
     batched = jax.vmap(model.update_counts, in_axes=(None, 0, 0))(counts, pushed, moved)
     for b in range(3):
-        np.testing.assert_array_equal(batched[b], loop_update_counts(counts, int(pushed[b]), np.asarray(moved[b])))
+        np.testing.assert_array_equal(
+            batched[b], loop_update_counts(counts, int(pushed[b]), np.asarray(moved[b]))
+        )

@@ -27,7 +27,9 @@ def test_choose_honours_feasibility():
     feasible = jnp.array([False, True, True])
     assert int(planner.choose(scores, jax.random.PRNGKey(0), feasible)) == 2
     assert int(planner.choose(scores, jax.random.PRNGKey(0), jnp.zeros(3, bool))) == -1
-    picks = jax.vmap(lambda k: planner.choose_random(k, feasible))(jax.random.split(jax.random.PRNGKey(1), 200))
+    picks = jax.vmap(lambda k: planner.choose_random(k, feasible))(
+        jax.random.split(jax.random.PRNGKey(1), 200)
+    )
     assert set(np.asarray(picks).tolist()) == {1, 2}
 
 
@@ -52,8 +54,12 @@ def test_warmup_uses_random_choices():
 
 @pytest.mark.parametrize(
     "kwargs, message",
-    [({"policy": "greedy"}, "policy"), ({"warmup": -1}, "warmup"),
-     ({"feasible": np.zeros(4, bool)}, "no push"), ({"feasible": np.ones(3, bool)}, "shape")],
+    [
+        ({"policy": "greedy"}, "policy"),
+        ({"warmup": -1}, "warmup"),
+        ({"feasible": np.zeros(4, bool)}, "no push"),
+        ({"feasible": np.ones(3, bool)}, "shape"),
+    ],
 )
 def test_select_rejects_bad_input(kwargs, message):
     with pytest.raises(ValueError, match=message):
@@ -80,7 +86,9 @@ def _trial(labels, key, steps):
 
 def test_vmap_over_trials_equals_loop():
     K, trials, steps = 8, 3, 4
-    labels = jax.vmap(lambda k: abstract.sample_scene(k, 3, K))(jax.random.split(jax.random.PRNGKey(0), trials))
+    labels = jax.vmap(lambda k: abstract.sample_scene(k, 3, K))(
+        jax.random.split(jax.random.PRNGKey(0), trials)
+    )
     keys = jax.random.split(jax.random.PRNGKey(1), trials)
 
     def step(state, labels, key, t):

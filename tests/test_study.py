@@ -30,8 +30,22 @@ def test_simulate_push_without_noise_moves_the_object():
 
 def test_study_cli_writes_every_output(tmp_path, capsys):
     out = tmp_path / "study"
-    code = cli.main(["study", "--trials", "4", "--actions", "9", "--objects", "3", "--segments", "8",
-                     "--out", str(out), "--no-progress"])
+    code = cli.main(
+        [
+            "study",
+            "--trials",
+            "4",
+            "--actions",
+            "9",
+            "--objects",
+            "3",
+            "--segments",
+            "8",
+            "--out",
+            str(out),
+            "--no-progress",
+        ]
+    )
     assert code == 0
     for name in ("curves.csv", "curves.npz", "summary.json", "errors.png"):
         assert (out / name).stat().st_size > 0, name
@@ -70,6 +84,7 @@ def test_actions_to_match():
 
 
 def test_help_explains_itself():
-    res = subprocess.run([sys.executable, "-m", "miil_jax.cli", "study", "--help"],
-                         capture_output=True, text=True, check=True)
+    res = subprocess.run(
+        [sys.executable, "-m", "miil_jax.cli", "study", "--help"], capture_output=True, text=True, check=True
+    )
     assert "--trials" in res.stdout and "--flip" in res.stdout and "informative" in res.stdout
