@@ -1,0 +1,79 @@
+"""Writes PNGs of a simulated scene: camera colour and depth, segments and true objects per view.
+
+`miil view --objects 4 --segments 30 --seed 0 --out results/view` renders every viewpoint of the
+study's loop from the end-effector camera (no viewer or OpenGL needed: ray casting), over-segments
+the merged cloud and writes one row of images per viewpoint to `scene.png`.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from sims.physics import camera, env, loop
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--objects", type=int, default=4, help="objects in the scene")
+    parser.add_argument("--segments", type=int, default=30, help="segments (K)")
+    parser.add_argument("--seed", type=int, default=0, help="scene seed")
+    parser.add_argument("--width", type=int, default=96, help="image width (pixels)")
+    parser.add_argument("--height", type=int, default=72, help="image height (pixels)")
+    parser.add_argument("--out", default="results/view", help="output folder")
+
+
+def run(args: argparse.Namespace) -> dict:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if args.width < 4 or args.height < 4:
+        raise ValueError("--width and --height must be at least 4")
+    env_obj = env.PushEnv(env.default_config(objects=args.objects))
+    cfg = loop.LoopConfig(
+        segments=args.segments, camera=camera.CameraConfig(width=args.width, height=args.height)
+    )
+    init, _, _ = loop.make_loop(env_obj, cfg)
+
+    def observe(key):
+        carry = init(key)
+        view_q, _ = camera.viewpoint_joints(env_obj.chain, env_obj.index, cfg.views, cfg.look_at)
+        poses = jax.vmap(lambda q: camera.camera_pose(env_obj.chain, q))(jax.numpy.asarray(view_q))
+        images, obs = loop._observe(env_obj, cfg, carry.state, poses, jax.random.key(1))
+        return carry, images, obs
+
+    carry, images, obs = jax.jit(observe)(jax.random.key(args.seed))
+    labels = np.asarray(carry.segmentation.labels)
+    row = np.asarray(obs.index).reshape(images.valid.shape)
+    seg = np.where(row >= 0, labels[np.maximum(row, 0)], -1)
+    shape = (args.height, args.width)
+    views = images.valid.shape[0]
+    fig, axes = plt.subplots(views, 4, figsize=(12, 2.6 * views), squeeze=False)
+    cmap = plt.get_cmap("tab20")
+    for v in range(views):
+        rgb = np.asarray(images.colors[v]).reshape(*shape, 3)
+        depth = np.asarray(images.depth[v])
+        s = seg[v].reshape(shape)
+        seg_rgb = np.where((s >= 0)[..., None], cmap(np.maximum(s, 0) % 20)[..., :3], 0.0)
+        obj = np.asarray(images.object[v]).reshape(shape)
+        panels = [(rgb, "colour"), (depth, "depth (m)"), (seg_rgb, "segments"), (obj, "true object")]
+        for ax, (img, title) in zip(axes[v], panels, strict=True):
+            ax.imshow(img, interpolation="nearest")
+            ax.set_title(f"view {v}: {title}", fontsize=8)
+            ax.axis("off")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(out / "scene.png", dpi=100)
+    plt.close(fig)
+    info = {
+        "png": str(out / "scene.png"),
+        "segments_valid": int(np.asarray(carry.segmentation.valid).sum()),
+        "segments_evaluated": int(np.asarray(carry.evaluated).sum()),
+    }
+    print(info)
+    return info
