@@ -155,13 +155,14 @@ def test_shuffle_invariance(before):
     c = before["obs"].cloud
     perm = np.random.default_rng(7).permutation(MAX_POINTS)
     seg = before["seg"]
+    compiled = oversegment_cloud._cache_size()
     shuffled = perception.oversegment(
         c.points[perm], c.colors[perm], K, jax.random.key(2), valid=c.valid[perm]
     )
     np.testing.assert_array_equal(np.asarray(shuffled.labels), np.asarray(seg.labels)[perm])
     np.testing.assert_allclose(np.asarray(shuffled.centers), np.asarray(seg.centers), atol=1e-5)
     np.testing.assert_array_equal(np.asarray(shuffled.counts), np.asarray(seg.counts))
-    assert oversegment_cloud._cache_size() == 1  # same shapes: no recompilation
+    assert oversegment_cloud._cache_size() == compiled  # same shapes: no recompilation
 
 
 def test_downsampling_is_order_free(before):
@@ -418,14 +419,20 @@ def test_voxel_overflow_warns(before):
 
 
 def test_large_push_moves_every_segment_of_the_box(before):
-    """An 8 cm shift, larger than a segment: the propagated second pass keeps all segments on the box."""
+    """An 8 cm push, larger than a segment (K = 30 puts 4 on the box): with the propagated
+    second pass every segment of the box follows it; plain warm-started k-means (checked
+    when this test was written) leaves two of them empty."""
+    k = 30
+    c = before["obs"].cloud
+    seg = perception.oversegment(c.points, c.colors, k, jax.random.key(2), valid=c.valid)
     boxes = DEFAULT_BOXES.copy()
     boxes[MOVED_BOX, 1] += 0.08
     points, colors, box = _scene(5, boxes)
     obs = perception.observe_scene(points, colors, key=jax.random.key(6), **OPTIONS)
-    c = obs.cloud
-    cur = perception.track(c.points, c.colors, before["seg"], valid=c.valid)
-    on_box = np.array([_majority(before["seg"], before["owner"])[k][0] == MOVED_BOX for k in range(K)])
-    np.testing.assert_array_equal(np.asarray(perception.moved(before["seg"], cur)), on_box)
+    cur = perception.track(obs.cloud.points, obs.cloud.colors, seg, valid=obs.cloud.valid)
+    on_box = np.array([_majority(seg, before["owner"])[i][0] == MOVED_BOX for i in range(k)])
+    assert on_box.sum() >= 3
+    assert np.all(np.asarray(cur.counts)[on_box] > 0)
+    np.testing.assert_array_equal(np.asarray(perception.moved(seg, cur)), on_box)
     majority_after = _majority(cur, _voxel_box(obs, box))
-    assert all(majority_after[k][0] == MOVED_BOX for k in np.flatnonzero(on_box))
+    assert all(majority_after[i][0] == MOVED_BOX for i in np.flatnonzero(on_box))
