@@ -24,7 +24,7 @@ import numpy as np
 MAX_K = 12
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def bell_number(k: int) -> int:
     """Number of partitions of ``k`` elements (Bell triangle, exact Python ints)."""
     if int(k) != k or k < 0:
@@ -63,7 +63,7 @@ def _check_k(k) -> int:
     return k
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _enumerate(k: int) -> np.ndarray:
     labels = np.zeros((1, 1), np.int8)
     maxes = np.zeros(1, np.int8)
@@ -95,7 +95,7 @@ def edge_index(k: int) -> tuple[np.ndarray, np.ndarray]:
     return np.triu_indices(int(k), 1)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def same_edge_histogram(k: int) -> np.ndarray:
     """``(E + 1,)`` float64: number of partitions with ``s`` same-object edges, ``s = 0..E``.
 
