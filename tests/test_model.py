@@ -51,7 +51,7 @@ def test_posterior_finite_at_extreme_probabilities(rng, theta, pi):
         q = np.asarray(model.edge_posterior(counts, params))
         assert np.all(np.isfinite(q)) and np.all((q >= 0) & (q <= 1))
     q0 = np.asarray(model.edge_posterior(model.empty_counts(3), params))
-    np.testing.assert_allclose(q0[0, 1], pi)  # zero counts: the prior
+    np.testing.assert_allclose(q0[0, 1], pi, atol=1e-30)  # zero counts: the prior (floored at tiny)
 
 
 def test_posterior_large_counts_finite(rng):
