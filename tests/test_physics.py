@@ -6,6 +6,7 @@ MJX compiles slowly on CPU, so every compiled function is built once per module 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 
 import numpy as np
@@ -122,7 +123,7 @@ def pushed(push_env):
     actions[1] = actions[0]
     # Scene 1: a corrupted state must be reported as unstable for that scene only.
     qvel = states.data.qvel.at[1, int(info.object_dof[0])].set(jnp.nan)
-    states = states.replace(data=states.data.replace(qvel=qvel))
+    states = dataclasses.replace(states, data=states.data.replace(qvel=qvel))
     after = jax.jit(jax.vmap(push_env.step))(states, jnp.asarray(actions))
     return start, np.asarray(after.obs["part_pos"]), after, hinged
 
@@ -146,12 +147,12 @@ def test_parts_of_an_object_move_together(push_env, pushed):
     info = push_env.info
     for o in range(1, info.num_objects + 1):
         idx = np.where(info.part_object == o)[0]
-        if len(idx) < 2:
+        if len(idx) < 2 or info.kinds[o - 1] == "hinged":
             continue
         d_start = np.linalg.norm(start[0, idx[0]] - start[0, idx[1:]], axis=-1)
         d_end = np.linalg.norm(end[0, idx[0]] - end[0, idx[1:]], axis=-1)
-        # Rigid parts keep their distances; the hinged pair keeps the distance of its body origins
-        # too (the hinge is at the child body's origin); both parts of the pushed object moved.
+        # Rigid parts keep their distances (the hinged pair may fold; both of its parts moving is
+        # checked by the push test).
         np.testing.assert_allclose(d_end, d_start, atol=1e-3)
 
 

@@ -111,7 +111,7 @@ class PushEnv:
             "unstable": _unstable(data, self.config.max_speed),
             "speed_ratio": zero,
         }
-        obs = {"part_pos": data.xpos[self.info.part_body], "part_quat": data.xquat[self.info.part_body]}
+        obs = {"part_pos": data.geom_xpos[self.info.object_geoms]}  # (parts,) geom centres
         return State(data, params, obs, zero, metrics["unstable"], metrics, {"steps": jnp.asarray(steps)})
 
     def step(self, state: State, action: jax.Array) -> State:
@@ -133,7 +133,7 @@ class PushEnv:
         data, metrics = self._execute(model, state.data, path)
         metrics["reached"] = path.reached
         metrics["unstable"] = metrics["unstable"] | state.metrics["unstable"]
-        obs = {"part_pos": data.xpos[self.info.part_body], "part_quat": data.xquat[self.info.part_body]}
+        obs = {"part_pos": data.geom_xpos[self.info.object_geoms]}  # (parts,) geom centres
         info = dict(state.info, steps=state.info["steps"] + sum(cfg.phase_steps()))
         return State(data, state.params, obs, state.reward, metrics["unstable"], metrics, info)
 
