@@ -117,7 +117,7 @@ def pushed(push_env):
     p0, p1 = start[0, parts[0]], start[0, parts[1]]
     direction = (p1 - p0) * np.array([1, 1, 0])
     direction /= np.linalg.norm(direction)
-    contact = p0 - 0.04 * direction + np.array([0, 0, 0.02])
+    contact = p0 - 0.04 * direction  # the outer face, at the part centre height
     actions = np.zeros((2, 6), np.float32)
     actions[0] = np.concatenate([contact, direction])
     actions[1] = actions[0]
