@@ -51,7 +51,7 @@ PLANNERS = ("approx", "exact")  # planner 0 pushes by the approximate score, pla
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Adds the study's options to ``parser`` (``miil validate``)."""
-    parser.add_argument("--min-k", type=int, default=4, help="smallest number of segments (default 4)")
+    parser.add_argument("--min-k", type=int, default=4, help="smallest number of segments")
     parser.add_argument("--max-k", type=int, default=8, help=f"largest number of segments (<= {MAX_K})")
     parser.add_argument("--trials", type=int, default=20, help="scenes per k (paired across planners)")
     parser.add_argument("--actions", type=int, default=12, help="pushes per trial")
@@ -59,7 +59,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--flip", type=float, default=0.1, help="probability of flipping each observed bit")
     parser.add_argument("--fit", choices=("fixed", "em"), default="fixed", help="parameters: fixed or EM")
     parser.add_argument("--seed", type=int, default=0, help="base PRNG seed")
-    parser.add_argument("--out", default="validate_out", help="output directory")
+    parser.add_argument("--out", default="results/validate", help="output directory")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
 
