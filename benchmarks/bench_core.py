@@ -55,7 +55,7 @@ def scene_counts(K: int, seed: int = 0, actions: int = 20):
 
 def bench_small(K: int, samples: int, repeats: int) -> dict:
     counts, params = scene_counts(K)
-    exact = jax.jit(infogain._info_gain, static_argnums=2)
+    exact = jax.jit(infogain.info_gain_traced, static_argnums=2)
     t_exact = timed(exact, counts, params, "highest", repeats=repeats)
     mc = jax.jit(infogain.sampled_info_gain, static_argnums=3)
     t_mc = timed(mc, counts, params, jax.random.PRNGKey(0), samples, repeats=3)
@@ -72,7 +72,7 @@ def bench_large(K: int, repeats: int) -> dict:
     counts, params = scene_counts(K, actions=10)
     out = {"K": K}
     for precision in ("highest", "default"):
-        gain = jax.jit(infogain._info_gain, static_argnums=2)
+        gain = jax.jit(infogain.info_gain_traced, static_argnums=2)
         t = timed(gain, counts, params, precision, repeats=repeats)
         r, _, _, a, b = jax.jit(infogain.info_gain_terms)(counts, params)
         rhs = jnp.concatenate([a, b], axis=1)
@@ -86,7 +86,7 @@ def bench_large(K: int, repeats: int) -> dict:
             "matmul_flop_per_s": flops / t_mm,
             "matmul_share_of_gain_time": t_mm / t,
         }
-        ref = np.asarray(jax.jit(infogain._info_gain, static_argnums=2)(counts, params, "highest"))
+        ref = np.asarray(jax.jit(infogain.info_gain_traced, static_argnums=2)(counts, params, "highest"))
         got = np.asarray(gain(counts, params, precision))
         out[precision]["max_relative_difference_to_highest"] = float(np.max(np.abs(got - ref) / np.abs(ref)))
     return out

@@ -124,7 +124,9 @@ def em_step(counts: jax.Array, params: Params, prior: BetaPrior | None = None) -
 
 
 @partial(jax.jit, static_argnames=("num_iters",))
-def _fit(counts, params, prior, num_iters, tol):
+def fit_traced(counts, params, prior, num_iters: int, tol):
+    """``fit`` without input checks, for use inside a caller's ``jit``/``vmap``."""
+
     def cond(carry):
         i, _, change = carry
         return (i < num_iters) & (change > tol)
@@ -171,7 +173,7 @@ def fit(
         _check_prior(prior)
         prior = BetaPrior(*(jnp.asarray(x, params.pi.dtype) for x in prior))
     counts = jnp.asarray(counts, params.pi.dtype)
-    return _fit(counts, params, prior, int(num_iters), jnp.asarray(tol, params.pi.dtype))
+    return fit_traced(counts, params, prior, int(num_iters), jnp.asarray(tol, params.pi.dtype))
 
 
 def _check_prior(prior: BetaPrior) -> None:

@@ -177,7 +177,7 @@ def _outcome_weights(counts, params):
     i, j = edge_index(k)
     moved = jnp.asarray(_outcome_tables(k))
     vs = jnp.broadcast_to(jnp.arange(k)[:, None], moved.shape[:2])
-    inc = jax.vmap(jax.vmap(lambda v, o: model._count_increments(v, o, k)[i, j]))(vs, moved)
+    inc = jax.vmap(jax.vmap(lambda v, o: model.count_increments(v, o, k)[i, j]))(vs, moved)
     ll = model.log_likelihoods(inc.astype(counts.dtype), params.theta)  # (k, O, E, 2)
     at_v = (i[None, :] == np.arange(k)[:, None]) | (j[None, :] == np.arange(k)[:, None])  # (k, E)
     ll_push = jnp.where(jnp.asarray(at_v)[:, None, :, None], ll, 0.0)

@@ -72,7 +72,8 @@ def info_gain_terms(counts: jax.Array, params: Params):
     return r, p1, p0, a, b_
 
 
-def _info_gain(counts, params, precision):
+def info_gain_traced(counts, params, precision="highest"):
+    """``expected_info_gain`` without input checks, for use inside a caller's ``jit``."""
     r, p1, p0, a, b = info_gain_terms(counts, params)
     pushed = jnp.sum(r * p1 + (1 - r) * p0, axis=1)
     # Unpushed edges, summed over ordered pairs with r_v = 0 removing those at v:
@@ -90,7 +91,7 @@ def _info_gain(counts, params, precision):
 
 @partial(jax.jit, static_argnames=("precision",))
 def _info_gain_jit(counts, params, precision):
-    return _info_gain(counts, params, precision)
+    return info_gain_traced(counts, params, precision)
 
 
 def expected_info_gain(counts: jax.Array, params: Params, *, precision: str = "highest") -> jax.Array:
@@ -127,7 +128,7 @@ def sampled_info_gain(counts: jax.Array, params: Params, key: jax.Array, num_sam
         moved = jax.random.bernoulli(key, r[v], (num_samples, K)).at[:, v].set(True)
 
         def kl_sum(o):
-            new = counts + model._count_increments(v, o, K).astype(counts.dtype)
+            new = counts + model.count_increments(v, o, K).astype(counts.dtype)
             kl = bernoulli_kl_logits(model.log_odds(new, params), old_logit)
             return jnp.sum(jnp.where(upper, kl, 0.0))
 

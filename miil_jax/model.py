@@ -63,8 +63,12 @@ def empty_counts(K: int, dtype=jnp.float32) -> jax.Array:
     return jnp.zeros((int(K), int(K), 4), dtype)
 
 
-def _count_increments(pushed, moved, K):
-    """Per-edge increments ``(K, K, 4)`` of one action (MODEL-NOTES section 2)."""
+def count_increments(pushed, moved, K: int) -> jax.Array:
+    """Per-edge increments ``(K, K, 4)`` bool of one action (MODEL-NOTES section 2).
+
+    The traceable core of ``update_counts`` (no input checks): ``pushed`` an int32
+    scalar, ``moved`` ``(K,)`` bool.
+    """
     moved = moved.astype(bool)
     is_pushed = jnp.arange(K) == pushed
     off_diagonal = ~jnp.eye(K, dtype=bool)
@@ -83,7 +87,7 @@ def _count_increments(pushed, moved, K):
 
 @jax.jit
 def _update_counts(counts, pushed, moved):
-    return counts + _count_increments(pushed, moved, counts.shape[0]).astype(counts.dtype)
+    return counts + count_increments(pushed, moved, counts.shape[0]).astype(counts.dtype)
 
 
 def update_counts(counts: jax.Array, pushed, moved: jax.Array) -> jax.Array:

@@ -73,7 +73,7 @@ def choose_random(key: jax.Array, feasible: jax.Array) -> jax.Array:
 
 def scores(state: PlannerState) -> jax.Array:
     """``(K,)`` expected information gain of every push under the current estimate."""
-    return infogain._info_gain(state.counts, state.params, "highest")
+    return infogain.info_gain_traced(state.counts, state.params, "highest")
 
 
 def select_traced(state, key, feasible, policy: str = "informed", warmup: int = 0):
@@ -131,11 +131,11 @@ def observe_traced(
     state, pushed, moved, prior=None, num_iters: int = 100, tol: float = 1e-6, warm_start: bool = False
 ):
     """``observe`` without input checks, for use inside a caller's ``jit``."""
-    counts = state.counts + model._count_increments(pushed, moved, state.counts.shape[0]).astype(
+    counts = state.counts + model.count_increments(pushed, moved, state.counts.shape[0]).astype(
         state.counts.dtype
     )
     start = state.params if warm_start else state.em_start
-    params = em._fit(counts, start, prior, num_iters, jnp.asarray(tol, state.params.pi.dtype))
+    params = em.fit_traced(counts, start, prior, num_iters, jnp.asarray(tol, state.params.pi.dtype))
     return state._replace(counts=counts, params=params, num_actions=state.num_actions + 1)
 
 

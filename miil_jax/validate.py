@@ -106,7 +106,7 @@ def _measure_one(chunks, valid, counts, params, labels):
     )
     q_approx = jax.nn.sigmoid(model.log_odds(counts, params))[i, j]
     ig_exact = exact.info_gain_core(chunks, valid, counts, params, alpha, "edge")
-    ig_approx = infogain._info_gain(counts, params, "highest")
+    ig_approx = infogain.info_gain_traced(counts, params, "highest")
     truth = (labels[i] == labels[j]).astype(counts.dtype)
     a, b, shift = exact._edge_weights(counts, params, "edge")
     log_p_true = truth @ a + (1 - truth) @ b + shift - log_norm
@@ -134,11 +134,11 @@ def _advance(counts, params, labels, pushed, key, flip, fit):
     """Simulates the pushes and updates counts (and params with ``fit == "em"``) of a batch."""
     k = counts.shape[-2]
     moved = jax.vmap(simulate_push, in_axes=(0, 0, 0, None))(key, labels, pushed, flip)
-    counts = counts + jax.vmap(lambda v, o: model._count_increments(v, o, k))(pushed, moved).astype(
+    counts = counts + jax.vmap(lambda v, o: model.count_increments(v, o, k))(pushed, moved).astype(
         counts.dtype
     )
     if fit == "em":
-        params = jax.vmap(lambda c, p: em._fit(c, p, em.default_prior(), 100, jnp.asarray(1e-6)))(
+        params = jax.vmap(lambda c, p: em.fit_traced(c, p, em.default_prior(), 100, jnp.asarray(1e-6)))(
             counts, params
         )
     return counts, params
