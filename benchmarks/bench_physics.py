@@ -6,7 +6,8 @@ physics (`PushEnv.step`: IK, push, settle), camera (ray casting every viewpoint)
 (merge, table removal, voxel grid, tracking) and planning (selection with the information gain,
 count update and EM). Writes a JSON file with the timings and simulated steps per second.
 
-    PYTHONPATH=. python benchmarks/bench_physics.py --trials 1 --actions 3 --out results/bench_physics_cpu.json
+    PYTHONPATH=. python benchmarks/bench_physics.py --trials 1 --actions 3 \\
+        --out results/bench_physics_cpu.json
 """
 
 from __future__ import annotations

@@ -5,7 +5,6 @@ MJX compiles slowly on CPU, so every compiled function is built once per module 
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 
@@ -201,27 +200,28 @@ def test_camera_rejects_empty_image():
 
 
 def test_tiny_study_end_to_end(tmp_path):
-    from sims.physics import study
+    """`miil study --sim physics` (perception movement, the default) with 2 trials and 2 actions."""
+    from miil_jax import cli
 
-    parser = argparse.ArgumentParser()
-    for name, default in (("--trials", 0), ("--actions", 0), ("--objects", 0), ("--segments", 0)):
-        parser.add_argument(name, type=int, default=default)
-    parser.add_argument("--flip", type=float, default=0.1)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", default=str(tmp_path))
-    parser.add_argument("--no-progress", action="store_true")
-    study.add_arguments(parser)
-    args = parser.parse_args(
-        ["--trials", "2", "--actions", "2", "--segments", "8", "--width", "16", "--height", "12", "--no-progress",
-         "--frames", "1"]
-    )  # fmt: skip
-    summary = study.run(args)
-    for name in ("curves.csv", "curves.npz", "summary.json", "errors.png", "physics.json", "frame_00.png"):
+    argv = "study --sim physics --trials 2 --actions 2 --segments 8 --width 16 --height 12 --frames 1"
+    argv = [*argv.split(), "--no-progress", "--out", str(tmp_path)]
+    assert cli.main(argv) == 0
+    for name in ("curves.csv", "curves.npz", "summary.json", "errors.png", "physics.json", "frame_01.png"):
         assert (tmp_path / name).exists(), name
     with open(tmp_path / "summary.json") as f:
         saved = json.load(f)
     assert "paired_ttest" in saved and "mean_error" in saved
+    assert saved["config"]["movement"] == "perception"
     curves = np.load(tmp_path / "curves.npz")
-    assert curves["informed"].shape[1] == 3
+    assert curves["informed"].shape == (2, 3) and curves["random"].shape == (2, 3)
     assert np.isfinite(curves["informed"]).all() and np.isfinite(curves["random"]).all()
-    assert summary["physics"]["pairs_dropped"] == 0
+    with open(tmp_path / "physics.json") as f:
+        physics = json.load(f)
+    assert physics["pairs_dropped"] == 0
+    # Perception's movement against the simulator's: 4 scenes x 2 actions x the evaluated segments.
+    # One push moves one object (of 4), so most segments did not move; a tracked centre of an unmoved
+    # segment jitters by millimetres (voxel 8 mm), well below the 2 cm threshold, so false
+    # positives must be rare.
+    acc = physics["movement_vs_truth"]
+    assert acc["segment_actions"] > 0
+    assert acc["false_positive_rate"] is not None and acc["false_positive_rate"] <= 0.1

@@ -67,7 +67,8 @@ class Carry(NamedTuple):
 class Record(NamedTuple):
     error: jax.Array  # () average error per edge after the action
     pushed: jax.Array  # () int32
-    moved: jax.Array  # (K,) bool
+    moved: jax.Array  # (K,) bool, as observed (the planner's input)
+    moved_truth: jax.Array  # (K,) bool, from the simulator (the segment's part moved)
     feasible: jax.Array  # (K,) bool
     action: jax.Array  # (6,)
     stopped: jax.Array  # () bool: the force limit stopped the push
@@ -131,9 +132,8 @@ def make_loop(env: PushEnv, cfg: LoopConfig):
         raise ValueError(f"flip must be in [0, 1], got {cfg.flip}")
     view_q, reached = camera.viewpoint_joints(env.chain, env.index, cfg.views, cfg.look_at)
     if not reached.all():
-        raise ValueError(
-            f"camera viewpoints {[v for v, r in zip(cfg.views, reached) if not r]} are not reachable"
-        )
+        missing = [v for v, r in zip(cfg.views, reached, strict=True) if not r]
+        raise ValueError(f"camera viewpoints {missing} are not reachable")
     poses = jax.vmap(lambda q: camera.camera_pose(env.chain, q))(jnp.asarray(view_q))
     viewpoint = jnp.mean(poses[:, :3, 3], 0)
     up = jnp.array([0.0, 0.0, 1.0])
@@ -198,12 +198,20 @@ def make_loop(env: PushEnv, cfg: LoopConfig):
         pushed = jnp.where(informed, pick_informed, pick_random).astype(jnp.int32)
         action = jnp.concatenate([push.contact[pushed], push.direction[pushed]])
         state = env.step(carry.state, action)
-        xpos, xmat = body_frames(state)
-        world = xpos[carry.anchor_body] + jnp.einsum(
-            "kij,kj->ki", xmat[carry.anchor_body], carry.anchor_local
-        )
+
+        def anchors(s):
+            xpos, xmat = body_frames(s)
+            return xpos[carry.anchor_body] + jnp.einsum(
+                "kij,kj->ki", xmat[carry.anchor_body], carry.anchor_local
+            )
+
+        world = anchors(state)
+        xmat = state.data.xmat
+        # Ground-truth movement in both modes (perception mode reports its accuracy against it):
+        # the point of the segment's part that carried its centre at the first observation.
+        moved_truth = jnp.linalg.norm(world - anchors(carry.state), axis=-1) > cfg.move_threshold
         if cfg.movement == "truth":
-            moved = jnp.linalg.norm(world - seg.centers, axis=-1) > cfg.move_threshold
+            moved = moved_truth
             flips = jax.random.uniform(k_flip, moved.shape) < cfg.flip
             moved = moved ^ flips
             normals = jnp.einsum("kij,kj->ki", xmat[carry.anchor_body], carry.normal_local)
@@ -220,6 +228,7 @@ def make_loop(env: PushEnv, cfg: LoopConfig):
             error=error(carry),
             pushed=pushed,
             moved=moved,
+            moved_truth=moved_truth,
             feasible=feasible,
             action=action,
             stopped=state.metrics["stopped"],

@@ -16,6 +16,7 @@ frame_*.png of the first informed trial (scene image, segments, chosen push).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import time
@@ -81,56 +82,119 @@ def ttest_pair(args) -> tuple[int, int]:
 
 
 def _sharding():
+    """NamedSharding over a 1-D mesh of all local devices, the batch axis split across them."""
     devices = np.array(jax.devices())
     return NamedSharding(Mesh(devices, ("batch",)), PartitionSpec("batch")), len(devices)
 
 
-def run_batches(env_obj, loop_cfg, keys, informed, actions, *, progress=True, timings=None):
+def pad_batch(x, size: int):
+    """Pads the leading axis of `x` to `size` rows by repeating its rows cyclically."""
+    n = x.shape[0]
+    if size < n:
+        raise ValueError(f"cannot pad a batch of {n} to {size}")
+    return x if size == n else x[jnp.arange(size) % n]
+
+
+def chunk_size(batch: int, requested: int, devices: int) -> int:
+    """Scenes per chunk: `requested` (0: the whole batch) rounded up to a multiple of `devices`."""
+    if requested < 0:
+        raise ValueError(f"--batch must be >= 0, got {requested}")
+    size = batch if requested == 0 else min(requested, batch)
+    return math.ceil(size / devices) * devices
+
+
+def run_batches(env_obj, loop_cfg, keys, informed, actions, *, batch=0, progress=True, timings=None):
     """Runs trials (one per key, `informed` (B,) bool) for `actions` actions.
 
+    The B trials run in chunks of `batch` scenes (0: all at once; bounds device memory), each
+    chunk padded to a multiple of the device count and sharded along its batch axis over all
+    local devices (`jax.sharding.NamedSharding`); every chunk reuses the same compiled step.
+
     Returns:
-      dict of numpy arrays: errors (B, actions + 1), unstable (B,), stopped (B, actions),
-      pushed (B, actions), and `frames` of trial 0 (clouds, labels, actions).
+      dict of numpy arrays: errors (B, actions + 1), unstable (B,), stopped, pushed, feasible
+      (B, actions), moved and moved_truth (B, actions, K), evaluated (B, K), and `frames` of
+      trial 0 (segment centres, truth, actions).
     """
     init, act, error = loop.make_loop(env_obj, loop_cfg)
     sharding, n_dev = _sharding()
-    batch = keys.shape[0]
-    padded = math.ceil(batch / n_dev) * n_dev
-    pad = padded - batch
-    keys = jnp.concatenate([keys, keys[:pad]]) if pad else keys
-    informed = jnp.concatenate([informed, informed[:pad]]) if pad else informed
-    keys, informed = jax.device_put(keys, sharding), jax.device_put(informed, sharding)
-    init_b = jax.jit(jax.vmap(init))
-    act_b = jax.jit(jax.vmap(act))
+    total = keys.shape[0]
+    size = chunk_size(total, batch, n_dev)
+    init_b = jax.jit(jax.vmap(init), out_shardings=sharding)
+    act_b = jax.jit(jax.vmap(act), out_shardings=sharding)
     err_b = jax.jit(jax.vmap(error))
     timings = {} if timings is None else timings
-
-    t0 = time.perf_counter()
-    carry = jax.block_until_ready(init_b(keys))
-    timings["init_s"] = time.perf_counter() - t0
-    errors = [np.asarray(err_b(carry))]
-    frames = [_frame(carry, None, 0)]
-    records = []
-    bar = _progress(actions, progress)
-    for a in range(actions):
+    timings.setdefault("init_s", [])
+    timings.setdefault("action_s", [])
+    timings["chunk_scenes"] = size
+    timings["devices"] = n_dev
+    chunks = []
+    frames = []
+    bar = _progress(actions * math.ceil(total / size), progress)
+    for lo in range(0, total, size):
+        n = min(size, total - lo)
+        k = jax.device_put(pad_batch(keys[lo : lo + n], size), sharding)
+        inf = jax.device_put(pad_batch(informed[lo : lo + n], size), sharding)
         t0 = time.perf_counter()
-        carry, rec = act_b(carry, informed)
-        rec = jax.block_until_ready(rec)
-        timings.setdefault("action_s", []).append(time.perf_counter() - t0)
-        records.append(jax.tree.map(np.asarray, rec))
-        errors.append(records[-1].error)
-        frames.append(_frame(carry, records[-1], 0))
-        bar.update(1)
+        carry = jax.block_until_ready(init_b(k))
+        timings["init_s"].append(time.perf_counter() - t0)
+        errors = [np.asarray(err_b(carry))]
+        if lo == 0:
+            frames.append(_frame(carry, None, 0))
+        records = []
+        for _ in range(actions):
+            t0 = time.perf_counter()
+            carry, rec = act_b(carry, inf)
+            rec = jax.block_until_ready(rec)
+            timings["action_s"].append(time.perf_counter() - t0)
+            records.append(jax.tree.map(np.asarray, rec))
+            errors.append(records[-1].error)
+            if lo == 0:
+                frames.append(_frame(carry, records[-1], 0))
+            bar.update(1)
+        stack = functools.partial(_stack, records, n)
+        chunks.append(
+            {
+                "errors": np.stack(errors, 1)[:n],
+                "unstable": stack("unstable").any(1),
+                "stopped": stack("stopped"),
+                "pushed": stack("pushed"),
+                "feasible": stack("feasible").sum(-1),
+                "moved": stack("moved"),
+                "moved_truth": stack("moved_truth"),
+                "evaluated": np.asarray(carry.evaluated)[:n],
+            }
+        )
     bar.close()
-    stack = lambda name: np.stack([getattr(r, name) for r in records], 1)[:batch]  # noqa: E731
+    result = {name: np.concatenate([c[name] for c in chunks]) for name in chunks[0]}
+    result["frames"] = frames
+    result["segments_evaluated"] = result["evaluated"].sum(-1)
+    return result
+
+
+def _stack(records, n, name):
+    """(n, actions, ...) of one Record field over the actions of a chunk, padding dropped."""
+    return np.stack([getattr(r, name) for r in records], 1)[:n]
+
+
+def movement_accuracy(moved, moved_truth, evaluated) -> dict:
+    """Observed vs ground-truth movement over the evaluated segments of every action.
+
+    Args:
+      moved, moved_truth: (B, A, K) bool; evaluated: (B, K) bool.
+    """
+    mask = np.broadcast_to(evaluated[:, None, :], moved.shape)
+    m, t = moved[mask], moved_truth[mask]
+    tp, fp, fn = int((m & t).sum()), int((m & ~t).sum()), int((~m & t).sum())
+    tn = int(mask.sum()) - tp - fp - fn
     return {
-        "errors": np.stack(errors, 1)[:batch],
-        "unstable": stack("unstable").any(1),
-        "stopped": stack("stopped"),
-        "pushed": stack("pushed"),
-        "feasible": stack("feasible").sum(-1),
-        "frames": frames,
-        "segments_evaluated": np.asarray(carry.evaluated)[:batch].sum(-1),
+        "segment_actions": int(mask.sum()),
+        "true_positive": tp,
+        "false_positive": fp,
+        "false_negative": fn,
+        "true_negative": tn,
+        "accuracy": (tp + tn) / max(int(mask.sum()), 1),
+        "recall_moved": tp / (tp + fn) if tp + fn else None,
+        "false_positive_rate": fp / (fp + tn) if fp + tn else None,
     }
 
 
@@ -186,14 +250,20 @@ def write_frames(out: Path, frames, count: int, env_obj) -> list[str]:
         if f["moved"] is not None:
             m = f["moved"] & ok
             ax.scatter(c[m, 1], c[m, 0], marker="x", c="k", s=30, label="moved")
+            if m.any():
+                ax.legend(loc="lower left", fontsize=7)
         if f["action"] is not None:
             p, u = f["action"][:3], f["action"][3:]
+            head = (p[1] + 0.08 * u[1], p[0] + 0.08 * u[0])
+            tail = (p[1] - 0.05 * u[1], p[0] - 0.05 * u[0])
+            # Not clipped (an annotation whose head is outside the axes is not drawn) and inside
+            # the limits.
             ax.annotate(
-                "",
-                xy=(p[1] + 0.08 * u[1], p[0] + 0.08 * u[0]),
-                xytext=(p[1] - 0.05 * u[1], p[0] - 0.05 * u[0]),
+                "", xy=head, xytext=tail, annotation_clip=False,
                 arrowprops={"arrowstyle": "->", "lw": 2, "color": "k"},
-            )
+            )  # fmt: skip
+            ax.update_datalim([head, tail])
+            ax.autoscale_view()
         ax.set_xlabel("y (m)")
         ax.set_ylabel("x (m)")
         ax.set_aspect("equal")
@@ -220,8 +290,9 @@ def run(args: argparse.Namespace) -> dict:
     informed = jnp.arange(2 * args.trials) < args.trials
     timings = {}
     result = run_batches(
-        env_obj, loop_cfg, keys, informed, args.actions, progress=not args.no_progress, timings=timings
-    )
+        env_obj, loop_cfg, keys, informed, args.actions, batch=args.batch,
+        progress=not args.no_progress, timings=timings,
+    )  # fmt: skip
     n = args.trials
     bad = result["unstable"][:n] | result["unstable"][n:]
     keep = ~bad
@@ -237,6 +308,7 @@ def run(args: argparse.Namespace) -> dict:
         "seed": args.seed,
         "width": args.width,
         "height": args.height,
+        "batch": args.batch,
         "trials_used": int(keep.sum()),
     }
     if keep.sum() == 0:
@@ -252,24 +324,27 @@ def run(args: argparse.Namespace) -> dict:
     frames = write_frames(out, result["frames"], args.frames, env_obj) if args.frames > 0 else []
     steps_per_action = sum(env_cfg.phase_steps())
     wall = time.perf_counter() - t_start
-    action_s = timings.get("action_s", [])
+    action_s = timings["action_s"]
+    median = float(np.median(action_s[1:])) if len(action_s) > 1 else None
     physics = {
         "unstable_trials": np.where(result["unstable"])[0].tolist(),
         "pairs_dropped": int(bad.sum()),
         "stopped_fraction": float(result["stopped"].mean()),
         "segments_evaluated_mean": float(result["segments_evaluated"].mean()),
         "feasible_mean": float(result["feasible"].mean()),
-        "init_s": timings.get("init_s"),
+        "movement_vs_truth": movement_accuracy(result["moved"], result["moved_truth"], result["evaluated"]),
+        "chunk_scenes": timings["chunk_scenes"],
+        "init_s": timings["init_s"],
         "first_action_s (includes compile)": action_s[0] if action_s else None,
-        "action_s_median": float(np.median(action_s[1:])) if len(action_s) > 1 else None,
+        "action_s_median": median,
         "physics_steps_per_action": steps_per_action,
-        "simulated_steps_per_s": (2 * n * steps_per_action / float(np.median(action_s[1:])))
-        if len(action_s) > 1 else None,
+        "simulated_steps_per_s": timings["chunk_scenes"] * steps_per_action / median if median else None,
         "wall_s": wall,
         "devices": [str(d) for d in jax.devices()],
         "frames": frames,
-    }  # fmt: skip
+    }
     with open(out / "physics.json", "w") as f:
         json.dump(physics, f, indent=2)
-    summary["physics"] = {k: physics[k] for k in ("pairs_dropped", "wall_s", "simulated_steps_per_s")}
+    keys = ("pairs_dropped", "wall_s", "simulated_steps_per_s", "movement_vs_truth")
+    summary["physics"] = {k: physics[k] for k in keys}
     return summary
