@@ -225,3 +225,74 @@ def test_tiny_study_end_to_end(tmp_path):
     acc = physics["movement_vs_truth"]
     assert acc["segment_actions"] > 0
     assert acc["false_positive_rate"] is not None and acc["false_positive_rate"] <= 0.1
+
+
+# ---------------------------------------------------------------------------------------------
+# Sharding and chunking of the trial batch
+
+_SHARD_CHECK = """
+import jax, jax.numpy as jnp, numpy as np
+from sims.physics import study
+sharding, n = study._sharding()
+assert n == 2, n
+keys = jax.random.split(jax.random.key(0), 3)
+size = study.chunk_size(3, 0, n)
+assert size == 4, size
+padded = jax.device_put(study.pad_batch(keys, size), sharding)
+out = jax.jit(jax.vmap(lambda k: jax.random.uniform(k)), out_shardings=sharding)(padded)
+assert len(out.sharding.device_set) == 2
+shards = sorted(s.data.shape[0] for s in out.addressable_shards)
+assert shards == [2, 2], shards
+ref = jax.vmap(lambda k: jax.random.uniform(k))(keys)
+np.testing.assert_array_equal(np.asarray(out)[:3], np.asarray(ref))
+print("ok")
+"""
+
+
+def _two_device_env():
+    import os
+
+    environ = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    environ["PYTHONPATH"] = os.pathsep.join(filter(None, [os.getcwd(), environ.get("PYTHONPATH")]))
+    return environ
+
+
+def test_trial_batch_is_padded_and_sharded_over_two_devices():
+    import subprocess
+    import sys
+
+    env_vars = _two_device_env()
+    run = subprocess.run([sys.executable, "-c", _SHARD_CHECK], env=env_vars, capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert run.stdout.strip().endswith("ok")
+
+
+def test_batch_chunks_and_padding():
+    from sims.physics import study
+
+    assert study.chunk_size(6, 0, 4) == 8
+    assert study.chunk_size(6, 4, 1) == 4
+    assert study.chunk_size(6, 3, 2) == 4
+    assert study.chunk_size(2, 16, 1) == 2
+    np.testing.assert_array_equal(study.pad_batch(np.arange(3), 5), [0, 1, 2, 0, 1])
+    with pytest.raises(ValueError):
+        study.chunk_size(6, -1, 1)
+    with pytest.raises(ValueError):
+        study.pad_batch(np.arange(3), 2)
+
+
+@pytest.mark.slow
+def test_tiny_study_on_two_devices_in_chunks(tmp_path):
+    """The study with 2 host devices and --batch 2 (two chunks of 2 scenes, one per device)."""
+    import subprocess
+    import sys
+
+    argv = "study --sim physics --trials 2 --actions 1 --segments 8 --width 16 --height 12 --frames 0"
+    argv = [*argv.split(), "--batch", "2", "--no-progress", "--out", str(tmp_path)]
+    code = f"from miil_jax import cli; raise SystemExit(cli.main({argv!r}))"
+    run = subprocess.run([sys.executable, "-c", code], env=_two_device_env(), capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr[-3000:]
+    with open(tmp_path / "physics.json") as f:
+        physics = json.load(f)
+    assert physics["chunk_scenes"] == 2 and len(physics["init_s"]) == 2
+    assert len(physics["devices"]) == 2
