@@ -115,3 +115,12 @@ def test_fit_is_vmappable(rng):
 def test_fit_rejects_bad_options(kwargs, message):
     with pytest.raises(ValueError, match=message):
         em.fit(model.empty_counts(3), **kwargs)
+
+
+@pytest.mark.parametrize("theta", [[[0.0, 0.0], [1.0, 1.0]], [[0.5, 0.5], [0.5, 0.5]]])
+def test_fit_finite_at_extremes(rng, theta):
+    start = Params(np.array(theta, np.float32), np.float32(0.5))
+    for counts in (model.empty_counts(5), random_counts(rng, 5, 10**6)):
+        fitted = em.fit(counts, start)
+        assert np.all(np.isfinite(np.asarray(fitted.theta))) and np.isfinite(float(fitted.pi))
+        assert np.isfinite(float(em.log_likelihood(jnp.asarray(counts), fitted)))
