@@ -3,8 +3,9 @@
 Runs a batch of `--trials` x 2 scenes (both policies) for `--actions` actions through the full loop
 (`sims.physics.loop`), then times each stage alone on the same batch, each jitted and vmapped:
 physics (`PushEnv.step`: IK, push, settle), camera (ray casting every viewpoint), perception
-(merge, table removal, voxel grid, tracking) and planning (selection with the information gain,
-count update and EM). Writes a JSON file with the timings and simulated steps per second.
+(merge, table removal, voxel grid, tracking, movement) and planning (push geometry, IK feasibility of
+every segment's push, selection with the information gain, count update and EM). Writes a JSON file
+with the timings and simulated steps per second.
 
     PYTHONPATH=. python benchmarks/bench_physics.py --trials 1 --actions 3 \\
         --out results/bench_physics_cpu.json
@@ -22,11 +23,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from miil_jax import planner
-from miil_jax.perception import motion, segment
-from sims.physics import camera, env, loop
+from miil_jax.perception import motion, observe_cloud, segment
+from sims.physics import camera, env, loop, study
 
 
-def _time(fn, *args, repeats=3):
+def _time(fn, *args, repeats):
     out = jax.block_until_ready(fn(*args))  # compile
     start = time.perf_counter()
     for _ in range(repeats):
@@ -39,98 +40,111 @@ def main(argv=None):
         description=__doc__.splitlines()[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
     )
     parser.add_argument("--trials", type=int, default=1, help="trials per policy (batch = 2 x trials)")
-    parser.add_argument("--actions", type=int, default=3, help="actions of the full-loop run")
-    parser.add_argument("--objects", type=int, default=4)
-    parser.add_argument("--segments", type=int, default=30)
-    parser.add_argument("--width", type=int, default=64)
-    parser.add_argument("--height", type=int, default=48)
+    parser.add_argument("--actions", type=int, default=3, help="actions of the full-loop run (>= 2)")
+    parser.add_argument("--objects", type=int, default=4, help="objects per scene")
+    parser.add_argument("--segments", type=int, default=30, help="segments per scene (K)")
+    parser.add_argument("--width", type=int, default=64, help="camera image width (pixels)")
+    parser.add_argument("--height", type=int, default=48, help="camera image height (pixels)")
     parser.add_argument("--movement", choices=("perception", "truth"), default="perception")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", default="results/bench_physics.json")
+    parser.add_argument("--batch", type=int, default=0, help="scenes per chunk (0: the whole batch)")
+    parser.add_argument("--seed", type=int, default=0, help="scene seed")
+    parser.add_argument("--repeats", type=int, default=3, help="timed calls of each stage")
+    parser.add_argument("--out", default="results/bench_physics.json", help="JSON output file")
     args = parser.parse_args(argv)
+    if args.trials < 1 or args.actions < 2 or args.repeats < 1:
+        raise ValueError("--trials >= 1, --actions >= 2 and --repeats >= 1 are required")
 
+    t_start = time.perf_counter()
     env_obj = env.PushEnv(env.default_config(objects=args.objects))
     cfg = loop.LoopConfig(
         segments=args.segments,
         movement=args.movement,
         camera=camera.CameraConfig(width=args.width, height=args.height),
     )
-    init, act, _ = loop.make_loop(env_obj, cfg)
     batch = 2 * args.trials
     keys = jax.random.split(jax.random.key(args.seed), batch)
     informed = jnp.arange(batch) < args.trials
-    t0 = time.perf_counter()
-    init_b, act_b = jax.jit(jax.vmap(init)), jax.jit(jax.vmap(act))
-    carry = jax.block_until_ready(init_b(keys))
-    t_init = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    carry, _ = jax.block_until_ready(act_b(carry, informed))
-    t_first = time.perf_counter() - t0
-    per_action = []
-    for _ in range(max(args.actions - 1, 0)):
-        t0 = time.perf_counter()
-        carry, _ = jax.block_until_ready(act_b(carry, informed))
-        per_action.append(time.perf_counter() - t0)
+    # The full loop exactly as the study runs it (sharded over all local devices, in chunks).
+    timings = {}
+    full = study.run_batches(
+        env_obj, cfg, keys, informed, args.actions, batch=args.batch, progress=False, timings=timings,
+        keep_carry=True,
+    )  # fmt: skip
+    size = timings["chunk_scenes"]
+    per_action = timings["action_s"][1 : args.actions]  # first chunk, after the compiling call
 
-    # Stages alone on the same batch.
+    # Each stage alone on one chunk (the first chunk's state after the loop), jitted and vmapped.
+    carry = full["carry"]
     seg = carry.segmentation
-    push = jax.vmap(lambda s: motion.push_geometry(s, cfg.workspace_lower, cfg.workspace_upper))(seg)
+    push_cfg = env_obj.config
+
+    def geometry(s):
+        return motion.push_geometry(
+            s, cfg.workspace_lower, cfg.workspace_upper, length=push_cfg.push_distance,
+            approach=push_cfg.pre_distance,
+        )  # fmt: skip
+
+    push = jax.vmap(geometry)(seg)
     actions = jnp.concatenate([push.contact[:, 0], push.direction[:, 0]], -1)
-    t_physics, _ = _time(jax.jit(jax.vmap(env_obj.step)), carry.state, actions)
+    t_physics, _ = _time(jax.jit(jax.vmap(env_obj.step)), carry.state, actions, repeats=args.repeats)
     view_q, _ = camera.viewpoint_joints(env_obj.chain, env_obj.index, cfg.views, cfg.look_at)
     poses = jax.vmap(lambda q: camera.camera_pose(env_obj.chain, q))(jnp.asarray(view_q))
+    viewpoint = jnp.mean(poses[:, :3, 3], 0)
+    up = jnp.array([0.0, 0.0, 1.0])
 
     def render(state, key):
         model = loop._scene_model(env_obj, state)
         return camera.render_views(model, state.data, poses, key, env_obj.info.geom_object, cfg.camera)
 
-    t_camera, images = _time(
-        jax.jit(jax.vmap(render)), carry.state, jax.random.split(jax.random.key(1), batch)
-    )
+    render_keys = jax.random.split(jax.random.key(1), size)
+    t_camera, images = _time(jax.jit(jax.vmap(render)), carry.state, render_keys, repeats=args.repeats)
 
     def perceive(images, seg):
-        obs = loop.observe_cloud(
+        obs = observe_cloud(
             images.points, images.colors, images.valid, poses, jnp.asarray(cfg.workspace_lower),
             jnp.asarray(cfg.workspace_upper), cfg.voxel_size, 0.0, 0.01, jax.random.key(0),
             max_points=cfg.max_points, num_hypotheses=1, sample_size=1, known_table=True,
         )  # fmt: skip
-        up = jnp.array([0.0, 0.0, 1.0])
-        return segment.track_cloud(obs.cloud, seg, cfg.min_points, up, None, iterations=cfg.kmeans_iterations)
+        new = segment.track_cloud(
+            obs.cloud, seg, cfg.min_points, up, viewpoint, iterations=cfg.kmeans_iterations
+        )
+        return motion.movement(seg, new, cfg.move_threshold).moved
 
-    t_perception, _ = _time(jax.jit(jax.vmap(perceive)), images, seg)
+    t_perception, moved = _time(jax.jit(jax.vmap(perceive)), images, seg, repeats=args.repeats)
 
-    def plan(state, key, moved):
-        v = planner.select_traced(state, key, None, "informed")
+    def plan(state, s, key, moved):
+        p = geometry(s)
+        feasible = p.feasible & loop.push_reachable(env_obj, p)
+        v = planner.select_traced(state, key, feasible, "informed")
         return planner.observe_traced(state, v, moved)
 
-    moved = jnp.zeros((batch, args.segments), bool).at[:, :3].set(True)
-    t_planning, _ = _time(
-        jax.jit(jax.vmap(plan)), carry.planner, jax.random.split(jax.random.key(2), batch), moved
-    )
+    plan_keys = jax.random.split(jax.random.key(2), size)
+    t_planning, _ = _time(jax.jit(jax.vmap(plan)), carry.planner, seg, plan_keys, moved, repeats=args.repeats)
 
     steps = sum(env_obj.config.phase_steps())
-    action_s = float(np.median(per_action)) if per_action else t_first
+    action_s = float(np.median(per_action))
+    stages = {"physics": t_physics, "camera": t_camera, "perception": t_perception, "planning": t_planning}
+    chunks = -(-batch // size)
     result = {
         "device": str(jax.devices()[0]),
         "devices": len(jax.devices()),
         "batch_scenes": batch,
+        "chunk_scenes": size,
         "image": [args.width, args.height],
         "views": len(cfg.views),
+        "objects": args.objects,
         "segments": args.segments,
         "movement": args.movement,
-        "init_s_with_compile": t_init,
-        "first_action_s_with_compile": t_first,
+        "init_s_with_compile": timings["init_s"][0],
+        "first_action_s_with_compile": timings["action_s"][0],
         "action_s_median": action_s,
-        "action_s_per_scene": action_s / batch,
+        "action_s_per_scene": action_s / size,
         "physics_steps_per_action": steps,
-        "simulated_steps_per_s": batch * steps / action_s,
-        "stage_s": {
-            "physics": t_physics,
-            "camera": t_camera,
-            "perception": t_perception,
-            "planning": t_planning,
-        },
-        "projected_study_s (15 actions, without compile)": 15 * action_s,
+        "simulated_steps_per_s": size * steps / action_s,
+        "stage_s": stages,
+        "stage_fraction": {k: v / sum(stages.values()) for k, v in stages.items()},
+        "projected_study_s (15 actions, without compile)": 15 * action_s * chunks,
+        "wall_s": time.perf_counter() - t_start,
     }
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

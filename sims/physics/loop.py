@@ -21,6 +21,7 @@ the study vmaps them over trials and jits them.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -69,6 +70,9 @@ class Record(NamedTuple):
     pushed: jax.Array  # () int32
     moved: jax.Array  # (K,) bool, as observed (the planner's input)
     moved_truth: jax.Array  # (K,) bool, from the simulator (the segment's part moved)
+    displacement: jax.Array  # (K,) m, observed centre displacement (truth mode: the true one)
+    displacement_truth: jax.Array  # (K,) m, displacement of the segment's point of its part
+    reliable: jax.Array  # (K,) bool, enough points before and after (truth mode: all True)
     feasible: jax.Array  # (K,) bool
     action: jax.Array  # (6,)
     stopped: jax.Array  # () bool: the force limit stopped the push
@@ -122,6 +126,21 @@ def segment_truth(env: PushEnv, cfg: LoopConfig, images, obs, labels):
     return g, evaluated, part
 
 
+def push_reachable(env: PushEnv, push: motion.Push) -> jax.Array:
+    """(K,) bool: IK reaches every waypoint (approach, start, along the push) of each push."""
+    cfg = env.config
+    rest = jnp.asarray(arm.REST_POSTURE, jnp.float32)
+
+    def one(contact, direction):
+        return arm.plan_push(
+            env.chain, rest, contact, direction, env.index,
+            pre_distance=cfg.pre_distance, push_distance=cfg.push_distance,
+            approach_height=cfg.approach_height, min_height=cfg.min_height, steps=cfg.push_waypoints,
+        ).reached  # fmt: skip
+
+    return jax.vmap(one)(push.contact, push.direction)
+
+
 def make_loop(env: PushEnv, cfg: LoopConfig):
     """Builds the traceable `init(key) -> Carry` and `act(carry, informed) -> (Carry, Record)`."""
     if cfg.movement not in ("perception", "truth"):
@@ -139,19 +158,9 @@ def make_loop(env: PushEnv, cfg: LoopConfig):
     up = jnp.array([0.0, 0.0, 1.0])
     weight = cfg.compactness / cfg.spacing
     push_cfg = env.config
-    rest = jnp.asarray(arm.REST_POSTURE, jnp.float32)
     k = cfg.segments
 
-    def reachable(push):
-        def one(contact, direction):
-            return arm.plan_push(
-                env.chain, rest, contact, direction, env.index,
-                pre_distance=push_cfg.pre_distance, push_distance=push_cfg.push_distance,
-                approach_height=push_cfg.approach_height, min_height=push_cfg.min_height,
-                steps=push_cfg.push_waypoints,
-            ).reached  # fmt: skip
-
-        return jax.vmap(one)(push.contact, push.direction)
+    reachable = functools.partial(push_reachable, env)
 
     def body_frames(state):
         return state.data.xpos, state.data.xmat
@@ -209,19 +218,22 @@ def make_loop(env: PushEnv, cfg: LoopConfig):
         xmat = state.data.xmat
         # Ground-truth movement in both modes (perception mode reports its accuracy against it):
         # the point of the segment's part that carried its centre at the first observation.
-        moved_truth = jnp.linalg.norm(world - anchors(carry.state), axis=-1) > cfg.move_threshold
+        displacement_truth = jnp.linalg.norm(world - anchors(carry.state), axis=-1)
+        moved_truth = displacement_truth > cfg.move_threshold
         if cfg.movement == "truth":
             moved = moved_truth
             flips = jax.random.uniform(k_flip, moved.shape) < cfg.flip
             moved = moved ^ flips
             normals = jnp.einsum("kij,kj->ki", xmat[carry.anchor_body], carry.normal_local)
             new_seg = seg._replace(centers=world, normals=normals)
+            displacement, reliable = displacement_truth, jnp.ones_like(moved)
         else:
             _, obs = _observe(env, cfg, state, poses, k_obs)
             new_seg = segment.track_cloud(
                 obs.cloud, seg, cfg.min_points, up, viewpoint, iterations=cfg.kmeans_iterations
             )
-            moved = motion.movement(seg, new_seg, cfg.move_threshold).moved
+            observed = motion.movement(seg, new_seg, cfg.move_threshold)
+            moved, displacement, reliable = observed.moved, observed.displacement, observed.reliable
         plan = planner.observe_traced(carry.planner, pushed, moved)
         carry = carry._replace(state=state, segmentation=new_seg, planner=plan, key=key)
         record = Record(
@@ -229,6 +241,9 @@ def make_loop(env: PushEnv, cfg: LoopConfig):
             pushed=pushed,
             moved=moved,
             moved_truth=moved_truth,
+            displacement=displacement,
+            displacement_truth=displacement_truth,
+            reliable=reliable,
             feasible=feasible,
             action=action,
             stopped=state.metrics["stopped"],

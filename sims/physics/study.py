@@ -103,7 +103,9 @@ def chunk_size(batch: int, requested: int, devices: int) -> int:
     return math.ceil(size / devices) * devices
 
 
-def run_batches(env_obj, loop_cfg, keys, informed, actions, *, batch=0, progress=True, timings=None):
+def run_batches(
+    env_obj, loop_cfg, keys, informed, actions, *, batch=0, progress=True, timings=None, keep_carry=False
+):
     """Runs trials (one per key, `informed` (B,) bool) for `actions` actions.
 
     The B trials run in chunks of `batch` scenes (0: all at once; bounds device memory), each
@@ -113,7 +115,8 @@ def run_batches(env_obj, loop_cfg, keys, informed, actions, *, batch=0, progress
     Returns:
       dict of numpy arrays: errors (B, actions + 1), unstable (B,), stopped, pushed, feasible
       (B, actions), moved and moved_truth (B, actions, K), evaluated (B, K), and `frames` of
-      trial 0 (segment centres, truth, actions).
+      trial 0 (segment centres, truth, actions); with `keep_carry`, `carry`: the first chunk's
+      final loop state (padded, on the devices).
     """
     init, act, error = loop.make_loop(env_obj, loop_cfg)
     sharding, n_dev = _sharding()
@@ -140,6 +143,7 @@ def run_batches(env_obj, loop_cfg, keys, informed, actions, *, batch=0, progress
         errors = [np.asarray(err_b(carry))]
         if lo == 0:
             frames.append(_frame(carry, None, 0))
+            first = carry
         records = []
         for _ in range(actions):
             t0 = time.perf_counter()
@@ -150,6 +154,7 @@ def run_batches(env_obj, loop_cfg, keys, informed, actions, *, batch=0, progress
             errors.append(records[-1].error)
             if lo == 0:
                 frames.append(_frame(carry, records[-1], 0))
+                first = carry
             bar.update(1)
         stack = functools.partial(_stack, records, n)
         chunks.append(
@@ -161,12 +166,17 @@ def run_batches(env_obj, loop_cfg, keys, informed, actions, *, batch=0, progress
                 "feasible": stack("feasible").sum(-1),
                 "moved": stack("moved"),
                 "moved_truth": stack("moved_truth"),
+                "reliable": stack("reliable"),
+                "displacement": stack("displacement"),
+                "displacement_truth": stack("displacement_truth"),
                 "evaluated": np.asarray(carry.evaluated)[:n],
             }
         )
     bar.close()
     result = {name: np.concatenate([c[name] for c in chunks]) for name in chunks[0]}
     result["frames"] = frames
+    if keep_carry:
+        result["carry"] = first
     result["segments_evaluated"] = result["evaluated"].sum(-1)
     return result
 
@@ -176,25 +186,36 @@ def _stack(records, n, name):
     return np.stack([getattr(r, name) for r in records], 1)[:n]
 
 
-def movement_accuracy(moved, moved_truth, evaluated) -> dict:
+def movement_accuracy(result) -> dict:
     """Observed vs ground-truth movement over the evaluated segments of every action.
 
     Args:
-      moved, moved_truth: (B, A, K) bool; evaluated: (B, K) bool.
+      result: `run_batches`' dict: moved, moved_truth, reliable (B, A, K) bool, displacement and
+        displacement_truth (B, A, K) metres, evaluated (B, K) bool.
     """
-    mask = np.broadcast_to(evaluated[:, None, :], moved.shape)
-    m, t = moved[mask], moved_truth[mask]
+    moved, truth = result["moved"], result["moved_truth"]
+    mask = np.broadcast_to(result["evaluated"][:, None, :], moved.shape)
+    m, t = moved[mask], truth[mask]
     tp, fp, fn = int((m & t).sum()), int((m & ~t).sum()), int((~m & t).sum())
-    tn = int(mask.sum()) - tp - fp - fn
+    total = int(mask.sum())
+    missed = mask & truth & ~moved
+    true_moved = mask & truth
+    ratio = result["displacement"][true_moved] / np.maximum(result["displacement_truth"][true_moved], 1e-9)
+    still = mask & ~truth & result["reliable"]
     return {
-        "segment_actions": int(mask.sum()),
+        "segment_actions": total,
         "true_positive": tp,
         "false_positive": fp,
         "false_negative": fn,
-        "true_negative": tn,
-        "accuracy": (tp + tn) / max(int(mask.sum()), 1),
+        "true_negative": total - tp - fp - fn,
+        "accuracy": (total - fp - fn) / max(total, 1),
         "recall_moved": tp / (tp + fn) if tp + fn else None,
-        "false_positive_rate": fp / (fp + tn) if fp + tn else None,
+        "false_positive_rate": fp / (total - tp - fn) if total - tp - fn else None,
+        "missed_unreliable": int((missed & ~result["reliable"]).sum()),
+        "observed_over_true_displacement_median": float(np.nanmedian(ratio)) if ratio.size else None,
+        "unmoved_displacement_p95_m": float(np.nanpercentile(result["displacement"][still], 95))
+        if still.any()
+        else None,
     }
 
 
@@ -332,7 +353,7 @@ def run(args: argparse.Namespace) -> dict:
         "stopped_fraction": float(result["stopped"].mean()),
         "segments_evaluated_mean": float(result["segments_evaluated"].mean()),
         "feasible_mean": float(result["feasible"].mean()),
-        "movement_vs_truth": movement_accuracy(result["moved"], result["moved_truth"], result["evaluated"]),
+        "movement_vs_truth": movement_accuracy(result),
         "chunk_scenes": timings["chunk_scenes"],
         "init_s": timings["init_s"],
         "first_action_s (includes compile)": action_s[0] if action_s else None,
