@@ -39,11 +39,14 @@ def run(args: argparse.Namespace) -> dict:
     )
     init, _, _ = loop.make_loop(env_obj, cfg)
 
+    view_q, _ = camera.viewpoint_joints(env_obj.chain, env_obj.index, cfg.views, cfg.look_at)
+    poses = jax.vmap(lambda q: camera.camera_pose(env_obj.chain, q))(jax.numpy.asarray(view_q))
+
     def observe(key):
         carry = init(key)
-        view_q, _ = camera.viewpoint_joints(env_obj.chain, env_obj.index, cfg.views, cfg.look_at)
-        poses = jax.vmap(lambda q: camera.camera_pose(env_obj.chain, q))(jax.numpy.asarray(view_q))
-        images, obs = loop._observe(env_obj, cfg, carry.state, poses, jax.random.key(1))
+        # The observation `init` segmented: the same key split as `loop.make_loop`'s init.
+        _, k_obs, _, _ = jax.random.split(key, 4)
+        images, obs = loop._observe(env_obj, cfg, carry.state, poses, k_obs)
         return carry, images, obs
 
     carry, images, obs = jax.jit(observe)(jax.random.key(args.seed))
