@@ -19,6 +19,7 @@ import argparse
 import functools
 import json
 import math
+import sys
 import time
 from pathlib import Path
 
@@ -240,11 +241,28 @@ class _NoBar:
         pass
 
 
+class _PrintBar:
+    """A line per action on stderr (progress where tqdm is not installed)."""
+
+    def __init__(self, total):
+        self.total, self.done, self.start = total, 0, time.perf_counter()
+
+    def update(self, n):
+        self.done += n
+        print(f"physics study: action {self.done}/{self.total}, {time.perf_counter() - self.start:.1f} s",
+              file=sys.stderr, flush=True)  # fmt: skip
+
+    def close(self):
+        pass
+
+
 def _progress(total, show):
     if not show:
         return _NoBar()
-    from tqdm import tqdm
-
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        return _PrintBar(total)
     return tqdm(total=total, desc="physics study (actions)", unit="action")
 
 
