@@ -108,6 +108,8 @@ def expected_info_gain(counts: jax.Array, params: Params, *, precision: str = "h
     """
     _checks.check_counts(counts)
     params = model.as_params(params)
+    if precision not in ("highest", "high", "default"):
+        raise ValueError(f"precision must be 'highest', 'high' or 'default'; got {precision!r}")
     return _info_gain_jit(jnp.asarray(counts, params.pi.dtype), params, precision)
 
 

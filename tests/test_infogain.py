@@ -60,6 +60,11 @@ def test_mc_agrees_with_closed_form(rng):
     assert np.all(se / exact < 0.01), se / exact
 
 
+def test_gain_checks_precision():
+    with pytest.raises(ValueError, match="precision"):
+        infogain.expected_info_gain(model.empty_counts(3), model.default_params(), precision="fp8")
+
+
 def test_mc_checks_arguments():
     with pytest.raises(ValueError, match="num_samples"):
         infogain.expected_info_gain_mc(
