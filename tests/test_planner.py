@@ -45,11 +45,18 @@ def test_select_informed_is_argmax(rng):
     assert int(planner.select(state, jax.random.PRNGKey(0), feasible)) == int(np.argsort(gains)[-2])
 
 
-def test_warmup_uses_random_choices():
-    state = planner.init(6)
-    a = planner.select(state, jax.random.PRNGKey(5), policy="random")
-    b = planner.select(state, jax.random.PRNGKey(5), warmup=1)
-    assert int(a) == int(b)
+def test_warmup_uses_random_choices(rng):
+    """During warm-up the choice is the random policy's; afterwards the informed one's."""
+    from conftest import random_counts, random_params
+
+    state = planner.init(8, random_params(rng))._replace(counts=jnp.asarray(random_counts(rng, 8)))
+    informed = int(planner.select(state, jax.random.PRNGKey(0)))
+    keys = jax.random.split(jax.random.PRNGKey(5), 20)
+    warm = [int(planner.select(state, k, warmup=1)) for k in keys]
+    rand = [int(planner.select(state, k, policy="random")) for k in keys]
+    assert warm == rand and len(set(warm)) > 1
+    after = state._replace(num_actions=jnp.asarray(1, jnp.int32))
+    assert all(int(planner.select(after, k, warmup=1)) == informed for k in keys[:5])
 
 
 @pytest.mark.parametrize(
