@@ -162,6 +162,57 @@ def test_unstable_state_is_reported_per_scene(pushed):
     assert np.isfinite(end[0]).all()
 
 
+def _mj_scene(push_env, key):
+    """The scene of `key` in plain MuJoCo (no MJX compile): model fields set, forward run."""
+    params = jax.tree_util.tree_map(np.asarray, scene.randomize(key, push_env.mj_model, push_env.info))
+    m = mujoco.MjModel.from_xml_string(scene.scene_xml(push_env.info.num_objects))
+    fields = ("geom_size", "geom_pos", "geom_rbound", "body_pos", "body_ipos", "body_mass", "body_inertia")
+    for name in fields:
+        getattr(m, name)[:] = getattr(params, name)
+    d = mujoco.MjData(m)
+    d.qpos[:] = params.qpos
+    mujoco.mj_forward(m, d)
+    return params, m, d
+
+
+def test_scene_sizes_are_randomised_and_objects_rest_apart(push_env):
+    info = push_env.info
+    nominal = push_env.mj_model
+    scales = []
+    for seed in range(6):
+        params, m, d = _mj_scene(push_env, jax.random.key(seed))
+        scales.append(params.scale)
+        assert ((params.scale >= 0.85) & (params.scale <= 1.15)).all()
+        s = params.scale[info.part_object - 1]
+        np.testing.assert_allclose(
+            params.geom_size[info.object_geoms], nominal.geom_size[info.object_geoms] * s[:, None], rtol=1e-5
+        )
+        ratio = params.body_mass[info.object_bodies] / nominal.body_mass[info.object_bodies]
+        cube = params.scale[info.body_object - 1] ** 3  # mass ~ s^3 times a factor in [0.6, 1.6]
+        assert ((ratio >= 0.6 * cube * (1 - 1e-5)) & (ratio <= 1.6 * cube * (1 + 1e-5))).all()
+        # Every object rests on the table, parts of one object touch, different objects do not.
+        for c in d.contact[: d.ncon]:
+            o1, o2 = info.geom_object[c.geom1], info.geom_object[c.geom2]
+            if min(o1, o2) >= 1:
+                assert o1 == o2, f"seed {seed}: objects {o1} and {o2} overlap at placement"
+        bottom = [  # lowest point of each box part over the table
+            d.geom_xpos[g, 2] - np.abs(d.geom_xmat[g].reshape(3, 3)[2]) @ m.geom_size[g]
+            for g in info.object_geoms
+            if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX
+        ]
+        assert min(bottom) > -1e-3 and min(bottom) < 2e-3
+        stack = info.kinds.index("stack") + 1
+        g1, g2 = info.object_geoms[info.part_object == stack]
+        top, low = d.geom_xpos[g1, 2] + m.geom_size[g1, 2], d.geom_xpos[g2, 2] - m.geom_size[g2, 2]
+        np.testing.assert_allclose(top, low, atol=1e-4)  # the stack's parts still touch
+    assert np.ptp(np.stack(scales), axis=0).min() > 0.05  # sizes really vary between scenes
+
+
+def test_scene_rejects_bad_ranges(push_env):
+    with pytest.raises(ValueError, match="size_range"):
+        scene.randomize(jax.random.key(0), push_env.mj_model, push_env.info, size_range=(1.2, 1.0))
+
+
 # ---------------------------------------------------------------------------------------------
 # Camera
 

@@ -2,9 +2,12 @@
 
 The model structure (which bodies, geoms and joints exist) depends only on the number of objects,
 so every scene of a batch shares one compiled model. Randomisation changes positions, yaw,
-colours, friction and masses: fields of `mjx.Model` / `mjx.Data` that batch under `vmap`
-(`SceneParams`, applied with `apply_params`). Part sizes are fixed per object kind, because
-changing `geom_size` would also need the bounding radii and inertias recomputed.
+sizes, colours, friction and masses: fields of `mjx.Model` / `mjx.Data` that batch under `vmap`
+(`SceneParams`, applied with `apply_params`). Sizes change by one uniform scale per object: part
+sizes, part offsets, the hinge body's offset, centres of mass and bounding radii scale by s, masses
+by s^3 and inertias by s^5 (times the mass factor), so the scaled object is the nominal one
+magnified, still resting on the table with its parts touching. MJX builds box collision
+geometry from `geom_size` at run time, so a batched `geom_size` is exact, not approximate.
 
 Object kinds (cycled over the objects): a two-part stack, a three-part rigid object (box, lying
 capsule, sphere on top), a single box, and a two-part object whose parts are joined by a soft
@@ -58,6 +61,7 @@ class SceneInfo(NamedTuple):
     object_qpos: np.ndarray  # (objects,) qpos address of each object's free joint
     object_dof: np.ndarray  # (objects,) dof address of each object's free joint
     object_bodies: np.ndarray  # (bodies,) ids of all object bodies (for mass randomisation)
+    body_object: np.ndarray  # (bodies,) object (1-based) of each of `object_bodies`
     object_geoms: np.ndarray  # (geoms,) ids of all object geoms
     hinge_qpos: np.ndarray  # (hinges,) qpos addresses of the soft hinges
     slots: np.ndarray  # (objects, 2) nominal xy of each placement slot
@@ -137,7 +141,7 @@ def make_scene(num_objects: int = 4) -> tuple[mujoco.MjModel, SceneInfo]:
     geom_part = np.full(model.ngeom, -1, np.int32)
     table = model.geom("table").id
     geom_object[table] = 0
-    part_body, part_object, object_geoms, object_bodies, hinges = [], [], [], [], []
+    part_body, part_object, object_geoms, object_bodies, body_object, hinges = [], [], [], [], [], []
     for o in range(num_objects):
         name = f"object{o + 1}"
         for p in range(len(KINDS[kinds[o]])):
@@ -148,8 +152,10 @@ def make_scene(num_objects: int = 4) -> tuple[mujoco.MjModel, SceneInfo]:
             part_object.append(o + 1)
             object_geoms.append(g)
         object_bodies.append(model.body(name).id)
+        body_object.append(o + 1)
         if kinds[o] == "hinged":
             object_bodies.append(model.body(f"{name}_b").id)
+            body_object.append(o + 1)
             hinges.append(int(model.joint(f"{name}_hinge").qposadr[0]))
     info = SceneInfo(
         num_objects=num_objects,
@@ -163,6 +169,7 @@ def make_scene(num_objects: int = 4) -> tuple[mujoco.MjModel, SceneInfo]:
         ),
         object_dof=np.array([int(model.joint(f"object{o + 1}_free").dofadr[0]) for o in range(num_objects)]),
         object_bodies=np.array(object_bodies),
+        body_object=np.array(body_object),
         object_geoms=np.array(object_geoms),
         hinge_qpos=np.array(hinges, dtype=np.int64),
         slots=slot_positions(num_objects),
@@ -179,6 +186,12 @@ class SceneParams(NamedTuple):
     geom_friction: jax.Array  # (ngeom, 3)
     body_mass: jax.Array  # (nbody,)
     body_inertia: jax.Array  # (nbody, 3)
+    geom_size: jax.Array  # (ngeom, 3)
+    geom_pos: jax.Array  # (ngeom, 3) in the body frame
+    geom_rbound: jax.Array  # (ngeom,)
+    body_pos: jax.Array  # (nbody, 3) in the parent frame
+    body_ipos: jax.Array  # (nbody, 3) centre of mass in the body frame
+    scale: jax.Array  # (objects,) the size factor of each object
     qpos: jax.Array  # (nq,) initial configuration: arm at rest posture, objects placed
 
 
@@ -200,19 +213,25 @@ def randomize(
     yaw_range=0.25,
     mass_range=(0.6, 1.6),
     friction_range=(0.4, 0.9),
+    size_range=(0.85, 1.15),
 ) -> SceneParams:
-    """Draws one scene: slot permutation, position jitter and yaw, part colours, friction, masses.
+    """Draws one scene: slot permutation, position jitter and yaw, sizes, colours, friction, masses.
 
     Args:
       key: PRNG key. model: the `mjx.Model` (or `mujoco.MjModel`) of `make_scene`.
       jitter: half-width (m) of the uniform xy jitter around each slot; yaw_range: half-width (rad).
+      mass_range, friction_range, size_range: uniform ranges of each object's mass factor,
+        sliding friction and size factor (size_range=(1, 1) keeps the nominal sizes).
 
     Returns:
       SceneParams; every part gets a colour whose hue differs from its object's other parts,
       so that colour segmentation splits objects into several segments.
     """
     n = info.num_objects
-    k_perm, k_xy, k_yaw, k_hue, k_sv, k_fric, k_mass = jax.random.split(key, 7)
+    for name, (lo, hi) in (("mass_range", mass_range), ("size_range", size_range)):
+        if not 0 < lo <= hi:
+            raise ValueError(f"{name} must satisfy 0 < low <= high, got {(lo, hi)}")
+    k_perm, k_xy, k_yaw, k_hue, k_sv, k_fric, k_mass, k_size = jax.random.split(key, 8)
     slots = jnp.asarray(info.slots, jnp.float32)[jax.random.permutation(k_perm, n)]
     xy = slots + jax.random.uniform(k_xy, (n, 2), minval=-jitter, maxval=jitter)
     yaw = jax.random.uniform(k_yaw, (n,), minval=-yaw_range, maxval=yaw_range)
@@ -242,16 +261,24 @@ def randomize(
     mu = jax.random.uniform(k_fric, (n,), minval=friction_range[0], maxval=friction_range[1])
     friction = friction.at[info.object_geoms, 0].set(mu[info.part_object - 1])
 
-    scale = (
-        jnp.ones(model.nbody)
-        .at[info.object_bodies]
-        .set(
-            jax.random.uniform(k_mass, (len(info.object_bodies),), minval=mass_range[0], maxval=mass_range[1])
-        )
+    size = jax.random.uniform(k_size, (n,), minval=size_range[0], maxval=size_range[1])
+    body_object = np.asarray(info.body_object)  # (object bodies,) 1-based object of each
+    s_geom = jnp.ones(model.ngeom).at[info.object_geoms].set(size[info.part_object - 1])
+    s_body = jnp.ones(model.nbody).at[info.object_bodies].set(size[body_object - 1])
+    # A root body's position is set by its free joint; only the hinge child's offset scales.
+    geom_size = jnp.asarray(model.geom_size, jnp.float32) * s_geom[:, None]
+    geom_pos = jnp.asarray(model.geom_pos, jnp.float32) * s_geom[:, None]
+    rbound = jnp.asarray(model.geom_rbound, jnp.float32) * s_geom
+    body_pos = jnp.asarray(model.body_pos, jnp.float32) * s_body[:, None]
+    body_ipos = jnp.asarray(model.body_ipos, jnp.float32) * s_body[:, None]
+
+    factor = jax.random.uniform(k_mass, (n,), minval=mass_range[0], maxval=mass_range[1])
+    m_body = jnp.ones(model.nbody).at[info.object_bodies].set(factor[body_object - 1])
+    mass = jnp.asarray(model.body_mass, jnp.float32) * m_body * s_body**3
+    inertia = jnp.asarray(model.body_inertia, jnp.float32) * (m_body * s_body**5)[:, None]
+    return SceneParams(
+        rgba, friction, mass, inertia, geom_size, geom_pos, rbound, body_pos, body_ipos, size, qpos
     )
-    mass = jnp.asarray(model.body_mass, jnp.float32) * scale
-    inertia = jnp.asarray(model.body_inertia, jnp.float32) * scale[:, None]
-    return SceneParams(rgba, friction, mass, inertia, qpos)
 
 
 def _first_part(info: SceneInfo, p: int) -> int:
@@ -266,4 +293,9 @@ def apply_params(model, params: SceneParams):
         geom_friction=params.geom_friction,
         body_mass=params.body_mass,
         body_inertia=params.body_inertia,
+        geom_size=params.geom_size,
+        geom_pos=params.geom_pos,
+        geom_rbound=params.geom_rbound,
+        body_pos=params.body_pos,
+        body_ipos=params.body_ipos,
     )
