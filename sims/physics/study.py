@@ -56,10 +56,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "scaled down when --actions is smaller)",
     )
     parser.add_argument("--frames", type=int, default=3, help="PNG frames of the first informed trial")
+    defaults = env.EnvConfig()
+    parser.add_argument(
+        "--settle-time", type=float, default=defaults.settle_time,
+        help="simulated seconds the scene settles after each push's retract",
+    )  # fmt: skip
+    parser.add_argument(
+        "--retract-time", type=float, default=defaults.retract_time,
+        help="simulated seconds of the rod's retract after each push",
+    )  # fmt: skip
 
 
 def configs(args):
-    env_cfg = env.default_config(objects=args.objects)
+    if args.settle_time < 0 or args.retract_time < 0:
+        raise ValueError("--settle-time and --retract-time must be >= 0")
+    env_cfg = env.default_config(
+        objects=args.objects, settle_time=args.settle_time, retract_time=args.retract_time
+    )
     if args.width < 4 or args.height < 4:
         raise ValueError("--width and --height must be at least 4")
     if args.trials < 1 or args.actions < 1:
@@ -348,6 +361,8 @@ def run(args: argparse.Namespace) -> dict:
         "width": args.width,
         "height": args.height,
         "batch": args.batch,
+        "settle_time": env_cfg.settle_time,
+        "retract_time": env_cfg.retract_time,
         "trials_used": int(keep.sum()),
     }
     if keep.sum() == 0:
