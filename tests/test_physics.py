@@ -332,6 +332,26 @@ def test_batch_chunks_and_padding():
         study.pad_batch(np.arange(3), 2)
 
 
+def test_chunks_cut_to_the_fewest_actions():
+    """A --time-limit can leave a later chunk with fewer actions; every trial is then cut to them."""
+    from sims.physics import study
+
+    def chunk(trials, actions, fill):
+        return {
+            "errors": np.full((trials, actions + 1), fill),
+            "stopped": np.zeros((trials, actions), bool),
+            "moved": np.zeros((trials, actions, 5), bool),
+            "unstable": np.zeros(trials, bool),
+            "evaluated": np.ones((trials, 5), bool),
+        }
+
+    result, done = study.combine_chunks([chunk(2, 4, 1.0), chunk(3, 2, 2.0)])
+    assert done == 2
+    assert result["errors"].shape == (5, 3) and result["moved"].shape == (5, 2, 5)
+    assert result["evaluated"].shape == (5, 5) and result["unstable"].shape == (5,)
+    np.testing.assert_array_equal(result["errors"][:, 0], [1, 1, 2, 2, 2])
+
+
 @pytest.mark.slow
 def test_tiny_study_on_two_devices_in_chunks(tmp_path):
     """The study with 2 host devices and --batch 2 (two chunks of 2 scenes, one per device)."""

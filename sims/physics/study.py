@@ -62,14 +62,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="simulated seconds the scene settles after each push's retract",
     )  # fmt: skip
     parser.add_argument(
+        "--time-limit", type=float, default=0.0,
+        help="soft limit in seconds (0: none): no action starts that would run past it; the results "
+        "then cover the actions done by every trial",
+    )  # fmt: skip
+    parser.add_argument(
         "--retract-time", type=float, default=defaults.retract_time,
         help="simulated seconds of the rod's retract after each push",
     )  # fmt: skip
 
 
 def configs(args):
-    if args.settle_time < 0 or args.retract_time < 0:
-        raise ValueError("--settle-time and --retract-time must be >= 0")
+    if args.settle_time < 0 or args.retract_time < 0 or args.time_limit < 0:
+        raise ValueError("--settle-time, --retract-time and --time-limit must be >= 0")
     env_cfg = env.default_config(
         objects=args.objects, settle_time=args.settle_time, retract_time=args.retract_time
     )
@@ -118,9 +123,15 @@ def chunk_size(batch: int, requested: int, devices: int) -> int:
 
 
 def run_batches(
-    env_obj, loop_cfg, keys, informed, actions, *, batch=0, progress=True, timings=None, keep_carry=False
-):
+    env_obj, loop_cfg, keys, informed, actions, *, batch=0, progress=True, timings=None, keep_carry=False,
+    time_limit=None,
+):  # fmt: skip
     """Runs trials (one per key, `informed` (B,) bool) for `actions` actions.
+
+    `time_limit` (seconds, None: none) is soft: an action is not started if the previous one's
+    time would take the run past it; later chunks then run only as many actions as completed, and
+    every chunk is cut to the fewest actions done, so all trials stay paired and equally long
+    (`timings["actions_done"]`).
 
     The B trials run in chunks of `batch` scenes (0: all at once; bounds device memory), each
     chunk padded to a multiple of the device count and sharded along its batch axis over all
@@ -146,6 +157,7 @@ def run_batches(
     timings["devices"] = n_dev
     chunks = []
     frames = []
+    deadline = None if time_limit is None else time.perf_counter() + time_limit
     bar = _progress(actions * math.ceil(total / size), progress)
     for lo in range(0, total, size):
         n = min(size, total - lo)
@@ -160,6 +172,11 @@ def run_batches(
             first = carry
         records = []
         for _ in range(actions):
+            last = timings["action_s"][-1] if timings["action_s"] else 0.0
+            if deadline is not None and time.perf_counter() + last > deadline:
+                actions = len(records)  # later chunks run only as many
+                print(f"physics study: --time-limit reached after {actions} actions", file=sys.stderr)
+                break
             t0 = time.perf_counter()
             carry, rec = act_b(carry, inf)
             rec = jax.block_until_ready(rec)
@@ -187,12 +204,31 @@ def run_batches(
             }
         )
     bar.close()
-    result = {name: np.concatenate([c[name] for c in chunks]) for name in chunks[0]}
-    result["frames"] = frames
+    result, done = combine_chunks(chunks)
+    timings["actions_done"] = done
+    result["frames"] = frames[: done + 1]
     if keep_carry:
         result["carry"] = first
     result["segments_evaluated"] = result["evaluated"].sum(-1)
     return result
+
+
+_PER_TRIAL = ("unstable", "evaluated")  # (n, ...) per trial, not per action
+
+
+def combine_chunks(chunks):
+    """Concatenates the chunks' arrays along the trial axis, cut to the fewest actions any ran.
+
+    Returns (result, actions done)."""
+    done = min(c["stopped"].shape[1] for c in chunks)
+    return {name: np.concatenate([_cut(name, c[name], done) for c in chunks]) for name in chunks[0]}, done
+
+
+def _cut(name, x, done):
+    """A chunk's array cut to `done` actions (errors keep the value before the first action)."""
+    if name in _PER_TRIAL:
+        return x
+    return x[:, : done + 1] if name == "errors" else x[:, :done]
 
 
 def _stack(records, n, name):
@@ -343,8 +379,17 @@ def run(args: argparse.Namespace) -> dict:
     timings = {}
     result = run_batches(
         env_obj, loop_cfg, keys, informed, args.actions, batch=args.batch,
-        progress=not args.no_progress, timings=timings,
+        progress=not args.no_progress, timings=timings, time_limit=args.time_limit or None,
     )  # fmt: skip
+    done, requested = timings["actions_done"], args.actions
+    if done < 1:
+        raise RuntimeError(f"--time-limit {args.time_limit} s was reached before the first action")
+    if done < args.actions:
+        print(f"physics study: {done} of {args.actions} actions done within --time-limit", file=sys.stderr)
+        args = argparse.Namespace(**{**vars(args), "actions": done})
+        ttest = (
+            ttest_pair(argparse.Namespace(**{**vars(args), "ttest": None})) if max(ttest) > done else ttest
+        )
     n = args.trials
     bad = result["unstable"][:n] | result["unstable"][n:]
     keep = ~bad
@@ -353,6 +398,7 @@ def run(args: argparse.Namespace) -> dict:
         "sim": "physics",
         "trials": n,
         "actions": args.actions,
+        "actions_requested": requested,
         "objects": args.objects,
         "segments": args.segments,
         "movement": args.movement,
