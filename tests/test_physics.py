@@ -269,6 +269,7 @@ def test_tiny_study_end_to_end(tmp_path):
     with open(tmp_path / "physics.json") as f:
         physics = json.load(f)
     assert physics["pairs_dropped"] == 0
+    assert set(physics["push_outcomes"]) == {"informed", "random"}
     # Perception's movement against the simulator's: 4 scenes x 2 actions x the evaluated segments.
     # One push moves one object (of 4), so most segments did not move; a tracked centre of an unmoved
     # segment jitters by millimetres (voxel 8 mm), well below the 2 cm threshold, so false
@@ -350,6 +351,28 @@ def test_chunks_cut_to_the_fewest_actions():
     assert result["errors"].shape == (5, 3) and result["moved"].shape == (5, 2, 5)
     assert result["evaluated"].shape == (5, 5) and result["unstable"].shape == (5,)
     np.testing.assert_array_equal(result["errors"][:, 0], [1, 1, 2, 2, 2])
+
+
+def test_push_outcomes_per_policy():
+    from sims.physics import study
+
+    pushed = np.array([[0, 0, 1], [2, 1, 0]])  # trial 0 informed, trial 1 random
+    moved = np.zeros((2, 3, 3), bool)
+    moved[0, 0, 0] = moved[1, :, :] = True  # informed: its first push moved the pushed segment
+    result = {
+        "pushed": pushed,
+        "moved": moved,
+        "moved_truth": moved,
+        "stopped": np.array([[True, True, False], [False, False, False]]),
+    }
+    out = study.push_outcomes(result, 1)
+    assert out["informed"]["stopped"] == pytest.approx(2 / 3)
+    assert out["informed"]["pushed_segment_moved"] == pytest.approx(1 / 3)
+    assert out["informed"]["same_segment_as_before"] == pytest.approx(1 / 2)
+    assert out["random"] == {
+        "stopped": 0.0, "pushed_segment_moved": 1.0, "pushed_segment_moved_truth": 1.0,
+        "same_segment_as_before": 0.0,
+    }  # fmt: skip
 
 
 @pytest.mark.slow

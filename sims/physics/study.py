@@ -236,6 +236,32 @@ def _stack(records, n, name):
     return np.stack([getattr(r, name) for r in records], 1)[:n]
 
 
+def push_outcomes(result, trials: int) -> dict:
+    """Per policy (the first `trials` rows informed, the rest random): how pushes turned out.
+
+    Fractions over all actions of all trials (unstable ones included):
+    force-stopped pushes, pushes whose pushed segment was observed to move (only those update the
+    pushed segment's edges, MODEL-NOTES section 2), the same according to the simulator, and
+    pushes of the same segment as the action before.
+    """
+    pushed = result["pushed"]
+    rows = np.arange(pushed.shape[0])[:, None]
+    cols = np.arange(pushed.shape[1])[None, :]
+    pushed_moved = result["moved"][rows, cols, pushed]
+    pushed_moved_truth = result["moved_truth"][rows, cols, pushed]
+    out = {}
+    for name, sl in (("informed", slice(0, trials)), ("random", slice(trials, None))):
+        out[name] = {
+            "stopped": float(result["stopped"][sl].mean()),
+            "pushed_segment_moved": float(pushed_moved[sl].mean()),
+            "pushed_segment_moved_truth": float(pushed_moved_truth[sl].mean()),
+            "same_segment_as_before": float((pushed[sl, 1:] == pushed[sl, :-1]).mean())
+            if pushed.shape[1] > 1
+            else None,
+        }
+    return out
+
+
 def movement_accuracy(result) -> dict:
     """Observed vs ground-truth movement over the evaluated segments of every action.
 
@@ -419,7 +445,13 @@ def run(args: argparse.Namespace) -> dict:
         config,
         title=f"physics simulation: {args.objects} objects, {args.segments} segments",
         ttest_actions=ttest,
-        extra_arrays={"pushed": result["pushed"], "unstable": result["unstable"]},
+        extra_arrays={
+            "pushed": result["pushed"],
+            "unstable": result["unstable"],
+            "stopped": result["stopped"],
+            "moved": result["moved"],
+            "moved_truth": result["moved_truth"],
+        },  # fmt: skip
     )
     frames = write_frames(out, result["frames"], args.frames, env_obj) if args.frames > 0 else []
     steps_per_action = sum(env_cfg.phase_steps())
@@ -433,6 +465,7 @@ def run(args: argparse.Namespace) -> dict:
         "segments_evaluated_mean": float(result["segments_evaluated"].mean()),
         "feasible_mean": float(result["feasible"].mean()),
         "movement_vs_truth": movement_accuracy(result),
+        "push_outcomes": push_outcomes(result, n),
         "chunk_scenes": timings["chunk_scenes"],
         "init_s": timings["init_s"],
         "first_action_s (includes compile)": action_s[0] if action_s else None,
