@@ -213,6 +213,38 @@ def test_scene_rejects_bad_ranges(push_env):
         scene.randomize(jax.random.key(0), push_env.mj_model, push_env.info, size_range=(1.2, 1.0))
 
 
+def _default_precision_products(fn, *args):
+    """(matrix products in fn's trace, how many of them may run at the default (TF32) precision).
+
+    A product at the default precision prints no `precision=` parameter (or DEFAULT); MJX asks
+    for Precision.HIGH in a few products itself, which counts as not default."""
+    blocks = str(jax.make_jaxpr(fn)(*args)).split("dot_general[")[1:]
+    default = 0
+    for block in blocks:
+        params = []
+        for line in block.splitlines()[1:]:
+            if line.strip().startswith("]"):
+                break
+            params.append(line.strip())
+        precision = [p for p in params if p.startswith("precision=")]
+        default += not precision or "DEFAULT" in precision[0]
+    return len(blocks), default
+
+
+def test_physics_traces_with_full_float32_products(push_env, pushed):
+    """On GPUs float32 products default to TF32 (~1e-3), too coarse for mm IK and MJX's solver."""
+    ik = _default_precision_products(
+        lambda t: arm.solve_ik(
+            push_env.chain, jnp.asarray(arm.REST_POSTURE, jnp.float32), t, jnp.array([0.0, 0.0, -1.0]),
+            push_env.index,
+        ),
+        jnp.array([0.6, 0.0, 0.1]),
+    )  # fmt: skip
+    step = _default_precision_products(push_env.step, jax.tree.map(lambda x: x[0], pushed[2]), jnp.zeros(6))
+    for products, default in (ik, step):
+        assert products > 0 and default == 0, (products, default)
+
+
 # ---------------------------------------------------------------------------------------------
 # Camera
 

@@ -3,10 +3,16 @@
 The arm occupies the first seven joints (and degrees of freedom) of every model built by
 `sims.physics.scene`, so the functions here work on the arm-only model and on a full scene.
 All functions are traceable (no jit inside); callers jit and vmap.
+
+Precision: on GPUs JAX runs float32 matrix products in TF32 unless told otherwise (about three
+decimal digits), which is too coarse for millimetre IK, the kinematic chain and MJX's solver. Every
+entry point of `sims.physics` that traces arithmetic is wrapped in `full_precision`, so whoever
+jits it gets full float32 products (on CPUs this changes nothing).
 """
 
 from __future__ import annotations
 
+import functools
 import os
 from typing import NamedTuple
 
@@ -24,6 +30,17 @@ SPEED_LIMITS = np.array([1.0, 1.0, 2.0, 2.0, 2.0, 6.28, 6.28])
 # A posture with the rod pointing down in front of the robot (q2 + q4 + q6 = pi); IK starts here
 # and its null-space term pulls towards it, which keeps the elbow up.
 REST_POSTURE = np.array([0.0, 0.45, 0.0, 1.45, 0.0, 1.2416, 0.0])
+
+
+def full_precision(fn):
+    """Traces `fn` with `jax.default_matmul_precision("highest")` (full float32 products)."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        with jax.default_matmul_precision("highest"):
+            return fn(*args, **kwargs)
+
+    return wrapper
 
 
 def load_arm_model() -> mujoco.MjModel:
@@ -127,6 +144,7 @@ def _axis_rotation(axis, angle):
     return jnp.eye(3) + jnp.sin(angle) * k + (1.0 - jnp.cos(angle)) * (k @ k)
 
 
+@full_precision
 def tool_pose(chain: Chain, q: jax.Array):
     """Forward kinematics of the tool frame: world position (3,) and rotation (3, 3).
 
@@ -143,6 +161,7 @@ def tool_pose(chain: Chain, q: jax.Array):
     return pos, rot
 
 
+@full_precision
 def forward_kinematics(chain: Chain, q: jax.Array):
     """Site poses of the arm at joint angles `q` (7,).
 
@@ -164,6 +183,7 @@ class IKResult(NamedTuple):
     reached: jax.Array  # () bool: both errors below tolerance
 
 
+@full_precision
 def solve_ik(
     chain: Chain,
     q0: jax.Array,
@@ -257,6 +277,7 @@ def push_waypoints(contact, direction, *, pre_distance, push_distance, approach_
     return jnp.concatenate([above[None], start[None], along], axis=0)
 
 
+@full_precision
 def plan_push(chain, q0, contact, direction, index, **options) -> PushPath:
     """IK for every waypoint of a push, each warm-started from the previous one.
 

@@ -60,6 +60,7 @@ def pixel_rays(config: CameraConfig) -> np.ndarray:
     return rays / np.linalg.norm(rays, axis=1, keepdims=True)
 
 
+@arm.full_precision
 def camera_pose(chain: arm.Chain, q: jax.Array) -> jax.Array:
     """(4, 4) world-from-camera transform of the end-effector camera at arm joints `q` (7,)."""
     fk = arm.forward_kinematics(chain, q)
@@ -68,6 +69,7 @@ def camera_pose(chain: arm.Chain, q: jax.Array) -> jax.Array:
     return jnp.concatenate([top, jnp.array([[0.0, 0.0, 0.0, 1.0]], q.dtype)], axis=0)
 
 
+@arm.full_precision
 def render(
     model: mjx.Model, data: mjx.Data, pose: jax.Array, key: jax.Array, geom_object, config: CameraConfig
 ):
@@ -109,12 +111,14 @@ def render(
     )
 
 
+@arm.full_precision
 def render_views(model, data, poses, key, geom_object, config: CameraConfig) -> Image:
     """`render` for each of V poses (V, 4, 4); every field gets a leading V axis."""
     keys = jax.random.split(key, poses.shape[0])
     return jax.vmap(lambda p, k: render(model, data, p, k, geom_object, config))(poses, keys)
 
 
+@arm.full_precision
 def viewpoint_joints(chain: arm.Chain, index: arm.ArmIndex, cameras, target) -> tuple[np.ndarray, np.ndarray]:
     """IK for camera viewpoints: the camera at each position of `cameras` (V, 3) looking at `target`.
 

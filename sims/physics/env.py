@@ -92,6 +92,7 @@ class PushEnv:
         self.index = self.info.arm
 
     # -- playground interface ---------------------------------------------------------------
+    @arm.full_precision
     def reset(self, key: jax.Array) -> State:
         """Draws a scene from `key`, places it and lets it settle `reset_settle_time` seconds."""
         params = scene.randomize(key, self.mj_model, self.info)
@@ -114,6 +115,7 @@ class PushEnv:
         obs = {"part_pos": data.geom_xpos[self.info.object_geoms]}  # (parts,) geom centres
         return State(data, params, obs, zero, metrics["unstable"], metrics, {"steps": jnp.asarray(steps)})
 
+    @arm.full_precision
     def step(self, state: State, action: jax.Array) -> State:
         """Executes the push `action` = [contact (3,), direction (3,)] and lets the scene settle."""
         cfg = self.config

@@ -252,4 +252,5 @@ def make_loop(env: PushEnv, cfg: LoopConfig):
         )
         return carry, record
 
-    return init, act, error
+    full = arm.full_precision
+    return full(init), full(act), full(error)
