@@ -32,12 +32,15 @@ class PlannerState(NamedTuple):
       params: current ``Params`` estimate.
       num_actions: ``()`` int32, pushes observed so far.
       em_start: where EM starts after every action unless ``observe(warm_start=True)``.
+      pushes: ``(K, 2)`` per segment: times pushed, and times the pushed segment moved
+        (read by ``select(success_weighted=True)``).
     """
 
     counts: jax.Array
     params: Params
     num_actions: jax.Array
     em_start: Params
+    pushes: jax.Array
 
 
 def init(K: int, params: Params | None = None) -> PlannerState:
@@ -47,7 +50,8 @@ def init(K: int, params: Params | None = None) -> PlannerState:
     the starting point of EM after each action.
     """
     params = model.default_params() if params is None else model.as_params(params)
-    return PlannerState(model.empty_counts(K, params.pi.dtype), params, jnp.zeros((), jnp.int32), params)
+    counts = model.empty_counts(K, params.pi.dtype)
+    return PlannerState(counts, params, jnp.zeros((), jnp.int32), params, jnp.zeros((K, 2), params.pi.dtype))
 
 
 def choose(scores: jax.Array, key: jax.Array, feasible: jax.Array | None = None, *, rtol: float = 1e-5):
@@ -76,7 +80,22 @@ def scores(state: PlannerState) -> jax.Array:
     return infogain.info_gain_traced(state.counts, state.params, "highest")
 
 
-def select_traced(state, key, feasible, policy: str = "informed", warmup: int = 0):
+def success_probability(state: PlannerState, strength: float = 2.0) -> jax.Array:
+    """``(K,)`` estimated chance that pushing a segment moves it (empirical Bayes).
+
+    Each segment's pushes are shrunk towards the rate over all pushes so far: its estimate is
+    ``(moved_v + c r) / (pushed_v + c)`` with ``r = (moved + 1) / (pushed + 2)`` over all
+    segments (Laplace) and ``c = strength`` pseudo-pushes. A segment never pushed gets ``r``,
+    so untried segments are not penalised against ones that moved once.
+    """
+    total = state.pushes.sum(0)
+    rate = (total[1] + 1.0) / (total[0] + 2.0)
+    return (state.pushes[:, 1] + strength * rate) / (state.pushes[:, 0] + strength)
+
+
+def select_traced(
+    state, key, feasible, policy: str = "informed", warmup: int = 0, success_weighted: bool = False
+):
     """``select`` without input checks, for use inside a caller's ``jit``."""
     K = state.counts.shape[0]
     feasible = jnp.ones(K, bool) if feasible is None else feasible
@@ -84,11 +103,14 @@ def select_traced(state, key, feasible, policy: str = "informed", warmup: int = 
     random_pick = choose_random(key_random, feasible)
     if policy == "random":
         return random_pick
-    informed_pick = choose(scores(state), key_ties, feasible)
+    gain = scores(state)
+    if success_weighted:
+        gain = gain * success_probability(state)
+    informed_pick = choose(gain, key_ties, feasible)
     return jnp.where(state.num_actions < warmup, random_pick, informed_pick)
 
 
-_select_jit = jax.jit(select_traced, static_argnames=("policy", "warmup"))
+_select_jit = jax.jit(select_traced, static_argnames=("policy", "warmup", "success_weighted"))
 
 
 def select(
@@ -98,6 +120,7 @@ def select(
     *,
     policy: str = "informed",
     warmup: int = 0,
+    success_weighted: bool = False,
 ) -> jax.Array:
     """Chooses the next push (Algorithm 1, line 4; paper III-F).
 
@@ -108,6 +131,12 @@ def select(
       policy: ``"informed"`` (maximum expected information gain) or ``"random"``.
       warmup: the first ``warmup`` actions are random, the paper's suggested cure for
         its bootstrapping problem.
+      success_weighted: multiply each candidate's gain by ``success_probability``, the
+        estimated chance that its push moves it (not in the paper). The gain assumes the
+        pushed segment moves; a push that moves nothing changes no counts and gains nothing,
+        so the expected gain of a push that succeeds with probability p is p times the gain.
+        Without it a segment whose pushes keep failing keeps the highest score and is pushed
+        again and again (docs/study.md, "Pushes that fail").
 
     Returns:
       int32 index of the segment to push.
@@ -124,7 +153,7 @@ def select(
         if f is not None and not f.any():
             raise ValueError("feasible allows no push: at least one segment must be feasible")
         feasible = jnp.asarray(feasible, bool)
-    return _select_jit(state, key, feasible, policy, int(warmup))
+    return _select_jit(state, key, feasible, policy, int(warmup), bool(success_weighted))
 
 
 def observe_traced(
@@ -136,7 +165,9 @@ def observe_traced(
     )
     start = state.params if warm_start else state.em_start
     params = em.fit_traced(counts, start, prior, num_iters, jnp.asarray(tol, state.params.pi.dtype))
-    return state._replace(counts=counts, params=params, num_actions=state.num_actions + 1)
+    outcome = jnp.stack([jnp.ones((), bool), jnp.asarray(moved, bool)[pushed]]).astype(state.pushes.dtype)
+    pushes = state.pushes.at[pushed].add(outcome)
+    return state._replace(counts=counts, params=params, num_actions=state.num_actions + 1, pushes=pushes)
 
 
 _observe_jit = jax.jit(observe_traced, static_argnames=("num_iters", "warm_start"))

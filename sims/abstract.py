@@ -30,6 +30,8 @@ class StudyConfig(NamedTuple):
     map_prior: bool = False
     em_iters: int = 100
     warm_start: bool = False
+    stuck: float = 0.0  # fraction of segments a push cannot move (a failed push moves nothing)
+    success_weighted: bool = False  # informed: weight the gain by the push's estimated success
 
 
 def sample_scene(key: jax.Array, objects: int, segments: int) -> jax.Array:
@@ -41,10 +43,23 @@ def sample_scene(key: jax.Array, objects: int, segments: int) -> jax.Array:
     return jnp.zeros(segments, jnp.int32).at[order].set(assign.astype(jnp.int32))
 
 
-def simulate_push(key: jax.Array, labels: jax.Array, pushed: jax.Array, flip: float) -> jax.Array:
-    """``(K,)`` bool observed movement: the pushed object's segments, each bit flipped w.p. ``flip``."""
+def simulate_push(
+    key: jax.Array, labels: jax.Array, pushed: jax.Array, flip: float, stuck: jax.Array | None = None
+) -> jax.Array:
+    """``(K,)`` bool observed movement: the pushed object's segments, each bit flipped w.p. ``flip``.
+
+    ``stuck`` ``(K,)`` bool marks segments whose push fails (nothing moves; the bits are still
+    flipped), a model of the physical failures (force stop, a rod that slides off) that the
+    expected gain, which assumes the pushed segment moves, does not know about."""
     truth = labels == labels[pushed]
+    if stuck is not None:
+        truth = truth & ~stuck[pushed]
     return truth ^ jax.random.bernoulli(key, flip, labels.shape)
+
+
+def sample_stuck(key: jax.Array, segments: int, fraction: float) -> jax.Array:
+    """``(segments,)`` bool: each segment is stuck (its pushes fail) with probability ``fraction``."""
+    return jax.random.bernoulli(key, fraction, (segments,))
 
 
 def validate_config(cfg: StudyConfig) -> None:
@@ -59,6 +74,8 @@ def validate_config(cfg: StudyConfig) -> None:
         raise ValueError(f"objects ({cfg.objects}) cannot exceed segments ({cfg.segments})")
     if not 0 <= cfg.flip <= 0.5:
         raise ValueError(f"flip must lie in [0, 0.5] (above 0.5 the labels invert); got {cfg.flip}")
+    if not 0 <= cfg.stuck < 1:
+        raise ValueError(f"stuck must lie in [0, 1); got {cfg.stuck}")
     if int(cfg.warmup) != cfg.warmup or cfg.warmup < 0:
         raise ValueError(f"warmup must be a non-negative integer; got {cfg.warmup!r}")
 
@@ -66,19 +83,19 @@ def validate_config(cfg: StudyConfig) -> None:
 def _make_step(cfg: StudyConfig):
     prior = em.default_prior() if cfg.map_prior else None
 
-    def one_policy(state, labels, key, policy):
+    def one_policy(state, labels, stuck, key, policy):
         key_select, key_noise = jax.random.split(key)
-        v = planner.select_traced(state, key_select, None, policy, cfg.warmup)
-        moved = simulate_push(key_noise, labels, v, cfg.flip)
+        v = planner.select_traced(state, key_select, None, policy, cfg.warmup, cfg.success_weighted)
+        moved = simulate_push(key_noise, labels, v, cfg.flip, stuck)
         state = planner.observe_traced(state, v, moved, prior, cfg.em_iters, 1e-6, cfg.warm_start)
         return state, v
 
-    def step(states, labels, key):
+    def step(states, labels, stuck, key):
         """One action of both policies for one trial, with the same keys (paired)."""
         new, pushed, errors = {}, {}, {}
         g = model.same_object(labels)
         for policy in planner.POLICIES:
-            new[policy], pushed[policy] = one_policy(states[policy], labels, key, policy)
+            new[policy], pushed[policy] = one_policy(states[policy], labels, stuck, key, policy)
             errors[policy] = model.average_edge_error(planner.posterior(new[policy]), g)
         return new, pushed, errors
 
@@ -96,7 +113,7 @@ def run_study(cfg: StudyConfig, progress: bool = True) -> dict[str, np.ndarray]:
 
     Returns:
       ``{"informed": (trials, actions + 1), "random": ...}`` average error per edge
-      (index 0 before any action), plus ``"labels"`` ``(trials, K)`` and
+      (index 0 before any action), plus ``"labels"`` and ``"stuck"`` ``(trials, K)`` and
       ``"pushed_<policy>"`` ``(trials, actions)``.
     """
     validate_config(cfg)
@@ -107,6 +124,10 @@ def run_study(cfg: StudyConfig, progress: bool = True) -> dict[str, np.ndarray]:
     labels = jax.vmap(lambda k: sample_scene(k, cfg.objects, cfg.segments))(
         jax.random.split(key_scenes, cfg.trials)
     )
+    # Its own stream (fold_in), so that stuck = 0 leaves the scenes and actions of earlier runs as they were.
+    stuck = jax.vmap(lambda k: sample_stuck(k, cfg.segments, cfg.stuck))(
+        jax.random.split(jax.random.fold_in(key, 1), cfg.trials)
+    )
     batch_init = jax.vmap(lambda _: planner.init(cfg.segments))(jnp.arange(cfg.trials))
     states = {p: batch_init for p in planner.POLICIES}
     e0 = np.asarray(jax.vmap(_initial_error)(labels))
@@ -116,13 +137,14 @@ def run_study(cfg: StudyConfig, progress: bool = True) -> dict[str, np.ndarray]:
     bar = tqdm(range(cfg.actions), desc="study", unit="action", disable=not progress)
     for t in bar:
         keys = jax.random.split(jax.random.fold_in(key_actions, t), cfg.trials)
-        states, v, err = step(states, labels, keys)
+        states, v, err = step(states, labels, stuck, keys)
         for p in planner.POLICIES:
             errors[p].append(np.asarray(err[p]))
             pushed[p].append(np.asarray(v[p]))
         bar.set_postfix({p: f"{errors[p][-1].mean():.4f}" for p in planner.POLICIES})
     out = {p: np.stack(errors[p], axis=1) for p in planner.POLICIES}
     out["labels"] = np.asarray(labels)
+    out["stuck"] = np.asarray(stuck)
     for p in planner.POLICIES:
         out[f"pushed_{p}"] = np.stack(pushed[p], axis=1) if pushed[p] else np.zeros((cfg.trials, 0), int)
     return out

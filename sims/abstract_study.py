@@ -27,6 +27,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="start EM from the previous estimate instead of the initial parameters (can trap ML-EM)",
     )
 
+    parser.add_argument(
+        "--stuck",
+        type=float,
+        default=0.0,
+        help="fraction of segments whose pushes fail (nothing moves), as pushes fail in the physics study",
+    )
+
+    parser.add_argument(
+        "--success-weighted",
+        action="store_true",
+        help="informed policy: weight each push's gain by its estimated chance of moving the segment",
+    )
+
 
 def config_from_args(args: argparse.Namespace) -> abstract.StudyConfig:
     return abstract.StudyConfig(
@@ -40,6 +53,8 @@ def config_from_args(args: argparse.Namespace) -> abstract.StudyConfig:
         map_prior=args.map_prior,
         em_iters=args.em_iters,
         warm_start=args.warm_start,
+        stuck=args.stuck,
+        success_weighted=args.success_weighted,
     )
 
 
@@ -53,6 +68,7 @@ def run(args: argparse.Namespace) -> dict:
         args.out,
         result,
         {"sim": "abstract", **cfg._asdict()},
-        title=f"abstract simulation: {cfg.objects} objects, {cfg.segments} segments, flip {cfg.flip}",
+        title=f"abstract simulation: {cfg.objects} objects, {cfg.segments} segments, flip {cfg.flip}"
+        + (f", {cfg.stuck:.0%} stuck" if cfg.stuck else ""),
         extra_arrays=extra,
     )

@@ -138,3 +138,26 @@ def test_jitted_step_does_not_recompile():
     planner.observe(state, 1, np.zeros(6, bool))
     assert planner._observe_jit._cache_size() == size
     assert int(state.num_actions) == 3 and model.edge_posterior(state.counts, state.params).shape == (6, 6)
+
+
+def test_observe_records_push_outcomes_and_success_probability():
+    state = planner.init(4)
+    state = planner.observe(state, 1, np.array([False, True, True, False]))  # moved
+    state = planner.observe(state, 2, np.zeros(4, bool))  # the push failed
+    state = planner.observe(state, 2, np.zeros(4, bool))
+    np.testing.assert_array_equal(np.asarray(state.pushes), [[0, 0], [1, 1], [2, 0], [0, 0]])
+    rate = (1 + 1) / (3 + 2)  # all pushes so far, Laplace
+    expected = [(0 + 2 * rate) / 2, (1 + 2 * rate) / 3, (0 + 2 * rate) / 4, rate]
+    np.testing.assert_allclose(np.asarray(planner.success_probability(state)), expected, rtol=1e-6)
+
+
+def test_success_weighted_select_avoids_a_segment_whose_pushes_failed():
+    """A push that moves nothing changes no counts, so every gain stays tied; unweighted, the
+    failed segment is picked as often as any other (about 1/6 of 600 fixed keys), weighted never."""
+    state = planner.observe(planner.init(6), 0, np.zeros(6, bool))
+    keys = jax.random.split(jax.random.PRNGKey(4), 600)
+    for weighted, check in ((False, lambda n: 60 < n < 140), (True, lambda n: n == 0)):
+        picks = np.asarray(
+            jax.vmap(lambda k, w=weighted: planner.select_traced(state, k, None, success_weighted=w))(keys)
+        )
+        assert check((picks == 0).sum()), (weighted, (picks == 0).sum())

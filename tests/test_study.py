@@ -28,6 +28,34 @@ def test_simulate_push_without_noise_moves_the_object():
     assert np.asarray(moved).tolist() == [False, True, True, False, True]
 
 
+def test_simulate_push_of_a_stuck_segment_moves_nothing():
+    import jax
+    import jax.numpy as jnp
+
+    labels = jnp.array([0, 1, 1, 2, 1])
+    stuck = jnp.array([False, False, True, False, False])
+    assert not np.asarray(abstract.simulate_push(jax.random.PRNGKey(0), labels, 2, 0.0, stuck)).any()
+    moved = abstract.simulate_push(jax.random.PRNGKey(0), labels, 1, 0.0, stuck)
+    assert np.asarray(moved).tolist() == [False, True, True, False, True]
+
+
+def test_success_weighting_stops_the_planner_pushing_stuck_segments():
+    """With 30 % of segments stuck, plain informed pushes them far more often than chance (their
+    gain never drops); weighted by the estimated push success it pushes them about as often as
+    random does. Fixed seed (here 0.475 plain, 0.245 weighted, 0.26 random); in the default-size
+    study the rates are 68 % vs 16 % (random 30 %)."""
+    base = abstract.StudyConfig(trials=20, actions=10, objects=4, segments=16, stuck=0.3, em_iters=30)
+    rates = {}
+    for weighted in (False, True):
+        out = abstract.run_study(base._replace(success_weighted=weighted), progress=False)
+        for policy in ("informed", "random"):
+            hit = np.take_along_axis(out["stuck"], out[f"pushed_{policy}"], 1)
+            rates[(weighted, policy)] = hit.mean()
+    assert rates[(False, "informed")] > rates[(False, "random")] + 0.1, rates
+    assert rates[(True, "informed")] < rates[(False, "informed")] - 0.1, rates
+    assert rates[(True, "informed")] < rates[(True, "random")] + 0.05, rates
+
+
 def test_study_cli_writes_every_output(tmp_path, capsys):
     out = tmp_path / "study"
     code = cli.main(

@@ -51,6 +51,7 @@ class LoopConfig(NamedTuple):
     workspace_lower: tuple = (0.3, -0.45, -0.05)
     workspace_upper: tuple = (0.95, 0.45, 0.4)
     camera: camera.CameraConfig = camera.CameraConfig()
+    success_weighted: bool = False  # informed: weight the gain by the push's estimated success
 
 
 class Carry(NamedTuple):
@@ -202,7 +203,9 @@ def make_loop(env: PushEnv, cfg: LoopConfig):
         # If nothing is feasible (all segments lost), push any segment: the arm's IK then reports
         # the push as not reached and nothing moves; the trial goes on with an uninformative action.
         feasible = jnp.where(jnp.any(feasible), feasible, jnp.ones_like(feasible))
-        pick_informed = planner.select_traced(carry.planner, k_choose, feasible, "informed")
+        pick_informed = planner.select_traced(
+            carry.planner, k_choose, feasible, "informed", success_weighted=cfg.success_weighted
+        )
         pick_random = planner.select_traced(carry.planner, k_choose, feasible, "random")
         pushed = jnp.where(informed, pick_informed, pick_random).astype(jnp.int32)
         action = jnp.concatenate([push.contact[pushed], push.direction[pushed]])

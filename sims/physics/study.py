@@ -56,6 +56,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "scaled down when --actions is smaller)",
     )
     parser.add_argument("--frames", type=int, default=3, help="PNG frames of the first informed trial")
+    parser.add_argument(
+        "--success-weighted", action="store_true",
+        help="informed policy: weight each push's gain by its estimated chance of moving the segment",
+    )  # fmt: skip
     defaults = env.EnvConfig()
     parser.add_argument(
         "--settle-time", type=float, default=defaults.settle_time,
@@ -86,6 +90,7 @@ def configs(args):
     loop_cfg = loop.LoopConfig(
         segments=args.segments, movement=args.movement, flip=flip,
         camera=camera.CameraConfig(width=args.width, height=args.height),
+        success_weighted=args.success_weighted,
     )  # fmt: skip
     return env_cfg, loop_cfg
 
@@ -433,6 +438,7 @@ def run(args: argparse.Namespace) -> dict:
         "width": args.width,
         "height": args.height,
         "batch": args.batch,
+        "success_weighted": loop_cfg.success_weighted,
         "settle_time": env_cfg.settle_time,
         "retract_time": env_cfg.retract_time,
         "trials_used": int(keep.sum()),
