@@ -76,19 +76,10 @@ def main(argv=None):
     # Each stage alone on one chunk (the first chunk's state after the loop), jitted and vmapped.
     carry = full["carry"]
     seg = carry.segmentation
-    push_cfg = env_obj.config
-
-    def geometry(s):
-        return motion.push_geometry(
-            s, cfg.workspace_lower, cfg.workspace_upper, length=push_cfg.push_distance,
-            approach=push_cfg.pre_distance,
-        )  # fmt: skip
-
-    push = jax.vmap(geometry)(seg)
+    push, _ = jax.vmap(lambda s: loop.candidate_pushes(env_obj, cfg, s))(seg)
     actions = jnp.concatenate([push.contact[:, 0], push.direction[:, 0]], -1)
     t_physics, _ = _time(jax.jit(jax.vmap(env_obj.step)), carry.state, actions, repeats=args.repeats)
-    view_q, _ = camera.viewpoint_joints(env_obj.chain, env_obj.index, cfg.views, cfg.look_at)
-    poses = jax.vmap(lambda q: camera.camera_pose(env_obj.chain, q))(jnp.asarray(view_q))
+    poses = loop.view_poses(env_obj, cfg)
     viewpoint = jnp.mean(poses[:, :3, 3], 0)
     up = jnp.array([0.0, 0.0, 1.0])
 
@@ -113,8 +104,7 @@ def main(argv=None):
     t_perception, moved = _time(jax.jit(jax.vmap(perceive)), images, seg, repeats=args.repeats)
 
     def plan(state, s, key, moved):
-        p = geometry(s)
-        feasible = p.feasible & loop.push_reachable(env_obj, p)
+        _, feasible = loop.candidate_pushes(env_obj, cfg, s)
         v = planner.select_traced(state, key, feasible, "informed")
         return planner.observe_traced(state, v, moved)
 

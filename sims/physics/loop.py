@@ -21,7 +21,6 @@ the study vmaps them over trials and jits them.
 
 from __future__ import annotations
 
-import functools
 from typing import NamedTuple
 
 import jax
@@ -142,6 +141,24 @@ def push_reachable(env: PushEnv, push: motion.Push) -> jax.Array:
     return jax.vmap(one)(push.contact, push.direction)
 
 
+def candidate_pushes(env: PushEnv, cfg: LoopConfig, seg: Segmentation) -> tuple[motion.Push, jax.Array]:
+    """The push of every segment and its (K,) feasibility: inside the workspace and IK-reachable."""
+    push = motion.push_geometry(
+        seg, cfg.workspace_lower, cfg.workspace_upper,
+        length=env.config.push_distance, approach=env.config.pre_distance,
+    )  # fmt: skip
+    return push, push.feasible & push_reachable(env, push)
+
+
+def view_poses(env: PushEnv, cfg: LoopConfig) -> jax.Array:
+    """(V, 4, 4) camera poses of `cfg.views` looking at `cfg.look_at`; unreachable ones raise."""
+    view_q, reached = camera.viewpoint_joints(env.chain, env.index, cfg.views, cfg.look_at)
+    if not reached.all():
+        missing = [v for v, r in zip(cfg.views, reached, strict=True) if not r]
+        raise ValueError(f"camera viewpoints {missing} are not reachable")
+    return jax.vmap(lambda q: camera.camera_pose(env.chain, q))(jnp.asarray(view_q))
+
+
 def make_loop(env: PushEnv, cfg: LoopConfig):
     """Builds the traceable `init(key) -> Carry` and `act(carry, informed) -> (Carry, Record)`."""
     if cfg.movement not in ("perception", "truth"):
@@ -150,18 +167,11 @@ def make_loop(env: PushEnv, cfg: LoopConfig):
         raise ValueError(f"segments must be >= 2, got {cfg.segments}")
     if not 0.0 <= cfg.flip <= 1.0:
         raise ValueError(f"flip must be in [0, 1], got {cfg.flip}")
-    view_q, reached = camera.viewpoint_joints(env.chain, env.index, cfg.views, cfg.look_at)
-    if not reached.all():
-        missing = [v for v, r in zip(cfg.views, reached, strict=True) if not r]
-        raise ValueError(f"camera viewpoints {missing} are not reachable")
-    poses = jax.vmap(lambda q: camera.camera_pose(env.chain, q))(jnp.asarray(view_q))
+    poses = view_poses(env, cfg)
     viewpoint = jnp.mean(poses[:, :3, 3], 0)
     up = jnp.array([0.0, 0.0, 1.0])
     weight = cfg.compactness / cfg.spacing
-    push_cfg = env.config
     k = cfg.segments
-
-    reachable = functools.partial(push_reachable, env)
 
     def body_frames(state):
         return state.data.xpos, state.data.xmat
@@ -195,11 +205,7 @@ def make_loop(env: PushEnv, cfg: LoopConfig):
     def act(carry: Carry, informed):
         key, k_choose, k_obs, k_flip = jax.random.split(carry.key, 4)
         seg = carry.segmentation
-        push = motion.push_geometry(
-            seg, cfg.workspace_lower, cfg.workspace_upper,
-            length=push_cfg.push_distance, approach=push_cfg.pre_distance,
-        )  # fmt: skip
-        feasible = push.feasible & reachable(push)
+        push, feasible = candidate_pushes(env, cfg, seg)
         # If nothing is feasible (all segments lost), push any segment: the arm's IK then reports
         # the push as not reached and nothing moves; the trial goes on with an uninformative action.
         feasible = jnp.where(jnp.any(feasible), feasible, jnp.ones_like(feasible))

@@ -66,13 +66,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="simulated seconds the scene settles after each push's retract",
     )  # fmt: skip
     parser.add_argument(
+        "--retract-time", type=float, default=defaults.retract_time,
+        help="simulated seconds of the rod's retract after each push",
+    )  # fmt: skip
+    parser.add_argument(
         "--time-limit", type=float, default=0.0,
         help="soft limit in seconds (0: none): no action starts that would run past it; the results "
         "then cover the actions done by every trial",
-    )  # fmt: skip
-    parser.add_argument(
-        "--retract-time", type=float, default=defaults.retract_time,
-        help="simulated seconds of the rod's retract after each push",
     )  # fmt: skip
 
 
@@ -95,13 +95,15 @@ def configs(args):
     return env_cfg, loop_cfg
 
 
-def ttest_pair(args) -> tuple[int, int]:
-    if args.ttest is not None:
-        r, i = args.ttest
+def ttest_pair(requested, actions: int) -> tuple[int, int]:
+    """(random, informed) action counts of the headline t-test: `requested` (None: the paper's
+    8 vs 6, scaled down when there are fewer actions), checked against `actions`."""
+    if requested is not None:
+        r, i = requested
     else:
-        r, i = (8, 6) if args.actions >= 8 else (args.actions, max(1, args.actions - 1))
-    if not (0 <= r <= args.actions and 0 <= i <= args.actions):
-        raise ValueError(f"--ttest {r} {i} outside 0..{args.actions}")
+        r, i = (8, 6) if actions >= 8 else (actions, max(1, actions - 1))
+    if not (0 <= r <= actions and 0 <= i <= actions):
+        raise ValueError(f"--ttest {r} {i} outside 0..{actions}")
     return int(r), int(i)
 
 
@@ -399,7 +401,7 @@ def write_frames(out: Path, frames, count: int, env_obj) -> list[str]:
 def run(args: argparse.Namespace) -> dict:
     """Runs the study and writes its outputs to `args.out`; returns the summary."""
     env_cfg, loop_cfg = configs(args)
-    ttest = ttest_pair(args)
+    ttest = ttest_pair(args.ttest, args.actions)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
@@ -412,15 +414,13 @@ def run(args: argparse.Namespace) -> dict:
         env_obj, loop_cfg, keys, informed, args.actions, batch=args.batch,
         progress=not args.no_progress, timings=timings, time_limit=args.time_limit or None,
     )  # fmt: skip
-    done, requested = timings["actions_done"], args.actions
-    if done < 1:
+    actions = timings["actions_done"]  # fewer than asked when --time-limit was reached
+    if actions < 1:
         raise RuntimeError(f"--time-limit {args.time_limit} s was reached before the first action")
-    if done < args.actions:
-        print(f"physics study: {done} of {args.actions} actions done within --time-limit", file=sys.stderr)
-        args = argparse.Namespace(**{**vars(args), "actions": done})
-        ttest = (
-            ttest_pair(argparse.Namespace(**{**vars(args), "ttest": None})) if max(ttest) > done else ttest
-        )
+    if actions < args.actions:
+        print(f"physics study: {actions} of {args.actions} actions done within --time-limit", file=sys.stderr)
+        if max(ttest) > actions:
+            ttest = ttest_pair(None, actions)
     n = args.trials
     bad = result["unstable"][:n] | result["unstable"][n:]
     keep = ~bad
@@ -428,8 +428,8 @@ def run(args: argparse.Namespace) -> dict:
     config = {
         "sim": "physics",
         "trials": n,
-        "actions": args.actions,
-        "actions_requested": requested,
+        "actions": actions,
+        "actions_requested": args.actions,
         "objects": args.objects,
         "segments": args.segments,
         "movement": args.movement,

@@ -39,8 +39,7 @@ def run(args: argparse.Namespace) -> dict:
     )
     init, _, _ = loop.make_loop(env_obj, cfg)
 
-    view_q, _ = camera.viewpoint_joints(env_obj.chain, env_obj.index, cfg.views, cfg.look_at)
-    poses = jax.vmap(lambda q: camera.camera_pose(env_obj.chain, q))(jax.numpy.asarray(view_q))
+    poses = loop.view_poses(env_obj, cfg)
 
     def observe(key):
         carry = init(key)
