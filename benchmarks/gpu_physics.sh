@@ -1,0 +1,49 @@
+#!/usr/bin/env bash
+# The GPU runs behind docs/physics.md, as one command on a machine with CUDA JAX but no mujoco.
+# First, here: `bash benchmarks/gpu_wheels.sh` (fills .wheels/). Then on the GPU machine, with
+# .wheels carried:
+#   bash benchmarks/gpu_physics.sh studies   # the default study, plain and --success-weighted
+#   bash benchmarks/gpu_physics.sh extra     # bench_physics.py and a --movement truth --flip 0 study
+# Each part writes $OUT/<part>.tar (one folder per run) and $OUT/<part>.log. A run is skipped when
+# the part has used more than BUDGET seconds (default 420), so a part fits a 10-minute call.
+set -uo pipefail
+cd "$(dirname "$0")/.."
+part=${1:?usage: gpu_physics.sh studies|extra}
+out=${OUT:-results/gpu}
+budget=${BUDGET:-420}
+mkdir -p "$out"
+work=$(mktemp -d)
+log="$out/$part.log"
+
+python -m pip install -q --no-index --no-deps --target /tmp/pylib .wheels/*.whl
+export PYTHONPATH=$PWD:/tmp/pylib MUJOCO_GL=disable PYTHONUNBUFFERED=1
+export JAX_COMPILATION_CACHE_DIR=/tmp/jax-cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
+{ nvidia-smi --query-gpu=name,driver_version --format=csv,noheader; python -c \
+  'import jax, mujoco; print("jax", jax.__version__, jax.devices(), "mujoco", mujoco.__version__)'; } \
+  >"$log" 2>&1
+
+step() {  # step NAME COMMAND...: run unless the budget is spent, then add NAME/ to the tar
+  local name=$1; shift
+  if (( SECONDS > budget )); then echo "== $name: skipped at ${SECONDS} s" >>"$log"; return; fi
+  echo "== $name: $* (start ${SECONDS} s)" >>"$log"
+  local t0=$SECONDS
+  "$@" >>"$log" 2>&1; echo "== $name: rc $? in $((SECONDS - t0)) s" >>"$log"
+  rm -f "$work/$name/curves.csv"  # curves.npz holds the same arrays
+  tar -C "$work" -rf "$out/$part.tar" "$name"
+}
+study() { local name=$1; shift
+  step "$name" python -m miil_jax.cli study --sim physics --frames 1 --no-progress \
+    --out "$work/$name" "$@"; }
+
+case $part in
+  studies)
+    study physics --time-limit 240
+    study physics-weighted --success-weighted --time-limit 240 ;;
+  extra)
+    mkdir -p "$work/bench"
+    step bench python benchmarks/bench_physics.py --trials 100 --actions 2 --repeats 1 \
+      --out "$work/bench/bench_physics.json"
+    study physics-truth --movement truth --flip 0 --time-limit 200 ;;
+  *) echo "unknown part: $part" >&2; exit 2 ;;
+esac
+grep -v -e warp -e '^$' "$log" | tail -c 4000
