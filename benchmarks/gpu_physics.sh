@@ -2,15 +2,16 @@
 # The GPU runs behind docs/physics.md, as one command on a machine with CUDA JAX but no mujoco.
 # First, here: `bash benchmarks/gpu_wheels.sh` (fills .wheels/). Then on the GPU machine, with
 # .wheels carried:
-#   bash benchmarks/gpu_physics.sh studies   # the default study, plain and --success-weighted
-#   bash benchmarks/gpu_physics.sh extra     # bench_physics.py and a --movement truth --flip 0 study
+#   bash benchmarks/gpu_physics.sh studies   # the default study: plain, --success-weighted, and
+#                                            # --movement truth --flip 0
+#   bash benchmarks/gpu_physics.sh extra     # bench_physics.py (time per action and its split)
 # Each part writes $OUT/<part>.tar (one folder per run) and $OUT/<part>.log. A run is skipped when
-# the part has used more than BUDGET seconds (default 420), so a part fits a 10-minute call.
+# the part has used more than BUDGET seconds (default 440), so a part fits a 10-minute call.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 part=${1:?usage: gpu_physics.sh studies|extra}
 out=${OUT:-results/gpu}
-budget=${BUDGET:-420}
+budget=${BUDGET:-440}
 mkdir -p "$out"
 work=$(mktemp -d)
 log="$out/$part.log"
@@ -38,12 +39,12 @@ study() { local name=$1; shift
 case $part in
   studies)
     study physics --time-limit 240
-    study physics-weighted --success-weighted --time-limit 240 ;;
+    study physics-weighted --success-weighted --time-limit 150
+    study physics-truth --movement truth --flip 0 --time-limit 150 ;;
   extra)
     mkdir -p "$work/bench"
     step bench python benchmarks/bench_physics.py --trials 100 --actions 2 --repeats 1 \
-      --out "$work/bench/bench_physics.json"
-    study physics-truth --movement truth --flip 0 --time-limit 200 ;;
+      --out "$work/bench/bench_physics.json" ;;
   *) echo "unknown part: $part" >&2; exit 2 ;;
 esac
 grep -v -e warp -e '^$' "$log" | tail -c 4000

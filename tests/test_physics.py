@@ -298,6 +298,10 @@ def test_tiny_study_end_to_end(tmp_path):
     curves = np.load(tmp_path / "curves.npz")
     assert curves["informed"].shape == (2, 3) and curves["random"].shape == (2, 3)
     assert np.isfinite(curves["informed"]).all() and np.isfinite(curves["random"]).all()
+    # Per scene (both policies, 4 scenes): ground-truth object of each segment, which ones count.
+    assert curves["objects"].shape == (4, 8) and curves["evaluated"].shape == (4, 8)
+    assert curves["reliable"].shape == curves["moved"].shape == (4, 2, 8)
+    assert (curves["objects"][curves["evaluated"]] > 0).all()  # the table (0) is never evaluated
     with open(tmp_path / "physics.json") as f:
         physics = json.load(f)
     assert physics["pairs_dropped"] == 0

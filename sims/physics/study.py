@@ -146,7 +146,8 @@ def run_batches(
 
     Returns:
       dict of numpy arrays: errors (B, actions + 1), unstable (B,), stopped, pushed, feasible
-      (B, actions), moved and moved_truth (B, actions, K), evaluated (B, K), and `frames` of
+      (B, actions), moved and moved_truth (B, actions, K), evaluated and objects (ground-truth
+      object of each segment, 0 = table) (B, K), and `frames` of
       trial 0 (segment centres, truth, actions); with `keep_carry`, `carry`: the first chunk's
       final loop state (padded, on the devices).
     """
@@ -208,6 +209,7 @@ def run_batches(
                 "displacement": stack("displacement"),
                 "displacement_truth": stack("displacement_truth"),
                 "evaluated": np.asarray(carry.evaluated)[:n],
+                "objects": np.asarray(carry.g)[:n],
             }
         )
     bar.close()
@@ -220,7 +222,7 @@ def run_batches(
     return result
 
 
-_PER_TRIAL = ("unstable", "evaluated")  # (n, ...) per trial, not per action
+_PER_TRIAL = ("unstable", "evaluated", "objects")  # (n, ...) per trial, not per action
 
 
 def combine_chunks(chunks):
@@ -457,6 +459,9 @@ def run(args: argparse.Namespace) -> dict:
             "stopped": result["stopped"],
             "moved": result["moved"],
             "moved_truth": result["moved_truth"],
+            "reliable": result["reliable"],
+            "objects": result["objects"],
+            "evaluated": result["evaluated"],
         },  # fmt: skip
     )
     frames = write_frames(out, result["frames"], args.frames, env_obj) if args.frames > 0 else []

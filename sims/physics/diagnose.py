@@ -1,0 +1,183 @@
+"""Where a physics study's pushes went and what they taught: a replay of its recorded outcomes.
+
+    python -m sims.physics.diagnose results/study-physics      # writes diagnosis.json there
+
+Reads the study's ``curves.npz`` (``pushed``, ``moved``, ``moved_truth``, ``reliable``,
+``objects``, ``evaluated``, ``unstable`` and the two error curves) and reports, per policy over
+the pairs the study kept (no unstable scene):
+
+- ``successes_per_trial``: pushes whose pushed segment was seen to move. Only those update the
+  pushed segment's edges (MODEL-NOTES section 2); a failed push teaches little.
+- ``error_after_successes``: the mean error per edge at the first action after which a trial has
+  had ``k`` successful pushes, with the number of trials that got that far. It compares what a
+  policy learns per successful push. Trials that reach a high ``k`` are a selected subset (those
+  whose pushes kept working), so compare the two policies at the same ``k``, and mind the counts.
+- ``pushed_targets``: the share of pushes aimed at a segment that counts in the error
+  (``evaluated``), a table fragment, or another segment left out (mixed or too few points), and
+  the share whose segment perception could not track reliably at that action.
+- ``co_motion``: how often another evaluated segment was seen (and truly) moving when the pushed
+  one was seen to move, split by same and different object: the data's own ``theta[1, 0]`` and
+  ``theta[0, 0]`` (MODEL-NOTES section 1), next to the EM estimate after the last action.
+- ``final_error``: the error per edge after the last action, over same-object and
+  different-object edges separately (the replayed posterior; it matches the study's curve).
+
+Nothing here is specific to a simulator except the ground truth it is compared with.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from miil_jax import planner
+
+NEEDED = ("pushed", "moved", "moved_truth", "reliable", "objects", "evaluated", "unstable", "informed", "random")
+
+
+def load(results: Path) -> dict:
+    """The arrays of ``results/curves.npz``; a clear error if the study predates them."""
+    path = Path(results) / "curves.npz"
+    if not path.exists():
+        raise FileNotFoundError(f"{path} not found: run `miil study --sim physics --out {results}` first")
+    with np.load(path) as f:
+        missing = [name for name in NEEDED if name not in f.files]
+        if missing:
+            raise ValueError(
+                f"{path} lacks {', '.join(missing)}: written by an older study; rerun the study"
+            )
+        return {name: f[name] for name in NEEDED}
+
+
+@jax.jit
+def replay(pushed, moved):
+    """Final planner state of every trial from its recorded ``pushed (B, A)``, ``moved (B, A, K)``."""
+    K = moved.shape[-1]
+
+    def one(p, m):
+        def step(state, pm):
+            return planner.observe_traced(state, pm[0], pm[1]), None
+
+        state, _ = jax.lax.scan(step, planner.init(K), (p, m))
+        return planner.posterior(state), state.params.theta
+
+    return jax.vmap(one)(pushed, moved)
+
+
+def error_after_successes(errors, success) -> list[dict]:
+    """Mean error at the first action count with ``k`` successes, for ``k = 0..A``."""
+    cum = np.concatenate([np.zeros((success.shape[0], 1), int), np.cumsum(success, 1)], 1)
+    rows = []
+    for k in range(success.shape[1] + 1):
+        reach = cum[:, -1] >= k
+        if not reach.any():
+            break
+        first = np.argmax(cum[reach] >= k, 1)
+        rows.append({"successes": k, "trials": int(reach.sum()), "error": float(errors[reach, first].mean())})
+    return rows
+
+
+def _co_motion(moved, pushed, success, objects, evaluated):
+    """P(another evaluated segment moved | the pushed one moved), same and different object."""
+    n, A, K = moved.shape
+    same, diff = [0, 0], [0, 0]  # [moved, total]
+    for i in range(n):
+        for a in range(A):
+            v = pushed[i, a]
+            if not (success[i, a] and evaluated[i, v]):
+                continue
+            others = evaluated[i].copy()
+            others[v] = False
+            is_same = others & (objects[i] == objects[i, v])
+            is_diff = others & (objects[i] != objects[i, v])
+            same[0] += int(moved[i, a][is_same].sum())
+            same[1] += int(is_same.sum())
+            diff[0] += int(moved[i, a][is_diff].sum())
+            diff[1] += int(is_diff.sum())
+    rate = lambda c: c[0] / c[1] if c[1] else None  # noqa: E731
+    return {"same_object": rate(same), "different_object": rate(diff), "pairs": [same[1], diff[1]]}
+
+
+def _final_error(q, objects, evaluated):
+    K = q.shape[-1]
+    g = objects[:, :, None] == objects[:, None, :]
+    valid = evaluated[:, :, None] & evaluated[:, None, :] & np.triu(np.ones((K, K), bool), 1)
+    err = np.abs(g - q)
+    return {
+        "all": float(np.mean([err[i][valid[i]].mean() for i in range(len(q)) if valid[i].any()])),
+        "same_object_edges": float(err[valid & g].mean()),
+        "different_object_edges": float(err[valid & ~g].mean()),
+        "same_object_edge_share": float((valid & g).sum() / valid.sum()),
+    }
+
+
+def diagnose(data: dict) -> dict:
+    """The report described in the module docstring, from ``load``'s arrays."""
+    B = data["pushed"].shape[0]
+    trials = B // 2
+    keep = ~(data["unstable"][:trials] | data["unstable"][trials:])
+    out = {"pairs": int(keep.sum())}
+    for name, rows in (("informed", slice(0, trials)), ("random", slice(trials, None))):
+        pushed = data["pushed"][rows][keep]
+        moved, truth = data["moved"][rows][keep], data["moved_truth"][rows][keep]
+        reliable = data["reliable"][rows][keep]
+        objects, evaluated = data["objects"][rows][keep], data["evaluated"][rows][keep]
+        take = lambda x: np.take_along_axis(x, pushed[:, :, None], 2)[:, :, 0]  # noqa: E731
+        success = take(moved)
+        target_eval = np.take_along_axis(evaluated, pushed, 1)
+        target_obj = np.take_along_axis(objects, pushed, 1)
+        q, theta = map(np.asarray, replay(jnp.asarray(pushed), jnp.asarray(moved)))
+        out[name] = {
+            "successes_per_trial": float(success.sum(1).mean()),
+            "error_after_successes": error_after_successes(data[name], success),
+            "pushed_targets": {
+                "evaluated": float(target_eval.mean()),
+                "table": float(((~target_eval) & (target_obj == 0)).mean()),
+                "other_left_out": float(((~target_eval) & (target_obj > 0)).mean()),
+                "unreliable_at_push": float((~take(reliable)).mean()),
+                "success_when_evaluated": float(success[target_eval].mean()) if target_eval.any() else None,
+                "success_when_left_out": float(success[~target_eval].mean()) if (~target_eval).any() else None,
+            },
+            "co_motion": {
+                "seen": _co_motion(moved, pushed, success, objects, evaluated),
+                "simulator": _co_motion(truth, pushed, take(truth), objects, evaluated),
+                "em_theta_final_mean": theta.mean(0).tolist(),
+            },
+            "final_error": _final_error(q, objects, evaluated),
+            "final_error_study_curve": float(data[name][:, -1].mean()),
+        }
+    return out
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m sims.physics.diagnose",
+        description=__doc__.split("\n\n")[0] + " Writes diagnosis.json next to curves.npz.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    parser.add_argument("results", type=Path, help="a physics study's --out folder")
+    parser.add_argument("--out", type=Path, default=None, help="JSON file (default: RESULTS/diagnosis.json)")
+    args = parser.parse_args(argv)
+    try:
+        data = load(args.results)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    report = diagnose(data)
+    out = args.out or args.results / "diagnosis.json"
+    out.write_text(json.dumps(report, indent=1) + "\n")
+    for name in ("informed", "random"):
+        r = report[name]
+        curve = " ".join(f"{row['successes']}:{row['error']:.3f}({row['trials']})" for row in r["error_after_successes"][:11])
+        print(f"{name}: {r['successes_per_trial']:.2f} successful pushes per trial; error after k of them: {curve}")
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
