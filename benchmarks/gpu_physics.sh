@@ -5,11 +5,14 @@
 #   bash benchmarks/gpu_physics.sh studies   # the default study: plain, --success-weighted, and
 #                                            # --movement truth --flip 0
 #   bash benchmarks/gpu_physics.sh extra     # bench_physics.py (time per action and its split)
+#   bash benchmarks/gpu_physics.sh studies physics physics-truth   # only the runs named
 # Each part writes $OUT/<part>.tar (one folder per run) and $OUT/<part>.log. A run is skipped when
 # the part has used more than BUDGET seconds (default 440), so a part fits a 10-minute call.
 set -uo pipefail
 cd "$(dirname "$0")/.."
-part=${1:?usage: gpu_physics.sh studies|extra}
+part=${1:?usage: gpu_physics.sh studies|extra [RUN...]}
+shift
+only=" $* "
 out=${OUT:-results/gpu}
 budget=${BUDGET:-440}
 mkdir -p "$out"
@@ -25,6 +28,7 @@ export JAX_COMPILATION_CACHE_DIR=/tmp/jax-cache JAX_PERSISTENT_CACHE_MIN_COMPILE
 
 step() {  # step NAME COMMAND...: run unless the budget is spent, then add NAME/ to the tar
   local name=$1; shift
+  if [[ "$only" != "  " && "$only" != *" $name "* ]]; then return; fi
   if (( SECONDS > budget )); then echo "== $name: skipped at ${SECONDS} s" >>"$log"; return; fi
   echo "== $name: $* (start ${SECONDS} s)" >>"$log"
   local t0=$SECONDS
