@@ -54,6 +54,12 @@ def test_counts_and_rates_by_hand():
     assert seen["same_object"] == 1.0 and seen["different_object"] == pytest.approx(1 / 4)
     assert seen["pairs"] == [2, 4]
     assert rnd["co_motion"]["seen"]["same_object"] == pytest.approx(1 / 2)
+    # Informed pushes at evaluated segments: trial 0: obj 1 first (moved), obj 1 after a success
+    # (moved); trial 1: obj 1 first (failed), obj 2 first (moved), obj 1 after only failures (failed).
+    hist = inf["object_history"]
+    assert hist["share_first_push_at_object"] == pytest.approx(3 / 5)
+    assert hist["success_first_push_at_object"] == pytest.approx(2 / 3)
+    assert hist["success_after_only_failures"] == 0.0 and hist["success_after_a_success"] == 1.0
 
 
 def test_replay_matches_the_planner_and_final_error_splits():

@@ -15,6 +15,8 @@ the pairs the study kept (no unstable scene):
 - ``pushed_targets``: the share of pushes aimed at a segment that counts in the error
   (``evaluated``), a table fragment, or another segment left out (mixed or too few points), and
   the share whose segment perception could not track reliably at that action.
+- ``object_history``: push success by what earlier pushes at the same true object did (first
+  push at it, only failures before, moved before), and how pushes spread over those cases.
 - ``co_motion``: how often another evaluated segment was seen (and truly) moving when the pushed
   one was seen to move, split by same and different object: the data's own ``theta[1, 0]`` and
   ``theta[0, 0]`` (MODEL-NOTES section 1), next to the EM estimate after the last action.
@@ -103,6 +105,33 @@ def _co_motion(moved, pushed, success, objects, evaluated):
     return {"same_object": rate(same), "different_object": rate(diff), "pairs": [same[1], diff[1]]}
 
 
+def _object_history(pushed, success, objects, evaluated):
+    """Push success by what earlier pushes at the same (true) object did.
+
+    Over pushes at evaluated segments: the share aimed at an object that an earlier push had
+    already moved, and the success rate of pushes at an object not pushed before, at one whose
+    earlier pushes all failed, and at one already moved. Push failures that belong to the object
+    (jammed, heavy) rather than to the segment show as a low rate after failures.
+    """
+    groups = {"first_push_at_object": [0, 0], "after_only_failures": [0, 0], "after_a_success": [0, 0]}
+    for i in range(pushed.shape[0]):
+        history = {}  # object -> [pushes, successes]
+        for a in range(pushed.shape[1]):
+            v = pushed[i, a]
+            if not evaluated[i, v]:
+                continue
+            obj = int(objects[i, v])
+            tried, moved = history.get(obj, (0, 0))
+            group = "first_push_at_object" if not tried else "after_a_success" if moved else "after_only_failures"
+            groups[group][0] += 1
+            groups[group][1] += int(success[i, a])
+            history[obj] = (tried + 1, moved + int(success[i, a]))
+    total = sum(g[0] for g in groups.values())
+    out = {"share_" + k: g[0] / total if total else None for k, g in groups.items()}
+    out.update({"success_" + k: g[1] / g[0] if g[0] else None for k, g in groups.items()})
+    return out
+
+
 def _final_error(q, objects, evaluated):
     K = q.shape[-1]
     g = objects[:, :, None] == objects[:, None, :]
@@ -143,6 +172,7 @@ def diagnose(data: dict) -> dict:
                 "success_when_evaluated": float(success[target_eval].mean()) if target_eval.any() else None,
                 "success_when_left_out": float(success[~target_eval].mean()) if (~target_eval).any() else None,
             },
+            "object_history": _object_history(pushed, success, objects, evaluated),
             "co_motion": {
                 "seen": _co_motion(moved, pushed, success, objects, evaluated),
                 "simulator": _co_motion(truth, pushed, take(truth), objects, evaluated),
