@@ -31,6 +31,7 @@ class StudyConfig(NamedTuple):
     em_iters: int = 100
     warm_start: bool = False
     stuck: float = 0.0  # fraction of segments a push cannot move (a failed push moves nothing)
+    stuck_by: str = "segment"  # "object": whole objects are stuck (each with probability stuck)
     success_weighted: bool = False  # informed: weight the gain by the push's estimated success
 
 
@@ -57,9 +58,15 @@ def simulate_push(
     return truth ^ jax.random.bernoulli(key, flip, labels.shape)
 
 
-def sample_stuck(key: jax.Array, segments: int, fraction: float) -> jax.Array:
-    """``(segments,)`` bool: each segment is stuck (its pushes fail) with probability ``fraction``."""
-    return jax.random.bernoulli(key, fraction, (segments,))
+def sample_stuck(key: jax.Array, segments: int, fraction: float, labels: jax.Array | None = None) -> jax.Array:
+    """``(segments,)`` bool: each segment is stuck (its pushes fail) with probability ``fraction``.
+
+    With ``labels`` (``(segments,)`` object of each segment) whole objects are stuck instead, each
+    with probability ``fraction``: in the physics study a push's failure belongs mostly to the
+    object (jammed against a neighbour, heavy), not to the segment (docs/physics.md).
+    """
+    stuck = jax.random.bernoulli(key, fraction, (segments,))
+    return stuck if labels is None else stuck[labels]  # object o stuck with the o-th draw
 
 
 def validate_config(cfg: StudyConfig) -> None:
@@ -76,6 +83,8 @@ def validate_config(cfg: StudyConfig) -> None:
         raise ValueError(f"flip must lie in [0, 0.5] (above 0.5 the labels invert); got {cfg.flip}")
     if not 0 <= cfg.stuck < 1:
         raise ValueError(f"stuck must lie in [0, 1); got {cfg.stuck}")
+    if cfg.stuck_by not in ("segment", "object"):
+        raise ValueError(f"stuck_by must be 'segment' or 'object'; got {cfg.stuck_by!r}")
     if int(cfg.warmup) != cfg.warmup or cfg.warmup < 0:
         raise ValueError(f"warmup must be a non-negative integer; got {cfg.warmup!r}")
 
@@ -125,8 +134,9 @@ def run_study(cfg: StudyConfig, progress: bool = True) -> dict[str, np.ndarray]:
         jax.random.split(key_scenes, cfg.trials)
     )
     # Its own stream (fold_in), so that stuck = 0 leaves the scenes and actions of earlier runs as they were.
-    stuck = jax.vmap(lambda k: sample_stuck(k, cfg.segments, cfg.stuck))(
-        jax.random.split(jax.random.fold_in(key, 1), cfg.trials)
+    by_object = cfg.stuck_by == "object"
+    stuck = jax.vmap(lambda k, lab: sample_stuck(k, cfg.segments, cfg.stuck, lab if by_object else None))(
+        jax.random.split(jax.random.fold_in(key, 1), cfg.trials), labels
     )
     batch_init = jax.vmap(lambda _: planner.init(cfg.segments))(jnp.arange(cfg.trials))
     states = {p: batch_init for p in planner.POLICIES}

@@ -33,6 +33,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=0.0,
         help="fraction of segments whose pushes fail (nothing moves), as pushes fail in the physics study",
     )
+    parser.add_argument(
+        "--stuck-by",
+        choices=("segment", "object"),
+        default="segment",
+        help="with --stuck: draw stuck segments one by one, or stuck objects (all their segments)",
+    )
 
     parser.add_argument(
         "--success-weighted",
@@ -54,6 +60,7 @@ def config_from_args(args: argparse.Namespace) -> abstract.StudyConfig:
         em_iters=args.em_iters,
         warm_start=args.warm_start,
         stuck=args.stuck,
+        stuck_by=args.stuck_by,
         success_weighted=args.success_weighted,
     )
 
@@ -69,6 +76,6 @@ def run(args: argparse.Namespace) -> dict:
         result,
         {"sim": "abstract", **cfg._asdict()},
         title=f"abstract simulation: {cfg.objects} objects, {cfg.segments} segments, flip {cfg.flip}"
-        + (f", {cfg.stuck:.0%} stuck" if cfg.stuck else ""),
+        + (f", {cfg.stuck:.0%} {'objects' if cfg.stuck_by == 'object' else 'segments'} stuck" if cfg.stuck else ""),
         extra_arrays=extra,
     )

@@ -39,6 +39,18 @@ def test_simulate_push_of_a_stuck_segment_moves_nothing():
     assert np.asarray(moved).tolist() == [False, True, True, False, True]
 
 
+def test_stuck_by_object_sticks_whole_objects():
+    import jax
+
+    labels = abstract.sample_scene(jax.random.PRNGKey(3), 6, 40)
+    for seed in range(4):
+        stuck = np.asarray(abstract.sample_stuck(jax.random.PRNGKey(seed), 40, 0.5, labels))
+        for obj in range(6):
+            assert len(set(stuck[np.asarray(labels) == obj].tolist())) == 1  # all or none
+    with pytest.raises(ValueError, match="stuck_by"):
+        abstract.validate_config(abstract.StudyConfig(stuck=0.3, stuck_by="part"))
+
+
 def test_success_weighting_stops_the_planner_pushing_stuck_segments():
     """With 30 % of segments stuck, plain informed pushes them far more often than chance (their
     gain never drops); weighted by the estimated push success it pushes them about as often as
