@@ -83,7 +83,13 @@ def test_cli_writes_json_and_rejects_old_files(tmp_path, capsys):
     np.savez(tmp_path / "curves.npz", **_data())
     assert diagnose.main([str(tmp_path)]) == 0
     report = json.loads((tmp_path / "diagnosis.json").read_text())
-    assert set(report) == {"pairs", "informed", "random"}
+    assert set(report) == {"pairs", "informed", "random", "studies"}
+    (tmp_path / "b").mkdir()
+    np.savez(tmp_path / "b" / "curves.npz", **_data())
+    assert diagnose.main([str(tmp_path), str(tmp_path / "b"), "--out", str(tmp_path / "both.json")]) == 0
+    both = json.loads((tmp_path / "both.json").read_text())
+    assert both["pairs"] == 4 and both["informed"]["successes_per_trial"] == 1.5
+    assert both["informed"]["object_history"] == report["informed"]["object_history"]
     old = {k: v for k, v in _data().items() if k != "objects"}
     np.savez(tmp_path / "curves.npz", **old)
     assert diagnose.main([str(tmp_path)]) == 2

@@ -1,6 +1,7 @@
 """Where a physics study's pushes went and what they taught: a replay of its recorded outcomes.
 
     python -m sims.physics.diagnose results/study-physics      # writes diagnosis.json there
+    python -m sims.physics.diagnose run-seed0 run-seed1 --out both.json   # pooled over studies
 
 Reads the study's ``curves.npz`` (``pushed``, ``moved``, ``moved_truth``, ``reliable``,
 ``objects``, ``evaluated``, ``unstable`` and the two error curves) and reports, per policy over
@@ -54,6 +55,23 @@ def load(results: Path) -> dict:
                 f"{path} lacks {', '.join(missing)}: written by an older study; rerun the study"
             )
         return {name: f[name] for name in NEEDED}
+
+
+def combine(datas: list[dict]) -> dict:
+    """Several studies' arrays as one (trials of each policy concatenated; same actions and K)."""
+    if len(datas) == 1:
+        return datas[0]
+    shapes = {d["moved"].shape[1:] for d in datas}
+    if len(shapes) > 1:
+        raise ValueError(f"studies differ in (actions, segments): {sorted(shapes)}")
+    out = {}
+    for name in NEEDED:
+        if name in ("informed", "random"):
+            out[name] = np.concatenate([d[name] for d in datas])
+        else:
+            halves = [(d[name][: len(d[name]) // 2], d[name][len(d[name]) // 2 :]) for d in datas]
+            out[name] = np.concatenate([h[0] for h in halves] + [h[1] for h in halves])
+    return out
 
 
 @jax.jit
@@ -190,16 +208,21 @@ def main(argv=None) -> int:
         description=__doc__.split("\n\n")[0] + " Writes diagnosis.json next to curves.npz.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    parser.add_argument("results", type=Path, help="a physics study's --out folder")
-    parser.add_argument("--out", type=Path, default=None, help="JSON file (default: RESULTS/diagnosis.json)")
+    parser.add_argument("results", type=Path, nargs="+", help="physics studies' --out folders (pooled)")
+    parser.add_argument(
+        "--out", type=Path, default=None, help="JSON file (default: RESULTS/diagnosis.json for one study)"
+    )
     args = parser.parse_args(argv)
+    if len(args.results) > 1 and args.out is None:
+        parser.error("--out is required with several studies")
     try:
-        data = load(args.results)
+        data = combine([load(r) for r in args.results])
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     report = diagnose(data)
-    out = args.out or args.results / "diagnosis.json"
+    report["studies"] = [str(r) for r in args.results]
+    out = args.out or args.results[0] / "diagnosis.json"
     out.write_text(json.dumps(report, indent=1) + "\n")
     for name in ("informed", "random"):
         r = report[name]
