@@ -3,6 +3,7 @@
     miil study [--sim abstract|physics] [options]   the paper's study (Fig. 5/6, t-test)
     miil validate [options]                         approximation vs exact inference
     miil view [options]                             PNGs of a simulated scene
+    miil diagnose RESULTS [...]                     where a physics study's pushes went
 
 Each command writes its results (CSV, NPZ, JSON, PNG) to ``--out`` and prints the
 summary's headline to standard output.
@@ -17,7 +18,7 @@ import sys
 import time
 
 SIMS = {"abstract": "sims.abstract_study", "physics": "sims.physics.study"}
-COMMANDS = {"validate": "miil_jax.validate", "view": "sims.physics.view"}
+COMMANDS = {"validate": "miil_jax.validate", "view": "sims.physics.view", "diagnose": "sims.physics.diagnose"}
 
 
 def _study_parser(sim: str) -> argparse.ArgumentParser:

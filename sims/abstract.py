@@ -58,7 +58,9 @@ def simulate_push(
     return truth ^ jax.random.bernoulli(key, flip, labels.shape)
 
 
-def sample_stuck(key: jax.Array, segments: int, fraction: float, labels: jax.Array | None = None) -> jax.Array:
+def sample_stuck(
+    key: jax.Array, segments: int, fraction: float, labels: jax.Array | None = None
+) -> jax.Array:
     """``(segments,)`` bool: each segment is stuck (its pushes fail) with probability ``fraction``.
 
     With ``labels`` (``(segments,)`` object of each segment) whole objects are stuck instead, each

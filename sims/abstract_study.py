@@ -76,6 +76,10 @@ def run(args: argparse.Namespace) -> dict:
         result,
         {"sim": "abstract", **cfg._asdict()},
         title=f"abstract simulation: {cfg.objects} objects, {cfg.segments} segments, flip {cfg.flip}"
-        + (f", {cfg.stuck:.0%} {'objects' if cfg.stuck_by == 'object' else 'segments'} stuck" if cfg.stuck else ""),
+        + (
+            f", {cfg.stuck:.0%} {'objects' if cfg.stuck_by == 'object' else 'segments'} stuck"
+            if cfg.stuck
+            else ""
+        ),
         extra_arrays=extra,
     )

@@ -95,3 +95,17 @@ def test_cli_writes_json_and_rejects_old_files(tmp_path, capsys):
     assert diagnose.main([str(tmp_path)]) == 2
     assert "lacks objects" in capsys.readouterr().err
     assert diagnose.main([str(tmp_path / "missing")]) == 2
+    assert diagnose.main([str(tmp_path), str(tmp_path / "b")]) == 2  # several need --out
+    assert "--out is required" in capsys.readouterr().err
+
+
+def test_miil_diagnose_command(tmp_path, capsys):
+    from miil_jax import cli
+
+    np.savez(tmp_path / "curves.npz", **_data())
+    assert cli.main(["diagnose", str(tmp_path)]) == 0
+    assert "successful pushes per trial" in capsys.readouterr().out
+    assert (tmp_path / "diagnosis.json").exists()
+    with pytest.raises(SystemExit):  # argparse's error: exit 2 with the message
+        cli.main(["diagnose", str(tmp_path / "missing")])
+    assert "not found" in capsys.readouterr().err

@@ -1,7 +1,8 @@
 """Where a physics study's pushes went and what they taught: a replay of its recorded outcomes.
 
-    python -m sims.physics.diagnose results/study-physics      # writes diagnosis.json there
-    python -m sims.physics.diagnose run-seed0 run-seed1 --out both.json   # pooled over studies
+    miil diagnose results/study-physics                    # writes diagnosis.json there
+    miil diagnose run-seed0 run-seed1 --out both.json      # pooled over studies
+    (or python -m sims.physics.diagnose ...)
 
 Reads the study's ``curves.npz`` (``pushed``, ``moved``, ``moved_truth``, ``reliable``,
 ``objects``, ``evaluated``, ``unstable`` and the two error curves) and reports, per policy over
@@ -30,6 +31,7 @@ Nothing here is specific to a simulator except the ground truth it is compared w
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 from pathlib import Path
@@ -40,7 +42,17 @@ import numpy as np
 
 from miil_jax import planner
 
-NEEDED = ("pushed", "moved", "moved_truth", "reliable", "objects", "evaluated", "unstable", "informed", "random")
+NEEDED = (
+    "pushed",
+    "moved",
+    "moved_truth",
+    "reliable",
+    "objects",
+    "evaluated",
+    "unstable",
+    "informed",
+    "random",
+)
 
 
 def load(results: Path) -> dict:
@@ -51,9 +63,7 @@ def load(results: Path) -> dict:
     with np.load(path) as f:
         missing = [name for name in NEEDED if name not in f.files]
         if missing:
-            raise ValueError(
-                f"{path} lacks {', '.join(missing)}: written by an older study; rerun the study"
-            )
+            raise ValueError(f"{path} lacks {', '.join(missing)}: written by an older study; rerun the study")
         return {name: f[name] for name in NEEDED}
 
 
@@ -102,6 +112,11 @@ def error_after_successes(errors, success) -> list[dict]:
     return rows
 
 
+def _at_pushed(x, pushed):
+    """``x[b, a, pushed[b, a]]``: a (trials, actions, K) array at the pushed segment."""
+    return np.take_along_axis(x, pushed[:, :, None], 2)[:, :, 0]
+
+
 def _co_motion(moved, pushed, success, objects, evaluated):
     """P(another evaluated segment moved | the pushed one moved), same and different object."""
     n, A, K = moved.shape
@@ -140,7 +155,9 @@ def _object_history(pushed, success, objects, evaluated):
                 continue
             obj = int(objects[i, v])
             tried, moved = history.get(obj, (0, 0))
-            group = "first_push_at_object" if not tried else "after_a_success" if moved else "after_only_failures"
+            group = (
+                "first_push_at_object" if not tried else "after_a_success" if moved else "after_only_failures"
+            )
             groups[group][0] += 1
             groups[group][1] += int(success[i, a])
             history[obj] = (tried + 1, moved + int(success[i, a]))
@@ -174,7 +191,7 @@ def diagnose(data: dict) -> dict:
         moved, truth = data["moved"][rows][keep], data["moved_truth"][rows][keep]
         reliable = data["reliable"][rows][keep]
         objects, evaluated = data["objects"][rows][keep], data["evaluated"][rows][keep]
-        take = lambda x: np.take_along_axis(x, pushed[:, :, None], 2)[:, :, 0]  # noqa: E731
+        take = functools.partial(_at_pushed, pushed=pushed)
         success = take(moved)
         target_eval = np.take_along_axis(evaluated, pushed, 1)
         target_obj = np.take_along_axis(objects, pushed, 1)
@@ -188,7 +205,9 @@ def diagnose(data: dict) -> dict:
                 "other_left_out": float(((~target_eval) & (target_obj > 0)).mean()),
                 "unreliable_at_push": float((~take(reliable)).mean()),
                 "success_when_evaluated": float(success[target_eval].mean()) if target_eval.any() else None,
-                "success_when_left_out": float(success[~target_eval].mean()) if (~target_eval).any() else None,
+                "success_when_left_out": float(success[~target_eval].mean())
+                if (~target_eval).any()
+                else None,
             },
             "object_history": _object_history(pushed, success, objects, evaluated),
             "co_motion": {
@@ -202,33 +221,50 @@ def diagnose(data: dict) -> dict:
     return out
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m sims.physics.diagnose",
-        description=__doc__.split("\n\n")[0] + " Writes diagnosis.json next to curves.npz.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-    )
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("results", type=Path, nargs="+", help="physics studies' --out folders (pooled)")
     parser.add_argument(
         "--out", type=Path, default=None, help="JSON file (default: RESULTS/diagnosis.json for one study)"
     )
-    args = parser.parse_args(argv)
+
+
+def run(args: argparse.Namespace) -> None:
+    """Writes the report to ``args.out`` and prints the per-success error curves."""
     if len(args.results) > 1 and args.out is None:
-        parser.error("--out is required with several studies")
+        raise ValueError("--out is required with several studies")
     try:
         data = combine([load(r) for r in args.results])
-    except (FileNotFoundError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    except FileNotFoundError as e:
+        raise ValueError(str(e)) from None
     report = diagnose(data)
     report["studies"] = [str(r) for r in args.results]
     out = args.out or args.results[0] / "diagnosis.json"
     out.write_text(json.dumps(report, indent=1) + "\n")
     for name in ("informed", "random"):
         r = report[name]
-        curve = " ".join(f"{row['successes']}:{row['error']:.3f}({row['trials']})" for row in r["error_after_successes"][:11])
-        print(f"{name}: {r['successes_per_trial']:.2f} successful pushes per trial; error after k of them: {curve}")
+        curve = " ".join(
+            f"{row['successes']}:{row['error']:.3f}({row['trials']})"
+            for row in r["error_after_successes"][:11]
+        )
+        per_trial = r["successes_per_trial"]
+        print(f"{name}: {per_trial:.2f} successful pushes per trial; error after k of them: {curve}")
     print(f"wrote {out}")
+
+
+def main(argv=None) -> int:
+    """``python -m sims.physics.diagnose``; the same as ``miil diagnose``."""
+    parser = argparse.ArgumentParser(
+        prog="python -m sims.physics.diagnose",
+        description=__doc__.split("\n\n")[0] + " Writes diagnosis.json next to curves.npz.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        run(args)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     return 0
 
 
