@@ -86,7 +86,8 @@ def combine(datas: list[dict]) -> dict:
 
 @jax.jit
 def replay(pushed, moved):
-    """Final planner state of every trial from its recorded ``pushed (B, A)``, ``moved (B, A, K)``."""
+    """Final edge posterior ``(B, K, K)`` and ``theta`` ``(B, 2, 2)`` of every trial, replayed from
+    its recorded ``pushed (B, A)`` and ``moved (B, A, K)`` (default EM settings, as the study)."""
     K = moved.shape[-1]
 
     def one(p, m):
