@@ -30,6 +30,13 @@ def _data():
         "objects": objects, "evaluated": evaluated, "unstable": np.zeros(4, bool),
         "informed": errors[:2], "random": errors[2:],
     }  # fmt: skip
+    # The simulator also moved segments 0 and 3 when trial 0 pushed 3 (action 2); perception saw
+    # neither: the pushed segment missed in 1 of 6 informed pushes, 1 of 4 other movements missed.
+    data = _data()
+    data["moved_truth"][0, 2, [0, 3]] = True
+    seen = diagnose.diagnose(data)["informed"]["perception_vs_simulator"]
+    assert seen["pushed_segment_missed"] == pytest.approx(1 / 6)
+    assert seen["miss_rate"] == pytest.approx(1 / 4) and seen["false_positive_rate"] == 0.0
 
 
 def test_counts_and_rates_by_hand():
@@ -54,6 +61,10 @@ def test_counts_and_rates_by_hand():
     assert seen["same_object"] == 1.0 and seen["different_object"] == pytest.approx(1 / 4)
     assert seen["pairs"] == [2, 4]
     assert rnd["co_motion"]["seen"]["same_object"] == pytest.approx(1 / 2)
+    # moved_truth = moved here: perception agrees with the simulator everywhere.
+    assert inf["perception_vs_simulator"] == {
+        "false_positive_rate": 0.0, "miss_rate": 0.0, "pushed_segment_missed": 0.0
+    }  # fmt: skip
     # Informed pushes at evaluated segments: trial 0: obj 1 first (moved), obj 1 after a success
     # (moved); trial 1: obj 1 first (failed), obj 2 first (moved), obj 1 after only failures (failed).
     hist = inf["object_history"]
@@ -90,10 +101,15 @@ def test_cli_writes_json_and_rejects_old_files(tmp_path, capsys):
     both = json.loads((tmp_path / "both.json").read_text())
     assert both["pairs"] == 4 and both["informed"]["successes_per_trial"] == 1.5
     assert both["informed"]["object_history"] == report["informed"]["object_history"]
-    old = {k: v for k, v in _data().items() if k != "objects"}
+    old = {k: v for k, v in _data().items() if k != "objects"}  # a study before the labels
     np.savez(tmp_path / "curves.npz", **old)
+    assert diagnose.main([str(tmp_path)]) == 0
+    partial = json.loads((tmp_path / "diagnosis.json").read_text())
+    assert "objects" in partial["note"] and "object_history" not in partial["informed"]
+    assert partial["informed"]["error_after_successes"] == report["informed"]["error_after_successes"]
+    np.savez(tmp_path / "curves.npz", **{k: v for k, v in old.items() if k != "pushed"})
     assert diagnose.main([str(tmp_path)]) == 2
-    assert "lacks objects" in capsys.readouterr().err
+    assert "lacks pushed" in capsys.readouterr().err
     assert diagnose.main([str(tmp_path / "missing")]) == 2
     assert diagnose.main([str(tmp_path), str(tmp_path / "b")]) == 2  # several need --out
     assert "--out is required" in capsys.readouterr().err

@@ -24,6 +24,11 @@ the pairs the study kept (no unstable scene):
   ``theta[0, 0]`` (MODEL-NOTES section 1), next to the EM estimate after the last action.
 - ``final_error``: the error per edge after the last action, over same-object and
   different-object edges separately (the replayed posterior; it matches the study's curve).
+- ``perception_vs_simulator``: perception's false-positive and miss rates on the segments other
+  than the pushed one, and how often it missed the pushed segment's true movement.
+
+Only ``successes_per_trial``, ``error_after_successes`` and ``perception_vs_simulator`` are
+reported for a study written before ``reliable``, ``objects`` and ``evaluated`` were saved.
 
 Nothing here is specific to a simulator except the ground truth it is compared with.
 """
@@ -42,29 +47,20 @@ import numpy as np
 
 from miil_jax import planner
 
-NEEDED = (
-    "pushed",
-    "moved",
-    "moved_truth",
-    "reliable",
-    "objects",
-    "evaluated",
-    "unstable",
-    "informed",
-    "random",
-)
+NEEDED = ("pushed", "moved", "moved_truth", "unstable", "informed", "random")
+LABELS = ("reliable", "objects", "evaluated")  # ground truth per segment; older studies lack them
 
 
 def load(results: Path) -> dict:
-    """The arrays of ``results/curves.npz``; a clear error if the study predates them."""
+    """The arrays of ``results/curves.npz`` (``LABELS`` only where the study saved them)."""
     path = Path(results) / "curves.npz"
     if not path.exists():
         raise FileNotFoundError(f"{path} not found: run `miil study --sim physics --out {results}` first")
     with np.load(path) as f:
         missing = [name for name in NEEDED if name not in f.files]
         if missing:
-            raise ValueError(f"{path} lacks {', '.join(missing)}: written by an older study; rerun the study")
-        return {name: f[name] for name in NEEDED}
+            raise ValueError(f"{path} lacks {', '.join(missing)}: not a physics study's curves.npz")
+        return {name: f[name] for name in (*NEEDED, *LABELS) if name in f.files}
 
 
 def combine(datas: list[dict]) -> dict:
@@ -75,7 +71,7 @@ def combine(datas: list[dict]) -> dict:
     if len(shapes) > 1:
         raise ValueError(f"studies differ in (actions, segments): {sorted(shapes)}")
     out = {}
-    for name in NEEDED:
+    for name in [n for n in (*NEEDED, *LABELS) if all(n in d for d in datas)]:
         if name in ("informed", "random"):
             out[name] = np.concatenate([d[name] for d in datas])
         else:
@@ -168,6 +164,18 @@ def _object_history(pushed, success, objects, evaluated):
     return out
 
 
+def _perception(moved, truth, pushed):
+    """Perception's movement against the simulator's on the segments other than the pushed one."""
+    others = np.ones_like(moved)
+    np.put_along_axis(others, pushed[:, :, None], False, 2)
+    still, went = others & ~truth, others & truth
+    return {
+        "false_positive_rate": float((moved & still).sum() / max(still.sum(), 1)),
+        "miss_rate": float((~moved & went).sum() / max(went.sum(), 1)),
+        "pushed_segment_missed": float((~_at_pushed(moved, pushed) & _at_pushed(truth, pushed)).mean()),
+    }
+
+
 def _final_error(q, objects, evaluated):
     K = q.shape[-1]
     g = objects[:, :, None] == objects[:, None, :]
@@ -190,35 +198,47 @@ def diagnose(data: dict) -> dict:
     for name, rows in (("informed", slice(0, trials)), ("random", slice(trials, None))):
         pushed = data["pushed"][rows][keep]
         moved, truth = data["moved"][rows][keep], data["moved_truth"][rows][keep]
-        reliable = data["reliable"][rows][keep]
-        objects, evaluated = data["objects"][rows][keep], data["evaluated"][rows][keep]
         take = functools.partial(_at_pushed, pushed=pushed)
         success = take(moved)
+        report = {
+            "successes_per_trial": float(success.sum(1).mean()),
+            "error_after_successes": error_after_successes(data[name], success),
+            "perception_vs_simulator": _perception(moved, truth, pushed),
+            "final_error_study_curve": float(data[name][:, -1].mean()),
+        }
+        out[name] = report
+        if not all(label in data for label in LABELS):
+            continue  # the rest needs each segment's true object
+        reliable = data["reliable"][rows][keep]
+        objects, evaluated = data["objects"][rows][keep], data["evaluated"][rows][keep]
         target_eval = np.take_along_axis(evaluated, pushed, 1)
         target_obj = np.take_along_axis(objects, pushed, 1)
         q, theta = map(np.asarray, replay(jnp.asarray(pushed), jnp.asarray(moved)))
-        out[name] = {
-            "successes_per_trial": float(success.sum(1).mean()),
-            "error_after_successes": error_after_successes(data[name], success),
-            "pushed_targets": {
-                "evaluated": float(target_eval.mean()),
-                "table": float(((~target_eval) & (target_obj == 0)).mean()),
-                "other_left_out": float(((~target_eval) & (target_obj > 0)).mean()),
-                "unreliable_at_push": float((~take(reliable)).mean()),
-                "success_when_evaluated": float(success[target_eval].mean()) if target_eval.any() else None,
-                "success_when_left_out": float(success[~target_eval].mean())
-                if (~target_eval).any()
-                else None,
-            },
-            "object_history": _object_history(pushed, success, objects, evaluated),
-            "co_motion": {
-                "seen": _co_motion(moved, pushed, success, objects, evaluated),
-                "simulator": _co_motion(truth, pushed, take(truth), objects, evaluated),
-                "em_theta_final_mean": theta.mean(0).tolist(),
-            },
-            "final_error": _final_error(q, objects, evaluated),
-            "final_error_study_curve": float(data[name][:, -1].mean()),
-        }
+        report.update(
+            {
+                "pushed_targets": {
+                    "evaluated": float(target_eval.mean()),
+                    "table": float(((~target_eval) & (target_obj == 0)).mean()),
+                    "other_left_out": float(((~target_eval) & (target_obj > 0)).mean()),
+                    "unreliable_at_push": float((~take(reliable)).mean()),
+                    "success_when_evaluated": float(success[target_eval].mean())
+                    if target_eval.any()
+                    else None,
+                    "success_when_left_out": float(success[~target_eval].mean())
+                    if (~target_eval).any()
+                    else None,
+                },
+                "object_history": _object_history(pushed, success, objects, evaluated),
+                "co_motion": {
+                    "seen": _co_motion(moved, pushed, success, objects, evaluated),
+                    "simulator": _co_motion(truth, pushed, take(truth), objects, evaluated),
+                    "em_theta_final_mean": theta.mean(0).tolist(),
+                },
+                "final_error": _final_error(q, objects, evaluated),
+            }
+        )
+    if not all(label in data for label in LABELS):
+        out["note"] = f"no {', '.join(LABELS)} in curves.npz (an older study): only the readings without them"
     return out
 
 
