@@ -53,8 +53,7 @@ def bench(kind, k, repeats, chunk_size, actions, seed):
     params = model.Params(jnp.asarray([[0.1, 0.3], [0.9, 0.7]]), jnp.asarray(0.3))
     counts = _counts(k, actions, seed)
     out = {"kind": kind, "k": k, "partitions": exact_enum.bell_number(k)}
-    exact_enum._enumerate.cache_clear()
-    exact_enum.partition_chunks.cache_clear()
+    exact_enum.clear_caches()
     t = time.perf_counter()
     exact_enum.set_partitions(k)
     out["enumerate_host_s"] = time.perf_counter() - t
@@ -80,9 +79,10 @@ def bench(kind, k, repeats, chunk_size, actions, seed):
         chunks, valid = exact_enum.partition_chunks(k, chunk)
         p = model.as_params(params)
         alpha = jnp.asarray(1.0)
+        summary_jit = jax.jit(exact.posterior_summary_traced, static_argnames=("prior",))
 
         def pre():
-            return exact._summary_jit(chunks, valid, counts, p, alpha, "edge")
+            return summary_jit(chunks, valid, counts, p, alpha, "edge")
 
         jax.block_until_ready(pre())
         out["prepass_median_s"] = _timed(pre, repeats)[1]

@@ -22,9 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from miil_jax import planner
-from miil_jax.perception import motion, observe_cloud, segment
-from sims.physics import camera, env, loop, study
+from miil_jax import episode, planner
+from sims.physics import batch, camera, env, loop
 
 
 def _time(fn, *args, repeats):
@@ -57,16 +56,16 @@ def main(argv=None):
     t_start = time.perf_counter()
     env_obj = env.PushEnv(env.default_config(objects=args.objects))
     cfg = loop.LoopConfig(
-        segments=args.segments,
+        episode=episode.EpisodeConfig(segments=args.segments),
         movement=args.movement,
         camera=camera.CameraConfig(width=args.width, height=args.height),
     )
-    batch = 2 * args.trials
-    keys = jax.random.split(jax.random.key(args.seed), batch)
-    informed = jnp.arange(batch) < args.trials
+    scenes = 2 * args.trials
+    keys = jax.random.split(jax.random.key(args.seed), scenes)
+    informed = jnp.arange(scenes) < args.trials
     # The full loop exactly as the study runs it (sharded over all local devices, in chunks).
     timings = {}
-    full = study.run_batches(
+    full = batch.run_batches(
         env_obj, cfg, keys, informed, args.actions, batch=args.batch, progress=False, timings=timings,
         keep_carry=True,
     )  # fmt: skip
@@ -75,50 +74,41 @@ def main(argv=None):
 
     # Each stage alone on one chunk (the first chunk's state after the loop), jitted and vmapped.
     carry = full["carry"]
-    seg = carry.segmentation
-    push, _ = jax.vmap(lambda s: loop.candidate_pushes(env_obj, cfg, s))(seg)
+    ep = carry.episode
+    push, _ = jax.vmap(lambda e: loop.candidate_pushes(env_obj, cfg, e))(ep)
     actions = jnp.concatenate([push.contact[:, 0], push.direction[:, 0]], -1)
     t_physics, _ = _time(jax.jit(jax.vmap(env_obj.step)), carry.state, actions, repeats=args.repeats)
-    poses = loop.view_poses(env_obj, cfg)
-    viewpoint = jnp.mean(poses[:, :3, 3], 0)
-    up = jnp.array([0.0, 0.0, 1.0])
+    poses = env_obj.camera_poses(cfg.views, cfg.look_at)
 
     def render(state, key):
-        model = loop._scene_model(env_obj, state)
-        return camera.render_views(model, state.data, poses, key, env_obj.info.geom_object, cfg.camera)
+        return env_obj.render(state, poses, key, cfg.camera)
 
     render_keys = jax.random.split(jax.random.key(1), size)
     t_camera, images = _time(jax.jit(jax.vmap(render)), carry.state, render_keys, repeats=args.repeats)
 
-    def perceive(images, seg):
-        obs = observe_cloud(
-            images.points, images.colors, images.valid, poses, jnp.asarray(cfg.workspace_lower),
-            jnp.asarray(cfg.workspace_upper), cfg.voxel_size, 0.0, 0.01, jax.random.key(0),
-            max_points=cfg.max_points, num_hypotheses=1, sample_size=1, known_table=True,
-        )  # fmt: skip
-        new = segment.track_cloud(
-            obs.cloud, seg, cfg.min_points, up, viewpoint, iterations=cfg.kmeans_iterations
-        )
-        return motion.movement(seg, new, cfg.move_threshold).moved
+    def perceive(images, ep):
+        views = episode.Views(images.points, images.colors, images.valid, poses)
+        obs = episode.observe(cfg.episode, views, jax.random.key(0))
+        return episode.track(cfg.episode, ep, obs)[1].moved
 
-    t_perception, moved = _time(jax.jit(jax.vmap(perceive)), images, seg, repeats=args.repeats)
+    t_perception, moved = _time(jax.jit(jax.vmap(perceive)), images, ep, repeats=args.repeats)
 
-    def plan(state, s, key, moved):
-        _, feasible = loop.candidate_pushes(env_obj, cfg, s)
-        v = planner.select_traced(state, key, feasible, "informed")
-        return planner.observe_traced(state, v, moved)
+    def plan(ep, key, moved):
+        _, feasible = loop.candidate_pushes(env_obj, cfg, ep)
+        v = planner.select_traced(ep.planner, key, feasible, "informed")
+        return planner.observe_traced(ep.planner, v, moved)
 
     plan_keys = jax.random.split(jax.random.key(2), size)
-    t_planning, _ = _time(jax.jit(jax.vmap(plan)), carry.planner, seg, plan_keys, moved, repeats=args.repeats)
+    t_planning, _ = _time(jax.jit(jax.vmap(plan)), ep, plan_keys, moved, repeats=args.repeats)
 
     steps = sum(env_obj.config.phase_steps())
     action_s = float(np.median(per_action))
     stages = {"physics": t_physics, "camera": t_camera, "perception": t_perception, "planning": t_planning}
-    chunks = -(-batch // size)
+    chunks = -(-scenes // size)
     result = {
         "device": str(jax.devices()[0]),
         "devices": len(jax.devices()),
-        "batch_scenes": batch,
+        "batch_scenes": scenes,
         "chunk_scenes": size,
         "image": [args.width, args.height],
         "views": len(cfg.views),

@@ -37,7 +37,7 @@ step() {  # step NAME COMMAND...: run unless the budget is spent, then add NAME/
   tar -C "$work" -rf "$out/$part.tar" "$name"
 }
 study() { local name=$1; shift
-  step "$name" python -m miil_jax.cli study --sim physics --frames 1 --no-progress \
+  step "$name" python -m studies.cli study --sim physics --frames 1 --no-progress \
     --out "$work/$name" "$@"; }
 
 case $part in

@@ -99,3 +99,69 @@ def check_mask(mask, k: int, name: str) -> None:
         return
     if not np.all(np.isin(v, (0, 1))):
         raise ValueError(f"{name} must be boolean (or 0/1); got values outside {{0, 1}}")
+
+
+def check_cloud(points, colors, valid, leading: tuple[int, ...] = ()) -> int:
+    """Validates a ``(*leading, P, 3)`` cloud with its colours and optional mask; returns P.
+
+    Shape checks always, value checks (sRGB in [0, 1] on the valid rows) when concrete.
+    """
+    want = len(leading) + 2
+    shape = np.shape(points)
+    if len(shape) != want or shape[-1] != 3 or tuple(shape[: len(leading)]) != leading:
+        lead = "".join(f"{n}, " for n in leading)
+        hint = " (batch scenes with jax.vmap)" if len(shape) == want + 1 else ""
+        raise ValueError(f"points must have shape ({lead}P, 3){hint}; got shape {shape}")
+    if shape[-2] == 0:
+        raise ValueError("points is an empty cloud (P = 0); pass at least one point (mask with valid)")
+    if np.shape(colors) != shape:
+        raise ValueError(f"colors must have the shape of points {shape}; got shape {np.shape(colors)}")
+    if valid is not None and np.shape(valid) != shape[:-1]:
+        raise ValueError(f"valid must have shape {shape[:-1]}; got shape {np.shape(valid)}")
+    for name, x in (("points", points), ("colors", colors)):
+        dtype = getattr(x, "dtype", None)
+        if dtype is not None and not (np.issubdtype(dtype, np.floating) or np.issubdtype(dtype, np.integer)):
+            raise ValueError(f"{name} must be a real numeric array; got dtype {dtype}")
+    c = concrete(colors)
+    if c is not None:
+        c = c.astype(np.float64)
+        ok = np.all(np.isfinite(c), -1)
+        if valid is not None and concrete(valid) is not None:
+            ok &= np.asarray(valid, bool)
+        if np.any((c[ok] < -1e-6) | (c[ok] > 1 + 1e-6)):
+            raise ValueError(
+                f"colors must be sRGB in [0, 1] (got [{c[ok].min():g}, {c[ok].max():g}]); "
+                "divide 8-bit colours by 255"
+            )
+    return shape[-2]
+
+
+def check_key(key) -> None:
+    """Validates a single ``jax.random`` key (typed, or a legacy ``(2,)`` uint32 array)."""
+    if key is None:
+        raise ValueError("key is required (a jax.random key) for seeding")
+    dtype = getattr(key, "dtype", None)
+    if dtype is not None and jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key):
+        if np.shape(key) != ():
+            raise ValueError(f"key must be a single PRNG key; got shape {np.shape(key)}")
+        return
+    if np.shape(key) != (2,) or dtype != np.uint32:
+        raise ValueError(f"key must be a jax.random key; got {type(key).__name__} with shape {np.shape(key)}")
+
+
+def check_vector(x, name: str) -> None:
+    """Validates a ``(3,)`` vector, finite when concrete."""
+    if np.shape(x) != (3,):
+        raise ValueError(f"{name} must have shape (3,); got {np.shape(x)}")
+    v = concrete(x)
+    if v is not None and not np.all(np.isfinite(v.astype(np.float64))):
+        raise ValueError(f"{name} contains NaN or infinite values")
+
+
+def check_positive(x, name: str) -> None:
+    """Validates a scalar, positive and finite when concrete."""
+    v = concrete(x)
+    if np.ndim(x) != 0:
+        raise ValueError(f"{name} must be a scalar; got shape {np.shape(x)}")
+    if v is not None and not (np.isfinite(float(v)) and float(v) > 0):
+        raise ValueError(f"{name} must be a positive finite number; got {float(v)}")

@@ -24,6 +24,18 @@ import jax.numpy as jnp
 from miil_jax import _checks, model
 from miil_jax.model import Params
 
+__all__ = [
+    "BetaPrior",
+    "check_prior",
+    "default_prior",
+    "em_step",
+    "fit",
+    "fit_traced",
+    "log_likelihood",
+    "log_prior",
+    "m_step",
+]
+
 
 class BetaPrior(NamedTuple):
     """Beta pseudo-counts for MAP-EM.
@@ -54,10 +66,6 @@ def default_prior() -> BetaPrior:
     )
 
 
-def _upper(K):
-    return jnp.triu(jnp.ones((K, K), bool), k=1)
-
-
 def log_likelihood(counts: jax.Array, params: Params) -> jax.Array:
     """Marginal log-likelihood ``sum_{i<j} log sum_h p(g_ij = h) p(D_ij | h)``.
 
@@ -67,7 +75,7 @@ def log_likelihood(counts: jax.Array, params: Params) -> jax.Array:
     ll = model.log_likelihoods(counts, params.theta)  # (K, K, 2)
     log_pi, log_1mpi = model.log_prob(params.pi)
     per_edge = jnp.logaddexp(ll[..., 1] + log_pi, ll[..., 0] + log_1mpi)
-    return jnp.sum(jnp.where(_upper(counts.shape[0]), per_edge, 0.0))
+    return jnp.sum(jnp.where(model.upper_triangle(counts.shape[0]), per_edge, 0.0))
 
 
 def log_prior(params: Params, prior: BetaPrior | None) -> jax.Array:
@@ -96,7 +104,7 @@ def m_step(counts: jax.Array, q: jax.Array, previous: Params, prior: BetaPrior |
       ``Params`` with ``theta[1, 0] >= theta[0, 0]`` (labels swapped if needed).
     """
     K = counts.shape[0]
-    upper = _upper(K).astype(q.dtype)
+    upper = model.upper_triangle(K).astype(q.dtype)
     w = jnp.stack([(1 - q) * upper, q * upper])  # (2, K, K) indexed [h]
     sums = jnp.einsum("hij,ijc->hc", w, counts)  # (2, 4): (n, N, m, M) weighted per h
     num = sums[:, 0::2]  # (2, 2) [h, c]: n, m
@@ -123,7 +131,6 @@ def em_step(counts: jax.Array, params: Params, prior: BetaPrior | None = None) -
     return m_step(counts, q, params, prior)
 
 
-@partial(jax.jit, static_argnames=("num_iters",))
 def fit_traced(counts, params, prior, num_iters: int, tol):
     """``fit`` without input checks, for use inside a caller's ``jit``/``vmap``."""
 
@@ -139,6 +146,11 @@ def fit_traced(counts, params, prior, num_iters: int, tol):
 
     init = (jnp.asarray(0), params, jnp.asarray(jnp.inf, params.pi.dtype))
     return jax.lax.while_loop(cond, body, init)[1]
+
+
+@partial(jax.jit, static_argnames=("num_iters",))
+def _fit_jit(counts, params, prior, num_iters, tol):
+    return fit_traced(counts, params, prior, num_iters, tol)
 
 
 def fit(
@@ -170,13 +182,14 @@ def fit(
         raise ValueError(f"tol must be >= 0; got {tol!r}")
     params = model.default_params() if params is None else model.as_params(params)
     if prior is not None:
-        _check_prior(prior)
+        check_prior(prior)
         prior = BetaPrior(*(jnp.asarray(x, params.pi.dtype) for x in prior))
     counts = jnp.asarray(counts, params.pi.dtype)
-    return fit_traced(counts, params, prior, int(num_iters), jnp.asarray(tol, params.pi.dtype))
+    return _fit_jit(counts, params, prior, int(num_iters), jnp.asarray(tol, params.pi.dtype))
 
 
-def _check_prior(prior: BetaPrior) -> None:
+def check_prior(prior: BetaPrior) -> None:
+    """Raises ``ValueError`` unless ``prior`` is a ``BetaPrior`` of the right shapes, pseudo-counts >= 1."""
     if not isinstance(prior, BetaPrior):
         raise ValueError(f"prior must be an em.BetaPrior or None; got {type(prior).__name__}")
     for name, shape in (("theta_a", (2, 2)), ("theta_b", (2, 2)), ("pi_a", ()), ("pi_b", ())):

@@ -1,6 +1,6 @@
-"""Exact EM over set partitions (MODEL-NOTES sections 4 and 6).
+"""Exact EM over set partitions (docs/model.md, sections 4 and 6).
 
-E-step: exact edge marginals ``p(g_ij = 1 | D)`` (``exact.posterior_summary``). M-step for
+E-step: exact edge marginals ``p(g_ij = 1 | D)`` (``exact_core.posterior_summary``). M-step for
 ``theta``: eq. 5 needs only edge marginals, so ``em.m_step`` is reused unchanged. M-step
 for the prior's ``pi`` under the restricted edge prior
 ``p(G | pi) = pi^s (1 - pi)^(E - s) / Z(pi)``, ``s = s(G)`` the number of same-object edges:
@@ -9,9 +9,11 @@ for the prior's ``pi`` under the restricted edge prior
 
 whose optimum matches moments, ``E_{p(G | pi)}[s] = S``; ``Z`` has no closed form but
 depends on a partition only through ``s``, so ``log Z`` is a log-sum-exp over ``E + 1``
-values (``exact_enum.same_edge_histogram``). ``Q`` is concave in ``logit(pi)``; it is
+values (``exact_enum.log_same_edge_histogram``). ``Q`` is concave in ``logit(pi)``; it is
 maximised by Adam (optax) on the logit. Under ``"uniform"`` and ``"crp"`` priors ``pi``
 is unused and kept.
+
+Imports ``exact_core`` and ``exact_enum`` only; ``exact`` re-exports ``fit``.
 """
 
 from __future__ import annotations
@@ -20,12 +22,14 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 
-from miil_jax import em, exact, model
-from miil_jax.exact_enum import partition_chunks, same_edge_histogram
+from miil_jax import em, model
+from miil_jax.exact_core import edges_to_matrix, posterior_summary, prepare_inputs
+from miil_jax.exact_enum import log_same_edge_histogram
 from miil_jax.model import Params
+
+__all__ = ["fit_restricted_pi", "em_step", "fit"]
 
 
 def _pi_objective(logit, expected_same, log_hist):
@@ -64,18 +68,16 @@ def fit_restricted_pi(expected_same, k: int, pi_init=0.5, *, num_steps: int = 30
     Returns:
       ``()`` fitted ``pi``.
     """
-    hist = same_edge_histogram(k)
-    log_hist = jnp.asarray(np.where(hist > 0, np.log(np.maximum(hist, 1.0)), -np.inf), jnp.float32)
+    log_hist = jnp.asarray(log_same_edge_histogram(k), jnp.float32)
     pi_init = jnp.clip(jnp.asarray(pi_init, jnp.float32), 1e-6, 1 - 1e-6)
     return _fit_pi(jnp.asarray(expected_same, jnp.float32), log_hist, pi_init, learning_rate, int(num_steps))
 
 
 def em_step(counts, params: Params, prior: str = "edge", *, alpha=1.0, theta_prior=None, pi_steps: int = 300):
     """One exact EM iteration: exact marginals, then ``em.m_step`` for theta and ``fit_restricted_pi``."""
-    k, counts, params, alpha = exact._prepare(counts, params, prior, alpha)
-    chunks, valid = partition_chunks(k, exact.marginal_chunk(k))
-    q_edges = exact._summary_jit(chunks, valid, counts, params, alpha, prior)[0]
-    new = em.m_step(counts, exact._to_matrix(q_edges, k), params, theta_prior)
+    k, counts, params, alpha = prepare_inputs(counts, params, prior, alpha)
+    q_edges = posterior_summary(counts, params, prior, alpha=alpha).q
+    new = em.m_step(counts, edges_to_matrix(q_edges, k), params, theta_prior)
     pi = params.pi
     if prior == "edge":
         pi = fit_restricted_pi(jnp.sum(q_edges), k, params.pi, num_steps=pi_steps).astype(params.pi.dtype)

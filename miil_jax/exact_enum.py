@@ -1,4 +1,4 @@
-"""Enumeration of set partitions as restricted growth strings (MODEL-NOTES section 6).
+"""Enumeration of set partitions as restricted growth strings (docs/model.md, section 6).
 
 A partition of ``k`` segments is stored as a restricted growth string (RGS): labels
 ``a_0 ... a_{k-1}`` with ``a_0 = 0`` and ``a_i <= 1 + max(a_0 ... a_{i-1})``. Every
@@ -12,6 +12,9 @@ built level by level: each row of length ``i`` is followed by its ``max + 2`` ch
 
 The table is cached (``int8``, read-only; 51 MB at k = 12). ``MAX_K = 12`` is the
 largest supported size; larger ``k`` raises ``ValueError`` naming the memory needed.
+
+NumPy only (plus the device copy of ``partition_chunks``); the bottom of the import order
+``exact_enum <- exact_core <- exact_em <- exact``.
 """
 
 from __future__ import annotations
@@ -20,6 +23,19 @@ import functools
 
 import jax.numpy as jnp
 import numpy as np
+
+__all__ = [
+    "MAX_K",
+    "bell_number",
+    "memory_estimate",
+    "set_partitions",
+    "edge_index",
+    "same_edge_histogram",
+    "log_same_edge_histogram",
+    "default_chunk",
+    "partition_chunks",
+    "clear_caches",
+]
 
 MAX_K = 12
 
@@ -111,6 +127,19 @@ def same_edge_histogram(k: int) -> np.ndarray:
     return hist
 
 
+@functools.cache
+def log_same_edge_histogram(k: int) -> np.ndarray:
+    """``(E + 1,)`` float64 ``log same_edge_histogram(k)``, ``-inf`` where no partition has ``s`` edges.
+
+    Read-only, cached; the table behind ``exact.log_edge_prior_normaliser`` and the ``pi``
+    update of ``exact_em.fit_restricted_pi``.
+    """
+    hist = same_edge_histogram(k)
+    log_hist = np.where(hist > 0, np.log(np.maximum(hist, 1.0)), -np.inf)
+    log_hist.setflags(write=False)
+    return log_hist
+
+
 def default_chunk(k: int, width: int, budget: int = 2**22) -> int:
     """Partitions per chunk so that a ``(chunk, width)`` float array has about ``budget`` entries."""
     return int(max(1, min(bell_number(k), budget // max(1, width))))
@@ -129,3 +158,9 @@ def partition_chunks(k: int, chunk: int):
     padded[:b] = labels
     valid = np.arange(n * chunk) < b
     return jnp.asarray(padded.reshape(n, chunk, k)), jnp.asarray(valid.reshape(n, chunk))
+
+
+def clear_caches() -> None:
+    """Drops every cached table (host labels, histograms, device chunks), e.g. to time a cold start."""
+    for cached in (_enumerate, same_edge_histogram, log_same_edge_histogram, partition_chunks):
+        cached.cache_clear()

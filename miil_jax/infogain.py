@@ -28,6 +28,16 @@ import jax.numpy as jnp
 from miil_jax import _checks, model
 from miil_jax.model import Params
 
+__all__ = [
+    "bernoulli_kl_logits",
+    "expected_info_gain",
+    "expected_info_gain_mc",
+    "expected_info_gain_mc_traced",
+    "expected_info_gain_traced",
+    "info_gain_terms",
+    "move_probabilities",
+]
+
 
 def bernoulli_kl_logits(new_logit: jax.Array, old_logit: jax.Array) -> jax.Array:
     """``KL(Bern(sigmoid(a)) || Bern(sigmoid(b)))`` in nats, stable for any finite logits."""
@@ -72,7 +82,7 @@ def info_gain_terms(counts: jax.Array, params: Params):
     return r, p1, p0, a, b_
 
 
-def info_gain_traced(counts, params, precision="highest"):
+def expected_info_gain_traced(counts, params, precision="highest"):
     """``expected_info_gain`` without input checks, for use inside a caller's ``jit``."""
     r, p1, p0, a, b = info_gain_terms(counts, params)
     pushed = jnp.sum(r * p1 + (1 - r) * p0, axis=1)
@@ -90,8 +100,8 @@ def info_gain_traced(counts, params, precision="highest"):
 
 
 @partial(jax.jit, static_argnames=("precision",))
-def _info_gain_jit(counts, params, precision):
-    return info_gain_traced(counts, params, precision)
+def _expected_info_gain_jit(counts, params, precision):
+    return expected_info_gain_traced(counts, params, precision)
 
 
 def expected_info_gain(counts: jax.Array, params: Params, *, precision: str = "highest") -> jax.Array:
@@ -110,11 +120,11 @@ def expected_info_gain(counts: jax.Array, params: Params, *, precision: str = "h
     params = model.as_params(params)
     if precision not in ("highest", "high", "default"):
         raise ValueError(f"precision must be 'highest', 'high' or 'default'; got {precision!r}")
-    return _info_gain_jit(jnp.asarray(counts, params.pi.dtype), params, precision)
+    return _expected_info_gain_jit(jnp.asarray(counts, params.pi.dtype), params, precision)
 
 
-def sampled_info_gain(counts: jax.Array, params: Params, key: jax.Array, num_samples: int) -> jax.Array:
-    """The sampled estimate for every candidate, traceable core of ``expected_info_gain_mc``.
+def expected_info_gain_mc_traced(counts: jax.Array, params: Params, key: jax.Array, num_samples: int):
+    """``expected_info_gain_mc`` without input checks, for use inside a caller's ``jit``.
 
     For each candidate ``v``: draw ``o_i ~ Bern(r_vi)`` with ``o_v = 1``, apply the
     count update, recompute the edge posterior and sum the edge KLs; average over
@@ -124,13 +134,14 @@ def sampled_info_gain(counts: jax.Array, params: Params, key: jax.Array, num_sam
     q = jax.nn.sigmoid(model.log_odds(counts, params))
     r = move_probabilities(q, params.theta)
     old_logit = model.log_odds(counts, params)
-    upper = jnp.triu(jnp.ones((K, K), bool), k=1)
+    upper = model.upper_triangle(K)
 
     def one_candidate(v, key):
-        moved = jax.random.bernoulli(key, r[v], (num_samples, K)).at[:, v].set(True)
+        p = jnp.broadcast_to(r[v], (num_samples, K))
+        moved = jax.random.bernoulli(key, p, (num_samples, K)).at[:, v].set(True)
 
         def kl_sum(o):
-            new = counts + model.count_increments(v, o, K).astype(counts.dtype)
+            new = model.update_counts_traced(counts, v, o)
             kl = bernoulli_kl_logits(model.log_odds(new, params), old_logit)
             return jnp.sum(jnp.where(upper, kl, 0.0))
 
@@ -141,8 +152,8 @@ def sampled_info_gain(counts: jax.Array, params: Params, key: jax.Array, num_sam
 
 
 @partial(jax.jit, static_argnames=("num_samples",))
-def _sampled_jit(counts, params, key, num_samples):
-    return sampled_info_gain(counts, params, key, num_samples)
+def _expected_info_gain_mc_jit(counts, params, key, num_samples):
+    return expected_info_gain_mc_traced(counts, params, key, num_samples)
 
 
 def expected_info_gain_mc(counts: jax.Array, params: Params, key: jax.Array, num_samples: int) -> jax.Array:
@@ -162,4 +173,4 @@ def expected_info_gain_mc(counts: jax.Array, params: Params, key: jax.Array, num
     params = model.as_params(params)
     if int(num_samples) != num_samples or num_samples < 1:
         raise ValueError(f"num_samples must be a positive integer; got {num_samples!r}")
-    return _sampled_jit(jnp.asarray(counts, params.pi.dtype), params, key, int(num_samples))
+    return _expected_info_gain_mc_jit(jnp.asarray(counts, params.pi.dtype), params, key, int(num_samples))

@@ -23,6 +23,29 @@ import jax.numpy as jnp
 
 from miil_jax import _checks
 
+__all__ = [
+    "BIG_M_IDX",
+    "BIG_N_IDX",
+    "M_IDX",
+    "N_IDX",
+    "Params",
+    "as_params",
+    "average_edge_error",
+    "count_increments",
+    "default_params",
+    "edge_posterior",
+    "edge_posterior_traced",
+    "empty_counts",
+    "log_likelihoods",
+    "log_odds",
+    "log_odds_weights",
+    "log_prob",
+    "same_object",
+    "update_counts",
+    "update_counts_traced",
+    "upper_triangle",
+]
+
 N_IDX, BIG_N_IDX, M_IDX, BIG_M_IDX = 0, 1, 2, 3  # layout of the last count axis
 
 
@@ -64,10 +87,11 @@ def empty_counts(K: int, dtype=jnp.float32) -> jax.Array:
 
 
 def count_increments(pushed, moved, K: int) -> jax.Array:
-    """Per-edge increments ``(K, K, 4)`` bool of one action (MODEL-NOTES section 2).
+    """Per-edge increments ``(K, K, 4)`` bool of one action (docs/model.md, section 2).
 
-    The traceable core of ``update_counts`` (no input checks): ``pushed`` an int32
-    scalar, ``moved`` ``(K,)`` bool.
+    What ``update_counts_traced`` adds to the counts, on its own for callers that need the
+    increments of many hypothetical outcomes (``exact``): ``pushed`` an int32 scalar,
+    ``moved`` ``(K,)`` bool. No input checks.
     """
     moved = moved.astype(bool)
     is_pushed = jnp.arange(K) == pushed
@@ -85,9 +109,14 @@ def count_increments(pushed, moved, K: int) -> jax.Array:
     return jnp.stack([d_n, d_big_n, d_m, d_big_m], axis=-1)
 
 
-@jax.jit
-def _update_counts(counts, pushed, moved):
+def update_counts_traced(counts: jax.Array, pushed, moved: jax.Array) -> jax.Array:
+    """``update_counts`` without input checks, for use inside a caller's ``jit``/``vmap``."""
     return counts + count_increments(pushed, moved, counts.shape[0]).astype(counts.dtype)
+
+
+@jax.jit
+def _update_counts_jit(counts, pushed, moved):
+    return update_counts_traced(counts, pushed, moved)
 
 
 def update_counts(counts: jax.Array, pushed, moved: jax.Array) -> jax.Array:
@@ -107,7 +136,7 @@ def update_counts(counts: jax.Array, pushed, moved: jax.Array) -> jax.Array:
     counts = jnp.asarray(counts)
     if not jnp.issubdtype(counts.dtype, jnp.floating):
         counts = counts.astype(jnp.result_type(float))
-    return _update_counts(counts, jnp.asarray(pushed, jnp.int32), jnp.asarray(moved))
+    return _update_counts_jit(counts, jnp.asarray(pushed, jnp.int32), jnp.asarray(moved))
 
 
 def log_prob(p):
@@ -129,7 +158,9 @@ def log_likelihoods(counts: jax.Array, theta: jax.Array) -> jax.Array:
     """
     log_t, log_1mt = log_prob(theta)  # (2, 2) each
     n, big_n, m, big_m = (counts[..., i, None] for i in range(4))
-    return n * log_t[:, 0] + (big_n - n) * log_1mt[:, 0] + m * log_t[:, 1] + (big_m - m) * log_1mt[:, 1]
+    per_h = (1,) * (counts.ndim - 1) + (2,)  # broadcast over the leading axes explicitly
+    lt, l1mt = log_t.T.reshape((2, *per_h)), log_1mt.T.reshape((2, *per_h))  # [c] -> (..., 2) by h
+    return n * lt[0] + (big_n - n) * l1mt[0] + m * lt[1] + (big_m - m) * l1mt[1]
 
 
 def log_odds_weights(params: Params) -> tuple[jax.Array, jax.Array]:
@@ -152,10 +183,15 @@ def log_odds(counts: jax.Array, params: Params) -> jax.Array:
     return counts @ w + b
 
 
-@jax.jit
-def _edge_posterior(counts, params):
+def edge_posterior_traced(counts: jax.Array, params: Params) -> jax.Array:
+    """``edge_posterior`` without input checks, for use inside a caller's ``jit``/``vmap``."""
     q = jax.nn.sigmoid(log_odds(counts, params))
     return jnp.where(jnp.eye(counts.shape[0], dtype=bool), 1.0, q).astype(q.dtype)
+
+
+@jax.jit
+def _edge_posterior_jit(counts, params):
+    return edge_posterior_traced(counts, params)
 
 
 def edge_posterior(counts: jax.Array, params: Params) -> jax.Array:
@@ -172,7 +208,7 @@ def edge_posterior(counts: jax.Array, params: Params) -> jax.Array:
       ``(K, K)`` symmetric, diagonal 1.
     """
     _checks.check_counts(counts)
-    return _edge_posterior(jnp.asarray(counts, jnp.result_type(float)), as_params(params))
+    return _edge_posterior_jit(jnp.asarray(counts, jnp.result_type(float)), as_params(params))
 
 
 def average_edge_error(q: jax.Array, same_object: jax.Array, valid=None) -> jax.Array:
@@ -184,12 +220,16 @@ def average_edge_error(q: jax.Array, same_object: jax.Array, valid=None) -> jax.
       valid: optional ``(K,)`` bool; edges touching an invalid segment are left out
         (the paper excludes empty or mixed segments).
     """
-    K = q.shape[0]
-    upper = jnp.triu(jnp.ones((K, K), bool), k=1)
+    upper = upper_triangle(q.shape[0])
     if valid is not None:
         upper = upper & valid[:, None] & valid[None, :]
     err = jnp.abs(same_object.astype(q.dtype) - q)
     return jnp.sum(jnp.where(upper, err, 0.0)) / jnp.maximum(jnp.sum(upper), 1)
+
+
+def upper_triangle(K: int) -> jax.Array:
+    """``(K, K)`` bool mask of the edges ``i < j`` (each edge once)."""
+    return jnp.triu(jnp.ones((K, K), bool), k=1)
 
 
 def same_object(labels: jax.Array) -> jax.Array:

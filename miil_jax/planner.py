@@ -13,6 +13,7 @@ leading axis, and the drivers (``sims``, ``hw``) jit them. Nothing here knows wh
 
 from __future__ import annotations
 
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -20,6 +21,21 @@ import jax.numpy as jnp
 
 from miil_jax import _checks, em, infogain, model
 from miil_jax.model import Params
+
+__all__ = [
+    "POLICIES",
+    "PlannerState",
+    "choose",
+    "choose_random",
+    "init",
+    "observe",
+    "observe_traced",
+    "posterior",
+    "scores",
+    "select",
+    "select_traced",
+    "success_probability",
+]
 
 POLICIES = ("informed", "random")
 
@@ -77,7 +93,7 @@ def choose_random(key: jax.Array, feasible: jax.Array) -> jax.Array:
 
 def scores(state: PlannerState) -> jax.Array:
     """``(K,)`` expected information gain of every push under the current estimate."""
-    return infogain.info_gain_traced(state.counts, state.params, "highest")
+    return infogain.expected_info_gain_traced(state.counts, state.params, "highest")
 
 
 def success_probability(state: PlannerState, strength: float = 2.0) -> jax.Array:
@@ -110,7 +126,9 @@ def select_traced(
     return jnp.where(state.num_actions < warmup, random_pick, informed_pick)
 
 
-_select_jit = jax.jit(select_traced, static_argnames=("policy", "warmup", "success_weighted"))
+@partial(jax.jit, static_argnames=("policy", "warmup", "success_weighted"))
+def _select_jit(state, key, feasible, policy, warmup, success_weighted):
+    return select_traced(state, key, feasible, policy, warmup, success_weighted)
 
 
 def select(
@@ -160,9 +178,7 @@ def observe_traced(
     state, pushed, moved, prior=None, num_iters: int = 100, tol: float = 1e-6, warm_start: bool = False
 ):
     """``observe`` without input checks, for use inside a caller's ``jit``."""
-    counts = state.counts + model.count_increments(pushed, moved, state.counts.shape[0]).astype(
-        state.counts.dtype
-    )
+    counts = model.update_counts_traced(state.counts, pushed, moved)
     start = state.params if warm_start else state.em_start
     params = em.fit_traced(counts, start, prior, num_iters, jnp.asarray(tol, state.params.pi.dtype))
     outcome = jnp.stack([jnp.ones((), bool), jnp.asarray(moved, bool)[pushed]]).astype(state.pushes.dtype)
@@ -170,7 +186,9 @@ def observe_traced(
     return state._replace(counts=counts, params=params, num_actions=state.num_actions + 1, pushes=pushes)
 
 
-_observe_jit = jax.jit(observe_traced, static_argnames=("num_iters", "warm_start"))
+@partial(jax.jit, static_argnames=("num_iters", "warm_start"))
+def _observe_jit(state, pushed, moved, prior, num_iters, tol, warm_start):
+    return observe_traced(state, pushed, moved, prior, num_iters, tol, warm_start)
 
 
 def observe(
@@ -197,7 +215,7 @@ def observe(
     _checks.check_mask(moved, K, "moved")
     model.as_params(state.params)
     if prior is not None:
-        em._check_prior(prior)
+        em.check_prior(prior)
     return _observe_jit(
         state,
         jnp.asarray(pushed, jnp.int32),
@@ -209,6 +227,12 @@ def observe(
     )
 
 
+@jax.jit
+def _posterior_jit(counts, params):
+    return model.edge_posterior_traced(counts, params)
+
+
 def posterior(state: PlannerState) -> jax.Array:
-    """``(K, K)`` edge posterior ``q`` of the current state."""
-    return model._edge_posterior(state.counts, state.params)
+    """``(K, K)`` edge posterior ``q`` of the current state (traceable; its inputs were checked
+    when the state was built by ``init`` and ``observe``)."""
+    return _posterior_jit(state.counts, state.params)

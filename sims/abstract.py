@@ -18,6 +18,15 @@ import numpy as np
 
 from miil_jax import em, model, planner
 
+__all__ = [
+    "StudyConfig",
+    "run_study",
+    "sample_scene",
+    "sample_stuck",
+    "simulate_push",
+    "validate_config",
+]
+
 
 class StudyConfig(NamedTuple):
     trials: int = 100

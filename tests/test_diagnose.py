@@ -1,4 +1,4 @@
-"""sims.physics.diagnose on small hand-made study arrays (no physics, no compilation of the loop)."""
+"""studies.diagnose on small hand-made study arrays (no physics, no compilation of the loop)."""
 
 import json
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from miil_jax import model, planner
-from sims.physics import diagnose
+from studies import diagnose
 
 K, A = 4, 3
 
@@ -116,7 +116,7 @@ def test_cli_writes_json_and_rejects_old_files(tmp_path, capsys):
 
 
 def test_miil_diagnose_command(tmp_path, capsys):
-    from miil_jax import cli
+    from studies import cli
 
     np.savez(tmp_path / "curves.npz", **_data())
     assert cli.main(["diagnose", str(tmp_path)]) == 0

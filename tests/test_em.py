@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import random_counts, random_params
+from oracles import random_counts, random_params
 
 from miil_jax import em, model
 from miil_jax.model import Params

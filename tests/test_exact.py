@@ -1,10 +1,10 @@
-"""Exact inference over set partitions against brute-force Python oracles (MODEL-NOTES section 6).
+"""Exact inference over set partitions against brute-force Python oracles (docs/model.md, section 6).
 
 Oracles are plain float64 loops over partitions (generated recursively, independently
 of the restricted-growth-string enumeration) and over outcomes, with their own count
 update. The library runs in float32: marginals are compared with ``atol = 2e-5`` and
 gains with ``rtol = 1e-4``. Justification: each partition's log weight is a sum of
-non-positive terms (the shifted form in ``exact.py``), so its float32 relative error is
+non-positive terms (the shifted form in ``exact_core.py``), so its float32 relative error is
 about ``E * 6e-8``; for log weights of magnitude <= 20 the weights are off by
 < 1e-4 relative in the worst case and far less for the partitions that dominate. The gain
 is computed relative to the MAP partition, so its error is absolute, ~3e-7 (measured:
@@ -14,16 +14,18 @@ marginals <= 3e-7 absolute, gains <= 3e-7 absolute, i.e. <= 6e-5 relative on gai
 
 from __future__ import annotations
 
+import ast
 import itertools
 import math
+import pathlib
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from miil_jax import exact, exact_em, model
-from miil_jax.exact_enum import bell_number, same_edge_histogram, set_partitions
+from miil_jax import exact, exact_core, exact_em, exact_enum, model
+from miil_jax.exact_enum import bell_number, log_same_edge_histogram, same_edge_histogram, set_partitions
 
 BELL = [1, 2, 5, 15, 52, 203, 877, 4140, 21147, 115975, 678570, 4213597]
 PARAMS = model.Params(jnp.asarray([[0.2, 0.35], [0.85, 0.6]], jnp.float32), jnp.asarray(0.35, jnp.float32))
@@ -52,7 +54,7 @@ def block_of(part, k):
 
 
 def update_brute(c, v, o):
-    """MODEL-NOTES section 2 as a loop; c is a dict (i, j) -> [n, N, m, M], i < j."""
+    """docs/model.md, section 2 as a loop; c is a dict (i, j) -> [n, N, m, M], i < j."""
     c = {e: list(x) for e, x in c.items()}
     k = len(o)
     for i, j in itertools.combinations(range(k), 2):
@@ -171,6 +173,10 @@ def test_partition_counts_are_bell_numbers_valid_and_unique():
         keys = labels.astype(np.int64) @ (k + 1) ** np.arange(k - 1, -1, -1)
         assert np.all(np.diff(keys) > 0)
     assert same_edge_histogram(6).sum() == BELL[5]
+    for k in (1, 2, 5, 8):
+        hist, log_hist = same_edge_histogram(k), log_same_edge_histogram(k)
+        assert log_hist is log_same_edge_histogram(k) and not log_hist.flags.writeable
+        np.testing.assert_array_equal(log_hist, np.where(hist > 0, np.log(np.maximum(hist, 1.0)), -np.inf))
 
 
 def test_enumeration_rejects_large_k_naming_memory():
@@ -192,6 +198,29 @@ def test_bad_inputs():
         exact.expected_info_gain(np.zeros((4, 4, 3)), PARAMS)
     with pytest.raises(ValueError, match="labels"):
         exact.partition_log_prob(np.zeros(3, int), counts, PARAMS)
+
+
+def test_posterior_summary_rejects_bad_prior_and_matches_traced_core():
+    counts = np.zeros((4, 4, 4), np.float32)
+    with pytest.raises(ValueError, match="prior must be one of"):
+        exact.posterior_summary(counts, PARAMS, prior="dirichlet")
+    with pytest.raises(ValueError, match="alpha"):
+        exact.posterior_summary(counts, PARAMS, prior="crp", alpha=-1.0)
+    _, arr = random_counts(4, 12, 4)
+    summary = exact.posterior_summary(arr, PARAMS, chunk_size=4)
+    assert isinstance(summary, exact.PosteriorSummary)
+    assert summary.q.shape == (6,) and summary.log_norm.shape == summary.best_score.shape == ()
+    assert summary.best_labels.shape == (4,) and summary.best_labels.dtype == jnp.int32
+    chunks, valid = exact_enum.partition_chunks(4, 4)
+    alpha = jnp.asarray(1.0, jnp.float32)
+    traced = jax.jit(exact.posterior_summary_traced, static_argnames=("prior",))(
+        chunks, valid, jnp.asarray(arr), PARAMS, alpha, "edge"
+    )
+    for got, want in zip(summary, traced, strict=True):
+        np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(
+        exact.edge_marginals(arr, PARAMS, chunk_size=4), exact_core.edges_to_matrix(summary.q, 4)
+    )
 
 
 # ----------------------------------------------------------------------------- against the oracle
@@ -313,3 +342,57 @@ def test_exact_em_does_not_decrease_marginal_likelihood():
     assert values[-1] > values[0] + 0.1
     fitted = exact.fit(arr, model.default_params(), num_iters=20)
     assert float(fitted.theta[1, 0]) > float(fitted.theta[0, 0])
+
+
+# ----------------------------------------------------------------------------- module structure
+
+EXACT_MODULES = ("exact_enum", "exact_core", "exact_em", "exact")
+PACKAGE_DIR = pathlib.Path(exact.__file__).parent
+
+
+def _imports(name):
+    """Modules ``miil_jax.<name>`` imports: ``{module: imported names}`` (``from miil_jax import x`` -> x)."""
+    tree = ast.parse((PACKAGE_DIR / f"{name}.py").read_text())
+    found = {}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for alias in node.names:
+                found.setdefault(alias.name, set())
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            if node.module == "miil_jax":
+                for alias in node.names:
+                    found.setdefault(f"miil_jax.{alias.name}", set())
+            else:
+                found.setdefault(node.module, set()).update(alias.name for alias in node.names)
+    return found, tree
+
+
+def test_exact_modules_import_in_one_direction_and_no_private_names():
+    for pos, name in enumerate(EXACT_MODULES):
+        found, tree = _imports(name)
+        later = {f"miil_jax.{m}" for m in EXACT_MODULES[pos:]}  # itself and every module above it
+        assert not later & set(found), (name, sorted(later & set(found)))
+        for module, names in found.items():
+            if module.startswith("miil_jax.exact"):
+                assert not any(n.startswith("_") for n in names), (name, module, names)
+        bound = {m.rsplit(".", 1)[1] for m in found if m.startswith("miil_jax.exact")}
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Attribute) and getattr(node.value, "id", None) in bound:
+                assert not node.attr.startswith("_"), (name, f"{node.value.id}.{node.attr}")
+    for name in ("exact_core", "exact_em", "exact_enum"):
+        assert "miil_jax.exact" not in _imports(name)[0], name
+
+
+def test_every_module_has_all_and_exact_keeps_its_names():
+    for module in (exact_enum, exact_core, exact_em, exact):
+        name = module.__name__
+        assert all(hasattr(module, n) for n in module.__all__), name
+        assert not any(n.startswith("_") for n in module.__all__), name
+    kept = [
+        "MAX_K", "PRIORS", "bell_number", "set_partitions", "edge_marginals", "expected_info_gain",
+        "map_partition", "partition_log_prob", "log_marginal_likelihood", "fit", "canonical_labels",
+        "marginal_chunk", "gain_chunk", "log_edge_prior_normaliser", "posterior_summary",
+        "posterior_summary_traced", "expected_info_gain_traced", "edge_weights", "PosteriorSummary",
+    ]  # fmt: skip
+    assert set(kept) <= set(exact.__all__)
+    assert exact.fit is exact_em.fit and exact.posterior_summary_traced is exact_core.posterior_summary_traced

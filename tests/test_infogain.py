@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import loop_info_gain_enumerate, loop_info_gain_per_edge, random_counts, random_params
+from oracles import loop_info_gain_enumerate, loop_info_gain_per_edge, random_counts, random_params
 
 from miil_jax import infogain, model
 from miil_jax.model import Params
@@ -80,9 +80,16 @@ def test_gain_vmap_matches_loop(rng):
         np.testing.assert_allclose(batched[b], infogain.expected_info_gain(counts[b], params), rtol=1e-6)
 
 
-def test_gain_does_not_recompile(rng):
-    params = random_params(rng)
-    infogain.expected_info_gain(random_counts(rng, 6), params)
-    size = infogain._info_gain_jit._cache_size()
-    infogain.expected_info_gain(random_counts(rng, 6), random_params(rng))
-    assert infogain._info_gain_jit._cache_size() == size
+def test_gain_does_not_recompile(rng, traced_at_most):
+    traced_at_most(infogain, "expected_info_gain_traced", 1)
+    infogain.expected_info_gain(random_counts(rng, 11), random_params(rng))  # K = 11: no other test's shape
+    infogain.expected_info_gain(random_counts(rng, 11), random_params(rng))
+    infogain.expected_info_gain(np.asarray(random_counts(rng, 11), np.float64), random_params(rng))
+
+
+def test_gain_compile_count_check_can_fail(rng, traced_at_most):
+    """The check above is not vacuous: a second shape is a second trace, and it is caught."""
+    traced_at_most(infogain, "expected_info_gain_traced", 1)
+    infogain.expected_info_gain(random_counts(rng, 13), random_params(rng))
+    with pytest.raises(AssertionError, match="traced"):
+        infogain.expected_info_gain(random_counts(rng, 14), random_params(rng))

@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import loop_edge_posterior, loop_update_counts, random_counts, random_params
+from oracles import loop_edge_posterior, loop_update_counts, random_counts, random_params
 
 from miil_jax import model
 from miil_jax.model import Params

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import miil_jax.perception as perception
-from miil_jax.perception.segment import oversegment_cloud
+from miil_jax.perception import segment
 from miil_jax.perception.synthetic import DEFAULT_BOXES, tabletop_scene
 
 LOWER = np.array([0.2, -0.45, -0.05], np.float32)
@@ -155,14 +156,36 @@ def test_shuffle_invariance(before):
     c = before["obs"].cloud
     perm = np.random.default_rng(7).permutation(MAX_POINTS)
     seg = before["seg"]
-    compiled = oversegment_cloud._cache_size()
+    compiled = segment._oversegment_jit._cache_size()
     shuffled = perception.oversegment(
         c.points[perm], c.colors[perm], K, jax.random.key(2), valid=c.valid[perm]
     )
     np.testing.assert_array_equal(np.asarray(shuffled.labels), np.asarray(seg.labels)[perm])
     np.testing.assert_allclose(np.asarray(shuffled.centers), np.asarray(seg.centers), atol=1e-5)
     np.testing.assert_array_equal(np.asarray(shuffled.counts), np.asarray(seg.counts))
-    assert oversegment_cloud._cache_size() == compiled  # same shapes: no recompilation
+    assert segment._oversegment_jit._cache_size() == compiled  # same shapes: no recompilation
+
+
+def _small_cloud(rng, n):
+    return rng.uniform(0, 0.3, (n, 3)).astype(np.float32), rng.uniform(0, 1, (n, 3)).astype(np.float32)
+
+
+def test_oversegment_compiles_once(monkeypatch):
+    """Two calls with the same shapes and static arguments trace the core once."""
+    chex.clear_trace_counter()
+    counted = jax.jit(
+        chex.assert_max_traces(segment.oversegment_traced, n=1),
+        static_argnames=("num_segments", "iterations"),
+    )
+    monkeypatch.setattr(segment, "_oversegment_jit", counted)
+    rng = np.random.default_rng(11)
+    first = perception.oversegment(*_small_cloud(rng, 64), 4, jax.random.key(0))
+    second = perception.oversegment(*_small_cloud(rng, 64), 4, jax.random.key(1), compactness=5.0)
+    assert first.labels.shape == second.labels.shape == (64,)
+    # The counter is live: a new shape traces again, and that fails.
+    with pytest.raises(AssertionError, match="traced > 1 times"):
+        perception.oversegment(*_small_cloud(rng, 65), 4, jax.random.key(0))
+    chex.clear_trace_counter()
 
 
 def test_downsampling_is_order_free(before):
@@ -408,6 +431,30 @@ def test_bad_arguments_raise(before):
         perception.observe_scene(
             c.points, c.colors, poses=np.eye(3), lower=LOWER, upper=UPPER, table_height=0.0
         )
+
+
+def test_movement_checks_its_inputs():
+    seg = _segmentation(centers=[[0.5, 0.0, 0.05], [0.5, 0.1, 0.05]], normals=[[0, 0, 1]] * 2)
+    shifted = seg._replace(centers=seg.centers + jnp.array([[0.0, 0.03, 0.0]]))
+    motion = perception.movement(seg, shifted)
+    reference = perception.movement_traced(seg, shifted)
+    for a, b in zip(motion, reference, strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(np.asarray(motion.moved), [True, True])
+    np.testing.assert_array_equal(np.asarray(perception.moved(seg, shifted)), np.asarray(motion.moved))
+    with pytest.raises(ValueError, match="previous must be a miil_jax.perception.Segmentation"):
+        perception.movement({"centers": np.zeros((2, 3))}, seg)
+    with pytest.raises(ValueError, match="current must be a miil_jax.perception.Segmentation"):
+        perception.movement(seg, (np.zeros((2, 3)),))
+    with pytest.raises(ValueError, match=r"previous.centers must have shape \(K, 3\)"):
+        perception.movement(seg._replace(centers=jnp.zeros((2, 2))), seg)
+    with pytest.raises(ValueError, match="previous has 2 segments but current has 1"):
+        perception.movement(seg, seg._replace(centers=seg.centers[:1]))
+    for bad in (0.0, -0.02, np.nan, np.inf):
+        with pytest.raises(ValueError, match="threshold must be a positive finite number"):
+            perception.movement(seg, shifted, bad)
+    with pytest.raises(ValueError, match="threshold must be a scalar"):
+        perception.movement(seg, shifted, np.full(2, 0.02))
 
 
 def test_voxel_overflow_warns(before):

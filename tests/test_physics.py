@@ -284,7 +284,7 @@ def test_camera_rejects_empty_image():
 
 def test_tiny_study_end_to_end(tmp_path):
     """`miil study --sim physics` (perception movement, the default) with 2 trials and 2 actions."""
-    from miil_jax import cli
+    from studies import cli
 
     argv = "study --sim physics --trials 2 --actions 2 --segments 8 --width 16 --height 12 --frames 1"
     argv = [*argv.split(), "--no-progress", "--out", str(tmp_path)]
@@ -320,13 +320,13 @@ def test_tiny_study_end_to_end(tmp_path):
 
 _SHARD_CHECK = """
 import jax, jax.numpy as jnp, numpy as np
-from sims.physics import study
-sharding, n = study._sharding()
+from sims.physics import batch
+sharding, n = batch.device_sharding()
 assert n == 2, n
 keys = jax.random.split(jax.random.key(0), 3)
-size = study.chunk_size(3, 0, n)
+size = batch.chunk_size(3, 0, n)
 assert size == 4, size
-padded = jax.device_put(study.pad_batch(keys, size), sharding)
+padded = jax.device_put(batch.pad_batch(keys, size), sharding)
 out = jax.jit(jax.vmap(lambda k: jax.random.uniform(k)), out_shardings=sharding)(padded)
 assert len(out.sharding.device_set) == 2
 shards = sorted(s.data.shape[0] for s in out.addressable_shards)
@@ -356,22 +356,22 @@ def test_trial_batch_is_padded_and_sharded_over_two_devices():
 
 
 def test_batch_chunks_and_padding():
-    from sims.physics import study
+    from sims.physics import batch
 
-    assert study.chunk_size(6, 0, 4) == 8
-    assert study.chunk_size(6, 4, 1) == 4
-    assert study.chunk_size(6, 3, 2) == 4
-    assert study.chunk_size(2, 16, 1) == 2
-    np.testing.assert_array_equal(study.pad_batch(np.arange(3), 5), [0, 1, 2, 0, 1])
+    assert batch.chunk_size(6, 0, 4) == 8
+    assert batch.chunk_size(6, 4, 1) == 4
+    assert batch.chunk_size(6, 3, 2) == 4
+    assert batch.chunk_size(2, 16, 1) == 2
+    np.testing.assert_array_equal(batch.pad_batch(np.arange(3), 5), [0, 1, 2, 0, 1])
     with pytest.raises(ValueError):
-        study.chunk_size(6, -1, 1)
+        batch.chunk_size(6, -1, 1)
     with pytest.raises(ValueError):
-        study.pad_batch(np.arange(3), 2)
+        batch.pad_batch(np.arange(3), 2)
 
 
 def test_chunks_cut_to_the_fewest_actions():
     """A --time-limit can leave a later chunk with fewer actions; every trial is then cut to them."""
-    from sims.physics import study
+    from sims.physics import batch
 
     def chunk(trials, actions, fill):
         return {
@@ -382,7 +382,7 @@ def test_chunks_cut_to_the_fewest_actions():
             "evaluated": np.ones((trials, 5), bool),
         }
 
-    result, done = study.combine_chunks([chunk(2, 4, 1.0), chunk(3, 2, 2.0)])
+    result, done = batch.combine_chunks([chunk(2, 4, 1.0), chunk(3, 2, 2.0)])
     assert done == 2
     assert result["errors"].shape == (5, 3) and result["moved"].shape == (5, 2, 5)
     assert result["evaluated"].shape == (5, 5) and result["unstable"].shape == (5,)
@@ -390,7 +390,7 @@ def test_chunks_cut_to_the_fewest_actions():
 
 
 def test_push_outcomes_per_policy():
-    from sims.physics import study
+    from studies import physics_metrics
 
     pushed = np.array([[0, 0, 1], [2, 1, 0]])  # trial 0 informed, trial 1 random
     moved = np.zeros((2, 3, 3), bool)
@@ -401,7 +401,7 @@ def test_push_outcomes_per_policy():
         "moved_truth": moved,
         "stopped": np.array([[True, True, False], [False, False, False]]),
     }
-    out = study.push_outcomes(result, 1)
+    out = physics_metrics.push_outcomes(result, 1)
     assert out["informed"]["stopped"] == pytest.approx(2 / 3)
     assert out["informed"]["pushed_segment_moved"] == pytest.approx(1 / 3)
     assert out["informed"]["same_segment_as_before"] == pytest.approx(1 / 2)
@@ -419,7 +419,7 @@ def test_tiny_study_on_two_devices_in_chunks(tmp_path):
 
     argv = "study --sim physics --trials 2 --actions 1 --segments 8 --width 16 --height 12 --frames 0"
     argv = [*argv.split(), "--batch", "2", "--no-progress", "--out", str(tmp_path)]
-    code = f"from miil_jax import cli; raise SystemExit(cli.main({argv!r}))"
+    code = f"from studies import cli; raise SystemExit(cli.main({argv!r}))"
     run = subprocess.run([sys.executable, "-c", code], env=_two_device_env(), capture_output=True, text=True)
     assert run.returncode == 0, run.stderr[-3000:]
     with open(tmp_path / "physics.json") as f:

@@ -34,7 +34,7 @@ def test_choose_honours_feasibility():
 
 
 def test_select_informed_is_argmax(rng):
-    from conftest import random_counts, random_params
+    from oracles import random_counts, random_params
 
     counts = jnp.asarray(random_counts(rng, 9))
     state = planner.init(9, random_params(rng))._replace(counts=counts)
@@ -47,7 +47,7 @@ def test_select_informed_is_argmax(rng):
 
 def test_warmup_uses_random_choices(rng):
     """During warm-up the choice is the random policy's; afterwards the informed one's."""
-    from conftest import random_counts, random_params
+    from oracles import random_counts, random_params
 
     state = planner.init(8, random_params(rng))._replace(counts=jnp.asarray(random_counts(rng, 8)))
     informed = int(planner.select(state, jax.random.PRNGKey(0)))
@@ -132,12 +132,18 @@ def test_jitted_step_does_not_recompile():
     state = step(state, jax.random.PRNGKey(1))
     state = step(state, jax.random.PRNGKey(2))
     assert len(traces) == 1
-    # The public entry points reuse their compiled cores too.
-    planner.observe(state, 0, np.ones(6, bool))
-    size = planner._observe_jit._cache_size()
-    planner.observe(state, 1, np.zeros(6, bool))
-    assert planner._observe_jit._cache_size() == size
     assert int(state.num_actions) == 3 and model.edge_posterior(state.counts, state.params).shape == (6, 6)
+
+
+def test_public_entry_points_compile_once(traced_at_most):
+    """``observe`` and ``select`` reuse their compiled cores whatever the values (and the Python
+    types) of their arguments."""
+    traced_at_most(planner, "observe_traced", 1)
+    traced_at_most(planner, "select_traced", 1)
+    state = planner.init(7)  # K = 7: no other test's shape
+    for step, (pushed, moved) in enumerate([(0, np.ones(7, bool)), (np.int64(3), [0, 1, 1, 0, 0, 0, 1])]):
+        state = planner.observe(state, pushed, jnp.asarray(moved, bool))
+        planner.select(state, jax.random.PRNGKey(step), feasible=np.arange(7) != step)
 
 
 def test_observe_records_push_outcomes_and_success_probability():

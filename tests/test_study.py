@@ -7,8 +7,8 @@ import sys
 import numpy as np
 import pytest
 
-from miil_jax import cli
-from sims import abstract, report
+from sims import abstract
+from studies import cli, report
 
 
 def test_sample_scene_gives_every_object_a_segment():
@@ -125,6 +125,6 @@ def test_actions_to_match():
 
 def test_help_explains_itself():
     res = subprocess.run(
-        [sys.executable, "-m", "miil_jax.cli", "study", "--help"], capture_output=True, text=True, check=True
+        [sys.executable, "-m", "studies.cli", "study", "--help"], capture_output=True, text=True, check=True
     )
     assert "--trials" in res.stdout and "--flip" in res.stdout and "informative" in res.stdout

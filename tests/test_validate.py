@@ -10,7 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from miil_jax import model, validate
+from miil_jax import model
+from studies import validate
 
 
 def _args(tmp_path, **over):

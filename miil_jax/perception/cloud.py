@@ -15,6 +15,21 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+__all__ = [
+    "Cloud",
+    "Downsampled",
+    "Plane",
+    "crop",
+    "fit_table_plane",
+    "make_cloud",
+    "merge",
+    "pose_matrix",
+    "remove_table",
+    "table_at_height",
+    "transform",
+    "voxel_downsample",
+]
+
 
 class Cloud(NamedTuple):
     """A point cloud with a validity mask; invalid rows are padding and carry no meaning."""
@@ -76,7 +91,7 @@ def transform(cloud: Cloud, pose) -> Cloud:
       The cloud in the robot frame (mask unchanged).
     """
     m = pose_matrix(pose).astype(cloud.points.dtype)
-    points = cloud.points @ m[:3, :3].T + m[:3, 3]
+    points = cloud.points @ m[:3, :3].T + m[None, :3, 3]
     return cloud._replace(points=jnp.where(cloud.valid[:, None], points, 0.0))
 
 
@@ -87,7 +102,8 @@ def merge(clouds: Cloud) -> Cloud:
 
 def crop(cloud: Cloud, lower, upper) -> Cloud:
     """Invalidates points outside the axis-aligned workspace box ``[lower, upper]`` (metres, (3,))."""
-    inside = jnp.all((cloud.points >= jnp.asarray(lower)) & (cloud.points <= jnp.asarray(upper)), -1)
+    lower, upper = jnp.asarray(lower)[None], jnp.asarray(upper)[None]
+    inside = jnp.all((cloud.points >= lower) & (cloud.points <= upper), -1)
     return cloud._replace(valid=cloud.valid & inside)
 
 
@@ -136,14 +152,14 @@ def fit_table_plane(
     normal = normal * jnp.where(normal[:, 2:3] < 0, -1.0, 1.0)
     height = jnp.sum(normal * a, -1)
     ok = (norm[:, 0] > 1e-9) & (normal[:, 2] >= jnp.cos(jnp.deg2rad(max_tilt_deg)))
-    dist = jnp.abs(pts @ normal.T - height)  # (S, H)
+    dist = jnp.abs(pts @ normal.T - height[None])  # (S, H)
     score = jnp.where(ok, jnp.sum(dist < threshold, 0), -1)
     best = jnp.argmax(score)
     inlier = dist[:, best] < threshold
     w = inlier.astype(dtype)
     count = jnp.maximum(jnp.sum(w), 1.0)
     centroid = jnp.sum(pts * w[:, None], 0) / count
-    d = (pts - centroid) * w[:, None]
+    d = (pts - centroid[None]) * w[:, None]
     _, vecs = jnp.linalg.eigh(d.T @ d)
     refined = vecs[:, 0] * jnp.where(vecs[2, 0] < 0, -1.0, 1.0)
     # Keep the three-point plane when the refit is degenerate (fewer than 3 inliers).
@@ -203,7 +219,7 @@ def voxel_downsample(cloud: Cloud, voxel_size: float, max_points: int) -> Downsa
     any_valid = jnp.any(cloud.valid)
     lo, hi = jnp.where(any_valid, lo, 0), jnp.where(any_valid, hi, 0)
     dims = jnp.maximum(hi - lo + 1, 1)
-    rel = jnp.clip(cell - lo, 0, dims - 1)
+    rel = jnp.clip(cell - lo[None], 0, (dims - 1)[None])
     key = rel[:, 0] + dims[0] * (rel[:, 1] + dims[1] * rel[:, 2])
     key = jnp.where(cloud.valid, key, big)  # invalid points sort last
     sorted_key, order = lax.sort((key, lax.iota(jnp.int32, num)), num_keys=1)

@@ -13,6 +13,8 @@ import numpy as np
 
 from miil_jax import _checks
 
+__all__ = ["D65_WHITE", "rgb_to_lab", "rgb_to_lab_traced", "srgb_to_linear"]
+
 # Linear sRGB to XYZ, D65 (IEC 61966-2-1; the rows sum to the D65 white below).
 _RGB_TO_XYZ = np.array(
     [
@@ -44,14 +46,15 @@ def _lab_f(t):
     return jnp.where(t > _DELTA**3, jnp.cbrt(jnp.maximum(t, _DELTA**3)), t / (3 * _DELTA**2) + 4.0 / 29.0)
 
 
-def lab_from_rgb(rgb):
+def rgb_to_lab_traced(rgb):
     """Traceable core of :func:`rgb_to_lab` (no input checks); values are clipped to [0, 1]."""
     rgb = jnp.asarray(rgb)
     if not jnp.issubdtype(rgb.dtype, jnp.floating):
         rgb = rgb.astype(jnp.float32)
     linear = srgb_to_linear(rgb)
     xyz = linear @ jnp.asarray(_RGB_TO_XYZ, rgb.dtype).T
-    f = _lab_f(xyz / jnp.asarray(D65_WHITE, rgb.dtype))
+    white = jnp.asarray(D65_WHITE, rgb.dtype).reshape((1,) * (xyz.ndim - 1) + (3,))
+    f = _lab_f(xyz / white)
     lightness = 116.0 * f[..., 1] - 16.0
     a = 500.0 * (f[..., 0] - f[..., 1])
     b = 200.0 * (f[..., 1] - f[..., 2])
@@ -88,4 +91,5 @@ def rgb_to_lab(rgb):
                 f"rgb must lie in [0, 1] (got values in [{v.min():g}, {v.max():g}]); "
                 "divide 8-bit colours by 255"
             )
-    return lab_from_rgb(rgb)
+    # Op by op, not through a jit of the core: fusing changes the last bits of the result.
+    return rgb_to_lab_traced(rgb)

@@ -14,8 +14,22 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from miil_jax.perception.segment import Segmentation
+from miil_jax._checks import check_positive
+from miil_jax.perception.segment import Segmentation, check_segmentation
+
+__all__ = [
+    "DEFAULT_APPROACH",
+    "DEFAULT_MOVE_THRESHOLD",
+    "DEFAULT_PUSH_LENGTH",
+    "Movement",
+    "Push",
+    "moved",
+    "movement",
+    "movement_traced",
+    "push_geometry",
+]
 
 DEFAULT_MOVE_THRESHOLD = 0.02  # metres
 DEFAULT_PUSH_LENGTH = 0.10  # metres
@@ -30,8 +44,10 @@ class Movement(NamedTuple):
     reliable: jax.Array  # (K,) bool reliable in both observations
 
 
-def movement(previous: Segmentation, current: Segmentation, threshold=DEFAULT_MOVE_THRESHOLD) -> Movement:
-    """Compares tracked centres; traceable, no input checks (see ``miil_jax.perception.moved``).
+def movement_traced(
+    previous: Segmentation, current: Segmentation, threshold=DEFAULT_MOVE_THRESHOLD
+) -> Movement:
+    """Traceable core of :func:`movement`: compares tracked centres, no input checks.
 
     Args:
       previous: segmentation before the action, ``K`` segments.
@@ -44,6 +60,41 @@ def movement(previous: Segmentation, current: Segmentation, threshold=DEFAULT_MO
     displacement = jnp.linalg.norm(current.centers - previous.centers, axis=-1)
     reliable = previous.reliable & current.reliable
     return Movement(reliable & (displacement > threshold), displacement, reliable)
+
+
+def movement(previous: Segmentation, current: Segmentation, threshold=DEFAULT_MOVE_THRESHOLD) -> Movement:
+    """Displacement, reliability and movement of the ``K`` tracked segments (section III-G).
+
+    A segment moved when it is reliable in both observations (at least ``min_points``
+    points) and its centre moved more than ``threshold`` metres.
+
+    Args:
+      previous: segmentation before the action, ``K`` segments.
+      current: the tracked segmentation after it (:func:`~miil_jax.perception.track`), same ``K``.
+      threshold: displacement in metres above which a segment moved; positive.
+
+    Returns:
+      A :class:`Movement`.
+
+    Raises:
+      ValueError: an argument is not a ``Segmentation``, the two have different ``K``, or
+        ``threshold`` is not a positive scalar.
+    """
+    k = check_segmentation(previous, "previous")
+    if check_segmentation(current, "current") != k:
+        raise ValueError(f"previous has {k} segments but current has {np.shape(current.centers)[0]}")
+    check_positive(threshold, "threshold")
+    # Op by op, not through a jit of the core: fusing changes the last bits of the displacement.
+    return movement_traced(previous, current, threshold)
+
+
+def moved(previous: Segmentation, current: Segmentation, threshold=DEFAULT_MOVE_THRESHOLD):
+    """``(K,)`` bool: segments whose centre moved more than ``threshold`` metres (section III-G).
+
+    Only reliable segments (at least ``min_points`` points in both observations) can be
+    reported as moved; see :func:`movement` for the displacement and the reliability flags.
+    """
+    return movement(previous, current, threshold).moved
 
 
 class Push(NamedTuple):
@@ -92,13 +143,13 @@ def push_geometry(
     """
     dtype = segmentation.centers.dtype
     up = jnp.asarray(up, dtype)
-    up = up / jnp.linalg.norm(up)
+    up = (up / jnp.linalg.norm(up))[None]  # (1, 3)
     contact = segmentation.centers
     n = segmentation.normals
     horizontal = n - jnp.sum(n * up, -1, keepdims=True) * up
     size = jnp.linalg.norm(horizontal, axis=-1, keepdims=True)
     along_normal = -horizontal / jnp.maximum(size, 1e-9)
-    away = contact - jnp.asarray(base, dtype)
+    away = contact - jnp.asarray(base, dtype)[None]
     away = away - jnp.sum(away * up, -1, keepdims=True) * up
     away_size = jnp.linalg.norm(away, axis=-1, keepdims=True)
     away = away / jnp.maximum(away_size, 1e-9)
@@ -107,7 +158,7 @@ def push_geometry(
     ok = defined | (fallback & (away_size[:, 0] > 1e-6))
     start = contact - approach * direction
     end = contact + length * direction
-    lo, hi = jnp.asarray(lower, dtype)[:2], jnp.asarray(upper, dtype)[:2]
+    lo, hi = jnp.asarray(lower, dtype)[None, :2], jnp.asarray(upper, dtype)[None, :2]
 
     def inside(p):
         return jnp.all((p[:, :2] >= lo) & (p[:, :2] <= hi), -1)

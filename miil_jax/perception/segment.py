@@ -16,15 +16,41 @@ per metre) and running plain k-means on ``(L*, a*, b*, w x, w y, w z)``.
 
 from __future__ import annotations
 
-import functools
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
-from miil_jax.perception.cloud import Cloud
-from miil_jax.perception.color import lab_from_rgb
+from miil_jax._checks import check_cloud, check_key, check_positive, check_vector
+from miil_jax.perception.cloud import Cloud, make_cloud
+from miil_jax.perception.color import rgb_to_lab_traced
+
+__all__ = [
+    "DEFAULT_COMPACTNESS",
+    "DEFAULT_ITERATIONS",
+    "DEFAULT_MIN_POINTS",
+    "DEFAULT_MOTION_BANDWIDTH",
+    "DEFAULT_SPACING",
+    "DEFAULT_TRACK_ITERATIONS",
+    "Segmentation",
+    "check_segmentation",
+    "kmeans_plus_plus",
+    "lloyd",
+    "oversegment",
+    "oversegment_traced",
+    "segment_statistics",
+    "track",
+    "track_traced",
+]
+
+DEFAULT_COMPACTNESS = 10.0  # SLIC's m, CIELAB units
+DEFAULT_SPACING = 0.05  # SLIC's S, metres: the intended segment size
+DEFAULT_ITERATIONS = 50  # Lloyd steps of a fresh over-segmentation: run it to convergence
+DEFAULT_TRACK_ITERATIONS = 5  # from the previous centres; more steps let unmoved centres drift
+DEFAULT_MIN_POINTS = 5
+DEFAULT_MOTION_BANDWIDTH = 20.0  # CIELAB units: 2 x compactness, one segment of the same colour
 
 
 class Segmentation(NamedTuple):
@@ -43,6 +69,16 @@ class Segmentation(NamedTuple):
     valid: jax.Array  # (K,) bool at least one point
     reliable: jax.Array  # (K,) bool at least ``min_points`` points
     spatial_weight: jax.Array  # () CIELAB units per metre, m / S, reused by tracking
+
+
+def check_segmentation(s, name: str) -> int:
+    """Validates a ``miil_jax.perception.Segmentation`` with ``(K, 3)`` centres; returns K."""
+    if not isinstance(s, Segmentation):
+        raise ValueError(f"{name} must be a miil_jax.perception.Segmentation; got {type(s).__name__}")
+    shape = np.shape(s.centers)
+    if len(shape) != 2 or shape[1] != 3:
+        raise ValueError(f"{name}.centers must have shape (K, 3); got {shape}")
+    return shape[0]
 
 
 def _mix(h):
@@ -101,7 +137,7 @@ def kmeans_plus_plus(features, valid, hashes, num_segments: int):
         pick = jnp.argmax(logits)
         ok = jnp.isfinite(logits[pick])
         center = features[pick]
-        dist = jnp.sum((features - center) ** 2, -1)
+        dist = jnp.sum((features - center[None]) ** 2, -1)
         d2 = jnp.where(ok, jnp.where(j == 0, dist, jnp.minimum(d2, dist)), d2)
         return centers.at[j].set(jnp.where(ok, center, 0.0)), active.at[j].set(ok), d2
 
@@ -153,12 +189,12 @@ def segment_statistics(cloud: Cloud, lab, labels, centers_feat, active, weight, 
     normal = vecs[..., 0]  # least-variance axis of a surface patch
     up = jnp.asarray(up, dtype)
     # Away from the table; a near-vertical face is turned towards the viewer when known.
-    toward = jnp.sum(normal * up, -1)
+    toward = jnp.sum(normal * up[None], -1)
     if viewpoint is not None:
-        view = jnp.sum(normal * (jnp.asarray(viewpoint, dtype) - centers), -1)
+        view = jnp.sum(normal * (jnp.asarray(viewpoint, dtype)[None] - centers), -1)
         toward = jnp.where(jnp.abs(toward) >= 0.5, toward, view)
     normal = normal * jnp.where(toward < 0, -1.0, 1.0)[:, None]
-    normal = jnp.where((counts >= 3)[:, None], normal, up)
+    normal = jnp.where((counts >= 3)[:, None], normal, up[None])
     full = jnp.where(labels < k, labels, -1)
     return Segmentation(
         labels=full,
@@ -174,13 +210,15 @@ def segment_statistics(cloud: Cloud, lab, labels, centers_feat, active, weight, 
 
 
 def _features(cloud: Cloud, weight):
-    lab = lab_from_rgb(cloud.colors)
+    lab = rgb_to_lab_traced(cloud.colors)
     return lab, jnp.concatenate([lab, cloud.points * weight], -1)
 
 
-@functools.partial(jax.jit, static_argnames=("num_segments", "iterations"))
-def oversegment_cloud(cloud, key, weight, min_points, up, viewpoint, *, num_segments, iterations):
-    """Traceable core of :func:`oversegment`: k-means++ seeds, then Lloyd steps."""
+def oversegment_traced(cloud, key, weight, min_points, up, viewpoint, *, num_segments, iterations):
+    """Traceable core of :func:`oversegment`: k-means++ seeds, then Lloyd steps.
+
+    ``weight`` is ``compactness / spacing``; ``num_segments`` and ``iterations`` must be static.
+    """
     weight = jnp.asarray(weight, cloud.points.dtype)
     lab, feats = _features(cloud, weight)
     hashes = _point_hashes(cloud.points, cloud.colors, key)
@@ -206,9 +244,16 @@ def _propagated_motion(start, centers, counts, weight, bandwidth):
     return jnp.where(total > 0, kernel @ shift / jnp.maximum(total, 1e-12), 0.0)
 
 
-@functools.partial(jax.jit, static_argnames=("iterations", "propagate"))
-def track_cloud(
-    cloud, previous: Segmentation, min_points, up, viewpoint, bandwidth=20.0, *, iterations, propagate=True
+def track_traced(
+    cloud,
+    previous: Segmentation,
+    min_points,
+    up,
+    viewpoint,
+    bandwidth=DEFAULT_MOTION_BANDWIDTH,
+    *,
+    iterations,
+    propagate=True,
 ):
     """Traceable core of :func:`track`: Lloyd steps started from ``previous``'s centres.
 
@@ -226,3 +271,129 @@ def track_cloud(
         moved_start = start.at[:, 3:].add(shift * weight)
         centers, labels = lloyd(feats, cloud.valid, moved_start, previous.active, iterations)
     return segment_statistics(cloud, lab, labels, centers, previous.active, weight, min_points, up, viewpoint)
+
+
+_oversegment_jit = jax.jit(oversegment_traced, static_argnames=("num_segments", "iterations"))
+_track_jit = jax.jit(track_traced, static_argnames=("iterations", "propagate"))
+
+
+def oversegment(
+    points,
+    colors,
+    num_segments: int,
+    key,
+    *,
+    valid=None,
+    compactness=DEFAULT_COMPACTNESS,
+    spacing=DEFAULT_SPACING,
+    iterations: int = DEFAULT_ITERATIONS,
+    min_points=DEFAULT_MIN_POINTS,
+    up=(0.0, 0.0, 1.0),
+    viewpoint=None,
+) -> Segmentation:
+    """Over-segments a cloud by k-means on CIELAB colour and position (section III-A).
+
+    Distance ``D^2 = |dLab|^2 + (compactness / spacing)^2 |dx|^2`` (SLIC's form in 3-D):
+    ``spacing`` metres cost as much as ``compactness`` CIELAB units. Seeds by k-means++
+    with noise hashed from each point's values and ``key``, so the result is the same for
+    any order of the points. Rows with NaN or infinite values, or ``valid`` False, are
+    ignored (label -1). When ``num_segments`` exceeds the number of distinct valid points,
+    the surplus segments are inactive and empty (documented masking, not an error).
+
+    Args:
+      points: ``(P, 3)`` positions in metres, robot frame.
+      colors: ``(P, 3)`` sRGB in [0, 1].
+      num_segments: ``K`` (static).
+      key: a ``jax.random`` key.
+      valid: optional ``(P,)`` bool mask.
+      compactness: SLIC's ``m``, CIELAB units.
+      spacing: SLIC's ``S``, metres.
+      iterations: Lloyd iterations (static).
+      min_points: fewest points of a *reliable* segment.
+      up: ``(3,)`` table normal, to orient segment normals.
+      viewpoint: optional ``(3,)`` camera position; near-vertical normals are turned to it.
+
+    Returns:
+      A :class:`Segmentation` with ``K`` segments.
+    """
+    check_cloud(points, colors, valid)
+    if not isinstance(num_segments, int | np.integer) or num_segments < 1:
+        raise ValueError(f"num_segments must be a positive integer; got {num_segments!r}")
+    if not isinstance(iterations, int | np.integer) or iterations < 0:
+        raise ValueError(f"iterations must be a non-negative integer; got {iterations!r}")
+    check_key(key)
+    check_positive(compactness, "compactness")
+    check_positive(spacing, "spacing")
+    check_vector(up, "up")
+    if viewpoint is not None:
+        check_vector(viewpoint, "viewpoint")
+    cloud = make_cloud(points, colors, valid)
+    weight = jnp.asarray(compactness, cloud.points.dtype) / jnp.asarray(spacing, cloud.points.dtype)
+    return _oversegment_jit(
+        cloud,
+        key,
+        weight,
+        min_points,
+        up,
+        viewpoint,
+        num_segments=int(num_segments),
+        iterations=int(iterations),
+    )
+
+
+def track(
+    points,
+    colors,
+    previous: Segmentation,
+    *,
+    valid=None,
+    iterations: int = DEFAULT_TRACK_ITERATIONS,
+    min_points=DEFAULT_MIN_POINTS,
+    up=(0.0, 0.0, 1.0),
+    viewpoint=None,
+    propagate: bool = True,
+    bandwidth=DEFAULT_MOTION_BANDWIDTH,
+) -> Segmentation:
+    """Clusters a new observation starting from ``previous``'s centres (section III-G).
+
+    Segment ``i`` of the result continues segment ``i`` of ``previous``; the colour/space
+    weight is ``previous.spatial_weight``. A segment that gets no points is empty
+    (``valid`` False, ``counts`` 0) and keeps its previous centre; it is never relabelled.
+
+    Plain k-means from the old centres loses segments when an object moves by more than
+    about half a segment: its trailing segments end up empty or half-way. With
+    ``propagate`` (default) a second run starts every centre shifted by the smoothed
+    displacement of its neighbours of similar colour and position from the first run
+    (Gaussian kernel of ``bandwidth`` in units of ``D``), so the segments of a pushed
+    object move together. Cost: twice the Lloyd steps.
+
+    Args:
+      points: ``(P, 3)`` metres; ``P`` may differ from the previous observation.
+      colors: ``(P, 3)`` sRGB in [0, 1].
+      previous: the previous :class:`Segmentation`.
+      valid, iterations, min_points, up, viewpoint: as in :func:`oversegment`.
+      propagate: run the second, motion-propagated pass (static).
+      bandwidth: kernel width of the propagation, CIELAB units (``D``).
+
+    Returns:
+      A :class:`Segmentation` with the same ``K``.
+    """
+    check_cloud(points, colors, valid)
+    check_segmentation(previous, "previous")
+    if not isinstance(iterations, int | np.integer) or iterations < 0:
+        raise ValueError(f"iterations must be a non-negative integer; got {iterations!r}")
+    check_vector(up, "up")
+    if viewpoint is not None:
+        check_vector(viewpoint, "viewpoint")
+    cloud = make_cloud(points, colors, valid)
+    check_positive(bandwidth, "bandwidth")
+    return _track_jit(
+        cloud,
+        previous,
+        min_points,
+        up,
+        viewpoint,
+        bandwidth,
+        iterations=int(iterations),
+        propagate=bool(propagate),
+    )

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+__all__ = ["DEFAULT_BOXES", "TABLE_COLOR", "tabletop_scene"]
+
 DEFAULT_BOXES = np.array(
     [
         # x, y, size x, size y, size z, r, g, b

@@ -22,6 +22,28 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+__all__ = [
+    "ASSET",
+    "JOINT_NAMES",
+    "NUM_JOINTS",
+    "REST_POSTURE",
+    "SPEED_LIMITS",
+    "ArmIndex",
+    "Chain",
+    "IKResult",
+    "PushPath",
+    "arm_chain",
+    "arm_index",
+    "forward_kinematics",
+    "full_precision",
+    "load_arm_model",
+    "plan_push",
+    "push_waypoints",
+    "set_arm",
+    "solve_ik",
+    "tool_pose",
+]
+
 ASSET = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "assets", "pa10.xml")
 NUM_JOINTS = 7
 JOINT_NAMES = tuple(f"joint{i}" for i in range(1, NUM_JOINTS + 1))

@@ -22,6 +22,18 @@ from mujoco import mjx
 
 from sims.physics import arm
 
+__all__ = [
+    "TOOL_TO_CAMERA",
+    "VISIBLE_GROUPS",
+    "CameraConfig",
+    "Image",
+    "camera_pose",
+    "pixel_rays",
+    "render",
+    "render_views",
+    "viewpoint_joints",
+]
+
 VISIBLE_GROUPS = (1, 0, 0, 0, 0, 0)  # table and objects only
 # Tool frame -> OpenCV camera frame: x_cam = tool y, y_cam = -tool x, z_cam = tool z.
 TOOL_TO_CAMERA = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])

@@ -24,7 +24,9 @@ import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
-from sims.physics import arm, scene
+from sims.physics import arm, camera, scene
+
+__all__ = ["EnvConfig", "PushEnv", "State", "default_config"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,6 +93,49 @@ class PushEnv:
         self.chain = arm.arm_chain(self.mj_model)
         self.index = self.info.arm
 
+    # -- what a loop needs from the scene ---------------------------------------------------
+    @property
+    def num_objects(self) -> int:
+        return self.info.num_objects
+
+    def plan(self, contact: jax.Array, direction: jax.Array) -> arm.PushPath:
+        """Joint waypoints of the push at `contact` (3,) along `direction` (3,) (`arm.plan_push`
+        from the rest posture, with this environment's push lengths and heights)."""
+        cfg = self.config
+        return arm.plan_push(
+            self.chain, jnp.asarray(arm.REST_POSTURE, jnp.float32), contact, direction, self.index,
+            pre_distance=cfg.pre_distance, push_distance=cfg.push_distance,
+            approach_height=cfg.approach_height, min_height=cfg.min_height, steps=cfg.push_waypoints,
+        )  # fmt: skip
+
+    def camera_poses(self, positions, look_at) -> jax.Array:
+        """(V, 4, 4) poses of the wrist camera at `positions` (V, 3) looking at `look_at` (3,);
+        raises `ValueError` naming the positions the arm cannot reach."""
+        view_q, reached = camera.viewpoint_joints(self.chain, self.index, positions, look_at)
+        if not reached.all():
+            missing = [v for v, r in zip(positions, reached, strict=True) if not r]
+            raise ValueError(f"camera viewpoints {missing} are not reachable")
+        return jax.vmap(lambda q: camera.camera_pose(self.chain, q))(jnp.asarray(view_q))
+
+    def render(self, state: State, poses: jax.Array, key: jax.Array, config: camera.CameraConfig):
+        """`camera.Image` of every pose (V, 4, 4) of the scene in `state` (ray casting)."""
+        model = scene.apply_params(self.model, state.params)
+        return camera.render_views(model, state.data, poses, key, self.info.geom_object, config)
+
+    def point_truth(self, images) -> tuple[jax.Array, jax.Array]:
+        """Ground truth of every pixel of `images` (flattened): its object (0 table, -1 none or arm)
+        and its part (-1 none), from the geom its ray hit."""
+        part = jnp.asarray(self.info.geom_part)[jnp.maximum(images.geom.reshape(-1), 0)]
+        return images.object.reshape(-1), part
+
+    def part_body(self, part: jax.Array) -> jax.Array:
+        """Body id carrying each part index in `part`."""
+        return jnp.asarray(self.info.part_body)[part]
+
+    @property
+    def num_parts(self) -> int:
+        return len(self.info.part_body)
+
     # -- playground interface ---------------------------------------------------------------
     @arm.full_precision
     def reset(self, key: jax.Array) -> State:
@@ -120,18 +165,7 @@ class PushEnv:
         """Executes the push `action` = [contact (3,), direction (3,)] and lets the scene settle."""
         cfg = self.config
         model = scene.apply_params(self.model, state.params)
-        path = arm.plan_push(
-            self.chain,
-            jnp.asarray(arm.REST_POSTURE, jnp.float32),
-            action[:3],
-            action[3:6],
-            self.index,
-            pre_distance=cfg.pre_distance,
-            push_distance=cfg.push_distance,
-            approach_height=cfg.approach_height,
-            min_height=cfg.min_height,
-            steps=cfg.push_waypoints,
-        )
+        path = self.plan(action[:3], action[3:6])
         data, metrics = self._execute(model, state.data, path)
         metrics["reached"] = path.reached
         metrics["unstable"] = metrics["unstable"] | state.metrics["unstable"]

@@ -15,6 +15,9 @@ Movement modes:
     bit is then flipped with probability ``flip`` (the abstract study's observation noise). This
     separates physics from perception errors.
 
+The perception-level step (observe, segment, candidate pushes, select, track, learn) is
+`miil_jax.episode`, the same one a real robot runs; this module adds the simulator around it: the
+scene and the arm (`PushEnv`), the camera, the ground truth, and the IK reachability of each push.
 `make_loop` returns `init(key) -> Carry` and `act(carry, informed) -> (Carry, Record)` for one trial;
 the study vmaps them over trials and jits them.
 """
@@ -26,37 +29,27 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from miil_jax import model as core
-from miil_jax import planner
-from miil_jax.perception import Segmentation, motion, observe_cloud, segment
+from miil_jax import episode, model, planner
+from miil_jax.perception import Push
 from sims.physics import arm, camera
 from sims.physics.env import PushEnv, State
 
+__all__ = ["Carry", "LoopConfig", "Record", "candidate_pushes", "make_loop", "segment_truth"]
+
 
 class LoopConfig(NamedTuple):
-    segments: int = 30
+    episode: episode.EpisodeConfig = episode.EpisodeConfig()  # perception and planning
     movement: str = "perception"  # or "truth"
     flip: float = 0.0  # truth mode only: probability of flipping each observed bit
-    move_threshold: float = 0.02  # m
     purity: float = 0.8  # a segment is mixed when its majority object has fewer points than this
-    voxel_size: float = 0.008  # m
-    max_points: int = 2048
-    compactness: float = 10.0
-    spacing: float = 0.04  # m
-    kmeans_iterations: int = 10
-    min_points: int = 5
     views: tuple = ((0.3, 0.0, 0.6), (0.35, -0.3, 0.5), (0.35, 0.3, 0.5))  # camera positions, m
     look_at: tuple = (0.6, 0.0, 0.03)
-    workspace_lower: tuple = (0.3, -0.45, -0.05)
-    workspace_upper: tuple = (0.95, 0.45, 0.4)
     camera: camera.CameraConfig = camera.CameraConfig()
-    success_weighted: bool = False  # informed: weight the gain by the push's estimated success
 
 
 class Carry(NamedTuple):
     state: State
-    segmentation: Segmentation
-    planner: planner.PlannerState
+    episode: episode.Episode  # the tracked segments and the planner
     g: jax.Array  # (K,) int32 ground-truth object of each segment
     evaluated: jax.Array  # (K,) bool segments counted in the error
     anchor_body: jax.Array  # (K,) int32 body carrying each segment (truth mode)
@@ -83,21 +76,9 @@ class Record(NamedTuple):
 def _observe(env: PushEnv, cfg: LoopConfig, state: State, poses, key):
     """Renders every viewpoint and reduces them to one table-free cloud."""
     k_cam, k_obs = jax.random.split(key)
-    model = _scene_model(env, state)
-    images = camera.render_views(model, state.data, poses, k_cam, env.info.geom_object, cfg.camera)
-    obs = observe_cloud(
-        images.points, images.colors, images.valid, poses,
-        jnp.asarray(cfg.workspace_lower), jnp.asarray(cfg.workspace_upper),
-        cfg.voxel_size, 0.0, 0.01, k_obs,
-        max_points=cfg.max_points, num_hypotheses=1, sample_size=1, known_table=True,
-    )  # fmt: skip
-    return images, obs
-
-
-def _scene_model(env, state):
-    from sims.physics import scene
-
-    return scene.apply_params(env.model, state.params)
+    images = env.render(state, poses, k_cam, cfg.camera)
+    views = episode.Views(images.points, images.colors, images.valid, poses)
+    return images, episode.observe(cfg.episode, views, k_obs)
 
 
 def segment_truth(env: PushEnv, cfg: LoopConfig, images, obs, labels):
@@ -106,114 +87,76 @@ def segment_truth(env: PushEnv, cfg: LoopConfig, images, obs, labels):
     Returns:
       g (K,) int32 object (0 = table), evaluated (K,) bool, part (K,) int32 majority part.
     """
-    k = cfg.segments
+    k = cfg.episode.segments
     row = obs.index.reshape(-1)
     seg = jnp.where(row >= 0, labels[jnp.maximum(row, 0)], -1)
     seg = jnp.where(seg >= 0, seg, k)  # k collects points outside any segment
-    objects = env.info.num_objects + 1
-    obj = jnp.clip(images.object.reshape(-1), 0, objects - 1)
+    objects = env.num_objects + 1
+    point_object, point_part = env.point_truth(images)
+    obj = jnp.clip(point_object, 0, objects - 1)
     hits = jax.ops.segment_sum(jax.nn.one_hot(obj, objects), seg, k + 1)[:k]  # (K, objects)
     total = hits.sum(1)
     g = jnp.argmax(hits, 1).astype(jnp.int32)
     pure = hits.max(1) >= cfg.purity * jnp.maximum(total, 1)
-    evaluated = (total >= cfg.min_points) & pure & (g > 0)
-    parts = len(env.info.part_body)
-    part_of_geom = jnp.asarray(env.info.geom_part)[jnp.maximum(images.geom.reshape(-1), 0)]
+    evaluated = (total >= cfg.episode.min_points) & pure & (g > 0)
     part_hits = jax.ops.segment_sum(
-        jax.nn.one_hot(part_of_geom, parts) * (part_of_geom >= 0)[:, None], seg, k + 1
+        jax.nn.one_hot(point_part, env.num_parts) * (point_part >= 0)[:, None], seg, k + 1
     )
     part = jnp.argmax(part_hits[:k], 1).astype(jnp.int32)
     return g, evaluated, part
 
 
-def push_reachable(env: PushEnv, push: motion.Push) -> jax.Array:
-    """(K,) bool: IK reaches every waypoint (approach, start, along the push) of each push."""
-    cfg = env.config
-    rest = jnp.asarray(arm.REST_POSTURE, jnp.float32)
-
-    def one(contact, direction):
-        return arm.plan_push(
-            env.chain, rest, contact, direction, env.index,
-            pre_distance=cfg.pre_distance, push_distance=cfg.push_distance,
-            approach_height=cfg.approach_height, min_height=cfg.min_height, steps=cfg.push_waypoints,
-        ).reached  # fmt: skip
-
-    return jax.vmap(one)(push.contact, push.direction)
-
-
-def candidate_pushes(env: PushEnv, cfg: LoopConfig, seg: Segmentation) -> tuple[motion.Push, jax.Array]:
-    """The push of every segment and its (K,) feasibility: inside the workspace and IK-reachable."""
-    push = motion.push_geometry(
-        seg, cfg.workspace_lower, cfg.workspace_upper,
-        length=env.config.push_distance, approach=env.config.pre_distance,
-    )  # fmt: skip
-    return push, push.feasible & push_reachable(env, push)
-
-
-def view_poses(env: PushEnv, cfg: LoopConfig) -> jax.Array:
-    """(V, 4, 4) camera poses of `cfg.views` looking at `cfg.look_at`; unreachable ones raise."""
-    view_q, reached = camera.viewpoint_joints(env.chain, env.index, cfg.views, cfg.look_at)
-    if not reached.all():
-        missing = [v for v, r in zip(cfg.views, reached, strict=True) if not r]
-        raise ValueError(f"camera viewpoints {missing} are not reachable")
-    return jax.vmap(lambda q: camera.camera_pose(env.chain, q))(jnp.asarray(view_q))
+def candidate_pushes(env: PushEnv, cfg: LoopConfig, ep: episode.Episode) -> tuple[Push, jax.Array]:
+    """The push of every segment and its (K,) feasibility: inside the workspace and IK-reachable
+    (every waypoint: approach, start and along the push)."""
+    push = episode.candidates(
+        cfg.episode, ep, length=env.config.push_distance, approach=env.config.pre_distance
+    )
+    reachable = jax.vmap(lambda c, d: env.plan(c, d).reached)(push.contact, push.direction)
+    return push, push.feasible & reachable
 
 
 def make_loop(env: PushEnv, cfg: LoopConfig):
     """Builds the traceable `init(key) -> Carry` and `act(carry, informed) -> (Carry, Record)`."""
     if cfg.movement not in ("perception", "truth"):
         raise ValueError(f"movement must be 'perception' or 'truth', got {cfg.movement!r}")
-    if cfg.segments < 2:
-        raise ValueError(f"segments must be >= 2, got {cfg.segments}")
+    if cfg.episode.segments < 2:
+        raise ValueError(f"segments must be >= 2, got {cfg.episode.segments}")
     if not 0.0 <= cfg.flip <= 1.0:
         raise ValueError(f"flip must be in [0, 1], got {cfg.flip}")
-    poses = view_poses(env, cfg)
-    viewpoint = jnp.mean(poses[:, :3, 3], 0)
-    up = jnp.array([0.0, 0.0, 1.0])
-    weight = cfg.compactness / cfg.spacing
-    k = cfg.segments
+    poses = env.camera_poses(cfg.views, cfg.look_at)
+    threshold = cfg.episode.move_threshold
 
     def body_frames(state):
         return state.data.xpos, state.data.xmat
 
-    def init(key):
+    def init(key, with_observation: bool = False):
+        """The trial's first state; `with_observation` also returns the camera images and the
+        merged cloud it was segmented from, `(carry, images, obs)`."""
         k_scene, k_obs, k_seg, k_loop = jax.random.split(key, 4)
         state = env.reset(k_scene)
         images, obs = _observe(env, cfg, state, poses, k_obs)
-        seg = segment.oversegment_cloud(
-            obs.cloud,
-            k_seg,
-            weight,
-            cfg.min_points,
-            up,
-            viewpoint,
-            num_segments=k,
-            iterations=cfg.kmeans_iterations,
-        )
+        ep = episode.begin(cfg.episode, obs, k_seg)
+        seg = ep.segmentation
         g, evaluated, part = segment_truth(env, cfg, images, obs, seg.labels)
-        body = jnp.asarray(env.info.part_body)[part]
+        body = env.part_body(part)
         xpos, xmat = body_frames(state)
         local = jnp.einsum("kji,kj->ki", xmat[body], seg.centers - xpos[body])
         normal_local = jnp.einsum("kji,kj->ki", xmat[body], seg.normals)
-        plan = planner.init(k)
-        return Carry(state, seg, plan, g, evaluated & seg.reliable, body, local, normal_local, k_loop)
+        carry = Carry(state, ep, g, evaluated & seg.reliable, body, local, normal_local, k_loop)
+        return (carry, images, obs) if with_observation else carry
 
     def error(carry):
-        q = planner.posterior(carry.planner)
-        return core.average_edge_error(q, core.same_object(carry.g), carry.evaluated)
+        q = planner.posterior(carry.episode.planner)
+        return model.average_edge_error(q, model.same_object(carry.g), carry.evaluated)
 
     def act(carry: Carry, informed):
         key, k_choose, k_obs, k_flip = jax.random.split(carry.key, 4)
-        seg = carry.segmentation
-        push, feasible = candidate_pushes(env, cfg, seg)
+        push, feasible = candidate_pushes(env, cfg, carry.episode)
         # If nothing is feasible (all segments lost), push any segment: the arm's IK then reports
         # the push as not reached and nothing moves; the trial goes on with an uninformative action.
         feasible = jnp.where(jnp.any(feasible), feasible, jnp.ones_like(feasible))
-        pick_informed = planner.select_traced(
-            carry.planner, k_choose, feasible, "informed", success_weighted=cfg.success_weighted
-        )
-        pick_random = planner.select_traced(carry.planner, k_choose, feasible, "random")
-        pushed = jnp.where(informed, pick_informed, pick_random).astype(jnp.int32)
+        pushed = episode.select(cfg.episode, carry.episode, k_choose, feasible, informed)
         action = jnp.concatenate([push.contact[pushed], push.direction[pushed]])
         state = env.step(carry.state, action)
 
@@ -224,27 +167,21 @@ def make_loop(env: PushEnv, cfg: LoopConfig):
             )
 
         world = anchors(state)
-        xmat = state.data.xmat
         # Ground-truth movement in both modes (perception mode reports its accuracy against it):
         # the point of the segment's part that carried its centre at the first observation.
         displacement_truth = jnp.linalg.norm(world - anchors(carry.state), axis=-1)
-        moved_truth = displacement_truth > cfg.move_threshold
+        moved_truth = displacement_truth > threshold
         if cfg.movement == "truth":
-            moved = moved_truth
-            flips = jax.random.uniform(k_flip, moved.shape) < cfg.flip
-            moved = moved ^ flips
-            normals = jnp.einsum("kij,kj->ki", xmat[carry.anchor_body], carry.normal_local)
-            new_seg = seg._replace(centers=world, normals=normals)
+            moved = moved_truth ^ (jax.random.uniform(k_flip, moved_truth.shape) < cfg.flip)
+            normals = jnp.einsum("kij,kj->ki", state.data.xmat[carry.anchor_body], carry.normal_local)
+            seg = carry.episode.segmentation._replace(centers=world, normals=normals)
+            ep = episode.learn(carry.episode, pushed, moved, seg)
             displacement, reliable = displacement_truth, jnp.ones_like(moved)
         else:
             _, obs = _observe(env, cfg, state, poses, k_obs)
-            new_seg = segment.track_cloud(
-                obs.cloud, seg, cfg.min_points, up, viewpoint, iterations=cfg.kmeans_iterations
-            )
-            observed = motion.movement(seg, new_seg, cfg.move_threshold)
-            moved, displacement, reliable = observed.moved, observed.displacement, observed.reliable
-        plan = planner.observe_traced(carry.planner, pushed, moved)
-        carry = carry._replace(state=state, segmentation=new_seg, planner=plan, key=key)
+            ep, seen = episode.update(cfg.episode, carry.episode, pushed, obs)
+            moved, displacement, reliable = seen.moved, seen.displacement, seen.reliable
+        carry = carry._replace(state=state, episode=ep, key=key)
         record = Record(
             error=error(carry),
             pushed=pushed,

@@ -26,6 +26,21 @@ import numpy as np
 
 from sims.physics import arm
 
+__all__ = [
+    "KINDS",
+    "KIND_ORDER",
+    "SLOT_SPACING",
+    "TABLE_COLOR",
+    "WORKSPACE_CENTER",
+    "SceneInfo",
+    "SceneParams",
+    "apply_params",
+    "make_scene",
+    "randomize",
+    "scene_xml",
+    "slot_positions",
+]
+
 # Part: (geom type, size, position in the object frame, colour slot, child-of-hinge flag).
 KINDS = {
     "stack": [

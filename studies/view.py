@@ -13,7 +13,10 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from miil_jax import episode
 from sims.physics import camera, env, loop
+
+__all__ = ["add_arguments", "run"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -35,21 +38,12 @@ def run(args: argparse.Namespace) -> dict:
         raise ValueError("--width and --height must be at least 4")
     env_obj = env.PushEnv(env.default_config(objects=args.objects))
     cfg = loop.LoopConfig(
-        segments=args.segments, camera=camera.CameraConfig(width=args.width, height=args.height)
+        episode=episode.EpisodeConfig(segments=args.segments),
+        camera=camera.CameraConfig(width=args.width, height=args.height),
     )
     init, _, _ = loop.make_loop(env_obj, cfg)
-
-    poses = loop.view_poses(env_obj, cfg)
-
-    def observe(key):
-        carry = init(key)
-        # The observation `init` segmented: the same key split as `loop.make_loop`'s init.
-        _, k_obs, _, _ = jax.random.split(key, 4)
-        images, obs = loop._observe(env_obj, cfg, carry.state, poses, k_obs)
-        return carry, images, obs
-
-    carry, images, obs = jax.jit(observe)(jax.random.key(args.seed))
-    labels = np.asarray(carry.segmentation.labels)
+    carry, images, obs = jax.jit(lambda key: init(key, with_observation=True))(jax.random.key(args.seed))
+    labels = np.asarray(carry.episode.segmentation.labels)
     row = np.asarray(obs.index).reshape(images.valid.shape)
     seg = np.where(row >= 0, labels[np.maximum(row, 0)], -1)
     shape = (args.height, args.width)
@@ -74,7 +68,7 @@ def run(args: argparse.Namespace) -> dict:
     plt.close(fig)
     info = {
         "png": str(out / "scene.png"),
-        "segments_valid": int(np.asarray(carry.segmentation.valid).sum()),
+        "segments_valid": int(np.asarray(carry.episode.segmentation.valid).sum()),
         "segments_evaluated": int(np.asarray(carry.evaluated).sum()),
     }
     print(info)

@@ -2,10 +2,10 @@
 
     miil diagnose results/study-physics                    # writes diagnosis.json there
     miil diagnose run-seed0 run-seed1 --out both.json      # pooled over studies
-    (or python -m sims.physics.diagnose ...)
+    (or python -m studies.diagnose ...)
 
-Reads the study's ``curves.npz`` (``pushed``, ``moved``, ``moved_truth``, ``reliable``,
-``objects``, ``evaluated``, ``unstable`` and the two error curves) and reports, per policy over
+Reads the study's ``curves.npz`` (``studies.curves``: ``pushed``, ``moved``, ``moved_truth``,
+``reliable``, ``objects``, ``evaluated``, ``unstable`` and the two error curves) and reports, per policy over
 the pairs the study kept (no unstable scene):
 
 - ``successes_per_trial``: pushes whose pushed segment was seen to move. Only those update the
@@ -45,22 +45,23 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from miil_jax import planner
+from miil_jax import model, planner
+from studies import curves
 
-NEEDED = ("pushed", "moved", "moved_truth", "unstable", "informed", "random")
-LABELS = ("reliable", "objects", "evaluated")  # ground truth per segment; older studies lack them
+__all__ = ["add_arguments", "combine", "diagnose", "error_after_successes", "load", "main", "replay", "run"]
+
+LABELS = curves.PHYSICS_LABELS  # ground truth per segment; older studies lack them
+NEEDED = ("pushed", "moved", "moved_truth", "unstable", *curves.ERRORS)  # names of curves.PHYSICS
 
 
 def load(results: Path) -> dict:
     """The arrays of ``results/curves.npz`` (``LABELS`` only where the study saved them)."""
-    path = Path(results) / "curves.npz"
-    if not path.exists():
-        raise FileNotFoundError(f"{path} not found: run `miil study --sim physics --out {results}` first")
-    with np.load(path) as f:
-        missing = [name for name in NEEDED if name not in f.files]
-        if missing:
-            raise ValueError(f"{path} lacks {', '.join(missing)}: not a physics study's curves.npz")
-        return {name: f[name] for name in (*NEEDED, *LABELS) if name in f.files}
+    try:
+        return curves.load(results, NEEDED, LABELS)
+    except FileNotFoundError as e:
+        raise FileNotFoundError(f"{e}: run `miil study --sim physics --out {results}` first") from None
+    except ValueError as e:
+        raise ValueError(f"{e}: not a physics study's curves.npz") from None
 
 
 def combine(datas: list[dict]) -> dict:
@@ -179,7 +180,7 @@ def _perception(moved, truth, pushed):
 def _final_error(q, objects, evaluated):
     K = q.shape[-1]
     g = objects[:, :, None] == objects[:, None, :]
-    valid = evaluated[:, :, None] & evaluated[:, None, :] & np.triu(np.ones((K, K), bool), 1)
+    valid = evaluated[:, :, None] & evaluated[:, None, :] & np.asarray(model.upper_triangle(K))
     err = np.abs(g - q)
     return {
         "all": float(np.mean([err[i][valid[i]].mean() for i in range(len(q)) if valid[i].any()])),
@@ -273,9 +274,9 @@ def run(args: argparse.Namespace) -> None:
 
 
 def main(argv=None) -> int:
-    """``python -m sims.physics.diagnose``; the same as ``miil diagnose``."""
+    """``python -m studies.diagnose``; the same as ``miil diagnose``."""
     parser = argparse.ArgumentParser(
-        prog="python -m sims.physics.diagnose",
+        prog="python -m studies.diagnose",
         description=__doc__.split("\n\n")[0] + " Writes diagnosis.json next to curves.npz.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )

@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import argparse
 
-from sims import abstract, report
+from sims import abstract
+from studies import curves, options, report
+
+__all__ = ["add_arguments", "config_from_args", "run"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -40,11 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="with --stuck: draw stuck segments one by one, or stuck objects (all their segments)",
     )
 
-    parser.add_argument(
-        "--success-weighted",
-        action="store_true",
-        help="informed policy: weight each push's gain by its estimated chance of moving the segment",
-    )
+    options.add_success_weighted(parser)
 
 
 def config_from_args(args: argparse.Namespace) -> abstract.StudyConfig:
@@ -70,7 +69,6 @@ def run(args: argparse.Namespace) -> dict:
     cfg = config_from_args(args)
     abstract.validate_config(cfg)
     result = abstract.run_study(cfg, progress=not args.no_progress)
-    extra = {k: v for k, v in result.items() if k not in report.POLICIES}
     return report.write_study_outputs(
         args.out,
         result,
@@ -81,5 +79,5 @@ def run(args: argparse.Namespace) -> dict:
             if cfg.stuck
             else ""
         ),
-        extra_arrays=extra,
+        extra_arrays={name: result[name] for name in curves.ABSTRACT},
     )

@@ -12,13 +12,34 @@ summary's headline to standard output.
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import sys
 import time
 
-SIMS = {"abstract": "sims.abstract_study", "physics": "sims.physics.study"}
-COMMANDS = {"validate": "miil_jax.validate", "view": "sims.physics.view", "diagnose": "sims.physics.diagnose"}
+__all__ = ["main"]
+
+# Command -> module of `studies`. Imported when the command runs (the physics ones need MuJoCo,
+# which a user of the abstract study may not have installed); the import contract in
+# pyproject.toml still sees these dependencies, since they are plain imports in `_module`.
+SIMS = ("abstract", "physics")
+COMMANDS = ("validate", "view", "diagnose")
+
+
+def _module(name: str):
+    """The `studies` module that runs `name` (a study or a command)."""
+    if name == "abstract":
+        from studies import abstract as module
+    elif name == "physics":
+        from studies import physics as module
+    elif name == "validate":
+        from studies import validate as module
+    elif name == "view":
+        from studies import view as module
+    elif name == "diagnose":
+        from studies import diagnose as module
+    else:
+        raise KeyError(name)
+    return module
 
 
 def _study_parser(sim: str) -> argparse.ArgumentParser:
@@ -45,7 +66,7 @@ def _study_parser(sim: str) -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=0, help="random seed (scenes, noise, tie-breaking)")
     parser.add_argument("--out", default=f"results/study-{sim}", help="output folder")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    importlib.import_module(SIMS[sim]).add_arguments(parser)
+    _module(sim).add_arguments(parser)
     return parser
 
 
@@ -81,9 +102,9 @@ def main(argv: list[str] | None = None) -> int:
         pre.add_argument("--sim", choices=sorted(SIMS), default="abstract")
         known, _ = pre.parse_known_args(rest)
         parser = _study_parser(known.sim)
-        module = importlib.import_module(SIMS[known.sim])
+        module = _module(known.sim)
     else:
-        module = importlib.import_module(COMMANDS[command])
+        module = _module(command)
         parser = argparse.ArgumentParser(
             prog=f"miil {command}",
             description=module.__doc__.strip().splitlines()[0],

@@ -15,7 +15,9 @@ from pathlib import Path
 import numpy as np
 from scipy import stats
 
-POLICIES = ("informed", "random")
+from miil_jax.planner import POLICIES
+
+__all__ = ["actions_to_match", "paired_ttest", "plot_curves", "summarise", "write_study_outputs"]
 
 
 def _finite(x):

@@ -1,4 +1,4 @@
-"""Validation study: the edge-independence approximation against exact inference (MODEL-NOTES section 6).
+"""Validation study: the edge-independence approximation against exact inference (docs/model.md, section 6).
 
 For each ``k`` from ``--min-k`` to ``--max-k`` and each trial, one scene
 (``sims.abstract.sample_scene``, ``--objects`` objects, default ``max(2, k // 2)``) is
@@ -45,6 +45,8 @@ from miil_jax import em, exact, infogain, model, planner
 from miil_jax.exact_enum import MAX_K, edge_index, partition_chunks
 from sims.abstract import sample_scene, simulate_push
 
+__all__ = ["SCORES", "add_arguments", "cheap_scores", "run", "summarise"]
+
 SCORES = ("approx", "mi_pushed", "entropy_pushed", "random")
 PLANNERS = ("approx", "exact")  # planner 0 pushes by the approximate score, planner 1 by the exact one
 
@@ -90,7 +92,7 @@ def cheap_scores(counts, params):
     """
     q = jax.nn.sigmoid(model.log_odds(counts, params))
     off = ~jnp.eye(counts.shape[0], dtype=bool)
-    r = q * params.theta[1, 0] + (1 - q) * params.theta[0, 0]
+    r = infogain.move_probabilities(q, params.theta)
     t = params.theta[:, 0]
     mi = _binary_entropy(r) - q * _binary_entropy(t[1]) - (1 - q) * _binary_entropy(t[0])
     ent = _binary_entropy(q)
@@ -101,14 +103,14 @@ def _measure_one(chunks, valid, counts, params, labels):
     k = counts.shape[0]
     i, j = edge_index(k)
     alpha = jnp.ones((), counts.dtype)
-    q_exact, log_norm, best, map_labels = exact.posterior_summary(
+    q_exact, log_norm, best, map_labels = exact.posterior_summary_traced(
         chunks, valid, counts, params, alpha, "edge"
     )
     q_approx = jax.nn.sigmoid(model.log_odds(counts, params))[i, j]
-    ig_exact = exact.info_gain_core(chunks, valid, counts, params, alpha, "edge")
-    ig_approx = infogain.info_gain_traced(counts, params, "highest")
+    ig_exact = exact.expected_info_gain_traced(chunks, valid, counts, params, alpha, "edge")
+    ig_approx = infogain.expected_info_gain_traced(counts, params, "highest")
     truth = (labels[i] == labels[j]).astype(counts.dtype)
-    a, b, shift = exact._edge_weights(counts, params, "edge")
+    a, b, shift = exact.edge_weights(counts, params, "edge")
     log_p_true = truth @ a + (1 - truth) @ b + shift - log_norm
     map_is_true = jnp.all(exact.canonical_labels(labels) == map_labels)
     scores = jnp.concatenate([ig_approx[None], cheap_scores(counts, params)])
@@ -132,11 +134,8 @@ def _measure(chunks, valid, counts, params, labels):
 @partial(jax.jit, static_argnames=("fit",))
 def _advance(counts, params, labels, pushed, key, flip, fit):
     """Simulates the pushes and updates counts (and params with ``fit == "em"``) of a batch."""
-    k = counts.shape[-2]
     moved = jax.vmap(simulate_push, in_axes=(0, 0, 0, None))(key, labels, pushed, flip)
-    counts = counts + jax.vmap(lambda v, o: model.count_increments(v, o, k))(pushed, moved).astype(
-        counts.dtype
-    )
+    counts = jax.vmap(model.update_counts_traced)(counts, pushed, moved)
     if fit == "em":
         params = jax.vmap(lambda c, p: em.fit_traced(c, p, em.default_prior(), 100, jnp.asarray(1e-6)))(
             counts, params

@@ -1,0 +1,154 @@
+"""Algorithm 1 at the level of perception, written once for every robot, simulated or real.
+
+``planner`` knows segments and counts; a robot sees point clouds. This module is the step in
+between, as pure functions over arrays (jit- and vmap-able; the caller jits):
+
+    obs = episode.observe(cfg, views, key)              # merge the views, crop, drop the table
+    ep = episode.begin(cfg, obs, key)                   # over-segment, planner.init
+    loop:
+        push = episode.candidates(cfg, ep, length=L, approach=A)   # a push per segment
+        feasible = push.feasible & reachable            # the caller's: IK (simulator), safety (robot)
+        pushed = episode.select(cfg, ep, key, feasible, informed)  # Algorithm 1, line 4
+        ... the caller executes push[pushed] and observes again ...
+        ep, seen = episode.update(cfg, ep, pushed, episode.observe(cfg, views, key))
+
+``update`` is ``track`` (the new cloud clustered from the old centres, docs/perception.md) then
+``learn`` (the count update and EM, docs/model.md, sections 2 and 4). A caller that knows the
+movement by other means (the simulator's ground truth) calls ``learn`` directly.
+
+What a push looks like (its length, how far before the contact it starts) and which pushes the
+arm can execute belong to whoever executes it, so they are arguments, not configuration.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from miil_jax import planner
+from miil_jax.perception import (
+    Movement,
+    Observation,
+    Push,
+    Segmentation,
+    movement_traced,
+    observe_scene_traced,
+    oversegment_traced,
+    push_geometry,
+    track_traced,
+)
+
+__all__ = [
+    "Episode",
+    "EpisodeConfig",
+    "Views",
+    "begin",
+    "candidates",
+    "learn",
+    "observe",
+    "select",
+    "track",
+    "update",
+]
+
+UP = (0.0, 0.0, 1.0)  # the table normal in the robot base frame
+
+
+class EpisodeConfig(NamedTuple):
+    """Perception and planning settings of one episode (lengths in metres, robot base frame)."""
+
+    segments: int = 30  # K
+    move_threshold: float = 0.02  # a segment moved when its centre moved further
+    voxel_size: float = 0.008
+    max_points: int = 2048  # rows of the downsampled cloud
+    compactness: float = 10.0  # SLIC's m, CIELAB units
+    spacing: float = 0.04  # SLIC's S: the intended segment size
+    kmeans_iterations: int = 10
+    min_points: int = 5  # fewest points of a reliable segment
+    workspace_lower: tuple = (0.3, -0.45, -0.05)
+    workspace_upper: tuple = (0.95, 0.45, 0.4)
+    table_height: float = 0.0  # the table plane z, known from calibration
+    table_margin: float = 0.01  # points less than this above the table are dropped
+    success_weighted: bool = False  # informed: weight the gain by the push's estimated success
+
+
+class Views(NamedTuple):
+    """What the camera saw from ``V`` viewpoints (``P`` pixels each)."""
+
+    points: jax.Array  # (V, P, 3) camera frame, metres; non-finite rows are holes
+    colors: jax.Array  # (V, P, 3) sRGB in [0, 1]
+    valid: jax.Array  # (V, P) bool
+    poses: jax.Array  # (V, 4, 4) camera-to-base transforms
+
+
+class Episode(NamedTuple):
+    """What the robot knows: the tracked segments and the planner's state."""
+
+    segmentation: Segmentation  # K segments in the base frame
+    planner: planner.PlannerState
+
+
+def observe(cfg: EpisodeConfig, views: Views, key: jax.Array) -> Observation:
+    """Merges the views into one table-free, downsampled cloud in the base frame (section III-A)."""
+    dtype = views.points.dtype
+    return observe_scene_traced(
+        views.points, views.colors, views.valid, views.poses,
+        jnp.asarray(cfg.workspace_lower), jnp.asarray(cfg.workspace_upper),
+        jnp.asarray(cfg.voxel_size, dtype), jnp.asarray(cfg.table_height, dtype),
+        jnp.asarray(cfg.table_margin, dtype), key,
+        max_points=cfg.max_points, num_hypotheses=1, sample_size=1, known_table=True,
+    )  # fmt: skip
+
+
+def begin(cfg: EpisodeConfig, obs: Observation, key: jax.Array) -> Episode:
+    """Over-segments the first observation into ``cfg.segments`` segments; no pushes yet."""
+    seg = oversegment_traced(
+        obs.cloud, key, cfg.compactness / cfg.spacing, cfg.min_points, jnp.asarray(UP), obs.viewpoint,
+        num_segments=cfg.segments, iterations=cfg.kmeans_iterations,
+    )  # fmt: skip
+    return Episode(seg, planner.init(cfg.segments))
+
+
+def candidates(cfg: EpisodeConfig, ep: Episode, *, length: float, approach: float) -> Push:
+    """The push of every segment (its centre, against its normal, section III-F).
+
+    ``Push.feasible`` says only what perception knows (a reliable segment, start and end inside
+    the workspace); the caller adds what the arm can do.
+    """
+    return push_geometry(
+        ep.segmentation, cfg.workspace_lower, cfg.workspace_upper, length=length, approach=approach
+    )
+
+
+def select(cfg: EpisodeConfig, ep: Episode, key: jax.Array, feasible: jax.Array, informed) -> jax.Array:
+    """The segment to push (Algorithm 1, line 4): ``informed`` (a traced bool) picks the policy.
+
+    Both policies draw with the same ``key``, so paired trials differ only in the policy.
+    """
+    pick_informed = planner.select_traced(
+        ep.planner, key, feasible, "informed", success_weighted=cfg.success_weighted
+    )
+    pick_random = planner.select_traced(ep.planner, key, feasible, "random")
+    return jnp.where(informed, pick_informed, pick_random).astype(jnp.int32)
+
+
+def track(cfg: EpisodeConfig, ep: Episode, obs: Observation) -> tuple[Segmentation, Movement]:
+    """Tracks the segments into a new observation and says which moved (section III-G)."""
+    seg = track_traced(
+        obs.cloud, ep.segmentation, cfg.min_points, jnp.asarray(UP), obs.viewpoint,
+        iterations=cfg.kmeans_iterations,
+    )  # fmt: skip
+    return seg, movement_traced(ep.segmentation, seg, cfg.move_threshold)
+
+
+def learn(ep: Episode, pushed, moved: jax.Array, segmentation: Segmentation) -> Episode:
+    """Adds the push's outcome to the counts and refits (Algorithm 1, lines 3 and 7)."""
+    return Episode(segmentation, planner.observe_traced(ep.planner, pushed, moved))
+
+
+def update(cfg: EpisodeConfig, ep: Episode, pushed, obs: Observation) -> tuple[Episode, Movement]:
+    """``track`` then ``learn``: the perception-level half of an action after the push."""
+    seg, seen = track(cfg, ep, obs)
+    return learn(ep, pushed, seen.moved, seg), seen

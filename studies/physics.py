@@ -1,0 +1,189 @@
+"""``miil study --sim physics``: the paired study with MuJoCo MJX physics and a ray-cast camera.
+
+Paired trials: trial i of both policies starts from the same scene (same key). Both policies run
+in one batch of 2 x trials scenes (the policy is a traced flag), sharded over all local devices
+along the batch axis with `jax.sharding`, so the same command uses one GPU or several. Trials
+whose physics produced NaN or exploding states are reported (`physics.json`) and dropped with their
+pair before the statistics, never averaged in.
+
+Outputs (`--out`): curves.csv, curves.npz, summary.json, errors.png from `studies.report` (the
+same files and keys as the abstract study; curves.npz laid out as `studies.curves` says),
+physics.json (timings, failures, stopped pushes, `studies.physics_metrics`), and frame_*.png of
+the first informed trial (`studies.frames`).
+
+`--flip` is used only with `--movement truth`, as the probability of flipping each observed bit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from miil_jax import episode
+from sims.physics import batch, camera, env, loop
+from studies import curves, frames, options, physics_metrics, report
+
+__all__ = ["add_arguments", "configs", "run", "ttest_pair"]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Physics-only options; sets the physics defaults of the common options."""
+    parser.set_defaults(objects=4, segments=30, actions=15, trials=100)
+    parser.add_argument(
+        "--movement",
+        choices=("perception", "truth"),
+        default="perception",
+        help="detect movement by tracking segments, or from the simulator's ground truth",
+    )
+    parser.add_argument("--width", type=int, default=64, help="camera image width (pixels)")
+    parser.add_argument("--height", type=int, default=48, help="camera image height (pixels)")
+    parser.add_argument(
+        "--batch", type=int, default=0, help="scenes per device batch (0: all 2 x trials at once)"
+    )
+    parser.add_argument(
+        "--ttest",
+        type=int,
+        nargs=2,
+        default=None,
+        metavar=("RANDOM", "INFORMED"),
+        help="action counts of the headline paired t-test (default: the paper's 8 6, "
+        "scaled down when --actions is smaller)",
+    )
+    parser.add_argument("--frames", type=int, default=3, help="PNG frames of the first informed trial")
+    options.add_success_weighted(parser)
+    defaults = env.EnvConfig()
+    parser.add_argument(
+        "--settle-time", type=float, default=defaults.settle_time,
+        help="simulated seconds the scene settles after each push's retract",
+    )  # fmt: skip
+    parser.add_argument(
+        "--retract-time", type=float, default=defaults.retract_time,
+        help="simulated seconds of the rod's retract after each push",
+    )  # fmt: skip
+    parser.add_argument(
+        "--time-limit", type=float, default=0.0,
+        help="soft limit in seconds (0: none): no action starts that would run past it; the results "
+        "then cover the actions done by every trial",
+    )  # fmt: skip
+
+
+def configs(args):
+    if args.settle_time < 0 or args.retract_time < 0 or args.time_limit < 0:
+        raise ValueError("--settle-time, --retract-time and --time-limit must be >= 0")
+    env_cfg = env.default_config(
+        objects=args.objects, settle_time=args.settle_time, retract_time=args.retract_time
+    )
+    if args.width < 4 or args.height < 4:
+        raise ValueError("--width and --height must be at least 4")
+    if args.trials < 1 or args.actions < 1:
+        raise ValueError("--trials and --actions must be at least 1")
+    flip = args.flip if args.movement == "truth" else 0.0
+    loop_cfg = loop.LoopConfig(
+        episode=episode.EpisodeConfig(segments=args.segments, success_weighted=args.success_weighted),
+        movement=args.movement, flip=flip, camera=camera.CameraConfig(width=args.width, height=args.height),
+    )  # fmt: skip
+    return env_cfg, loop_cfg
+
+
+def ttest_pair(requested, actions: int) -> tuple[int, int]:
+    """(random, informed) action counts of the headline t-test: `requested` (None: the paper's
+    8 vs 6, scaled down when there are fewer actions), checked against `actions`."""
+    if requested is not None:
+        r, i = requested
+    else:
+        r, i = (8, 6) if actions >= 8 else (actions, max(1, actions - 1))
+    if not (0 <= r <= actions and 0 <= i <= actions):
+        raise ValueError(f"--ttest {r} {i} outside 0..{actions}")
+    return int(r), int(i)
+
+
+def run(args: argparse.Namespace) -> dict:
+    """Runs the study and writes its outputs to `args.out`; returns the summary."""
+    env_cfg, loop_cfg = configs(args)
+    ttest = ttest_pair(args.ttest, args.actions)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    env_obj = env.PushEnv(env_cfg)
+    keys = jax.random.split(jax.random.key(args.seed), args.trials)
+    keys = jnp.concatenate([keys, keys])  # paired: the same scenes for both policies
+    informed = jnp.arange(2 * args.trials) < args.trials
+    timings = {}
+    result = batch.run_batches(
+        env_obj, loop_cfg, keys, informed, args.actions, batch=args.batch,
+        progress=not args.no_progress, timings=timings, time_limit=args.time_limit or None,
+    )  # fmt: skip
+    actions = timings["actions_done"]  # fewer than asked when --time-limit was reached
+    if actions < 1:
+        raise RuntimeError(f"--time-limit {args.time_limit} s was reached before the first action")
+    if actions < args.actions:
+        print(f"physics study: {actions} of {args.actions} actions done within --time-limit", file=sys.stderr)
+        if max(ttest) > actions:
+            ttest = ttest_pair(None, actions)
+    n = args.trials
+    bad = result["unstable"][:n] | result["unstable"][n:]
+    keep = ~bad
+    errors = {"informed": result["errors"][:n][keep], "random": result["errors"][n:][keep]}
+    config = {
+        "sim": "physics",
+        "trials": n,
+        "actions": actions,
+        "actions_requested": args.actions,
+        "objects": args.objects,
+        "segments": args.segments,
+        "movement": args.movement,
+        "flip": loop_cfg.flip,
+        "seed": args.seed,
+        "width": args.width,
+        "height": args.height,
+        "batch": args.batch,
+        "success_weighted": loop_cfg.episode.success_weighted,
+        "settle_time": env_cfg.settle_time,
+        "retract_time": env_cfg.retract_time,
+        "trials_used": int(keep.sum()),
+    }
+    if keep.sum() == 0:
+        raise RuntimeError("every trial produced an unstable physics state; see physics.json")
+    summary = report.write_study_outputs(
+        out,
+        errors,
+        config,
+        title=f"physics simulation: {args.objects} objects, {args.segments} segments",
+        ttest_actions=ttest,
+        extra_arrays={name: result[name] for name in curves.PHYSICS},
+    )
+    pngs = frames.write_frames(out, result["frames"], args.frames) if args.frames > 0 else []
+    steps_per_action = sum(env_cfg.phase_steps())
+    wall = time.perf_counter() - t_start
+    action_s = timings["action_s"]
+    median = float(np.median(action_s[1:])) if len(action_s) > 1 else None
+    physics = {
+        "unstable_trials": np.where(result["unstable"])[0].tolist(),
+        "pairs_dropped": int(bad.sum()),
+        "stopped_fraction": float(result["stopped"].mean()),
+        "segments_evaluated_mean": float(result["segments_evaluated"].mean()),
+        "feasible_mean": float(result["feasible"].mean()),
+        "movement_vs_truth": physics_metrics.movement_accuracy(result),
+        "push_outcomes": physics_metrics.push_outcomes(result, n),
+        "chunk_scenes": timings["chunk_scenes"],
+        "init_s": timings["init_s"],
+        "first_action_s (includes compile)": action_s[0] if action_s else None,
+        "action_s_median": median,
+        "physics_steps_per_action": steps_per_action,
+        "simulated_steps_per_s": timings["chunk_scenes"] * steps_per_action / median if median else None,
+        "wall_s": wall,
+        "devices": [str(d) for d in jax.devices()],
+        "frames": pngs,
+    }
+    with open(out / "physics.json", "w") as f:
+        json.dump(physics, f, indent=2)
+    keys = ("pairs_dropped", "wall_s", "simulated_steps_per_s", "movement_vs_truth")
+    summary["physics"] = {k: physics[k] for k in keys}
+    return summary
