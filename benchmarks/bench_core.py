@@ -44,7 +44,7 @@ def scene_counts(K: int, seed: int = 0, actions: int = 20):
     key = jax.random.PRNGKey(seed)
     labels = abstract.sample_scene(key, max(2, K // 8), K)
     counts = model.empty_counts(K)
-    update = jax.jit(model._update_counts)
+    update = jax.jit(model.update_counts_traced)
     for t in range(actions):
         k1, k2 = jax.random.split(jax.random.fold_in(key, t))
         v = jax.random.randint(k1, (), 0, K)
@@ -55,9 +55,9 @@ def scene_counts(K: int, seed: int = 0, actions: int = 20):
 
 def bench_small(K: int, samples: int, repeats: int) -> dict:
     counts, params = scene_counts(K)
-    exact = jax.jit(infogain.info_gain_traced, static_argnums=2)
+    exact = jax.jit(infogain.expected_info_gain_traced, static_argnums=2)
     t_exact = timed(exact, counts, params, "highest", repeats=repeats)
-    mc = jax.jit(infogain.sampled_info_gain, static_argnums=3)
+    mc = jax.jit(infogain.expected_info_gain_mc_traced, static_argnums=3)
     t_mc = timed(mc, counts, params, jax.random.PRNGKey(0), samples, repeats=3)
     return {
         "K": K,
@@ -72,7 +72,7 @@ def bench_large(K: int, repeats: int) -> dict:
     counts, params = scene_counts(K, actions=10)
     out = {"K": K}
     for precision in ("highest", "default"):
-        gain = jax.jit(infogain.info_gain_traced, static_argnums=2)
+        gain = jax.jit(infogain.expected_info_gain_traced, static_argnums=2)
         t = timed(gain, counts, params, precision, repeats=repeats)
         r, _, _, a, b = jax.jit(infogain.info_gain_terms)(counts, params)
         rhs = jnp.concatenate([a, b], axis=1)
@@ -86,7 +86,7 @@ def bench_large(K: int, repeats: int) -> dict:
             "matmul_flop_per_s": flops / t_mm,
             "matmul_share_of_gain_time": t_mm / t,
         }
-        ref = np.asarray(jax.jit(infogain.info_gain_traced, static_argnums=2)(counts, params, "highest"))
+        ref = np.asarray(jax.jit(infogain.expected_info_gain_traced, static_argnums=2)(counts, params, "highest"))
         got = np.asarray(gain(counts, params, precision))
         out[precision]["max_relative_difference_to_highest"] = float(np.max(np.abs(got - ref) / np.abs(ref)))
     return out

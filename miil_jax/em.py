@@ -1,4 +1,4 @@
-"""Parameter estimation by expectation-maximisation (paper III-D/E; MODEL-NOTES section 4).
+"""Parameter estimation by expectation-maximisation (paper III-D/E; docs/model.md, section 4).
 
 E-step: the edge-independent posterior ``q`` (``model.edge_posterior``). M-step (eq. 5):
 
@@ -161,7 +161,7 @@ def fit(
     num_iters: int = 100,
     tol: float = 1e-6,
 ) -> Params:
-    """Fits ``Params`` to the counts by EM (MODEL-NOTES section 4).
+    """Fits ``Params`` to the counts by EM (docs/model.md, section 4).
 
     Args:
       counts: ``(K, K, 4)`` counts ``(n, N, m, M)``.

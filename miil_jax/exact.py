@@ -22,6 +22,7 @@ exact``.
 
 from __future__ import annotations
 
+from functools import partial
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -120,7 +121,9 @@ def log_marginal_likelihood(counts, params: Params, prior: str = "edge", *, alph
     return log_norm - log_edge_prior_normaliser(jnp.asarray(params.pi, log_norm.dtype), k)
 
 
-_expected_info_gain_jit = jax.jit(expected_info_gain_traced, static_argnames=("prior",))
+@partial(jax.jit, static_argnames=("prior",))
+def _expected_info_gain_jit(chunks, valid, counts, params, alpha, prior):
+    return expected_info_gain_traced(chunks, valid, counts, params, alpha, prior)
 
 
 def expected_info_gain(

@@ -1,4 +1,4 @@
-"""Expected information gain of every candidate push (paper III-C/E; MODEL-NOTES section 5).
+"""Expected information gain of every candidate push (paper III-C/E; docs/model.md, section 5).
 
 Pushing ``v`` (assumed to move), segment ``i`` moves with ``r_vi = q_vi theta_10 +
 (1 - q_vi) theta_00``, independently. The score is ``E_o[sum_{i<j} KL(q'_ij || q_ij)]``
@@ -13,9 +13,10 @@ log-odds, and the expectation over all ``2^(K-1)`` outcomes collapses to
          + 0.5 (R * (R @ B)).sum(1)[v]                               (both moved)
 
 with ``R[v, v] = 0`` and ``S = 1 - R`` off the diagonal (zero on it): one
-``(K, K) @ (K, 2K)`` product for all candidates. (MODEL-NOTES writes the same sum with
-``C = B - 2A``; that form subtracts large terms and loses float32 precision.) ``expected_info_gain_mc`` is the
-paper's sampled estimate, the baseline this closed form must agree with.
+``(K, K) @ (K, 2K)`` product for all candidates (docs/model.md, section 5, derives it, and says
+why the shorter ``C = B - 2A`` form is not used: it subtracts large terms and loses float32
+precision). ``expected_info_gain_mc`` is the paper's sampled estimate, the baseline this closed
+form must agree with.
 """
 
 from __future__ import annotations
@@ -90,7 +91,7 @@ def expected_info_gain_traced(counts, params, precision="highest"):
     #   one moved:  sum_{i != j} r_i (1 - r_j) A_ij = (S * (R @ A)).sum(1), S = 1 - R off v
     #   both moved: 0.5 sum_{i != j} r_i r_j B_ij  = 0.5 (R * (R @ B)).sum(1)
     # Every term is non-negative, so float32 loses nothing to cancellation (the
-    # equivalent C = B - 2A form of MODEL-NOTES does). One product: R @ [A | B].
+    # equivalent C = B - 2A form does). One product: R @ [A | B].
     K = r.shape[0]
     s = jnp.where(jnp.eye(K, dtype=bool), 0.0, 1 - r)
     rab = jnp.matmul(r, jnp.concatenate([a, b], axis=1), precision=precision)
@@ -105,7 +106,7 @@ def _expected_info_gain_jit(counts, params, precision):
 
 
 def expected_info_gain(counts: jax.Array, params: Params, *, precision: str = "highest") -> jax.Array:
-    """Exact expected information gain of pushing each segment (MODEL-NOTES section 5).
+    """Exact expected information gain of pushing each segment (docs/model.md, section 5).
 
     Args:
       counts: ``(K, K, 4)`` counts ``(n, N, m, M)``.

@@ -1,6 +1,6 @@
 """The scene-graph model: parameters, counts, binomial likelihood, edge posterior.
 
-MODEL-NOTES sections 1-3. ``K`` segments; edge ``(i, j)`` has ``g_ij = 1`` when both
+See docs/model.md, sections 1-3. ``K`` segments; edge ``(i, j)`` has ``g_ij = 1`` when both
 belong to one object. Counts are stored dense and symmetric, ``(K, K, 4)``, laid out
 ``(n, N, m, M)``; the diagonal is ignored (kept at zero).
 
@@ -50,7 +50,7 @@ N_IDX, BIG_N_IDX, M_IDX, BIG_M_IDX = 0, 1, 2, 3  # layout of the last count axis
 
 
 class Params(NamedTuple):
-    """Model parameters (MODEL-NOTES section 1).
+    """Model parameters (docs/model.md, section 1).
 
     Attributes:
       theta: ``(2, 2)`` ``theta[h, c]``: probability that ``i`` moves given that ``j``
@@ -66,7 +66,7 @@ class Params(NamedTuple):
 def default_params(dtype=jnp.float32) -> Params:
     """Uninformative starting point: ``theta = [[0.25, 0.25], [0.75, 0.75]]``, ``pi = 0.5``.
 
-    ``theta[1] > theta[0]`` fixes the label convention (MODEL-NOTES section 1);
+    ``theta[1] > theta[0]`` fixes the label convention (docs/model.md, section 1);
     ``pi = 0.5`` makes every edge maximally uncertain before any action.
     """
     return Params(jnp.asarray([[0.25, 0.25], [0.75, 0.75]], dtype), jnp.asarray(0.5, dtype))
@@ -120,7 +120,7 @@ def _update_counts_jit(counts, pushed, moved):
 
 
 def update_counts(counts: jax.Array, pushed, moved: jax.Array) -> jax.Array:
-    """Adds one action's outcome to the counts (Algorithm 1 line 7; MODEL-NOTES section 2).
+    """Adds one action's outcome to the counts (Algorithm 1 line 7; docs/model.md, section 2).
 
     Args:
       counts: ``(K, K, 4)`` counts ``(n, N, m, M)``.
@@ -195,7 +195,7 @@ def _edge_posterior_jit(counts, params):
 
 
 def edge_posterior(counts: jax.Array, params: Params) -> jax.Array:
-    """Edge-independent posterior ``q_ij = p(g_ij = 1 | D_ij, params)`` (MODEL-NOTES section 3).
+    """Edge-independent posterior ``q_ij = p(g_ij = 1 | D_ij, params)`` (docs/model.md, section 3).
 
     ``q_ij ∝ pi Bin(n|N, theta_10) Bin(m|M, theta_11)`` against
     ``(1 - pi) Bin(n|N, theta_00) Bin(m|M, theta_01)``, computed as a sigmoid of log-odds.
@@ -212,7 +212,7 @@ def edge_posterior(counts: jax.Array, params: Params) -> jax.Array:
 
 
 def average_edge_error(q: jax.Array, same_object: jax.Array, valid=None) -> jax.Array:
-    """Mean over edges ``i < j`` of ``|g_ij - q_ij|`` (MODEL-NOTES section 7).
+    """Mean over edges ``i < j`` of ``|g_ij - q_ij|`` (docs/model.md, section 7).
 
     Args:
       q: ``(K, K)`` edge posterior.

@@ -9,7 +9,7 @@ Reads the study's ``curves.npz`` (``studies.curves``: ``pushed``, ``moved``, ``m
 the pairs the study kept (no unstable scene):
 
 - ``successes_per_trial``: pushes whose pushed segment was seen to move. Only those update the
-  pushed segment's edges (MODEL-NOTES section 2); a failed push teaches little.
+  pushed segment's edges (docs/model.md, section 2); a failed push teaches little.
 - ``error_after_successes``: the mean error per edge at the first action after which a trial has
   had ``k`` successful pushes, with the number of trials that got that far. It compares what a
   policy learns per successful push. Trials that reach a high ``k`` are a selected subset (those
@@ -21,7 +21,7 @@ the pairs the study kept (no unstable scene):
   push at it, only failures before, moved before), and how pushes spread over those cases.
 - ``co_motion``: how often another evaluated segment was seen (and truly) moving when the pushed
   one was seen to move, split by same and different object: the data's own ``theta[1, 0]`` and
-  ``theta[0, 0]`` (MODEL-NOTES section 1), next to the EM estimate after the last action.
+  ``theta[0, 0]`` (docs/model.md, section 1), next to the EM estimate after the last action.
 - ``final_error``: the error per edge after the last action, over same-object and
   different-object edges separately (the replayed posterior; it matches the study's curve).
 - ``perception_vs_simulator``: perception's false-positive and miss rates on the segments other

@@ -12,7 +12,7 @@ def push_outcomes(result, trials: int) -> dict:
 
     Fractions over all actions of all trials (unstable ones included):
     force-stopped pushes, pushes whose pushed segment was observed to move (only those update the
-    pushed segment's edges, MODEL-NOTES section 2), the same according to the simulator, and
+    pushed segment's edges, docs/model.md, section 2), the same according to the simulator, and
     pushes of the same segment as the action before.
     """
     pushed = result["pushed"]

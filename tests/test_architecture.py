@@ -16,10 +16,10 @@ PACKAGES = ("miil_jax", "sims", "hw", "studies")
 LINT_IMPORTS = Path(sys.executable).with_name("lint-imports")
 
 
-def _modules():
+def _modules(folders=PACKAGES):
     """``{dotted name: path}`` of every module of the repository's packages."""
     out = {}
-    for package in PACKAGES:
+    for package in folders:
         for path in sorted((ROOT / package).rglob("*.py")):
             parts = path.relative_to(ROOT).with_suffix("").parts
             name = ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
@@ -52,10 +52,11 @@ def _run_lint_imports(cwd: Path, pythonpath: Path) -> subprocess.CompletedProces
 
 
 def test_no_private_name_is_imported_across_modules():
-    """``from x import _name`` (and ``x._name`` on an imported module) only inside ``x`` itself."""
+    """``from x import _name`` (and ``x._name`` on an imported module) only inside ``x`` itself;
+    the benchmark scripts follow the rule too."""
     modules = _modules()
     offences = []
-    for name, path in modules.items():
+    for name, path in {**modules, **_modules(("benchmarks",))}.items():
         for module, imported in _imports(name, path):
             if imported and imported.startswith("_") and imported != "__future__" and module != name:
                 if f"{module}.{imported}" not in modules:  # a private module of a package is allowed

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -152,32 +151,26 @@ def test_segments_are_pure(before):
     np.testing.assert_allclose(np.linalg.norm(np.asarray(seg.normals), axis=-1), 1.0, atol=1e-5)
 
 
-def test_shuffle_invariance(before):
+def test_shuffle_invariance(before, traced_at_most):
     c = before["obs"].cloud
     perm = np.random.default_rng(7).permutation(MAX_POINTS)
     seg = before["seg"]
-    compiled = segment._oversegment_jit._cache_size()
+    traced_at_most(segment, "oversegment_traced", 0)  # compiled by `before`: same shapes, no new trace
     shuffled = perception.oversegment(
         c.points[perm], c.colors[perm], K, jax.random.key(2), valid=c.valid[perm]
     )
     np.testing.assert_array_equal(np.asarray(shuffled.labels), np.asarray(seg.labels)[perm])
     np.testing.assert_allclose(np.asarray(shuffled.centers), np.asarray(seg.centers), atol=1e-5)
     np.testing.assert_array_equal(np.asarray(shuffled.counts), np.asarray(seg.counts))
-    assert segment._oversegment_jit._cache_size() == compiled  # same shapes: no recompilation
 
 
 def _small_cloud(rng, n):
     return rng.uniform(0, 0.3, (n, 3)).astype(np.float32), rng.uniform(0, 1, (n, 3)).astype(np.float32)
 
 
-def test_oversegment_compiles_once(monkeypatch):
+def test_oversegment_compiles_once(traced_at_most):
     """Two calls with the same shapes and static arguments trace the core once."""
-    chex.clear_trace_counter()
-    counted = jax.jit(
-        chex.assert_max_traces(segment.oversegment_traced, n=1),
-        static_argnames=("num_segments", "iterations"),
-    )
-    monkeypatch.setattr(segment, "_oversegment_jit", counted)
+    traced_at_most(segment, "oversegment_traced", 1)
     rng = np.random.default_rng(11)
     first = perception.oversegment(*_small_cloud(rng, 64), 4, jax.random.key(0))
     second = perception.oversegment(*_small_cloud(rng, 64), 4, jax.random.key(1), compactness=5.0)
@@ -185,7 +178,6 @@ def test_oversegment_compiles_once(monkeypatch):
     # The counter is live: a new shape traces again, and that fails.
     with pytest.raises(AssertionError, match="traced > 1 times"):
         perception.oversegment(*_small_cloud(rng, 65), 4, jax.random.key(0))
-    chex.clear_trace_counter()
 
 
 def test_downsampling_is_order_free(before):

@@ -16,6 +16,7 @@ per metre) and running plain k-means on ``(L*, a*, b*, w x, w y, w z)``.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -273,8 +274,18 @@ def track_traced(
     return segment_statistics(cloud, lab, labels, centers, previous.active, weight, min_points, up, viewpoint)
 
 
-_oversegment_jit = jax.jit(oversegment_traced, static_argnames=("num_segments", "iterations"))
-_track_jit = jax.jit(track_traced, static_argnames=("iterations", "propagate"))
+@functools.partial(jax.jit, static_argnames=("num_segments", "iterations"))
+def _oversegment_jit(cloud, key, weight, min_points, up, viewpoint, *, num_segments, iterations):
+    return oversegment_traced(
+        cloud, key, weight, min_points, up, viewpoint, num_segments=num_segments, iterations=iterations
+    )
+
+
+@functools.partial(jax.jit, static_argnames=("iterations", "propagate"))
+def _track_jit(cloud, previous, min_points, up, viewpoint, bandwidth, *, iterations, propagate):
+    return track_traced(
+        cloud, previous, min_points, up, viewpoint, bandwidth, iterations=iterations, propagate=propagate
+    )
 
 
 def oversegment(
