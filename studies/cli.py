@@ -4,6 +4,8 @@
     miil validate [options]                         approximation vs exact inference
     miil view [options]                             PNGs of a simulated scene
     miil diagnose RESULTS [...]                     where a physics study's pushes went
+    miil live --robot sim|ros [options]             the planner driving an arm, one push at a time
+    miil bridge [--host --port]                     the simulated PA-10 served over rosbridge
 
 Each command writes its results (CSV, NPZ, JSON, PNG) to ``--out`` and prints the
 summary's headline to standard output.
@@ -22,7 +24,7 @@ __all__ = ["main"]
 # which a user of the abstract study may not have installed); the import contract in
 # pyproject.toml still sees these dependencies, since they are plain imports in `_module`.
 SIMS = ("abstract", "physics")
-COMMANDS = ("validate", "view", "diagnose")
+COMMANDS = ("validate", "view", "diagnose", "live", "bridge")
 
 
 def _module(name: str):
@@ -37,6 +39,10 @@ def _module(name: str):
         from studies import view as module
     elif name == "diagnose":
         from studies import diagnose as module
+    elif name == "live":
+        from studies import live as module
+    elif name == "bridge":
+        from studies import bridge as module
     else:
         raise KeyError(name)
     return module

@@ -16,6 +16,14 @@ import pytest  # noqa: E402
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
 
+@pytest.fixture(scope="module")
+def mjx_rank_promotion():
+    """Allows rank promotion for the test: MuJoCo MJX's own code broadcasts (3, 3) against (3,)
+    implicitly, so every test that traces MJX (``sims.physics``, ``hw.sim``) runs under 'allow'."""
+    with jax.numpy_rank_promotion("allow"):
+        yield
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(20121007)

@@ -18,6 +18,9 @@ import jax.numpy as jnp  # noqa: E402
 
 from sims.physics import arm, camera, env, scene  # noqa: E402
 
+# MJX broadcasts implicitly (conftest.mjx_rank_promotion): every test here runs under 'allow'.
+pytestmark = pytest.mark.usefixtures("mjx_rank_promotion")
+
 LINKS = (0.315, 0.45, 0.5, 0.08)
 
 

@@ -1,0 +1,234 @@
+"""``Arm``: a ``Robot`` made of a controller (``Driver``), the PA-10's kinematics and the safety envelope.
+
+Every motion goes the same way, for the simulator and for a real arm over ROS:
+
+1. plan it (``hw.motion``: IK, timing, the rod tip of every waypoint by forward kinematics);
+2. check it (``hw.safety.check``): a violation ends the push ``rejected`` and nothing is sent;
+3. send the joint trajectory, then watch it at the driver's rate until it ends:
+   - no fresh joint state for ``watchdog_s`` (or the link drops): stop, ``comms_lost``;
+   - the driver reports a protective stop: ``protective_stop`` (only ``recover()`` clears it);
+   - the force, tared when the rod is above the start and filtered over ``force_filter_s``,
+     exceeds ``force_limit``: stop, lift the rod straight up, ``force_stop``;
+   - the push runs past its deadline (planned duration times ``deadline_factor`` plus
+     ``deadline_margin_s``): stop, ``timeout``;
+4. report what happened (``PushReport``: status, reason, peak force, duration, joints executed).
+
+``stop()`` is always allowed and never raises; leaving the ``with`` block on an exception (a
+Ctrl-C included) stops the arm first.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from hw import safety
+from hw.motion import Kinematics
+from hw.robot import (
+    Driver,
+    NotConnected,
+    Plan,
+    PointCloud,
+    PushCommand,
+    PushReport,
+    PushStatus,
+    RobotError,
+    RobotState,
+    SafetyViolation,
+    StaleData,
+)
+
+__all__ = ["Arm", "LOOK_AT"]
+
+LOOK_AT = (0.6, 0.0, 0.03)  # where the camera looks from every viewpoint (the table's centre)
+
+
+class Arm:
+    """The ``Robot`` of ``miil live`` (module docstring)."""
+
+    def __init__(
+        self, driver: Driver, *, limits: safety.Limits | None = None, kinematics: Kinematics | None = None,
+        look_at=LOOK_AT, poll_s: float = 0.002, connect_timeout_s: float = 10.0,
+    ):  # fmt: skip
+        self.driver = driver
+        self.limits = limits or safety.default_limits()
+        self.kinematics = kinematics or Kinematics()
+        self.look_at = tuple(float(x) for x in look_at)
+        self.poll_s = poll_s
+        self.connect_timeout_s = connect_timeout_s
+        self._connected = False
+
+    # -- lifetime ----------------------------------------------------------------------------
+    def connect(self) -> None:
+        self.driver.connect()
+        deadline = time.monotonic() + self.connect_timeout_s
+        while not (self._linked() and self.driver.joint_state()[1] > 0.0):
+            if time.monotonic() > deadline:
+                raise NotConnected(f"no joint state from the arm within {self.connect_timeout_s} s")
+            time.sleep(0.01)
+        self._connected = True
+
+    def close(self) -> None:
+        if self._connected:
+            self.stop()
+        self.driver.close()
+        self._connected = False
+
+    def __enter__(self) -> Arm:
+        self.connect()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if exc[0] is not None:
+            self.stop()
+        self.close()
+
+    # -- state -------------------------------------------------------------------------------
+    def _linked(self) -> bool:
+        return bool(getattr(self.driver, "connected", True))
+
+    def state(self) -> RobotState:
+        joints, stamp = self.driver.joint_state()
+        wrench, _ = self.driver.wrench()
+        protective = self.driver.protective_stop()
+        fresh = self.driver.now() - stamp <= self.limits.watchdog_s
+        return RobotState(joints, wrench, self._linked() and fresh and not protective, stamp, protective)
+
+    def stop(self) -> None:
+        """Holds the arm where it is; safe to call at any time, any number of times."""
+        try:
+            self.driver.stop()
+        except Exception:  # noqa: BLE001 (stop must never raise; a dead link cannot move the arm either)
+            pass
+
+    def recover(self) -> None:
+        """Clears a protective stop (explicit: nothing calls this automatically)."""
+        self.driver.recover()
+
+    def _fresh_joints(self) -> np.ndarray:
+        if not self._linked():
+            raise NotConnected("the link to the arm is down")
+        joints, stamp = self.driver.joint_state()
+        if self.driver.now() - stamp > self.limits.watchdog_s:
+            raise StaleData(f"the last joint state is {self.driver.now() - stamp:.3f} s old")
+        return joints
+
+    # -- motions -----------------------------------------------------------------------------
+    def execute(self, push: PushCommand) -> PushReport:
+        """Plans, checks and executes ``push`` (module docstring); never raises for a bad push."""
+        if self.driver.protective_stop():
+            return PushReport(PushStatus.PROTECTIVE_STOP, "the arm is in a protective stop; call recover()")
+        try:
+            q0 = self._fresh_joints()
+        except RobotError as e:
+            return PushReport(PushStatus.COMMS_LOST, str(e))
+        verdict = safety.check_push(push, self.limits)
+        if not verdict.ok:
+            return PushReport(PushStatus.REJECTED, f"{verdict.rule}: {verdict.reason}")
+        plan = self.kinematics.plan_push(push, q0)
+        verdict = safety.check(push, plan, self.limits)
+        if not verdict.ok:
+            return PushReport(PushStatus.REJECTED, f"{verdict.rule}: {verdict.reason}")
+        return self._follow(plan, watch_force=True)
+
+    def move_to(self, joints: np.ndarray) -> PushReport:
+        """A checked joint-space move (camera viewpoints); raises ``SafetyViolation`` if refused."""
+        plan = self.kinematics.move_to(self._fresh_joints(), np.asarray(joints, float))
+        verdict = safety.check_motion(plan, self.limits)
+        if not verdict.ok:
+            raise SafetyViolation(f"move refused: {verdict.rule}: {verdict.reason}")
+        return self._follow(plan, watch_force=False)
+
+    def observe(self, views) -> PointCloud:
+        """Moves the camera to each position of ``views`` (V, 3), looking at ``look_at``, and
+        returns the clouds in the base frame."""
+        views = np.asarray(views, float)
+        if views.ndim != 2 or views.shape[1] != 3 or not np.all(np.isfinite(views)):
+            raise ValueError(f"views must be finite camera positions (V, 3); got shape {views.shape}")
+        out = []
+        for position in views:
+            q, reached = self.kinematics.view_joints(tuple(position), self.look_at)
+            if not reached:
+                raise SafetyViolation(f"camera viewpoint {position.tolist()} is not reachable")
+            report = self.move_to(q)
+            if report.status is not PushStatus.DONE:
+                raise RobotError(f"moving to viewpoint {position.tolist()} ended {report.status.value}: "
+                                 f"{report.reason}")  # fmt: skip
+            points, colors, valid, stamp = self.driver.cloud(after=self.driver.now())
+            joints, _ = self.driver.joint_state()
+            pose = self.kinematics.camera_pose(joints)
+            out.append((np.asarray(points, float) @ pose[:3, :3].T + pose[:3, 3], colors, valid, pose, stamp))
+        points, colors, valid, poses, stamps = zip(*out, strict=True)
+        return PointCloud(
+            np.stack(points), np.stack(colors), np.stack(valid), np.stack(poses), float(max(stamps))
+        )
+
+    def _follow(self, plan: Plan, *, watch_force: bool) -> PushReport:
+        """Sends ``plan`` and watches it (module docstring, step 3)."""
+        lim, drv = self.limits, self.driver
+        start = drv.now()
+        wall = time.monotonic()
+        duration = float(plan.times[-1])
+        deadline = safety.Deadline(duration * lim.deadline_factor + lim.deadline_margin_s, start)
+        watchdog = safety.Watchdog(lim.watchdog_s)
+        watchdog.feed(start)
+        force = safety.ForceFilter(lim.force_filter_s)
+        tare, peak, last_stamp = None, 0.0, -np.inf
+        joints, times, forces = [], [], []
+
+        def report(status, reason=""):
+            return PushReport(
+                status, reason, peak, time.monotonic() - wall,
+                np.asarray(joints).reshape(-1, 7), np.asarray(times), np.asarray(forces),
+            )  # fmt: skip
+
+        try:
+            drv.send_trajectory(plan.joints, plan.times)
+            while True:
+                time.sleep(self.poll_s)
+                now = drv.now()
+                q, stamp = drv.joint_state()
+                if stamp > last_stamp:
+                    last_stamp = stamp
+                    watchdog.feed(stamp)
+                    joints.append(q)
+                    times.append(stamp - start)
+                    if watch_force and stamp - start >= plan.tare_at:
+                        wrench, _ = drv.wrench()
+                        tare = wrench[:3] if tare is None else tare
+                        filtered = force.update(wrench[:3] - tare, stamp)
+                        peak = max(peak, float(filtered))
+                        forces.append(filtered)
+                        if force.exceeded(lim.force_limit):
+                            self.stop()
+                            self._retreat()
+                            return report(
+                                PushStatus.FORCE_STOP,
+                                f"filtered force {filtered:.1f} N > {lim.force_limit} N",
+                            )
+                if not self._linked():
+                    self.stop()
+                    return report(PushStatus.COMMS_LOST, "the link to the arm dropped")
+                if watchdog.expired(now):
+                    self.stop()
+                    return report(PushStatus.COMMS_LOST, f"no fresh joint state for {lim.watchdog_s} s")
+                if drv.protective_stop():
+                    return report(PushStatus.PROTECTIVE_STOP, "the arm stopped itself; call recover()")
+                if now - start >= duration:
+                    return report(PushStatus.DONE)
+                if deadline.passed(now):
+                    self.stop()
+                    return report(PushStatus.TIMEOUT, f"past the deadline of {deadline.seconds:.2f} s")
+        except BaseException:
+            self.stop()  # Ctrl-C or any error mid-motion: the arm holds before anything else
+            raise
+
+    def _retreat(self) -> None:
+        """Lifts the rod straight up after a force stop (checked like any motion; skipped if refused)."""
+        try:
+            plan = self.kinematics.lift(self._fresh_joints())
+        except RobotError:
+            return
+        if safety.check_motion(plan, self.limits).ok:
+            self._follow(plan, watch_force=False)

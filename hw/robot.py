@@ -1,0 +1,206 @@
+"""The one interface between the planner and an arm: ``Robot``, its messages and its errors.
+
+Nothing here is traced: arrays are NumPy, times are seconds of ``time.monotonic()`` unless a
+field says otherwise, lengths are metres and frames are the robot base frame. The shapes follow
+LeRobot's ``Robot`` (connect, observe, act, disconnect), ur_rtde (explicit stop and protective
+stop) and frankapy (a report per motion).
+
+    with SimRobot(seed=0) as robot:            # connect(); stop() on any exception; close()
+        cloud = robot.observe(views)           # PointCloud in the base frame
+        report = robot.execute(push)           # PushReport: done, force_stop, rejected, ...
+        robot.stop()                           # always allowed, idempotent
+        robot.recover()                        # explicit, never automatic
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+__all__ = [
+    "CommandTimeout",
+    "Driver",
+    "NotConnected",
+    "Plan",
+    "PointCloud",
+    "PushCommand",
+    "PushReport",
+    "PushStatus",
+    "Robot",
+    "RobotError",
+    "RobotState",
+    "SafetyViolation",
+    "StaleData",
+]
+
+
+class RobotError(RuntimeError):
+    """Anything that went wrong between the planner and the arm."""
+
+
+class NotConnected(RobotError):
+    """The robot is not connected (or the link dropped and has not come back)."""
+
+
+class CommandTimeout(RobotError):
+    """The robot did not answer a command in time."""
+
+
+class SafetyViolation(RobotError):
+    """A command was refused by the safety envelope, or the arm is in a protective stop."""
+
+
+class StaleData(RobotError):
+    """A reading (joint state, wrench, cloud) is older than allowed."""
+
+
+class PushStatus(enum.StrEnum):
+    """How a push ended."""
+
+    DONE = "done"  # the whole push was executed
+    FORCE_STOP = "force_stop"  # the filtered force exceeded the limit; the arm retracted
+    REJECTED = "rejected"  # the safety envelope refused it before anything moved
+    TIMEOUT = "timeout"  # the push ran past its deadline; the arm was stopped
+    COMMS_LOST = "comms_lost"  # the link (or the state stream) dropped mid-push; the arm was told to stop
+    PROTECTIVE_STOP = "protective_stop"  # the arm stopped itself; only recover() clears it
+
+
+@dataclass(frozen=True)
+class PushCommand:
+    """A straight push, base frame: the planner's ``perception.Push`` of one segment."""
+
+    contact: np.ndarray  # (3,) where the rod meets the segment
+    direction: np.ndarray  # (3,) unit push direction (its horizontal part is used)
+    length: float = 0.06  # travel past the contact
+    approach: float = 0.05  # free travel before the contact
+    speed: float = 0.05  # rod speed along the push, m/s
+
+
+@dataclass(frozen=True)
+class PushReport:
+    """What happened to one push."""
+
+    status: PushStatus
+    reason: str = ""  # why it was rejected or stopped, in words
+    peak_force: float = 0.0  # N, the filtered force magnitude's maximum
+    duration: float = 0.0  # s from the first command to the end
+    trajectory: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))  # (T, 7) joints executed
+    times: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (T,) s since the start
+    forces: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (T,) N, filtered magnitude
+
+    @property
+    def moved_arm(self) -> bool:
+        return self.trajectory.shape[0] > 0
+
+
+@dataclass(frozen=True)
+class PointCloud:
+    """One observation of ``V`` views, ``P`` points each, in the robot base frame."""
+
+    points: np.ndarray  # (V, P, 3) base frame; rows with valid False are holes
+    colors: np.ndarray  # (V, P, 3) sRGB in [0, 1]
+    valid: np.ndarray  # (V, P) bool
+    camera_poses: np.ndarray  # (V, 4, 4) camera-to-base transform of each view
+    stamp: float  # s, when the last view was taken
+
+
+@dataclass(frozen=True)
+class RobotState:
+    """The arm now."""
+
+    joints: np.ndarray  # (7,) rad
+    wrench: np.ndarray  # (6,) force (N) and torque (N m) at the flange sensor
+    ok: bool  # connected, fresh data, no protective stop
+    stamp: float  # s of the reading
+    protective_stop: bool = False
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A push as joint motion, before anything moves (``hw.motion.plan_push``)."""
+
+    joints: np.ndarray  # (T, 7) rad: approach above the start, descend, push, retract
+    times: np.ndarray  # (T,) s from the start, increasing
+    tips: np.ndarray  # (T, 3) rod tip position of each waypoint (forward kinematics), base frame
+    reached: bool  # inverse kinematics reached every waypoint within tolerance
+    pushing: np.ndarray = field(
+        default_factory=lambda: np.zeros(0, bool)
+    )  # (T,) waypoint is in contact phase
+    tare_at: float = 0.0  # s: from here on the force is watched, relative to its reading here
+
+
+@runtime_checkable
+class Driver(Protocol):
+    """What an arm's controller offers: the simulator (``hw.sim``) or a ROS driver (``hw.ros``).
+
+    ``Arm`` (``hw.arm``) turns a driver into a ``Robot``: it checks, plans, sends and watches.
+    Times are the driver's clock (``now()``): wall time for a real arm, simulated time for the
+    simulator.
+    """
+
+    def connect(self) -> None: ...
+
+    def close(self) -> None: ...
+
+    def now(self) -> float: ...
+
+    def joint_state(self) -> tuple[np.ndarray, float]:
+        """Latest ``(joints (7,) rad, stamp)``."""
+        ...
+
+    def wrench(self) -> tuple[np.ndarray, float]:
+        """Latest ``(force and torque (6,), stamp)`` of the flange sensor."""
+        ...
+
+    def protective_stop(self) -> bool: ...
+
+    def send_trajectory(self, joints: np.ndarray, times: np.ndarray) -> None:
+        """Starts following ``joints`` (T, 7) at ``times`` (T,) s from now; returns at once."""
+        ...
+
+    def stop(self) -> None:
+        """Holds the arm where it is (``/robot/stop``)."""
+        ...
+
+    def recover(self) -> None:
+        """Clears a protective stop (``/robot/recover``)."""
+        ...
+
+    def cloud(self, after: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """The first camera frame stamped after ``after``: ``(points (P, 3) camera frame,
+        colors (P, 3), valid (P,), stamp)``; raises ``StaleData`` if none comes in time."""
+        ...
+
+
+@runtime_checkable
+class Robot(Protocol):
+    """An arm with a camera that the live planner can drive (``sim`` and ``ros`` backends)."""
+
+    def connect(self) -> None: ...
+
+    def close(self) -> None: ...
+
+    def __enter__(self) -> Robot: ...
+
+    def __exit__(self, *exc) -> None: ...
+
+    def observe(self, views: np.ndarray) -> PointCloud:
+        """Looks from each camera position of ``views`` (V, 3) at the table."""
+        ...
+
+    def execute(self, push: PushCommand) -> PushReport:
+        """Checks ``push`` against the safety envelope, then executes it (or rejects it)."""
+        ...
+
+    def stop(self) -> None:
+        """Stops the arm now. Always allowed, idempotent, never raises for a stopped arm."""
+        ...
+
+    def recover(self) -> None:
+        """Clears a protective stop; never called automatically."""
+        ...
+
+    def state(self) -> RobotState: ...

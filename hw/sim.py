@@ -1,0 +1,263 @@
+"""A simulated PA-10 that behaves like a real arm's controller: ``SimDriver``.
+
+The MJX study's arm and scene (`sims/assets/pa10.xml`, `sims.physics.scene`: the same object
+kinds, drawn by the same `randomize` from the seed) in CPU MuJoCo, stepped live in a background
+thread and paced to the wall clock (``speed`` times real time). It offers what a ROS arm driver
+offers (`hw.robot.Driver`): joint states and a flange wrench with time stamps, a joint
+trajectory follower, stop and recover, a protective stop of its own (a raw force over
+``protective_force`` or a joint at its limit) and a depth camera on the wrist, ray cast with
+``mujoco.mj_multiRay`` and the study's noise model. Deterministic per seed for a given sequence
+of commands (the camera noise has its own generator).
+
+``Arm(SimDriver(...))`` is the ``sim`` robot of ``miil live``; ``miil bridge`` serves the same
+driver over rosbridge. ``inject`` creates the faults the tests need (stale state, a force spike,
+a protective stop): a simulator's fault injection, not a mock of anything.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import jax
+import mujoco
+import numpy as np
+
+from hw.robot import StaleData
+from sims.physics import arm, camera, scene
+
+__all__ = ["SimDriver"]
+
+FAULTS = ("stale_state", "force_spike", "protective_stop")
+
+
+class SimDriver:
+    """CPU MuJoCo PA-10 with objects on a table, stepped in real time (see the module docstring).
+
+    Args:
+      seed: the scene (``sims.physics.scene.randomize`` of ``jax.random.key(seed)``) and the
+        camera noise.
+      objects: objects on the table (the study's kinds).
+      speed: simulated seconds per wall-clock second (1: real time).
+      camera_config: image size and noise (``sims.physics.camera.CameraConfig``).
+      protective_force: N of raw force change that trips the arm's own protective stop.
+      state_rate: Hz at which joint states and wrench are stamped (a real driver's publish rate).
+    """
+
+    def __init__(
+        self, seed: int = 0, *, objects: int = 4, speed: float = 1.0, camera_config=None,
+        protective_force: float = 150.0, state_rate: float = 250.0, timestep: float = 0.004,
+    ):  # fmt: skip
+        if not speed > 0:
+            raise ValueError(f"speed must be > 0; got {speed}")
+        self.speed = float(speed)
+        self.protective_force = float(protective_force)
+        self.camera = camera_config or camera.CameraConfig(width=64, height=48)
+        self.model, self.info = scene.make_scene(objects)
+        self.model.opt.timestep = timestep
+        params = jax.device_get(scene.randomize(jax.random.key(seed), self.model, self.info))
+        for name in ("geom_rgba", "geom_friction", "body_mass", "body_inertia", "geom_size", "geom_pos",
+                     "geom_rbound", "body_pos", "body_ipos"):  # fmt: skip
+            getattr(self.model, name)[:] = np.asarray(getattr(params, name))
+        self.data = mujoco.MjData(self.model)
+        self.data.qpos[:] = np.asarray(params.qpos)
+        self.index = self.info.arm
+        self.data.ctrl[: arm.NUM_JOINTS] = self.data.qpos[self.index.qpos]
+        mujoco.mj_forward(self.model, self.data)
+        self._rays = camera.pixel_rays(self.camera)
+        chain = arm.arm_chain(self.model)
+        self._pose_fn = jax.jit(lambda q: camera.camera_pose(chain, q))
+        self._rng = np.random.default_rng(seed)
+        self._lock = threading.Lock()
+        self._thread = None
+        self._running = threading.Event()
+        self._trajectory = None  # (joints (T, 7), times (T,) in sim time)
+        self._hold = self.data.qpos[self.index.qpos].copy()
+        self._protective = False
+        self._faults: dict[str, tuple] = {}
+        self._state_period = 1.0 / state_rate
+        self._stamp = 0.0
+        self._joints = self._hold.copy()
+        self._wrench = np.zeros(6)
+        self._tare = self._raw_force().copy()
+        self.frame_objects: list[np.ndarray] = []  # (P,) true object of every pixel of recent frames
+        self._wall0 = None
+
+    # -- Driver ------------------------------------------------------------------------------
+    def connect(self) -> None:
+        if self._thread is not None:
+            return
+        self._running.set()
+        self._wall0 = time.monotonic() - self.data.time / self.speed
+        self._thread = threading.Thread(target=self._loop, name="sim-pa10", daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        self._running.clear()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+        self._thread = None
+
+    def now(self) -> float:
+        with self._lock:
+            return float(self.data.time)
+
+    def joint_state(self):
+        with self._lock:
+            return self._joints.copy(), self._stamp
+
+    def wrench(self):
+        with self._lock:
+            return self._wrench.copy(), self._stamp
+
+    def protective_stop(self) -> bool:
+        with self._lock:
+            return self._protective
+
+    def send_trajectory(self, joints, times) -> None:
+        joints, times = np.asarray(joints, float), np.asarray(times, float)
+        with self._lock:
+            if self._protective:
+                return  # a real arm ignores motion commands in a protective stop
+            self._trajectory = (joints, times + self.data.time)
+
+    def stop(self) -> None:
+        with self._lock:
+            self._trajectory = None
+            self._hold = self.data.qpos[self.index.qpos].copy()
+
+    def recover(self) -> None:
+        with self._lock:
+            self._protective = False
+            self._trajectory = None
+            self._hold = self.data.qpos[self.index.qpos].copy()
+            self._faults.pop("protective_stop", None)
+
+    def cloud(self, after: float, timeout: float = 2.0):
+        """Ray casts one frame from the wrist camera once the simulated clock has passed ``after``."""
+        deadline = time.monotonic() + timeout
+        while self.now() <= after:
+            if time.monotonic() > deadline:
+                raise StaleData(f"no camera frame after t = {after:.3f} s within {timeout} s")
+            time.sleep(0.002)
+        with self._lock:
+            pose = self._camera_pose()
+            dist, geom = self._cast(pose)
+            stamp = float(self.data.time)
+            rgba = self.model.geom_rgba[np.maximum(geom, 0), :3]
+        cfg = self.camera
+        depth = dist * self._rays[:, 2]
+        noisy = depth + cfg.depth_noise * depth**2 * self._rng.standard_normal(depth.shape)
+        holes = self._rng.uniform(size=depth.shape) < cfg.hole_fraction
+        valid = (geom >= 0) & ~holes & (depth > 0) & (depth < cfg.max_depth)
+        points = self._rays * (noisy / self._rays[:, 2])[:, None]
+        points[~valid] = np.nan
+        colors = np.clip(rgba + cfg.color_noise * self._rng.standard_normal(rgba.shape), 0.0, 1.0)
+        objects = np.where(valid, np.asarray(self.info.geom_object)[np.maximum(geom, 0)], -1)
+        self.frame_objects = [*self.frame_objects[-15:], objects]
+        return points.astype(np.float32), colors.astype(np.float32), valid, stamp
+
+    # -- faults and truth --------------------------------------------------------------------
+    def inject(self, fault: str, duration: float = 0.0, force: float = 0.0) -> None:
+        """``stale_state`` (no new stamps for ``duration`` s), ``force_spike`` (``force`` N added
+        along -z for ``duration`` s) or ``protective_stop`` (now)."""
+        if fault not in FAULTS:
+            raise ValueError(f"fault must be one of {FAULTS}; got {fault!r}")
+        with self._lock:
+            end = self.data.time + duration
+            if fault == "protective_stop":
+                self._protective, self._trajectory = True, None
+                self._hold = self.data.qpos[self.index.qpos].copy()
+            self._faults[fault] = (end, force)
+
+    def object_positions(self) -> np.ndarray:
+        """(objects, 3) position of every object's first part (ground truth)."""
+        with self._lock:
+            return np.array(
+                [self.data.xpos[self.info.part_body[self.info.part_object == o][0]] for o in
+                 range(1, self.info.num_objects + 1)]
+            )  # fmt: skip
+
+    # -- the simulation thread ---------------------------------------------------------------
+    def _raw_force(self):
+        a = self.index.force_adr
+        return np.asarray(self.data.sensordata[a : a + 3], float)
+
+    def _camera_pose(self):
+        """(4, 4) pose of the wrist camera now (the study's camera model)."""
+        q = np.asarray(self.data.qpos[self.index.qpos], np.float32)
+        return np.asarray(self._pose_fn(q), float)
+
+    def _cast(self, pose):
+        n = self._rays.shape[0]
+        vec = (self._rays @ pose[:3, :3].T).astype(np.float64).reshape(-1)
+        geom = np.zeros(n, np.int32)
+        dist = np.zeros(n, np.float64)
+        groups = np.asarray(camera.VISIBLE_GROUPS, np.uint8)
+        mujoco.mj_multiRay(
+            self.model,
+            self.data,
+            pose[:3, 3].astype(np.float64),
+            vec,
+            groups,
+            1,
+            -1,
+            geom,
+            dist,
+            None,
+            n,
+            10.0,
+        )
+        dist = np.where(geom >= 0, dist, np.inf)
+        return dist, geom
+
+    def _target(self, t):
+        if self._trajectory is None:
+            return self._hold
+        joints, times = self._trajectory
+        if t >= times[-1]:
+            self._hold, self._trajectory = joints[-1].copy(), None
+            return self._hold
+        if t <= times[0]:
+            return joints[0]
+        return np.array([np.interp(t, times, joints[:, j]) for j in range(joints.shape[1])])
+
+    def _step(self):
+        """One physics step under the lock (the controller, the protective stop, the readings)."""
+        d, idx = self.data, self.index
+        target = self._hold if self._protective else self._target(d.time)
+        d.ctrl[: arm.NUM_JOINTS] = target
+        mujoco.mj_step(self.model, d)
+        force = self._raw_force() - self._tare
+        spike = self._faults.get("force_spike")
+        if spike is not None:
+            if d.time <= spike[0]:
+                force = force + np.array([0.0, 0.0, -spike[1]])
+            else:
+                self._faults.pop("force_spike")
+        q = d.qpos[idx.qpos]
+        at_limit = np.any((q <= idx.lower + 1e-3) | (q >= idx.upper - 1e-3))
+        if np.linalg.norm(force) > self.protective_force or at_limit:
+            if not self._protective:
+                self._protective, self._trajectory = True, None
+                self._hold = q.copy()
+        stale = self._faults.get("stale_state")
+        if stale is not None and d.time > stale[0]:
+            self._faults.pop("stale_state")
+            stale = None
+        if stale is None and d.time - self._stamp >= self._state_period - 1e-9:
+            self._stamp = float(d.time)
+            self._joints = q.copy()
+            self._wrench = np.concatenate([force, np.zeros(3)])
+
+    def _loop(self):
+        dt = self.model.opt.timestep
+        while self._running.is_set():
+            wall = (time.monotonic() - self._wall0) * self.speed
+            with self._lock:
+                behind = wall - self.data.time
+                steps = int(min(max(behind / dt, 0), 50))
+                for _ in range(steps):
+                    self._step()
+            if steps == 0:
+                time.sleep(dt / self.speed / 2)

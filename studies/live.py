@@ -1,0 +1,486 @@
+"""``miil live``: Algorithm 1 on a robot, one push at a time, with a log that survives a crash.
+
+    miil live --robot sim --actions 10 --out results/live            # the simulated PA-10, in-process
+    miil bridge & miil live --robot ros --url ws://127.0.0.1:9090 ...  # any arm behind rosbridge
+    miil live ... --resume                                            # continue an interrupted session
+
+Each step: observe from the viewpoints, merge, segment (first step) or track, score every
+candidate push, choose, check, push, and learn from the movement seen (``miil_jax.episode``;
+the arm's side is ``hw.Arm``: plan, safety envelope, execution, fault handling). Every step is
+appended to ``DIR/log.jsonl`` and fsynced before the next one starts: what was seen, the
+segments, the chosen push and its report, the parameters and counts, the timings. ``--resume``
+rebuilds the state from the log (the counts are replayed from the logged pushes and checked
+against the logged ones) and continues. A Ctrl-C stops the arm before the process exits; the log
+then ends with the last complete step.
+
+With ``--robot sim``, where the truth is known, each step also logs the average error per edge
+and the session writes ``curves.csv`` and ``errors.png``. Pictures: ``DIR/session.rrd``, a Rerun
+recording (cloud by segment and by most likely object, the push, the force trace, the posterior
+per step), and ``DIR/steps/step_NN.png`` for those without the viewer.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from miil_jax import episode, model, planner
+from miil_jax.perception import Segmentation
+
+__all__ = ["SessionLog", "add_arguments", "run"]
+
+VIEWS = ((0.3, 0.0, 0.6), (0.35, -0.3, 0.5), (0.35, 0.3, 0.5))  # camera positions, as the study's
+PALETTE = np.array(  # matplotlib's tab10, for the recording
+    [[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189],
+     [140, 86, 75], [227, 119, 194], [127, 127, 127], [188, 189, 34], [23, 190, 207]], np.uint8,
+)  # fmt: skip
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--robot",
+        choices=("sim", "ros"),
+        default="sim",
+        help="the simulated PA-10 in-process, or an arm over rosbridge",
+    )
+    parser.add_argument("--url", default="ws://127.0.0.1:9090", help="rosbridge websocket (with --robot ros)")
+    parser.add_argument(
+        "--config", type=Path, default=None, help="TOML file with [ros], [safety] and [live] tables"
+    )
+    parser.add_argument("--actions", type=int, default=10, help="pushes in the session")
+    parser.add_argument("--segments", type=int, default=30, help="segments (K)")
+    parser.add_argument("--policy", choices=planner.POLICIES, default="informed", help="how to choose pushes")
+    parser.add_argument("--seed", type=int, default=0, help="tie-breaking and (sim) the scene")
+    parser.add_argument("--objects", type=int, default=4, help="objects on the table (sim)")
+    parser.add_argument("--speed", type=float, default=1.0, help="simulated seconds per second (sim)")
+    parser.add_argument("--push-speed", type=float, default=0.05, help="rod speed along a push, m/s")
+    parser.add_argument("--out", type=Path, default=Path("results/live"), help="output folder")
+    parser.add_argument("--resume", action="store_true", help="continue the session logged in --out")
+    parser.add_argument("--no-rerun", action="store_true", help="no Rerun recording")
+    parser.add_argument("--no-png", action="store_true", help="no PNG per step")
+
+
+# ------------------------------------------------------------------------------------- the log
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    if hasattr(x, "tolist"):
+        x = x.tolist()
+        return _jsonable(x) if isinstance(x, list) else x
+    if isinstance(x, float) and not np.isfinite(x):
+        return None
+    return x
+
+
+class SessionLog:
+    """``log.jsonl``: one JSON object per line, each written, flushed and fsynced on its own.
+
+    A crash can leave at most a partial last line; ``read`` drops it (and says so).
+    """
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+
+    def read(self) -> list[dict]:
+        if not self.path.exists():
+            return []
+        records, lines = [], self.path.read_bytes().split(b"\n")
+        for n, line in enumerate(lines):
+            if not line.strip():
+                continue
+            try:
+                records.append(json.loads(line))
+            except json.JSONDecodeError:
+                if n < len(lines) - 1 and any(rest.strip() for rest in lines[n + 1 :]):
+                    raise ValueError(
+                        f"{self.path}: line {n + 1} is not JSON (not a crash's partial line)"
+                    ) from None
+                print(f"miil live: dropped a partial last line of {self.path}", file=sys.stderr)
+        return records
+
+    def truncate_to(self, records: list[dict]) -> None:
+        """Rewrites the log with ``records`` only (drops a partial last line), atomically."""
+        tmp = self.path.with_suffix(".jsonl.tmp")
+        with open(tmp, "w") as f:
+            for r in records:
+                f.write(json.dumps(r) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, self.path)
+
+    def append(self, record: dict) -> None:
+        with open(self.path, "a") as f:
+            f.write(json.dumps(_jsonable(record)) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+
+
+def _counts_digest(counts) -> str:
+    return hashlib.sha256(np.ascontiguousarray(np.asarray(counts, np.float32)).tobytes()).hexdigest()[:16]
+
+
+def _segmentation_record(seg: Segmentation) -> dict:
+    return {name: np.asarray(getattr(seg, name)) for name in seg._fields}
+
+
+def _segmentation_from(record: dict, like: Segmentation) -> Segmentation:
+    return Segmentation(*(jnp.asarray(np.asarray(record[n]), getattr(like, n).dtype) for n in like._fields))
+
+
+# ------------------------------------------------------------------------------------- the robot
+def _make_robot(args, config: dict):
+    from hw import safety
+    from hw.arm import Arm
+
+    limits = safety.default_limits(**config.get("safety", {}))
+    if args.robot == "sim":
+        from hw.sim import SimDriver
+
+        driver = SimDriver(args.seed, objects=args.objects, speed=args.speed)
+    else:
+        from hw.ros import RosDriver
+
+        driver = RosDriver(args.url, config=config.get("ros", {}))
+    return Arm(driver, limits=limits), driver
+
+
+def _views_of(cloud) -> episode.Views:
+    """A base-frame ``hw.PointCloud`` as ``episode.Views`` (camera-frame points and poses)."""
+    rot, trans = cloud.camera_poses[:, :3, :3], cloud.camera_poses[:, :3, 3]
+    local = np.einsum("vpj,vji->vpi", cloud.points - trans[:, None, :], rot)  # R^T (p - t)
+    local = np.where(cloud.valid[..., None], local, np.nan)
+    return episode.Views(
+        jnp.asarray(local, jnp.float32), jnp.asarray(cloud.colors, jnp.float32),
+        jnp.asarray(cloud.valid, bool), jnp.asarray(cloud.camera_poses, jnp.float32),
+    )  # fmt: skip
+
+
+# ------------------------------------------------------------------------------------- the step
+class Steps:
+    """The jitted perception-level steps (compiled once per session; shapes are fixed)."""
+
+    def __init__(self, cfg: episode.EpisodeConfig):
+        self.cfg = cfg
+        self.observe = jax.jit(lambda v, k: episode.observe(cfg, v, k))
+        self.begin = jax.jit(lambda o, k: episode.begin(cfg, o, k))
+        self.track = jax.jit(lambda ep, o: episode.track(cfg, ep, o))
+        self.learn = jax.jit(episode.learn)
+        self.scores = jax.jit(lambda ep: planner.scores(ep.planner))
+        self.candidates = jax.jit(
+            lambda ep, length, approach: episode.candidates(cfg, ep, length=length, approach=approach)
+        )
+        self.select = jax.jit(lambda ep, k, f, informed: episode.select(cfg, ep, k, f, informed))
+
+
+def _truth(driver, obs, seg, k):
+    """Majority object of every segment's points (sim only): ``(g (K,), evaluated (K,))``."""
+    objects = np.concatenate(driver.frame_objects[-len(VIEWS) :])  # (V * P,) the views just taken
+    row = np.asarray(obs.index).reshape(-1)
+    labels = np.asarray(seg.labels)
+    segment = np.where(row >= 0, labels[np.maximum(row, 0)], -1)
+    g, evaluated = np.zeros(k, int), np.zeros(k, bool)
+    for s in range(k):
+        obj = objects[(segment == s) & (objects >= 0)]
+        if obj.size:
+            values, counts = np.unique(obj, return_counts=True)
+            g[s] = values[counts.argmax()]
+            evaluated[s] = obj.size >= 5 and counts.max() >= 0.8 * obj.size and g[s] > 0
+    return g, evaluated & np.asarray(seg.reliable)
+
+
+def _most_likely_objects(q: np.ndarray) -> np.ndarray:
+    """Objects as connected components of the edges with ``q > 0.5``."""
+    k = q.shape[0]
+    parent = list(range(k))
+
+    def find(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for i, j in zip(*np.nonzero(np.triu(q > 0.5, 1)), strict=True):
+        parent[find(i)] = find(j)
+    roots = [find(i) for i in range(k)]
+    return np.unique(roots, return_inverse=True)[1]
+
+
+def run(args: argparse.Namespace) -> dict:
+    """Runs (or resumes) a live session; returns its summary (module docstring)."""
+    from hw.config import load_config
+
+    if args.actions < 1 or args.segments < 2 or args.speed <= 0 or args.push_speed <= 0:
+        raise ValueError("--actions >= 1, --segments >= 2, --speed > 0 and --push-speed > 0 are required")
+    config = load_config(args.config) if args.config else {}
+    out = Path(args.out)
+    log = SessionLog(out / "log.jsonl")
+    records = log.read() if args.resume else []
+    if args.resume and not records:
+        raise ValueError(f"--resume: {log.path} holds no session to continue")
+    if not args.resume and out.exists() and any(out.iterdir()):
+        raise ValueError(
+            f"--out {out} is not empty: pass --resume to continue its session, or another folder"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    if args.resume:
+        log.truncate_to(records)
+    setting = {n: getattr(args, n) for n in ("robot", "segments", "policy", "seed", "objects", "push_speed")}
+    if records and records[0].get("setting") != setting:
+        raise ValueError(
+            f"--resume: the options differ from the logged session's {records[0].get('setting')}"
+        )
+    cfg = episode.EpisodeConfig(segments=args.segments, **config.get("live", {}).get("episode", {}))
+    steps = Steps(cfg)
+    key = jax.random.key(args.seed)
+    robot, driver = _make_robot(args, config)
+    recorder = None if args.no_rerun else _Recorder(out, resumed=len(records))
+    t_session = time.perf_counter()
+    try:
+        with robot:
+            records = _session(args, robot, driver, steps, cfg, key, log, records, recorder, setting)
+    except KeyboardInterrupt:
+        if recorder:
+            recorder.close()
+        print(f"\nmiil live: interrupted; the arm was stopped and {log.path} holds {len(log.read()) - 1} "
+              "complete steps (--resume continues)", file=sys.stderr)  # fmt: skip
+        raise SystemExit(130) from None
+    truth = records[0].get("truth")
+    summary = {"steps": len(records) - 1, "seconds": time.perf_counter() - t_session, "log": str(log.path)}
+    if truth is not None:
+        errors = [records[0]["error"], *(r["error"] for r in records[1:])]
+        summary["error"] = errors
+        _curve(out, errors)
+    if recorder:
+        recorder.close()
+    (out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=1) + "\n")
+    return summary
+
+
+def _session(args, robot, driver, steps, cfg, key, log, records, recorder, setting):
+    """The steps of a session (module docstring); returns every record of the log."""
+    from hw.robot import PushCommand, PushStatus
+
+    informed = args.policy == "informed"
+    if not records:
+        t0 = time.perf_counter()
+        cloud = robot.observe(VIEWS)
+        t_observe = time.perf_counter() - t0
+        obs = steps.observe(_views_of(cloud), jax.random.fold_in(key, 0))
+        ep = steps.begin(obs, jax.random.fold_in(key, 1))
+        truth = _truth(driver, obs, ep.segmentation, cfg.segments) if args.robot == "sim" else None
+        begin = {
+            "kind": "begin", "setting": setting, "episode_config": cfg._asdict(),
+            "segmentation": _segmentation_record(ep.segmentation), "timings": {"observe_s": t_observe},
+            "truth": None if truth is None else {"objects": truth[0], "evaluated": truth[1]},
+            "points": int(np.asarray(obs.cloud.valid).sum()),
+        }  # fmt: skip
+        if truth is not None:
+            begin["error"] = _error(ep, truth)
+        log.append(begin)
+        records = [json.loads(json.dumps(_jsonable(begin)))]
+        if recorder:
+            recorder.step(0, obs, ep, None, None, None)
+    else:
+        ep = _rebuild(records, steps, cfg, key)
+        obs = None
+    truth = records[0].get("truth")
+    truth = None if truth is None else (np.asarray(truth["objects"]), np.asarray(truth["evaluated"], bool))
+    done = len(records) - 1
+    for step in range(done + 1, args.actions + 1):
+        timings = {}
+        t0 = time.perf_counter()
+        push = steps.candidates(ep, 0.06, 0.05)
+        feasible = np.asarray(push.feasible)
+        if not feasible.any():
+            print(
+                "miil live: no feasible push (no reliable segment inside the workspace); stopping",
+                file=sys.stderr,
+            )
+            break
+        k_step = jax.random.fold_in(key, 1000 + step)
+        scores = np.asarray(steps.scores(ep))
+        v = int(steps.select(ep, k_step, jnp.asarray(feasible), informed))
+        command = PushCommand(np.asarray(push.contact[v], float), np.asarray(push.direction[v], float),
+                              length=0.06, approach=0.05, speed=args.push_speed)  # fmt: skip
+        timings["choose_s"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        report = robot.execute(command)
+        timings["execute_s"] = time.perf_counter() - t0
+        learnt = report.status is not PushStatus.REJECTED  # a rejected push sent nothing: no action
+        moved = np.zeros(cfg.segments, bool)
+        if learnt:
+            t0 = time.perf_counter()
+            cloud = robot.observe(VIEWS)
+            timings["observe_s"] = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            obs = steps.observe(_views_of(cloud), jax.random.fold_in(key, 2000 + step))
+            seg, seen = steps.track(ep, obs)
+            moved = np.asarray(seen.moved)
+            ep = jax.block_until_ready(steps.learn(ep, v, jnp.asarray(moved), seg))
+            timings["learn_s"] = time.perf_counter() - t0
+        record = _step_record(step, v, learnt, moved, feasible, scores, command, report, ep, timings)
+        record["points"] = int(np.asarray(obs.cloud.valid).sum()) if learnt else None
+        if truth is not None:
+            record["error"] = _error(ep, truth)
+        log.append(record)
+        records.append(record)
+        if recorder and obs is not None:
+            recorder.step(step, obs, ep, command, report, v)
+        if not args.no_png and obs is not None:
+            _png(Path(args.out) / "steps" / f"step_{step:02d}.png", obs, ep, command, report, v)
+        err = f", error {record['error']:.4f}" if "error" in record else ""
+        print(f"step {step}/{args.actions}: pushed {v} ({report.status.value}), {int(moved.sum())} segments "
+              f"moved{err}, {sum(timings.values()):.1f} s", flush=True)  # fmt: skip
+        if report.status is PushStatus.PROTECTIVE_STOP:
+            print("miil live: the arm is in a protective stop; recover it, then --resume", file=sys.stderr)
+            break
+    return records
+
+
+def _step_record(step, v, learnt, moved, feasible, scores, command, report, ep, timings) -> dict:
+    """One line of ``log.jsonl`` after a push (the joints and forces of the push at every 10th reading)."""
+    return {
+        "kind": "step",
+        "step": step,
+        "pushed": v,
+        "learnt": learnt,
+        "moved": moved,
+        "feasible": feasible,
+        "scores": scores,
+        "push": {
+            "contact": command.contact,
+            "direction": command.direction,
+            "length": command.length,
+            "approach": command.approach,
+            "speed": command.speed,
+        },
+        "report": {
+            "status": report.status.value,
+            "reason": report.reason,
+            "peak_force": report.peak_force,
+            "duration_s": report.duration,
+            "trajectory": report.trajectory[::10],
+            "forces": report.forces[::10],
+        },
+        "segmentation": _segmentation_record(ep.segmentation),
+        "params": {"theta": ep.planner.params.theta, "pi": ep.planner.params.pi},
+        "counts_digest": _counts_digest(ep.planner.counts),
+        "timings": timings,
+    }
+
+
+def _error(ep, truth) -> float:
+    g, evaluated = truth
+    q = planner.posterior(ep.planner)
+    return float(model.average_edge_error(q, model.same_object(jnp.asarray(g)), jnp.asarray(evaluated)))
+
+
+def _rebuild(records, steps, cfg, key):
+    """The episode after the last logged step: its segmentation, and counts replayed from the pushes."""
+    like = planner.init(cfg.segments)
+    seg0 = records[0]["segmentation"]
+    template = Segmentation(*(jnp.asarray(np.asarray(seg0[n])) for n in Segmentation._fields))
+    ep = episode.Episode(template, like)
+    for r in records[1:]:
+        if not r["learnt"]:
+            continue
+        seg = _segmentation_from(r["segmentation"], template)
+        ep = steps.learn(ep, r["pushed"], jnp.asarray(np.asarray(r["moved"], bool)), seg)
+        if _counts_digest(ep.planner.counts) != r["counts_digest"]:
+            raise ValueError(f"--resume: replayed counts differ from the logged ones at step {r['step']}")
+    return ep
+
+
+def _curve(out: Path, errors) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with open(out / "curves.csv", "w") as f:
+        f.write("actions,error\n" + "".join(f"{a},{e:.8g}\n" for a, e in enumerate(errors)))
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    ax.plot(range(len(errors)), errors, "o-")
+    ax.set_xlabel("actions")
+    ax.set_ylabel("average error per edge")
+    fig.tight_layout()
+    fig.savefig(out / "errors.png", dpi=110)
+    plt.close(fig)
+
+
+def _png(path: Path, obs, ep, command, report, v) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pts = np.asarray(obs.cloud.points)
+    ok = np.asarray(obs.cloud.valid)
+    labels = np.asarray(ep.segmentation.labels)
+    q = np.asarray(planner.posterior(ep.planner))
+    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 4))
+    a.scatter(pts[ok, 1], pts[ok, 0], c=labels[ok] % 20, cmap="tab20", s=4)
+    c, u = command.contact, command.direction
+    head, tail = c + 0.06 * u, c - 0.05 * u
+    a.annotate("", xy=(head[1], head[0]), xytext=(tail[1], tail[0]), arrowprops={"arrowstyle": "->", "lw": 2})
+    a.set_title(f"pushed segment {v}: {report.status.value}", fontsize=9)
+    a.set_xlabel("y (m)")
+    a.set_ylabel("x (m)")
+    a.invert_xaxis()
+    a.set_aspect("equal")
+    im = b.imshow(q, vmin=0, vmax=1, cmap="viridis")
+    b.set_title("p(same object)", fontsize=9)
+    fig.colorbar(im, ax=b, fraction=0.046)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+class _Recorder:
+    """The session as a Rerun recording (``session.rrd``; a resumed session writes another file)."""
+
+    def __init__(self, out: Path, resumed: int):
+        import rerun as rr
+
+        self.rr = rr
+        name = "session.rrd" if not resumed else f"session-from-step-{resumed}.rrd"
+        self.stream = rr.RecordingStream("miil_live")
+        self.stream.save(str(out / name))
+
+    def step(self, step, obs, ep, command, report, v):
+        rr, s = self.rr, self.stream
+        s.set_time("step", sequence=step)
+        pts = np.asarray(obs.cloud.points)
+        ok = np.asarray(obs.cloud.valid)
+        labels = np.asarray(ep.segmentation.labels)[ok]
+        q = np.asarray(planner.posterior(ep.planner))
+        objects = _most_likely_objects(q)
+        palette = PALETTE
+        s.log("world/cloud/segments", rr.Points3D(pts[ok], colors=palette[labels % 10], radii=0.003))
+        s.log(
+            "world/cloud/objects",
+            rr.Points3D(pts[ok], colors=palette[objects[np.maximum(labels, 0)] % 10], radii=0.003),
+        )
+        s.log("posterior", rr.Tensor(q))
+        if command is not None:
+            s.log("world/push", rr.Arrows3D(origins=[command.contact - 0.05 * command.direction],
+                                            vectors=[0.11 * command.direction]))  # fmt: skip
+            s.log("push/status", rr.TextLog(f"segment {v}: {report.status.value} {report.reason}"))
+            for t, f in zip(report.times[: len(report.forces)], report.forces, strict=False):
+                s.set_time("push_time", duration=float(t))
+                s.log("push/force", rr.Scalars(float(f)))
+
+    def close(self):
+        self.stream.flush()
