@@ -65,6 +65,7 @@ class RosConfig:
     joint_names: tuple[str, ...] = ("joint1", "joint2", "joint3", "joint4", "joint5", "joint6", "joint7")
     base_frame: str = "base_link"
     camera_frame: str = "camera_link"
+    wrench_frame: str = "ft_sensor_link"  # frame_id of /ft_sensor/wrench
 
     # Client timeouts.
     connect_timeout: float = 5.0  # websocket up and a first joint state

@@ -13,7 +13,8 @@ push takes no longer than planned, with slack; ``push_deadline`` gives the secon
 
 Rules (``RULES``, each a stable ``Verdict.rule`` name). ``check`` runs ``check_push`` (shape, finite,
 unit_direction, push_length, approach_length, speed, workspace), then ``check_plan`` (shape, finite,
-times, ik, joint_position, joint_speed, workspace, table, speed) and answers the first rule broken:
+times, ik, joint_position, joint_speed, workspace, table, speed; also ``check_motion``, for a plan
+without a push) and answers the first rule broken:
 
     shape            contact and direction (3,); plan joints (T, 7), tips (T, 3), times (T,),
                      pushing empty or (T,); every number converts to float
@@ -23,9 +24,11 @@ times, ik, joint_position, joint_speed, workspace, table, speed) and answers the
     push_length      0 < push.length <= max_push_length
     approach_length  0 <= push.approach <= max_approach
     speed            0 < push.speed <= max_cartesian_speed, and the rod tip's speed between
-                     consecutive plan waypoints <= max_cartesian_speed
+                     consecutive plan waypoints <= max_cartesian_speed where either is a pushing
+                     waypoint (plan.pushing), <= max_transfer_speed elsewhere
     workspace        contact, push start (contact - approach u) and end (contact + length u),
-                     u the unit horizontal direction, and every plan tip inside the box
+                     u the unit horizontal direction, and every pushing plan tip inside the
+                     workspace box; every other tip (free motion) inside the motion box
     times            T >= 1, times[0] >= 0, strictly increasing, one per joint row and tip
     ik               plan.reached
     joint_position   every plan joint row within [joint_lower, joint_upper]
@@ -65,6 +68,7 @@ __all__ = [
     "Verdict",
     "Watchdog",
     "check",
+    "check_motion",
     "check_plan",
     "check_push",
     "default_limits",
@@ -156,6 +160,12 @@ def _frozen(value, shape, name) -> np.ndarray:
     return a
 
 
+_ARRAY_FIELDS = (
+    "workspace_lower", "workspace_upper", "motion_lower", "motion_upper", "joint_lower", "joint_upper",
+    "joint_speed",
+)  # fmt: skip
+
+
 @dataclass(frozen=True, eq=False)
 class Limits:
     """The envelope's numbers (metres, seconds, radians, newtons; robot base frame).
@@ -174,7 +184,12 @@ class Limits:
     tip_margin: float = 0.01
     max_push_length: float = 0.15  # push.length, travel past the contact
     max_approach: float = 0.10  # push.approach, free travel before the contact
-    max_cartesian_speed: float = 0.10  # m/s: push.speed and the rod tip between waypoints
+    max_cartesian_speed: float = 0.10  # m/s: push.speed and the rod tip between pushing waypoints
+    max_transfer_speed: float = 1.0  # m/s: the rod tip between waypoints of a free motion
+    # Free motions (camera viewpoints, transfers between pushes) stay in this larger box; only the
+    # push itself (plan.pushing) must stay in the workspace box.
+    motion_lower: np.ndarray = field(default_factory=lambda: np.array([-0.2, -0.9, -0.05]))
+    motion_upper: np.ndarray = field(default_factory=lambda: np.array([1.1, 0.9, 1.2]))
     min_horizontal: float = 0.5  # smallest horizontal norm of the unit push direction
     joint_lower: np.ndarray = field(default_factory=_default_joint_lower)  # pa10.xml + JOINT_MARGIN
     joint_upper: np.ndarray = field(default_factory=_default_joint_upper)  # pa10.xml - JOINT_MARGIN
@@ -189,13 +204,15 @@ class Limits:
         for name, shape in (
             ("workspace_lower", (3,)),
             ("workspace_upper", (3,)),
+            ("motion_lower", (3,)),
+            ("motion_upper", (3,)),
             ("joint_lower", (7,)),
             ("joint_upper", (7,)),
             ("joint_speed", (7,)),
         ):
             object.__setattr__(self, name, _frozen(getattr(self, name), shape, name))
         for f in dataclasses.fields(self):
-            if f.name in ("workspace_lower", "workspace_upper", "joint_lower", "joint_upper", "joint_speed"):
+            if f.name in _ARRAY_FIELDS:
                 continue
             value = getattr(self, f.name)
             if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer):
@@ -203,7 +220,11 @@ class Limits:
             if not math.isfinite(value):
                 raise ValueError(f"Limits.{f.name}: not finite ({value})")
             object.__setattr__(self, f.name, float(value))
-        for lo, hi in (("workspace_lower", "workspace_upper"), ("joint_lower", "joint_upper")):
+        for lo, hi in (
+            ("workspace_lower", "workspace_upper"),
+            ("motion_lower", "motion_upper"),
+            ("joint_lower", "joint_upper"),
+        ):
             bad = np.flatnonzero(getattr(self, lo) >= getattr(self, hi))
             if bad.size:
                 raise ValueError(f"Limits.{lo} must be below Limits.{hi} (index {bad.tolist()})")
@@ -212,6 +233,7 @@ class Limits:
         for name in (
             "max_push_length",
             "max_cartesian_speed",
+            "max_transfer_speed",
             "force_limit",
             "force_filter_s",
             "watchdog_s",
@@ -316,13 +338,15 @@ def _fmt(v) -> str:
     return np.array2string(np.asarray(v, dtype=float), precision=4, separator=", ", suppress_small=True)
 
 
-def _outside_box(p: np.ndarray, limits: Limits) -> str:
-    """Why point ``p`` (3,) is outside the workspace box, or ""."""
+def _outside_box(p: np.ndarray, limits: Limits, box=None) -> str:
+    """Why point ``p`` (3,) is outside ``box`` (default the workspace box), or ""."""
+    lower, upper = box if box is not None else (limits.workspace_lower, limits.workspace_upper)
+    name = "workspace" if box is None or lower is limits.workspace_lower else "motion"
     for i, axis in enumerate("xyz"):
-        if p[i] < limits.workspace_lower[i]:
-            return f"{axis}={p[i]:.4f} m < workspace_lower {limits.workspace_lower[i]:.4f} m"
-        if p[i] > limits.workspace_upper[i]:
-            return f"{axis}={p[i]:.4f} m > workspace_upper {limits.workspace_upper[i]:.4f} m"
+        if p[i] < lower[i]:
+            return f"{axis}={p[i]:.4f} m < {name}_lower {lower[i]:.4f} m"
+        if p[i] > upper[i]:
+            return f"{axis}={p[i]:.4f} m > {name}_upper {upper[i]:.4f} m"
     return ""
 
 
@@ -402,8 +426,8 @@ def check_push(push: PushCommand, limits: Limits | None = None) -> Verdict:
 def check_plan(
     push: PushCommand, plan: Plan, limits: Limits | None = None, *, start: np.ndarray | None = None
 ) -> Verdict:
-    """Checks a plan (rules shape, finite, speed of the tip, workspace of the tips, times, ik,
-    joint_position, joint_speed, table; see the module docstring).
+    """Checks a plan (rules shape, finite, times, ik, joint_position, joint_speed, workspace of
+    the tips, table, speed of the tip; see the module docstring).
 
     ``push`` is checked for shape and finiteness too, so that ``check_plan`` alone never reasons
     about numbers it has not checked; its other rules are ``check_push``'s. ``start`` (7,), the
@@ -415,7 +439,16 @@ def check_plan(
     parsed = _push_arrays(push)
     if isinstance(parsed, Verdict):
         return parsed
+    v = _push_finite(*parsed)
+    if not v.ok:
+        return v
+    return check_motion(plan, limits, start=start)
 
+
+def check_motion(plan: Plan, limits: Limits | None = None, *, start: np.ndarray | None = None) -> Verdict:
+    """The plan rules of ``check_plan`` for a motion without a push (a camera move, a retreat):
+    shape, finite, times, ik, joint_position, joint_speed, workspace, table and speed of the tips."""
+    limits = limits if limits is not None else default_limits()
     try:
         joints = np.asarray(plan.joints, dtype=float)
         times = np.asarray(plan.times, dtype=float)
@@ -437,9 +470,6 @@ def check_plan(
         if q0 is None:
             return _reject("shape", f"start must be 7 joint angles, got {np.shape(start)}")
 
-    v = _push_finite(*parsed)
-    if not v.ok:
-        return v
     for name, a in (("joints", joints), ("times", times), ("tips", tips)):
         bad = np.argwhere(~np.isfinite(a))
         if bad.size:
@@ -515,10 +545,14 @@ def check_plan(
                 f"{limits.joint_speed[i]:.4f} rad/s",
             )
 
+    # Without a pushing mask every waypoint counts as pushing (the strict reading).
+    in_contact = pushing.astype(bool) if pushing.size else np.ones(n, bool)
     for k in range(n):
-        why = _outside_box(tips[k], limits)
+        box = (limits.workspace_lower, limits.workspace_upper) if in_contact[k] else None
+        why = _outside_box(tips[k], limits, box or (limits.motion_lower, limits.motion_upper))
         if why:
-            return _reject("workspace", f"plan tip {k} {_fmt(tips[k])}: {why}")
+            phase = "push" if box else "free motion"
+            return _reject("workspace", f"plan tip {k} ({phase}) {_fmt(tips[k])}: {why}")
     floor = limits.table_height + limits.tip_margin
     low = np.flatnonzero(tips[:, 2] < floor)
     if low.size:
@@ -529,13 +563,15 @@ def check_plan(
         )
     if n > 1:
         tip_speed = np.linalg.norm(np.diff(tips, axis=0), axis=1) / dt
-        over = np.flatnonzero(tip_speed > limits.max_cartesian_speed)
+        pushing_leg = in_contact[1:] | in_contact[:-1]
+        cap = np.where(pushing_leg, limits.max_cartesian_speed, limits.max_transfer_speed)
+        over = np.flatnonzero(tip_speed > cap)
         if over.size:
             k = int(over[0])
+            name = "max_cartesian_speed" if pushing_leg[k] else "max_transfer_speed"
             return _reject(
                 "speed",
-                f"waypoint {k} to {k + 1}: rod tip at {tip_speed[k]:.4f} m/s > max_cartesian_speed "
-                f"{limits.max_cartesian_speed:.4f} m/s",
+                f"waypoint {k} to {k + 1}: rod tip at {tip_speed[k]:.4f} m/s > {name} {cap[k]:.4f} m/s",
             )
     return _OK
 

@@ -208,7 +208,7 @@ class SimDriver:
             n,
             10.0,
         )
-        dist = np.where(geom >= 0, dist, np.inf)
+        dist = np.where(geom >= 0, dist, 10.0)  # a miss: beyond max_depth, so invalid
         return dist, geom
 
     def _target(self, t):

@@ -223,6 +223,12 @@ def test_check_push_and_check_plan_split_the_rules():
     assert safety.check_plan(base_push(length=0.2), base_plan()).ok  # the push's own rules are check_push's
     assert safety.check_plan(base_push(), base_plan(), start=Q_REST).ok
     assert safety.check_plan(base_push(speed=math.nan), base_plan()).rule == "finite"
+    # a motion without a push: the plan's rules alone
+    assert safety.check_motion(base_plan(), LIMITS, start=Q_REST).ok
+    for rule in ("table", "workspace", "joint_position", "joint_speed", "times", "ik"):
+        for push, plan, start in VIOLATIONS[rule].values():
+            if safety.check_push(push).ok:
+                assert safety.check_motion(plan, LIMITS, start=start).rule == rule
 
 
 # Property-based: generated cases, valid by construction, and mutations of them.
@@ -519,3 +525,28 @@ def test_limits_are_validated_and_read_only():
         LIMITS.joint_lower[0] = 0.0
     with pytest.raises(dataclasses.FrozenInstanceError):
         LIMITS.force_limit = 1.0
+
+
+def test_free_motion_has_its_own_box_and_speed_cap():
+    """Waypoints off the push (plan.pushing False: camera moves, transfers) may leave the workspace
+    box for the larger motion box and move the tip faster, up to max_transfer_speed; pushing
+    waypoints may not."""
+    high = np.array([[0.3, 0.0, 0.6], [0.4, 0.0, 0.5], [0.55, 0.0, 0.2]])  # a camera move, above the box
+    plan = make_plan(Q_KEYS, high, timing=("joints",), slack=4.0)
+    speed = np.linalg.norm(np.diff(plan.tips, axis=0), axis=1) / np.diff(plan.times)
+    assert speed.max() > LIMITS.max_cartesian_speed  # faster than a push may be
+    free = _replace(plan, pushing=np.zeros(len(plan.times), bool))
+    assert safety.check_motion(free, LIMITS).ok
+    assert (
+        safety.check_motion(_replace(plan, pushing=np.ones(len(plan.times), bool)), LIMITS).rule
+        == "workspace"
+    )
+    assert safety.check_motion(plan, LIMITS).rule == "workspace"  # no mask: every waypoint counts as pushing
+    too_high = high.copy()
+    too_high[0, 2] = LIMITS.motion_upper[2] + 0.1
+    out = make_plan(Q_KEYS, too_high, timing=("joints",), slack=1.05)
+    assert safety.check_motion(_replace(out, pushing=np.zeros(5, bool)), LIMITS).rule == "workspace"
+    fast_limits = safety.override(LIMITS, joint_speed=np.full(7, 1e6))
+    hurried = _replace(free, times=free.times * 1e-3)  # joints allowed, the tip far over 1 m/s
+    verdict = safety.check_motion(hurried, fast_limits)
+    assert verdict.rule == "speed" and "max_transfer_speed" in verdict.reason

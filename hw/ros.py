@@ -1,0 +1,494 @@
+"""``RosDriver``: ``hw.robot.Driver`` over a rosbridge v2 websocket, with roslibpy (the real client).
+
+    driver = RosDriver(RosConfig(port=9090))
+    driver.connect()                  # websocket up and a first joint state, else NotConnected
+    joints, stamp = driver.joint_state()
+    driver.send_trajectory(joints_T7, times_T)          # publishes a JointTrajectory, returns at once
+    driver.stop(); driver.recover()                     # std_srvs/Trigger; CommandTimeout if no answer
+    points, colors, valid, stamp = driver.cloud(after=driver.now())   # first frame stamped after
+    driver.connected                  # False within stale_after of a dropped link (comms_lost)
+    driver.close()
+
+Topics and services are those of ``hw.config.RosConfig`` (served by ``hw.bridge``, or by a real
+``rosbridge_server`` in front of the arm's ROS drivers).
+
+Clock. ``now()`` is this process's ``time.monotonic()``, and every stamp this driver returns is on
+that clock. A ROS header stamp (ROS 1 ``secs``/``nsecs`` or ROS 2 ``sec``/``nanosec``) is on the
+sender's clock, whatever it is (ROS time, wall time of another machine, simulated time), so it is
+mapped: ``local = stamp + offset`` where ``offset`` is the smallest ``arrival - stamp`` of the
+joint-state and wrench messages of the last second (the least delayed message; the mapped stamp is
+then late by at most that message's transport delay, never early). The estimate restarts on every
+(re)connection and when ``arrival - stamp`` jumps by more than a second (a restarted simulator).
+A stamp of zero means "unset" and maps to the arrival time. ``/robot/protective_stop``
+(std_msgs/Bool, no header) is stamped on arrival.
+
+Link. roslibpy reconnects by itself after a dropped connection (back-off from
+``reconnect_initial_delay`` to ``reconnect_max_delay``) and then subscribes again (roslibpy waits
+one second after the drop before it re-sends subscriptions). ``connected`` is true only while the
+websocket is open *and* the last joint state is younger than ``stale_after``, so a stalled stream
+reads as lost as well. Commands never queue while the link is down: ``send_trajectory``, ``stop``
+and ``recover`` raise ``NotConnected`` then (roslibpy itself would send them on reconnection, which
+for a trajectory could be much later), and a service call pending when the link drops fails at once.
+
+CBOR. roslibpy 2.1 accepts only ``"none"`` and ``"png"`` subscriptions and drops binary frames; this
+module adds ``"cbor"`` (a ``Topic`` subclass and a protocol subclass that decodes binary frames with
+``hw.bridge.decode_cbor``). With ``compression = "auto"`` it asks for CBOR when ``cbor2`` imports; a
+server that ignores the request and answers in JSON works as well.
+
+Threads: roslibpy's callbacks run on its transport thread (the Twisted reactor by default); they
+only parse small messages and store the newest one. Clouds are decoded in ``cloud()``, on the
+caller's thread.
+"""
+
+from __future__ import annotations
+
+import collections
+import itertools
+import logging
+import math
+import threading
+import time
+
+import numpy as np
+
+from hw import pointcloud2
+from hw.bridge import HAS_CBOR, decode_cbor
+from hw.config import RosConfig
+from hw.robot import CommandTimeout, NotConnected, RobotError, StaleData
+
+__all__ = ["RosDriver", "StampClock"]
+
+LOGGER = logging.getLogger(__name__)
+
+
+class StampClock:
+    """Maps a sender's stamps to ``time.monotonic()``: the least-delayed message of a sliding window."""
+
+    def __init__(self, window: float = 1.0, jump: float = 1.0):
+        self.window, self.jump = window, jump
+        self._samples: collections.deque = collections.deque()  # (arrival, offset), offsets increasing
+        self._lock = threading.Lock()
+
+    def reset(self) -> None:
+        with self._lock:
+            self._samples.clear()
+
+    def observe(self, stamp: float, arrival: float) -> None:
+        if stamp <= 0.0:
+            return
+        o = arrival - stamp
+        with self._lock:
+            s = self._samples
+            if s and o - s[0][1] > self.jump:  # the sender's clock jumped back (or a very late message)
+                s.clear()
+            while s and s[-1][1] >= o:
+                s.pop()
+            s.append((arrival, o))
+            while s[0][0] < arrival - self.window and len(s) > 1:
+                s.popleft()
+
+    def to_local(self, stamp: float, arrival: float) -> float:
+        """``stamp`` on the local clock (``arrival`` if unset or nothing observed yet)."""
+        if stamp <= 0.0:
+            return arrival
+        with self._lock:
+            if not self._samples:
+                return arrival
+            return min(stamp + self._samples[0][1], arrival)  # never later than it arrived
+
+
+def _transport_classes(transport: str, config: RosConfig):
+    """roslibpy's factory for ``transport``, subclassed for CBOR frames, status messages and back-off."""
+    from roslibpy import Message
+    from roslibpy.comm import select_factory
+
+    base = select_factory(None if transport == "default" else transport)
+
+    class Protocol(base.protocol):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            self._message_handlers["status"] = self._handle_status
+            self._message_handlers["service_response"] = self._handle_service_response_quietly
+
+        def _handle_status(self, message):
+            self.factory.emit("status", dict(message))
+
+        def _handle_service_response_quietly(self, message):
+            if message.get("id") in self._pending_service_requests:
+                self._handle_service_response(message)
+            else:  # answered after we gave up on it
+                LOGGER.debug("late service response %s", message.get("id"))
+
+        def onMessage(self, payload, isBinary):
+            if not isBinary:
+                return super().onMessage(payload, isBinary)
+            try:
+                message = Message(decode_cbor(payload))
+                handler = self._message_handlers.get(message.get("op"))
+                if handler is not None:
+                    handler(message)
+            except Exception:
+                LOGGER.exception("could not handle a binary (CBOR) rosbridge message")
+
+    attrs = {
+        "protocol": Protocol,
+        "initialDelay": config.reconnect_initial_delay,
+        "delay": config.reconnect_initial_delay,
+        "maxDelay": config.reconnect_max_delay,
+        "factor": 2.0,
+    }
+    return type("MiilRosBridgeClientFactory", (base,), attrs)
+
+
+def _make_ros(host: str, port: int, factory_cls):
+    """A ``roslibpy.Ros`` on ``factory_cls``: ``Ros.__init__`` of roslibpy 2.1, with our factory."""
+    import roslibpy
+
+    class Ros(roslibpy.Ros):
+        def __init__(self):
+            self._id_counter = 0
+            self.factory = factory_cls(factory_cls.create_url(host, port, False))
+            self.is_connecting = False
+            self.connect()
+
+    return Ros()
+
+
+def _stop_reconnecting(factory) -> None:
+    if hasattr(factory, "stopTrying"):  # twisted's ReconnectingClientFactory
+        from twisted.internet import reactor
+
+        reactor.callFromThread(factory.stopTrying)
+    else:  # roslibpy's asyncio factory
+        factory._stop = True
+
+
+class RosDriver:
+    """``hw.robot.Driver`` over rosbridge (see the module docstring for the clock and the link)."""
+
+    def __init__(self, config: RosConfig = RosConfig(), host: str | None = None, port: int | None = None):  # noqa: B008
+        self.config = config
+        self.host = config.host if host is None else host
+        self.port = config.port if port is None else port
+        comp = config.compression
+        self.compression = ("cbor" if HAS_CBOR else "none") if comp == "auto" else comp
+        self._ros = None
+        self._topics: list = []
+        self._trajectory = None
+        self._clock = StampClock()
+        self._lock = threading.Lock()
+        self._changed = threading.Condition(self._lock)
+        self._joints: tuple[np.ndarray, float] | None = None
+        self._joints_arrival = -math.inf
+        self._wrench: tuple[np.ndarray, float] | None = None
+        self._pstop = False
+        self._cloud: tuple[dict, float] | None = None  # raw message, local stamp
+        self._decoded: tuple[int, tuple] | None = None
+        self._link_up = False
+        self._pending: dict[str, tuple[threading.Event, dict]] = {}  # service calls waiting for an answer
+        self._ids = itertools.count(1)
+        self.statuses: collections.deque = collections.deque(maxlen=100)  # the bridge's status messages
+        self.bad_messages = 0  # messages that did not fit their type (logged once)
+        self._readies = 0
+
+    # ---- Driver
+
+    def connect(self) -> None:
+        """Opens the websocket, subscribes, and waits for a first joint state (``connect_timeout``)."""
+        if self._ros is not None:
+            return
+        from roslibpy.core import RosTimeoutError
+
+        c = self.config
+        deadline = time.monotonic() + c.connect_timeout
+        factory_cls = _transport_classes(c.transport, c)
+        ros = self._ros = _make_ros(self.host, self.port, factory_cls)
+        ros.on("ready", self._on_ready)
+        ros.on("close", self._on_close)
+        ros.on("status", self._on_status)
+        try:
+            ros.run(timeout=c.connect_timeout)
+        except RosTimeoutError:
+            self.close()
+            raise NotConnected(f"no rosbridge at ws://{self.host}:{self.port} within {c.connect_timeout} s") from None
+        self._subscribe()
+        with self._lock:
+            while self._joints is None:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self._changed.wait(min(left, 0.05))
+            got = self._joints is not None
+        if not got:
+            self.close()
+            raise NotConnected(f"rosbridge at ws://{self.host}:{self.port} sent no {c.joint_states_topic} within {c.connect_timeout} s")
+
+    def _subscribe(self) -> None:
+        import roslibpy
+
+        class Topic(roslibpy.Topic):
+            SUPPORTED_COMPRESSION_TYPES = ("png", "none", "cbor")
+
+        c, ros, comp = self.config, self._ros, self.compression
+        subs = [
+            (c.joint_states_topic, c.joint_states_type, self._on_joint_state),
+            (c.wrench_topic, c.wrench_type, self._on_wrench),
+            (c.protective_stop_topic, c.protective_stop_type, self._on_protective_stop),
+            (c.cloud_topic, c.cloud_type, self._on_cloud),
+        ]
+        for name, type_, cb in subs:
+            t = Topic(ros, name, type_, compression=comp, queue_length=1)
+            t.subscribe(cb)
+            self._topics.append(t)
+        self._trajectory = Topic(ros, c.trajectory_topic, c.trajectory_type, queue_size=1)
+        self._trajectory.advertise()
+
+    def close(self) -> None:
+        """Closes the link and stops reconnecting; idempotent."""
+        ros, self._ros = self._ros, None
+        self._link_up = False
+        self._fail_pending()
+        if ros is None:
+            return
+        try:
+            _stop_reconnecting(ros.factory)
+            ros.close(timeout=1.0)
+        except Exception as e:  # closing an already dead link
+            LOGGER.debug("rosbridge close: %s", e)
+        observer = getattr(getattr(ros.factory, "_manager", None), "_log_observer", None)
+        if observer is not None:  # roslibpy starts one Twisted log observer per connection
+            try:
+                observer.stop()
+            except Exception:
+                pass
+        self._topics.clear()
+        self._trajectory = None
+
+    def now(self) -> float:
+        return time.monotonic()
+
+    @property
+    def connected(self) -> bool:
+        """The websocket is open and the last joint state is younger than ``stale_after``."""
+        ros = self._ros
+        if ros is None or not self._link_up or not ros.is_connected:
+            return False
+        return time.monotonic() - self._joints_arrival < self.config.stale_after
+
+    def joint_state(self) -> tuple[np.ndarray, float]:
+        with self._lock:
+            got = self._joints
+        if got is None:
+            raise NotConnected("no joint state received yet")
+        return got[0].copy(), got[1]
+
+    def wrench(self) -> tuple[np.ndarray, float]:
+        with self._lock:
+            got = self._wrench
+        if got is None:
+            raise NotConnected("no wrench received yet")
+        return got[0].copy(), got[1]
+
+    def protective_stop(self) -> bool:
+        return self._pstop
+
+    def send_trajectory(self, joints: np.ndarray, times: np.ndarray) -> None:
+        """Publishes ``joints`` (T, J) at ``times`` (T,) s from now; ``NotConnected`` if the link is down."""
+        c = self.config
+        j = np.asarray(joints, np.float64)
+        t = np.asarray(times, np.float64)
+        n = len(c.joint_names)
+        if j.ndim != 2 or j.shape[1] != n or t.shape != (j.shape[0],) or j.shape[0] == 0:
+            raise ValueError(f"joints must be (T, {n}) and times (T,), got {j.shape} and {t.shape}")
+        if not (np.all(np.isfinite(j)) and np.all(np.isfinite(t))) or t[0] < 0 or np.any(np.diff(t) < 0):
+            raise ValueError("joints and times must be finite, times >= 0 and non-decreasing")
+        points = [
+            {
+                "positions": row.tolist(),
+                "velocities": [],
+                "accelerations": [],
+                "effort": [],
+                "time_from_start": pointcloud2.stamp_from_seconds(ti, c.ros_version),
+            }
+            for row, ti in zip(j, t, strict=True)
+        ]
+        msg = {
+            "header": pointcloud2.make_header("", 0.0, c.ros_version),  # stamp 0: start on arrival
+            "joint_names": list(c.joint_names),
+            "points": points,
+        }
+        self._send({"op": "publish", "id": f"publish:{c.trajectory_topic}:{next(self._ids)}", "topic": c.trajectory_topic, "msg": msg})
+
+    def stop(self) -> None:
+        """``/robot/stop``; ``CommandTimeout`` without an answer in ``service_timeout``."""
+        self._trigger(self.config.stop_service)
+
+    def recover(self) -> None:
+        """``/robot/recover``; ``CommandTimeout`` without an answer in ``service_timeout``."""
+        self._trigger(self.config.recover_service)
+
+    def cloud(self, after: float, timeout: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """The first camera frame stamped after ``after`` (local clock), waiting at most ``timeout``
+        (default ``cloud_timeout``) s, else ``StaleData``."""
+        timeout = self.config.cloud_timeout if timeout is None else timeout
+        deadline = time.monotonic() + timeout
+        with self._lock:
+            while self._cloud is None or not self._cloud[1] > after:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    state = "connected" if self.connected else "not connected"
+                    raise StaleData(f"no {self.config.cloud_topic} frame stamped after {after:.3f} within "
+                                    f"{timeout} s ({state})")  # fmt: skip
+                self._changed.wait(left)
+            raw, stamp = self._cloud
+            cached = self._decoded
+        if cached is not None and cached[0] == id(raw):
+            return cached[1]
+        try:
+            c = pointcloud2.decode(raw)
+        except ValueError as e:
+            raise StaleData(f"{self.config.cloud_topic}: undecodable PointCloud2: {e}") from e
+        colors = c.colors if c.colors is not None else np.zeros_like(c.points)
+        out = (c.points, colors, c.valid, stamp)
+        with self._lock:
+            if self._cloud is not None and self._cloud[0] is raw:
+                self._decoded = (id(raw), out)
+        return out
+
+    # ---- sending
+
+    def _proto(self):
+        ros = self._ros
+        proto = getattr(ros.factory, "_proto", None) if ros is not None else None
+        if proto is None or not self.connected:
+            raise NotConnected(f"rosbridge link to ws://{self.host}:{self.port} is down")
+        return proto
+
+    def _send(self, message: dict) -> None:
+        from roslibpy import Message
+
+        self._proto().send_ros_message(Message(message))
+
+    def _trigger(self, service: str) -> None:
+        from roslibpy import Message
+
+        proto = self._proto()
+        rid = f"call_service:{service}:{next(self._ids)}"
+        done, box = threading.Event(), {}
+
+        def ok(response):
+            box["values"] = dict(response)
+            done.set()
+
+        def failed(error):
+            box["error"] = error
+            done.set()
+
+        self._pending[rid] = (done, box)
+        msg = Message({"op": "call_service", "id": rid, "service": service, "type": self.config.service_type, "args": {}})
+        try:
+            proto.send_ros_service_request(msg, ok, failed)
+            answered = done.wait(self.config.service_timeout)
+        finally:
+            self._pending.pop(rid, None)
+            getattr(proto, "_pending_service_requests", {}).pop(rid, None)
+        if not answered:
+            raise CommandTimeout(f"{service}: no answer within {self.config.service_timeout} s")
+        if "lost" in box:
+            raise NotConnected(f"{service}: the link dropped before the answer")
+        if "error" in box:
+            raise RobotError(f"{service} failed: {box['error']}")
+        values = box["values"]
+        if not values.get("success", False):
+            raise RobotError(f"{service} refused: {values.get('message', '')}")
+
+    def _fail_pending(self) -> None:
+        for done, box in list(self._pending.values()):
+            box["lost"] = True
+            done.set()
+
+    @property
+    def reconnects(self) -> int:
+        """How many times the link came back after the first connection."""
+        return max(0, self._readies - 1)
+
+    # ---- callbacks (roslibpy's thread)
+
+    def _on_ready(self, _proto=None) -> None:
+        self._clock.reset()
+        self._link_up = True
+        self._readies += 1
+        LOGGER.info("rosbridge link to ws://%s:%s is up", self.host, self.port)
+
+    def _on_close(self, _proto=None) -> None:
+        self._link_up = False
+        self._clock.reset()
+        self._fail_pending()
+        LOGGER.info("rosbridge link to ws://%s:%s dropped", self.host, self.port)
+
+    def _on_status(self, message: dict) -> None:
+        self.statuses.append(message)
+        log = LOGGER.warning if message.get("level") in ("error", "warning") else LOGGER.debug
+        log("rosbridge status (%s): %s", message.get("level"), message.get("msg"))
+
+    def _bad(self, what: str, e: Exception) -> None:
+        self.bad_messages += 1
+        if self.bad_messages == 1:
+            LOGGER.warning("dropped a %s message that does not fit its type: %s (further ones are counted)", what, e)
+
+    def _stamp(self, msg: dict, arrival: float, observe: bool) -> float:
+        stamp = pointcloud2.stamp_to_seconds(msg["header"]["stamp"])
+        if observe:
+            self._clock.observe(stamp, arrival)
+        return self._clock.to_local(stamp, arrival)
+
+    def _on_joint_state(self, msg: dict) -> None:
+        arrival = time.monotonic()
+        try:
+            names = list(self.config.joint_names)
+            got = msg.get("name") or names
+            pos = np.asarray(msg["position"], np.float64)
+            if pos.shape != (len(got),) or sorted(got) != sorted(names):
+                raise ValueError(f"joints {got} with {pos.shape[0] if pos.ndim else 0} positions")
+            joints = pos[[got.index(n) for n in names]] if got != names else pos
+            stamp = self._stamp(msg, arrival, observe=True)
+        except (KeyError, TypeError, ValueError) as e:
+            self._bad("joint state", e)
+            return
+        with self._lock:
+            self._joints = (joints, stamp)
+            self._joints_arrival = arrival
+            self._changed.notify_all()
+
+    def _on_wrench(self, msg: dict) -> None:
+        arrival = time.monotonic()
+        try:
+            f, tq = msg["wrench"]["force"], msg["wrench"]["torque"]
+            w = np.array([f["x"], f["y"], f["z"], tq["x"], tq["y"], tq["z"]], np.float64)
+            stamp = self._stamp(msg, arrival, observe=True)
+        except (KeyError, TypeError, ValueError) as e:
+            self._bad("wrench", e)
+            return
+        with self._lock:
+            self._wrench = (w, stamp)
+
+    def _on_protective_stop(self, msg: dict) -> None:
+        data = msg.get("data") if isinstance(msg, dict) else None
+        if not isinstance(data, bool):
+            self._bad("protective stop", ValueError(f"data {data!r}"))
+            return
+        self._pstop = data
+
+    def _on_cloud(self, msg: dict) -> None:
+        arrival = time.monotonic()
+        try:
+            stamp = self._stamp(msg, arrival, observe=False)
+        except (KeyError, TypeError, ValueError) as e:
+            self._bad("point cloud", e)
+            return
+        with self._lock:
+            self._cloud = (msg, stamp)
+            self._changed.notify_all()
+
+    def __repr__(self) -> str:
+        return f"RosDriver(ws://{self.host}:{self.port}, connected={self.connected})"

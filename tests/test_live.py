@@ -1,0 +1,182 @@
+"""The live planner on the simulated PA-10: the arm (``hw.Arm`` over ``hw.sim.SimDriver``), its
+faults, and ``miil live`` as a real subprocess (log, resume, Ctrl-C).
+
+The simulator runs ``SPEED`` times faster than real time; one module-scoped arm serves the fault
+tests (the kinematics compile once).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mujoco")
+
+from hw import safety  # noqa: E402
+from hw.arm import Arm  # noqa: E402
+from hw.robot import PushCommand, PushStatus, SafetyViolation  # noqa: E402
+from hw.sim import SimDriver  # noqa: E402
+
+pytestmark = pytest.mark.usefixtures("mjx_rank_promotion")
+SPEED = 8.0
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def arm(mjx_rank_promotion):
+    robot = Arm(SimDriver(seed=0, speed=SPEED))
+    robot.connect()
+    try:
+        yield robot
+    finally:
+        robot.close()
+
+
+def _object_push(arm, obj=0, **kw):
+    """A push of object ``obj`` from its -y side towards +y (the study's scene, seed 0)."""
+    p = arm.driver.object_positions()[obj].copy()
+    p[2] = 0.03
+    return PushCommand(p - np.array([0.0, 0.04, 0.0]), np.array([0.0, 1.0, 0.0]), **kw)
+
+
+def test_a_push_moves_the_object_and_reports_done(arm):
+    before = arm.driver.object_positions()
+    report = arm.execute(_object_push(arm, 0))
+    assert report.status is PushStatus.DONE, report.reason
+    moved = np.linalg.norm(arm.driver.object_positions() - before, axis=1)
+    assert moved[0] > 0.02 and (moved[1:] < 0.01).all()
+    assert report.trajectory.shape[1] == 7 and report.trajectory.shape[0] > 10
+    assert 0 < report.peak_force < arm.limits.force_limit
+
+
+@pytest.mark.parametrize(
+    ("contact", "direction", "rule"),
+    [
+        ((np.nan, 0.0, 0.03), (0.0, 1.0, 0.0), "finite"),
+        ((2.0, 0.0, 0.03), (0.0, 1.0, 0.0), "workspace"),
+        ((0.6, 0.0, 0.03), (0.0, 0.0, 1.0), "unit_direction"),
+    ],
+)
+def test_a_bad_push_is_rejected_and_nothing_is_sent(arm, contact, direction, rule):
+    sent = []
+    original = arm.driver.send_trajectory
+    arm.driver.send_trajectory = lambda *a: sent.append(a)  # record whether anything is sent
+    try:
+        report = arm.execute(PushCommand(np.array(contact), np.array(direction)))
+    finally:
+        arm.driver.send_trajectory = original
+    assert report.status is PushStatus.REJECTED and report.reason.startswith(rule), report.reason
+    assert sent == []
+
+
+def test_a_single_force_spike_does_not_stop_a_push_but_a_sustained_one_does(arm):
+    arm.driver.inject("force_spike", duration=0.004, force=80.0)  # one step over the limit
+    report = arm.execute(_object_push(arm, 2))
+    assert report.status is PushStatus.DONE, report.reason
+    arm.driver.inject("force_spike", duration=30.0, force=80.0)  # sustained: stop and lift
+    report = arm.execute(_object_push(arm, 2))
+    assert report.status is PushStatus.FORCE_STOP, report.reason
+    assert report.peak_force > arm.limits.force_limit
+
+
+def test_stale_state_ends_the_push_comms_lost_and_stops_the_arm(arm):
+    arm.driver.inject("stale_state", duration=1.0 * SPEED)
+    report = arm.execute(_object_push(arm, 3))
+    assert report.status is PushStatus.COMMS_LOST, report.reason
+    q0, _ = arm.driver.joint_state()
+    time.sleep(0.5)
+    q1, _ = arm.driver.joint_state()
+    assert np.abs(q1 - q0).max() < 1e-3  # held where it was
+
+
+def test_protective_stop_needs_an_explicit_recover(arm):
+    arm.driver.inject("protective_stop")
+    report = arm.execute(_object_push(arm, 1))
+    assert report.status is PushStatus.PROTECTIVE_STOP
+    assert arm.execute(_object_push(arm, 1)).status is PushStatus.PROTECTIVE_STOP  # never automatic
+    assert not arm.state().ok
+    arm.recover()
+    arm.stop()
+    arm.stop()  # idempotent
+    assert arm.execute(_object_push(arm, 1)).status is PushStatus.DONE
+
+
+def test_observe_returns_base_frame_clouds_of_the_table(arm):
+    cloud = arm.observe([(0.3, 0.0, 0.6)])
+    assert cloud.points.shape[:2] == cloud.valid.shape == (1, 64 * 48)
+    pts = cloud.points[cloud.valid]
+    assert pts.shape[0] > 1000
+    assert np.median(pts[:, 2]) == pytest.approx(0.0, abs=0.01)  # most of what it sees is the table
+    with pytest.raises(SafetyViolation):
+        arm.observe([(3.0, 0.0, 0.5)])  # out of reach
+
+
+def _live(out, *extra, timeout=600):
+    cmd = [sys.executable, "-m", "studies.cli", "live", "--robot", "sim", "--speed", str(SPEED), "--segments", "12",
+           "--out", str(out), "--no-rerun", *extra]  # fmt: skip
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env, cwd=ROOT)
+
+
+def _records(out):
+    return [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+
+
+@pytest.mark.slow
+def test_miil_live_sim_logs_every_step_and_resumes(tmp_path):
+    out = tmp_path / "live"
+    first = _live(out, "--actions", "1")
+    assert first.returncode == 0, first.stderr[-3000:]
+    assert "step 1/1" in first.stdout
+    again = _live(out, "--actions", "1")
+    assert again.returncode == 2 and "not empty" in again.stderr  # never overwrites a session
+    resumed = _live(out, "--actions", "2", "--resume")
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    records = _records(out)
+    assert [r["kind"] for r in records] == ["begin", "step", "step"]
+    assert [r["step"] for r in records[1:]] == [1, 2]
+    summary = json.loads((out / "summary.json").read_text())
+    assert len(summary["error"]) == 3 and all(0 <= e <= 1 for e in summary["error"])
+    assert (out / "curves.csv").exists() and (out / "steps" / "step_02.png").exists()
+
+
+@pytest.mark.slow
+def test_ctrl_c_during_a_push_stops_the_arm_and_keeps_the_log(tmp_path):
+    out = tmp_path / "live"
+    cmd = [sys.executable, "-m", "studies.cli", "live", "--robot", "sim", "--speed", "1", "--segments", "12",
+           "--actions", "3", "--out", str(out), "--no-rerun", "--no-png"]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+                            env=dict(os.environ, JAX_PLATFORMS="cpu"))  # fmt: skip
+    try:
+        deadline = time.monotonic() + 300
+        while not (out / "log.jsonl").exists() or not (out / "log.jsonl").read_text().strip():
+            assert proc.poll() is None, proc.stderr.read()[-3000:]
+            assert time.monotonic() < deadline
+            time.sleep(0.2)
+        time.sleep(3.0)  # the first push is under way (real time)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130, err[-3000:]
+    assert "arm was stopped" in err
+    records = _records(out)  # every line is complete JSON
+    assert records[0]["kind"] == "begin"
+    resumed = _live(out, "--actions", "1", "--resume", "--no-png")
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert [r["kind"] for r in _records(out)] == ["begin", "step"]
+
+
+def test_safety_defaults_are_the_pa10s():
+    limits = safety.default_limits()
+    assert np.all(limits.joint_lower < 0) and np.all(limits.joint_upper > 0)
