@@ -86,7 +86,9 @@ def bench_large(K: int, repeats: int) -> dict:
             "matmul_flop_per_s": flops / t_mm,
             "matmul_share_of_gain_time": t_mm / t,
         }
-        ref = np.asarray(jax.jit(infogain.expected_info_gain_traced, static_argnums=2)(counts, params, "highest"))
+        ref = np.asarray(
+            jax.jit(infogain.expected_info_gain_traced, static_argnums=2)(counts, params, "highest")
+        )
         got = np.asarray(gain(counts, params, precision))
         out[precision]["max_relative_difference_to_highest"] = float(np.max(np.abs(got - ref) / np.abs(ref)))
     return out

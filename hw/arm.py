@@ -42,6 +42,7 @@ from hw.robot import (
 __all__ = ["Arm", "LOOK_AT"]
 
 LOOK_AT = (0.6, 0.0, 0.03)  # where the camera looks from every viewpoint (the table's centre)
+STALL_S = 2.0  # wall seconds without the driver's clock moving: the driver is gone
 
 
 class Arm:
@@ -174,7 +175,8 @@ class Arm:
         watchdog = safety.Watchdog(lim.watchdog_s)
         watchdog.feed(start)
         force = safety.ForceFilter(lim.force_filter_s)
-        tare, peak, last_stamp = None, 0.0, -np.inf
+        tare, peak, last_stamp, force_stamp = None, 0.0, -np.inf, -np.inf
+        clock, clock_wall = start, wall  # the driver's clock must keep moving (a frozen simulator)
         joints, times, forces = [], [], []
 
         def report(status, reason=""):
@@ -188,25 +190,30 @@ class Arm:
             while True:
                 time.sleep(self.poll_s)
                 now = drv.now()
+                if now > clock:
+                    clock, clock_wall = now, time.monotonic()
+                elif time.monotonic() - clock_wall > STALL_S:
+                    self.stop()
+                    return report(PushStatus.COMMS_LOST, f"the arm's clock has not moved for {STALL_S} s")
                 q, stamp = drv.joint_state()
                 if stamp > last_stamp:
                     last_stamp = stamp
                     watchdog.feed(stamp)
                     joints.append(q)
                     times.append(stamp - start)
-                    if watch_force and stamp - start >= plan.tare_at:
-                        wrench, _ = drv.wrench()
+                if watch_force and now - start >= plan.tare_at:
+                    readings, stamps = drv.wrenches(max(force_stamp, start + plan.tare_at))
+                    for wrench, t in zip(readings, stamps, strict=True):
                         tare = wrench[:3] if tare is None else tare
-                        filtered = force.update(wrench[:3] - tare, stamp)
+                        filtered = force.update(wrench[:3] - tare, t)
                         peak = max(peak, float(filtered))
                         forces.append(filtered)
+                        force_stamp = t
                         if force.exceeded(lim.force_limit):
                             self.stop()
                             self._retreat()
-                            return report(
-                                PushStatus.FORCE_STOP,
-                                f"filtered force {filtered:.1f} N > {lim.force_limit} N",
-                            )
+                            why = f"filtered force {filtered:.1f} N > {lim.force_limit} N"
+                            return report(PushStatus.FORCE_STOP, why)
                 if not self._linked():
                     self.stop()
                     return report(PushStatus.COMMS_LOST, "the link to the arm dropped")
@@ -220,6 +227,9 @@ class Arm:
                 if deadline.passed(now):
                     self.stop()
                     return report(PushStatus.TIMEOUT, f"past the deadline of {deadline.seconds:.2f} s")
+        except RobotError as e:  # the driver lost the link or the data went stale mid-motion
+            self.stop()
+            return report(PushStatus.COMMS_LOST, str(e))
         except BaseException:
             self.stop()  # Ctrl-C or any error mid-motion: the arm holds before anything else
             raise

@@ -10,10 +10,11 @@ What it serves (names and types from ``hw.config.RosConfig``):
   (geometry_msgs/WrenchStamped) and ``/robot/protective_stop`` (std_msgs/Bool), each at
   ``state_rate`` (50 Hz by default: what two CPU cores sustain beside the client and a simulator);
 - publishes ``/camera/depth/points`` (sensor_msgs/PointCloud2, ``hw.pointcloud2`` layout): while
-  someone subscribes, the camera thread asks ``driver.cloud(after=<last frame's stamp>)`` at most
-  ``cloud_rate`` times a second and publishes each new frame once (a driver whose camera takes a
-  frame after each motion settles therefore publishes after each motion; one that renders on
-  demand publishes at ``cloud_rate``);
+  someone subscribes, and only then, the camera thread asks ``driver.cloud(after=<last frame's
+  stamp>)`` at most ``cloud_rate`` (5) times a second and publishes each new frame once. A driver
+  whose camera takes a frame after each motion settles therefore publishes after each motion; one
+  that renders on demand (``hw.sim.SimDriver``) publishes at ``cloud_rate``. ``hw.ros.RosDriver``
+  subscribes only while it waits for clouds, so the simulator renders only then;
 - subscribes ``/arm_controller/joint_trajectory`` (trajectory_msgs/JointTrajectory) ->
   ``driver.send_trajectory(joints, times)``. ``joint_names`` may be any order of the configured
   names; ``time_from_start`` is read in ROS 1 or ROS 2 spelling; ``header.stamp`` is ignored (the
@@ -45,16 +46,22 @@ object, no ``op``, a missing or ill-typed field, an unknown op or service, a mes
 fit its topic's type) is answered with an error ``status`` carrying the message's ``id``; the
 connection and the server go on. Not implemented (error ``status``): ``auth``,
 ``advertise_service`` / ``unadvertise_service`` (client-side service servers), the action
-operations, PNG compression, and fragmenting outgoing messages (``fragment_size`` is ignored).
+operations, PNG compression, and fragmenting outgoing messages (``fragment_size`` is ignored);
+``latch`` is accepted and ignored. A frame larger than ``max_message_bytes`` ends that one
+connection (websocket close 1009), as the websocket layer does.
 
 Threads: the websocket server runs an asyncio loop in its own thread. Driver calls never run on
 that loop: ``joint_state``, ``wrench``, ``protective_stop``, ``send_trajectory``, ``stop`` and
-``recover`` run one at a time on one "arm" thread; ``cloud`` runs on its own "camera" thread (it
-may block while a frame is taken), so the driver must allow ``cloud`` concurrently with the rest.
+``recover`` (and ``now`` beside them) run one at a time on one "arm" thread; ``cloud`` runs on its
+own "camera" thread (it may block while a frame is taken), so the driver must allow ``cloud`` (and
+``now``) concurrently with the rest.
 
-Stamps: with ``stamp_clock = "driver"`` (default) a header stamp is the driver's own time
-(``driver.now()`` seconds: simulated time for the simulator); with ``"wall"`` it is mapped to
-``time.time()`` by the offset measured at start. ``hw.ros.RosDriver`` maps either to its own clock.
+Stamps: with ``stamp_clock = "wall"`` (default) a header stamp is ROS-style wall time: the
+``time.time()`` at which the bridge read the value, minus the value's age on the driver's clock
+(``driver.now() - stamp``). A simulator that runs slower or faster than real time, or stalls,
+thus still gives stamps that advance with the wall clock and tell how old a reading is. With
+``"driver"`` a stamp is the driver's own time unchanged (simulated seconds for the simulator).
+``hw.ros.RosDriver`` maps either to its own clock (its module docstring says how).
 """
 
 from __future__ import annotations
@@ -151,7 +158,17 @@ _TAG_DTYPES = {
     72: "i1", 73: ">i2", 74: ">i4", 75: ">i8", 77: "<i2", 78: "<i4", 79: "<i8",
     80: ">f2", 81: ">f4", 82: ">f8", 84: "<f2", 85: "<f4", 86: "<f8",
 }  # fmt: skip
-_DTYPE_TAGS = {"<f8": 86, "<f4": 85, "<i4": 78, "<i8": 79, "<i2": 77, "|i1": 72, "<u4": 70, "<u8": 71, "<u2": 69}
+_DTYPE_TAGS = {
+    "<f8": 86,
+    "<f4": 85,
+    "<i4": 78,
+    "<i8": 79,
+    "<i2": 77,
+    "|i1": 72,
+    "<u4": 70,
+    "<u8": 71,
+    "<u2": 69,
+}
 
 
 def _cbor_default(encoder, o: Any) -> None:
@@ -233,7 +250,7 @@ def _seconds(d: Any, what: str) -> float:
 
 
 def parse_trajectory(msg: Any, joint_names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
-    """A ``trajectory_msgs/JointTrajectory`` dict -> ``(joints (T, J) in the order of joint_names, times (T,))``.
+    """A ``trajectory_msgs/JointTrajectory`` dict -> ``(joints (T, J), times (T,))`` (``joint_names`` order).
 
     ``ValueError`` if it does not fit: other joints, an empty or ragged ``points``, a non-finite
     position, or ``time_from_start`` negative or decreasing.
@@ -244,7 +261,9 @@ def parse_trajectory(msg: Any, joint_names: tuple[str, ...]) -> tuple[np.ndarray
     if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
         raise _ProtocolError("JointTrajectory.joint_names must be a list of strings")
     if sorted(names) != sorted(joint_names):
-        raise _ProtocolError(f"JointTrajectory.joint_names must be {list(joint_names)} (any order), got {names}")
+        raise _ProtocolError(
+            f"JointTrajectory.joint_names must be {list(joint_names)} (any order), got {names}"
+        )
     order = [names.index(n) for n in joint_names]
     points = msg.get("points")
     if not isinstance(points, list) or not points:
@@ -255,7 +274,9 @@ def parse_trajectory(msg: Any, joint_names: tuple[str, ...]) -> tuple[np.ndarray
             raise _ProtocolError(f"JointTrajectory.points[{i}] must be an object")
         pos = p.get("positions")
         if not isinstance(pos, list) or len(pos) != len(names):
-            raise _ProtocolError(f"JointTrajectory.points[{i}].positions must be a list of {len(names)} numbers")
+            raise _ProtocolError(
+                f"JointTrajectory.points[{i}].positions must be a list of {len(names)} numbers"
+            )
         if not all(isinstance(x, int | float) and not isinstance(x, bool) for x in pos):
             raise _ProtocolError(f"JointTrajectory.points[{i}].positions must be numbers")
         rows.append(pos)
@@ -320,7 +341,12 @@ class _Stream:
             self.wake.clear()
             while self.queue:
                 out = self.queue.popleft()
-                await self.client.send(out.encoded(self.compression))
+                try:
+                    data = out.encoded(self.compression)
+                except Exception as e:  # e.g. a client's message that CBOR cannot hold: skip it, go on
+                    LOGGER.warning("cannot encode a %s message as %s: %s", self.topic, self.compression, e)
+                    continue
+                await self.client.send(data)
                 if self.throttle > 0:
                     await asyncio.sleep(self.throttle)
 
@@ -396,18 +422,27 @@ class _Bridge:
         self.arm = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="bridge-arm")
         self.camera = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="bridge-camera")
         self.seq = collections.Counter()
-        self.wall_offset = 0.0
         self.errors: collections.Counter = collections.Counter()  # driver errors by kind, logged once each
         self.loop: asyncio.AbstractEventLoop | None = None
 
     # ---- helpers
 
-    def stamp(self, t: float) -> float:
-        return t + self.wall_offset
+    def clocks(self) -> tuple[float, float]:
+        """``(time.time(), driver.now())`` read together (on the calling driver thread)."""
+        return time.time(), float(self.driver.now())
 
-    def header(self, key: str, frame_id: str, t: float) -> dict:
+    def stamp(self, t: float, clocks: tuple[float, float]) -> float:
+        """A driver time as a header stamp: itself ("driver"), or wall time minus its age ("wall")."""
+        if self.config.stamp_clock == "driver":
+            return t
+        wall, now = clocks
+        return wall - (now - t)
+
+    def header(self, key: str, frame_id: str, t: float, clocks: tuple[float, float]) -> dict:
         self.seq[key] += 1
-        return pointcloud2.make_header(frame_id, self.stamp(t), self.config.ros_version, self.seq[key])
+        return pointcloud2.make_header(
+            frame_id, self.stamp(t, clocks), self.config.ros_version, self.seq[key]
+        )
 
     def topic_type(self, topic: str) -> str | None:
         if topic in self.published:
@@ -434,13 +469,15 @@ class _Bridge:
         key = (where, type(e).__name__)
         self.errors[key] += 1
         if self.errors[key] == 1:
-            LOGGER.warning("driver.%s failed (%s: %s); further such errors are counted, not logged", where, *key[1:], e)
+            LOGGER.warning(
+                "driver.%s failed (%s: %s); further such errors are counted, not logged", where, *key[1:], e
+            )
 
     # ---- periodic publishers
 
     def read_state(self):
         d = self.driver
-        return d.joint_state(), d.wrench(), bool(d.protective_stop())
+        return d.joint_state(), d.wrench(), bool(d.protective_stop()), self.clocks()
 
     async def state_loop(self) -> None:
         c = self.config
@@ -448,9 +485,13 @@ class _Bridge:
         names = list(c.joint_names)
         next_t = self.loop.time()
         while True:
-            if self.wanted(c.joint_states_topic) or self.wanted(c.wrench_topic) or self.wanted(c.protective_stop_topic):
+            if (
+                self.wanted(c.joint_states_topic)
+                or self.wanted(c.wrench_topic)
+                or self.wanted(c.protective_stop_topic)
+            ):
                 try:
-                    (joints, tj), (wrench, tw), stop = await self.on_arm(self.read_state)
+                    (joints, tj), (wrench, tw), stop, clocks = await self.on_arm(self.read_state)
                 except Exception as e:  # a driver hiccup must not end the stream
                     self.driver_error("joint_state/wrench/protective_stop", e)
                 else:
@@ -459,7 +500,7 @@ class _Bridge:
                     self.publish(
                         c.joint_states_topic,
                         {
-                            "header": self.header("js", c.base_frame, float(tj)),
+                            "header": self.header("js", c.base_frame, float(tj), clocks),
                             "name": names,
                             "position": j,
                             "velocity": [],
@@ -469,7 +510,10 @@ class _Bridge:
                     vec = [{"x": float(v[0]), "y": float(v[1]), "z": float(v[2])} for v in (w[:3], w[3:])]
                     self.publish(
                         c.wrench_topic,
-                        {"header": self.header("w", c.wrench_frame, float(tw)), "wrench": {"force": vec[0], "torque": vec[1]}},
+                        {
+                            "header": self.header("w", c.wrench_frame, float(tw), clocks),
+                            "wrench": {"force": vec[0], "torque": vec[1]},
+                        },
                     )
                     self.publish(c.protective_stop_topic, {"data": stop})
             next_t += period
@@ -484,6 +528,7 @@ class _Bridge:
             points, colors, valid, stamp = self.driver.cloud(after)
         except StaleData:
             return None
+        clocks = self.clocks()
         if not float(stamp) > after:
             return None
         c = self.config
@@ -493,7 +538,7 @@ class _Bridge:
             colors,
             valid,
             frame_id=c.camera_frame,
-            stamp=self.stamp(float(stamp)),
+            stamp=self.stamp(float(stamp), clocks),
             ros_version=c.ros_version,
             seq=self.seq["cloud"],
             binary=True,
@@ -560,8 +605,9 @@ class _Bridge:
         return True, {"type": self.services[name][0] if name in self.services else ""}
 
     async def _srv_get_time(self, args):
-        t = await self.on_arm(self.driver.now)
-        return True, {"time": pointcloud2.stamp_from_seconds(self.stamp(float(t)), self.config.ros_version)}
+        clocks = await self.on_arm(self.clocks)
+        t = self.stamp(clocks[1], clocks)
+        return True, {"time": pointcloud2.stamp_from_seconds(t, self.config.ros_version)}
 
     # ---- client messages
 
@@ -600,15 +646,17 @@ class _Bridge:
         except _ProtocolError:
             raise
         except Exception as e:
-            raise _ProtocolError(f"malformed message (not {'CBOR' if isinstance(raw, bytes) else 'JSON'}): {e}") from None
+            raise _ProtocolError(
+                f"malformed message (not {'CBOR' if isinstance(raw, bytes) else 'JSON'}): {e}"
+            ) from None
         if not isinstance(msg, dict):
             raise _ProtocolError(f"a message must be an object, got {type(msg).__name__}")
-        if not isinstance(msg.get("op"), str):
-            raise _ProtocolError("a message needs a string 'op' field")
         return msg
 
     async def dispatch(self, client: _Client, msg: dict) -> None:
-        op = msg["op"]
+        op = msg.get("op")
+        if not isinstance(op, str):
+            raise _ProtocolError("a message needs a string 'op' field")
         handler = getattr(self, "op_" + op, None) if op in OPS else None
         if handler is None:
             if op in _UNSUPPORTED_OPS:
@@ -626,7 +674,9 @@ class _Bridge:
         parts[num] = data
         if sum(len(p) for p in parts.values()) > self.config.max_message_bytes:
             del client.fragments[fid]
-            raise _ProtocolError(f"fragmented message {fid!r} larger than {self.config.max_message_bytes} bytes")
+            raise _ProtocolError(
+                f"fragmented message {fid!r} larger than {self.config.max_message_bytes} bytes"
+            )
         if len(parts) == total:
             del client.fragments[fid]
             await self.receive(client, "".join(parts[i] for i in range(total)))
@@ -660,6 +710,7 @@ class _Bridge:
         if topic in self.subscribed:
             if topic == self.config.trajectory_topic:
                 await self.take_trajectory(client, body, id_)
+            self.publish(topic, body)  # whoever else listens (a monitor) sees it too
             return
         if topic not in client.advertised:
             raise _ProtocolError(f"publish on {topic}: advertise it first")
@@ -737,7 +788,9 @@ class _Bridge:
         type_, fn = self.services[service]
         given = msg.get("type")
         if isinstance(given, str) and given and given.split("/")[-1] != type_.split("/")[-1]:
-            await self.respond(client, service, id_, False, f"service {service} has type {type_}, not {given}")
+            await self.respond(
+                client, service, id_, False, f"service {service} has type {type_}, not {given}"
+            )
             raise _ProtocolError(f"service {service} has type {type_}, not {given}")
 
         async def run():
@@ -756,7 +809,9 @@ class _Bridge:
         await client.send(encode_json(out))
 
     async def op_service_response(self, client: _Client, msg: dict) -> None:
-        await client.status("warning", "unexpected service_response: this bridge calls no client services", msg.get("id"))
+        await client.status(
+            "warning", "unexpected service_response: this bridge calls no client services", msg.get("id")
+        )
 
 
 class BridgeHandle:
@@ -811,8 +866,6 @@ class BridgeHandle:
         b = self._bridge
         b.loop = asyncio.get_running_loop()
         self._stop_event = asyncio.Event()
-        if b.config.stamp_clock == "wall":
-            b.wall_offset = time.time() - float(await b.on_arm(b.driver.now))
         server = await ws_serve(
             b.handler,
             self.host,
@@ -880,7 +933,9 @@ def serve(
     return handle
 
 
-def build_parser(add_arguments: Callable[[argparse.ArgumentParser], None] | None = None) -> argparse.ArgumentParser:
+def build_parser(
+    add_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
+) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="miil bridge",
         description=(
@@ -890,10 +945,21 @@ def build_parser(add_arguments: Callable[[argparse.ArgumentParser], None] | None
             "Runs until interrupted (Ctrl-C) or --duration ends."
         ),
     )
-    p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this machine only)")
-    p.add_argument("--port", type=int, default=None, help="port (default: [ros] port of --config, else 9090; 0: any)")
-    p.add_argument("--config", default=None, help="TOML file; its [ros] table overrides names, rates and timeouts")
-    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: run until interrupted)")
+    p.add_argument(
+        "--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this machine only)"
+    )
+    p.add_argument(
+        "--port", type=int, default=None, help="port (default: [ros] port of --config, else 9090; 0: any)"
+    )
+    p.add_argument(
+        "--config", default=None, help="TOML file; its [ros] table overrides names, rates and timeouts"
+    )
+    p.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        help="stop after this many seconds (default: run until interrupted)",
+    )
     if add_arguments is not None:
         add_arguments(p)
     return p

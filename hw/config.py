@@ -72,6 +72,7 @@ class RosConfig:
     service_timeout: float = 2.0  # /robot/stop, /robot/recover round trip
     cloud_timeout: float = 5.0  # RosDriver.cloud(after) waits at most this long
     stale_after: float = 0.5  # RosDriver.connected needs a joint state younger than this
+    cloud_idle: float = 2.0  # RosDriver drops its camera subscription this long after the last cloud() call
     reconnect_initial_delay: float = 0.5  # first retry after a dropped link
     reconnect_max_delay: float = 2.0  # retries back off up to this
     compression: str = "auto"  # subscriptions: "cbor", "none", or "auto" (cbor when cbor2 imports)
@@ -79,13 +80,15 @@ class RosConfig:
 
     # Bridge (server) side.
     state_rate: float = 50.0  # /joint_states, /ft_sensor/wrench, /robot/protective_stop; 50 Hz fits 2 cores
-    cloud_rate: float = 2.0  # at most this many camera frames a second, each new frame once
+    cloud_rate: float = 5.0  # at most this many camera frames a second, each new frame once
     ros_version: int = 1  # header stamps the bridge writes: 1 -> secs/nsecs (+ seq), 2 -> sec/nanosec
-    stamp_clock: str = "driver"  # "driver": stamps are driver.now() seconds; "wall": mapped to time.time()
+    stamp_clock: str = (
+        "wall"  # "wall": time.time() of the reading less its age; "driver": driver.now() seconds
+    )
     max_message_bytes: int = 64 * 1024 * 1024  # largest websocket message the bridge accepts
 
     def __post_init__(self):
-        for name in ("connect_timeout", "service_timeout", "cloud_timeout", "stale_after"):
+        for name in ("connect_timeout", "service_timeout", "cloud_timeout", "stale_after", "cloud_idle"):
             _positive(name, getattr(self, name))
         for name in ("reconnect_initial_delay", "reconnect_max_delay", "state_rate", "cloud_rate"):
             _positive(name, getattr(self, name))

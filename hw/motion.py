@@ -95,13 +95,26 @@ class Kinematics:
         return max(0.5, float(np.max(np.abs(np.asarray(q1) - q0) / (fraction * self.speed_limits))))
 
     def move_to(self, q0: np.ndarray, q1: np.ndarray) -> Plan:
-        """A joint-space move from ``q0`` to ``q1`` (10 waypoints), then ``settle`` s held."""
+        """A joint-space move from ``q0`` to ``q1`` (10 waypoints), then ``settle`` s held.
+
+        A rod tip below ``approach_height`` (an arm stopped during a push) is first lifted
+        straight up, so that the joint-space move never sweeps the rod through the objects.
+        """
+        lift = None
+        if self.tips(np.asarray(q0, float)[None])[0, 2] < 0.95 * self.config.approach_height:
+            lift = self.lift(q0)
+            q0 = lift.joints[-1]
         t = self.transfer_time(q0, q1)
         s = np.linspace(0.0, 1.0, 10)
         joints = np.asarray(q0)[None] + s[:, None] * (np.asarray(q1) - q0)[None]
         joints = np.concatenate([joints, joints[-1:]])
         times = np.concatenate([s * t, [t + self.config.settle]])
-        return Plan(joints, times, self.tips(joints), True, np.zeros(len(times), bool))
+        reached = True
+        if lift is not None:
+            joints = np.concatenate([lift.joints, joints[1:]])
+            times = np.concatenate([lift.times, lift.times[-1] + times[1:]])
+            reached = lift.reached
+        return Plan(joints, times, self.tips(joints), reached, np.zeros(len(times), bool))
 
     def _line(self, a, b, count):
         fractions = np.linspace(0.0, 1.0, count + 1)[1:]

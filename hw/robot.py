@@ -106,6 +106,12 @@ class PointCloud:
     camera_poses: np.ndarray  # (V, 4, 4) camera-to-base transform of each view
     stamp: float  # s, when the last view was taken
 
+    def in_camera_frames(self) -> np.ndarray:
+        """(V, P, 3) the points in their own camera's frame, ``R^T (p - t)`` (NaN where invalid)."""
+        rot, trans = self.camera_poses[:, :3, :3], self.camera_poses[:, :3, 3]
+        local = np.einsum("vpj,vji->vpi", self.points - trans[:, None, :], rot)
+        return np.where(self.valid[..., None], local, np.nan)
+
 
 @dataclass(frozen=True)
 class RobotState:
@@ -153,6 +159,11 @@ class Driver(Protocol):
 
     def wrench(self) -> tuple[np.ndarray, float]:
         """Latest ``(force and torque (6,), stamp)`` of the flange sensor."""
+        ...
+
+    def wrenches(self, after: float) -> tuple[np.ndarray, np.ndarray]:
+        """Every reading stamped after ``after`` that the driver still holds, oldest first:
+        ``(W (N, 6), stamps (N,))`` (the force filter needs all of them, not the latest)."""
         ...
 
     def protective_stop(self) -> bool: ...

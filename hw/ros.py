@@ -14,26 +14,34 @@ Topics and services are those of ``hw.config.RosConfig`` (served by ``hw.bridge`
 
 Clock. ``now()`` is this process's ``time.monotonic()``, and every stamp this driver returns is on
 that clock. A ROS header stamp (ROS 1 ``secs``/``nsecs`` or ROS 2 ``sec``/``nanosec``) is on the
-sender's clock, whatever it is (ROS time, wall time of another machine, simulated time), so it is
-mapped: ``local = stamp + offset`` where ``offset`` is the smallest ``arrival - stamp`` of the
-joint-state and wrench messages of the last second (the least delayed message; the mapped stamp is
-then late by at most that message's transport delay, never early). The estimate restarts on every
-(re)connection and when ``arrival - stamp`` jumps by more than a second (a restarted simulator).
-A stamp of zero means "unset" and maps to the arrival time. ``/robot/protective_stop``
-(std_msgs/Bool, no header) is stamped on arrival.
+sender's clock (wall time for ``hw.bridge``'s default and for ROS drivers, possibly of another
+machine; simulated time with the bridge's ``stamp_clock = "driver"``), so it is mapped:
+``local = stamp + offset``, where ``offset`` is the smallest ``arrival - stamp`` of the joint-state
+and wrench messages of the last half second (the least delayed message: a mapped stamp is late by
+that message's transport delay, never early, and never later than its own arrival). The estimate
+restarts on every (re)connection and when ``arrival - stamp`` jumps up by more than a second (a
+restarted simulator, a wall clock set back). A sender clock that runs at another rate than real
+time (a simulator stamping simulated time that lags) makes stamps look older by up to the drift
+over half a second; the bridge's default wall stamps avoid that. A stamp of zero means "unset" and
+maps to the arrival time. ``/robot/protective_stop`` (std_msgs/Bool, no header) is stamped on arrival.
 
 Link. roslibpy reconnects by itself after a dropped connection (back-off from
 ``reconnect_initial_delay`` to ``reconnect_max_delay``) and then subscribes again (roslibpy waits
 one second after the drop before it re-sends subscriptions). ``connected`` is true only while the
-websocket is open *and* the last joint state is younger than ``stale_after``, so a stalled stream
-reads as lost as well. Commands never queue while the link is down: ``send_trajectory``, ``stop``
-and ``recover`` raise ``NotConnected`` then (roslibpy itself would send them on reconnection, which
-for a trajectory could be much later), and a service call pending when the link drops fails at once.
+websocket is open *and* the last joint state, received on this connection, is younger than
+``stale_after``, so a stalled stream reads as lost as well. Commands never queue while the link is
+down: ``stop`` and ``recover`` raise ``NotConnected`` then, ``send_trajectory`` also while the
+stream is stale (roslibpy itself would send them on reconnection, which for a trajectory could be
+much later), and a service call pending when the link drops fails at once.
 
 CBOR. roslibpy 2.1 accepts only ``"none"`` and ``"png"`` subscriptions and drops binary frames; this
 module adds ``"cbor"`` (a ``Topic`` subclass and a protocol subclass that decodes binary frames with
 ``hw.bridge.decode_cbor``). With ``compression = "auto"`` it asks for CBOR when ``cbor2`` imports; a
 server that ignores the request and answers in JSON works as well.
+
+Camera. The driver subscribes to the camera topic on the first ``cloud()`` call and unsubscribes
+once no ``cloud()`` call has been made for ``cloud_idle`` seconds, so a bridge that renders frames
+on demand (``hw.bridge`` serving the simulator) renders only while someone looks.
 
 Threads: roslibpy's callbacks run on its transport thread (the Twisted reactor by default); they
 only parse small messages and store the newest one. Clouds are decoded in ``cloud()``, on the
@@ -48,6 +56,7 @@ import logging
 import math
 import threading
 import time
+import urllib.parse
 
 import numpy as np
 
@@ -64,7 +73,7 @@ LOGGER = logging.getLogger(__name__)
 class StampClock:
     """Maps a sender's stamps to ``time.monotonic()``: the least-delayed message of a sliding window."""
 
-    def __init__(self, window: float = 1.0, jump: float = 1.0):
+    def __init__(self, window: float = 0.5, jump: float = 1.0):
         self.window, self.jump = window, jump
         self._samples: collections.deque = collections.deque()  # (arrival, offset), offsets increasing
         self._lock = threading.Lock()
@@ -140,8 +149,16 @@ def _transport_classes(transport: str, config: RosConfig):
     return type("MiilRosBridgeClientFactory", (base,), attrs)
 
 
+def _split_url(url: str) -> tuple[str, int]:
+    parts = urllib.parse.urlsplit(url)
+    if parts.scheme != "ws" or not parts.hostname:
+        raise ValueError(f"rosbridge url must be ws://host[:port], got {url!r}")
+    return parts.hostname, parts.port or 9090
+
+
 def _make_ros(host: str, port: int, factory_cls):
-    """A ``roslibpy.Ros`` on ``factory_cls``: ``Ros.__init__`` of roslibpy 2.1, with our factory."""
+    """A ``roslibpy.Ros`` on ``factory_cls``, not connected yet (``Ros.__init__`` of roslibpy 2.1 with
+    our factory, less its ``connect()``: listeners must be in place before the link can come up)."""
     import roslibpy
 
     class Ros(roslibpy.Ros):
@@ -149,7 +166,6 @@ def _make_ros(host: str, port: int, factory_cls):
             self._id_counter = 0
             self.factory = factory_cls(factory_cls.create_url(host, port, False))
             self.is_connecting = False
-            self.connect()
 
     return Ros()
 
@@ -164,12 +180,30 @@ def _stop_reconnecting(factory) -> None:
 
 
 class RosDriver:
-    """``hw.robot.Driver`` over rosbridge (see the module docstring for the clock and the link)."""
+    """``hw.robot.Driver`` over rosbridge (see the module docstring for the clock and the link).
 
-    def __init__(self, config: RosConfig = RosConfig(), host: str | None = None, port: int | None = None):  # noqa: B008
+    Args:
+      url: ``ws://host:port`` of the rosbridge server (default: ``config.host`` and ``config.port``).
+      config: a ``RosConfig``, or a raw ``[ros]`` table (``hw.config.load_config(path)["ros"]``).
+      host, port: override the url's.
+    """
+
+    def __init__(
+        self,
+        url: str | None = None,
+        config: RosConfig | dict | None = None,
+        *,
+        host: str | None = None,
+        port: int | None = None,
+    ):
+        if isinstance(url, RosConfig):  # RosDriver(config)
+            url, config = None, url
+        if config is None or isinstance(config, dict):
+            config = RosConfig.from_table(config or {})
         self.config = config
-        self.host = config.host if host is None else host
-        self.port = config.port if port is None else port
+        url_host, url_port = _split_url(url) if url else (config.host, config.port)
+        self.host = url_host if host is None else host
+        self.port = url_port if port is None else port
         comp = config.compression
         self.compression = ("cbor" if HAS_CBOR else "none") if comp == "auto" else comp
         self._ros = None
@@ -181,15 +215,22 @@ class RosDriver:
         self._joints: tuple[np.ndarray, float] | None = None
         self._joints_arrival = -math.inf
         self._wrench: tuple[np.ndarray, float] | None = None
+        self._wrench_history: collections.deque = collections.deque(
+            maxlen=1024
+        )  # every reading, for the filter
         self._pstop = False
         self._cloud: tuple[dict, float] | None = None  # raw message, local stamp
-        self._decoded: tuple[int, tuple] | None = None
+        self._decoded: tuple[dict, tuple] | None = None  # (raw message, its decoded arrays)
         self._link_up = False
         self._pending: dict[str, tuple[threading.Event, dict]] = {}  # service calls waiting for an answer
         self._ids = itertools.count(1)
         self.statuses: collections.deque = collections.deque(maxlen=100)  # the bridge's status messages
         self.bad_messages = 0  # messages that did not fit their type (logged once)
         self._readies = 0
+        self._sub_lock = threading.Lock()
+        self._cloud_topic = None  # subscribed while clouds are wanted
+        self._cloud_waiters = 0
+        self._cloud_wanted = -math.inf
 
     # ---- Driver
 
@@ -201,16 +242,22 @@ class RosDriver:
 
         c = self.config
         deadline = time.monotonic() + c.connect_timeout
+        with self._lock:  # nothing of an earlier connection counts
+            self._joints = self._wrench = self._cloud = self._decoded = None
+            self._joints_arrival = -math.inf
         factory_cls = _transport_classes(c.transport, c)
         ros = self._ros = _make_ros(self.host, self.port, factory_cls)
-        ros.on("ready", self._on_ready)
-        ros.on("close", self._on_close)
+        ros.on("ready", lambda proto: self._on_ready(ros, proto))
+        ros.on("close", lambda proto: self._on_close(ros, proto))
         ros.on("status", self._on_status)
+        ros.connect()
         try:
             ros.run(timeout=c.connect_timeout)
         except RosTimeoutError:
             self.close()
-            raise NotConnected(f"no rosbridge at ws://{self.host}:{self.port} within {c.connect_timeout} s") from None
+            raise NotConnected(
+                f"no rosbridge at ws://{self.host}:{self.port} within {c.connect_timeout} s"
+            ) from None
         self._subscribe()
         with self._lock:
             while self._joints is None:
@@ -221,26 +268,31 @@ class RosDriver:
             got = self._joints is not None
         if not got:
             self.close()
-            raise NotConnected(f"rosbridge at ws://{self.host}:{self.port} sent no {c.joint_states_topic} within {c.connect_timeout} s")
+            url = f"ws://{self.host}:{self.port}"
+            raise NotConnected(
+                f"rosbridge at {url} sent no {c.joint_states_topic} within {c.connect_timeout} s"
+            )
 
-    def _subscribe(self) -> None:
+    def _topic(self, name: str, type_: str, **kwargs):
         import roslibpy
 
-        class Topic(roslibpy.Topic):
+        class Topic(roslibpy.Topic):  # roslibpy 2.1 refuses "cbor" itself
             SUPPORTED_COMPRESSION_TYPES = ("png", "none", "cbor")
 
-        c, ros, comp = self.config, self._ros, self.compression
+        return Topic(self._ros, name, type_, compression=self.compression, **kwargs)
+
+    def _subscribe(self) -> None:
+        c = self.config
         subs = [
             (c.joint_states_topic, c.joint_states_type, self._on_joint_state),
             (c.wrench_topic, c.wrench_type, self._on_wrench),
             (c.protective_stop_topic, c.protective_stop_type, self._on_protective_stop),
-            (c.cloud_topic, c.cloud_type, self._on_cloud),
         ]
         for name, type_, cb in subs:
-            t = Topic(ros, name, type_, compression=comp, queue_length=1)
+            t = self._topic(name, type_, queue_length=1)
             t.subscribe(cb)
             self._topics.append(t)
-        self._trajectory = Topic(ros, c.trajectory_topic, c.trajectory_type, queue_size=1)
+        self._trajectory = self._topic(c.trajectory_topic, c.trajectory_type, queue_size=1)
         self._trajectory.advertise()
 
     def close(self) -> None:
@@ -263,6 +315,8 @@ class RosDriver:
                 pass
         self._topics.clear()
         self._trajectory = None
+        with self._sub_lock:
+            self._cloud_topic = None
 
     def now(self) -> float:
         return time.monotonic()
@@ -288,6 +342,14 @@ class RosDriver:
         if got is None:
             raise NotConnected("no wrench received yet")
         return got[0].copy(), got[1]
+
+    def wrenches(self, after: float) -> tuple[np.ndarray, np.ndarray]:
+        """Every wrench reading stamped after ``after`` (of the last 1024): ``(W (N, 6), stamps (N,))``."""
+        with self._lock:
+            got = [(w, t) for w, t in self._wrench_history if t > after]
+        if not got:
+            return np.zeros((0, 6)), np.zeros(0)
+        return np.stack([w for w, _ in got]), np.array([t for _, t in got])
 
     def protective_stop(self) -> bool:
         return self._pstop
@@ -317,7 +379,14 @@ class RosDriver:
             "joint_names": list(c.joint_names),
             "points": points,
         }
-        self._send({"op": "publish", "id": f"publish:{c.trajectory_topic}:{next(self._ids)}", "topic": c.trajectory_topic, "msg": msg})
+        self._send(
+            {
+                "op": "publish",
+                "id": f"publish:{c.trajectory_topic}:{next(self._ids)}",
+                "topic": c.trajectory_topic,
+                "msg": msg,
+            }
+        )
 
     def stop(self) -> None:
         """``/robot/stop``; ``CommandTimeout`` without an answer in ``service_timeout``."""
@@ -327,22 +396,54 @@ class RosDriver:
         """``/robot/recover``; ``CommandTimeout`` without an answer in ``service_timeout``."""
         self._trigger(self.config.recover_service)
 
-    def cloud(self, after: float, timeout: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    def cloud(
+        self, after: float, timeout: float | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
         """The first camera frame stamped after ``after`` (local clock), waiting at most ``timeout``
         (default ``cloud_timeout``) s, else ``StaleData``."""
         timeout = self.config.cloud_timeout if timeout is None else timeout
         deadline = time.monotonic() + timeout
+        self._want_clouds(+1)
+        try:
+            return self._wait_cloud(after, timeout, deadline)
+        finally:
+            self._want_clouds(-1)
+            ros = self._ros
+            if ros is not None:  # check for idleness once cloud_idle has passed
+                ros.call_later(self.config.cloud_idle + 0.05, self._drop_cloud_subscription_if_idle)
+
+    def _want_clouds(self, delta: int) -> None:
+        """Subscribes to the camera on the first ``cloud()`` call (see ``cloud_idle``)."""
+        with self._sub_lock:
+            self._cloud_waiters += delta
+            self._cloud_wanted = time.monotonic()
+            if delta > 0 and self._cloud_topic is None and self._ros is not None:
+                c = self.config
+                self._cloud_topic = self._topic(c.cloud_topic, c.cloud_type, queue_length=1)
+                self._cloud_topic.subscribe(self._on_cloud)
+
+    def _drop_cloud_subscription_if_idle(self) -> None:
+        with self._sub_lock:
+            idle = time.monotonic() - self._cloud_wanted > self.config.cloud_idle
+            if self._cloud_waiters > 0 or not idle or self._cloud_topic is None:
+                return
+            topic, self._cloud_topic = self._cloud_topic, None
+            topic.unsubscribe()  # under the lock: it drops every listener of the topic's name
+
+    def _wait_cloud(self, after: float, timeout: float, deadline: float):
         with self._lock:
             while self._cloud is None or not self._cloud[1] > after:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     state = "connected" if self.connected else "not connected"
-                    raise StaleData(f"no {self.config.cloud_topic} frame stamped after {after:.3f} within "
-                                    f"{timeout} s ({state})")  # fmt: skip
+                    raise StaleData(
+                        f"no {self.config.cloud_topic} frame stamped after {after:.3f} "
+                        f"within {timeout} s ({state})"
+                    )
                 self._changed.wait(left)
             raw, stamp = self._cloud
             cached = self._decoded
-        if cached is not None and cached[0] == id(raw):
+        if cached is not None and cached[0] is raw:
             return cached[1]
         try:
             c = pointcloud2.decode(raw)
@@ -352,27 +453,30 @@ class RosDriver:
         out = (c.points, colors, c.valid, stamp)
         with self._lock:
             if self._cloud is not None and self._cloud[0] is raw:
-                self._decoded = (id(raw), out)
+                self._decoded = (raw, out)
         return out
 
     # ---- sending
 
-    def _proto(self):
+    def _proto(self, fresh: bool):
+        """The open link's protocol; ``NotConnected`` if it is down (or, with ``fresh``, stale)."""
         ros = self._ros
         proto = getattr(ros.factory, "_proto", None) if ros is not None else None
-        if proto is None or not self.connected:
-            raise NotConnected(f"rosbridge link to ws://{self.host}:{self.port} is down")
+        up = proto is not None and self._link_up and ros.is_connected
+        if not up or (fresh and not self.connected):
+            state = "down" if not up else f"stale (no joint state for {self.config.stale_after} s)"
+            raise NotConnected(f"rosbridge link to ws://{self.host}:{self.port} is {state}")
         return proto
 
     def _send(self, message: dict) -> None:
         from roslibpy import Message
 
-        self._proto().send_ros_message(Message(message))
+        self._proto(fresh=True).send_ros_message(Message(message))
 
     def _trigger(self, service: str) -> None:
         from roslibpy import Message
 
-        proto = self._proto()
+        proto = self._proto(fresh=False)  # stop and recover go out whenever the link is open
         rid = f"call_service:{service}:{next(self._ids)}"
         done, box = threading.Event(), {}
 
@@ -385,7 +489,15 @@ class RosDriver:
             done.set()
 
         self._pending[rid] = (done, box)
-        msg = Message({"op": "call_service", "id": rid, "service": service, "type": self.config.service_type, "args": {}})
+        msg = Message(
+            {
+                "op": "call_service",
+                "id": rid,
+                "service": service,
+                "type": self.config.service_type,
+                "args": {},
+            }
+        )
         try:
             proto.send_ros_service_request(msg, ok, failed)
             answered = done.wait(self.config.service_timeout)
@@ -414,14 +526,24 @@ class RosDriver:
 
     # ---- callbacks (roslibpy's thread)
 
-    def _on_ready(self, _proto=None) -> None:
+    def _on_ready(self, ros, proto) -> None:
+        if ros is not self._ros:  # a link of a closed connection came up after all: end it
+            try:
+                proto.send_close()
+            except Exception:
+                pass
+            return
         self._clock.reset()
+        self._joints_arrival = -math.inf  # fresh means: received on this connection
         self._link_up = True
         self._readies += 1
         LOGGER.info("rosbridge link to ws://%s:%s is up", self.host, self.port)
 
-    def _on_close(self, _proto=None) -> None:
+    def _on_close(self, ros, _proto) -> None:
+        if ros is not self._ros:
+            return
         self._link_up = False
+        self._joints_arrival = -math.inf
         self._clock.reset()
         self._fail_pending()
         LOGGER.info("rosbridge link to ws://%s:%s dropped", self.host, self.port)
@@ -434,7 +556,9 @@ class RosDriver:
     def _bad(self, what: str, e: Exception) -> None:
         self.bad_messages += 1
         if self.bad_messages == 1:
-            LOGGER.warning("dropped a %s message that does not fit its type: %s (further ones are counted)", what, e)
+            LOGGER.warning(
+                "dropped a %s message that does not fit its type: %s (further ones are counted)", what, e
+            )
 
     def _stamp(self, msg: dict, arrival: float, observe: bool) -> float:
         stamp = pointcloud2.stamp_to_seconds(msg["header"]["stamp"])
@@ -471,6 +595,7 @@ class RosDriver:
             return
         with self._lock:
             self._wrench = (w, stamp)
+            self._wrench_history.append((w, stamp))
 
     def _on_protective_stop(self, msg: dict) -> None:
         data = msg.get("data") if isinstance(msg, dict) else None

@@ -16,6 +16,7 @@ a protective stop): a simulator's fault injection, not a mock of anything.
 
 from __future__ import annotations
 
+import collections
 import threading
 import time
 
@@ -42,11 +43,13 @@ class SimDriver:
       camera_config: image size and noise (``sims.physics.camera.CameraConfig``).
       protective_force: N of raw force change that trips the arm's own protective stop.
       state_rate: Hz at which joint states and wrench are stamped (a real driver's publish rate).
+      timestep: physics step. Half the MJX study's 4 ms: at 4 ms CPU MuJoCo let the hinged object
+        of seed 0 go unstable when pushed (the study drops such scenes; a live arm cannot).
     """
 
     def __init__(
         self, seed: int = 0, *, objects: int = 4, speed: float = 1.0, camera_config=None,
-        protective_force: float = 150.0, state_rate: float = 250.0, timestep: float = 0.004,
+        protective_force: float = 150.0, state_rate: float = 250.0, timestep: float = 0.002,
     ):  # fmt: skip
         if not speed > 0:
             raise ValueError(f"speed must be > 0; got {speed}")
@@ -79,9 +82,14 @@ class SimDriver:
         self._stamp = 0.0
         self._joints = self._hold.copy()
         self._wrench = np.zeros(6)
+        self._history: collections.deque = collections.deque(maxlen=1024)  # every wrench reading
         self._tare = self._raw_force().copy()
         self.frame_objects: list[np.ndarray] = []  # (P,) true object of every pixel of recent frames
         self._wall0 = None
+        self.lag_s = 0.0  # simulated seconds given up because the machine could not keep up
+        self.faults_seen: list[str] = []  # what the simulated controller had to handle on its own
+        self._warnings = 0
+        self._good = (self.data.qpos.copy(), self.data.qvel.copy(), 0.0)
 
     # -- Driver ------------------------------------------------------------------------------
     def connect(self) -> None:
@@ -109,6 +117,14 @@ class SimDriver:
     def wrench(self):
         with self._lock:
             return self._wrench.copy(), self._stamp
+
+    def wrenches(self, after: float):
+        """Every wrench reading stamped after ``after`` (of the last 1024): ``(W (N, 6), stamps (N,))``."""
+        with self._lock:
+            got = [(w, t) for w, t in self._history if t > after]
+        if not got:
+            return np.zeros((0, 6)), np.zeros(0)
+        return np.stack([w for w, _ in got]), np.array([t for _, t in got])
 
     def protective_stop(self) -> bool:
         with self._lock:
@@ -158,17 +174,18 @@ class SimDriver:
         return points.astype(np.float32), colors.astype(np.float32), valid, stamp
 
     # -- faults and truth --------------------------------------------------------------------
-    def inject(self, fault: str, duration: float = 0.0, force: float = 0.0) -> None:
-        """``stale_state`` (no new stamps for ``duration`` s), ``force_spike`` (``force`` N added
-        along -z for ``duration`` s) or ``protective_stop`` (now)."""
+    def inject(self, fault: str, duration: float = 0.0, force: float = 0.0, after: float = 0.0) -> None:
+        """From ``after`` simulated seconds from now: ``stale_state`` (no new stamps for
+        ``duration`` s), ``force_spike`` (``force`` N added along -z for ``duration`` s) or
+        ``protective_stop`` (at once)."""
         if fault not in FAULTS:
             raise ValueError(f"fault must be one of {FAULTS}; got {fault!r}")
         with self._lock:
-            end = self.data.time + duration
+            begin = self.data.time + after
             if fault == "protective_stop":
                 self._protective, self._trajectory = True, None
                 self._hold = self.data.qpos[self.index.qpos].copy()
-            self._faults[fault] = (end, force)
+            self._faults[fault] = (begin, begin + duration, force)
 
     def object_positions(self) -> np.ndarray:
         """(objects, 3) position of every object's first part (ground truth)."""
@@ -177,6 +194,17 @@ class SimDriver:
                 [self.data.xpos[self.info.part_body[self.info.part_object == o][0]] for o in
                  range(1, self.info.num_objects + 1)]
             )  # fmt: skip
+
+    def object_boxes(self) -> np.ndarray:
+        """(objects, 2, 3) lower and upper corner of a box around each object's geoms (ground
+        truth, from their bounding spheres)."""
+        with self._lock:
+            boxes = []
+            for o in range(1, self.info.num_objects + 1):
+                geoms = [g for g in self.info.object_geoms if self.info.geom_object[g] == o]
+                centre, radius = self.data.geom_xpos[geoms], self.model.geom_rbound[geoms][:, None]
+                boxes.append([(centre - radius).min(0), (centre + radius).max(0)])
+            return np.asarray(boxes)
 
     # -- the simulation thread ---------------------------------------------------------------
     def _raw_force(self):
@@ -228,12 +256,14 @@ class SimDriver:
         target = self._hold if self._protective else self._target(d.time)
         d.ctrl[: arm.NUM_JOINTS] = target
         mujoco.mj_step(self.model, d)
+        if self._diverged():
+            return
         force = self._raw_force() - self._tare
         spike = self._faults.get("force_spike")
         if spike is not None:
-            if d.time <= spike[0]:
-                force = force + np.array([0.0, 0.0, -spike[1]])
-            else:
+            if spike[0] <= d.time <= spike[1]:
+                force = force + np.array([0.0, 0.0, -spike[2]])
+            elif d.time > spike[1]:
                 self._faults.pop("force_spike")
         q = d.qpos[idx.qpos]
         at_limit = np.any((q <= idx.lower + 1e-3) | (q >= idx.upper - 1e-3))
@@ -242,22 +272,51 @@ class SimDriver:
                 self._protective, self._trajectory = True, None
                 self._hold = q.copy()
         stale = self._faults.get("stale_state")
-        if stale is not None and d.time > stale[0]:
+        if stale is not None and d.time > stale[1]:
             self._faults.pop("stale_state")
             stale = None
-        if stale is None and d.time - self._stamp >= self._state_period - 1e-9:
+        frozen = stale is not None and d.time >= stale[0]
+        if not frozen and d.time - self._stamp >= self._state_period - 1e-9:
             self._stamp = float(d.time)
             self._joints = q.copy()
             self._wrench = np.concatenate([force, np.zeros(3)])
+            self._history.append((self._wrench, self._stamp))
+
+    def _diverged(self) -> bool:
+        """After MuJoCo found the state unstable (and reset it): restore the last good state, hold
+        the arm, and trip the protective stop, as a real arm's controller would on a fault."""
+        warnings = sum(int(d.number) for d in self.data.warning)
+        if warnings == self._warnings:
+            if int(self.data.time / self.model.opt.timestep) % 50 == 0:
+                self._good = (self.data.qpos.copy(), self.data.qvel.copy(), float(self.data.time))
+            return False
+        self._warnings = warnings
+        qpos, qvel, t = self._good
+        self.data.qpos[:], self.data.qvel[:], self.data.time = (
+            qpos,
+            np.zeros_like(qvel),
+            t + self.model.opt.timestep,
+        )
+        mujoco.mj_forward(self.model, self.data)
+        self._protective, self._trajectory = True, None
+        self._hold = self.data.qpos[self.index.qpos].copy()
+        self.faults_seen.append(f"physics unstable at t = {t:.3f} s: state restored, protective stop")
+        return True
 
     def _loop(self):
+        """Steps physics to keep up with ``speed`` x the wall clock; the lock is taken per step,
+        so readers never wait long. If the machine cannot keep up, the clock slows down instead
+        of the simulation running ever later (``lag_s`` says how much time was given up)."""
         dt = self.model.opt.timestep
         while self._running.is_set():
-            wall = (time.monotonic() - self._wall0) * self.speed
-            with self._lock:
-                behind = wall - self.data.time
-                steps = int(min(max(behind / dt, 0), 50))
-                for _ in range(steps):
+            target = (time.monotonic() - self._wall0) * self.speed
+            done = 0
+            while self.data.time < target and done < 20:
+                with self._lock:
                     self._step()
-            if steps == 0:
-                time.sleep(dt / self.speed / 2)
+                done += 1
+            behind = target - self.data.time
+            if behind > 0.25 * self.speed:
+                self._wall0 += behind / self.speed
+                self.lag_s += behind
+            time.sleep(0.0 if done else dt / self.speed / 2)

@@ -41,8 +41,6 @@ def _module(name: str):
         from studies import diagnose as module
     elif name == "live":
         from studies import live as module
-    elif name == "bridge":
-        from studies import bridge as module
     else:
         raise KeyError(name)
     return module
@@ -103,6 +101,10 @@ def main(argv: list[str] | None = None) -> int:
     if command not in commands:
         print(f"miil: unknown command {command!r}; choose one of {', '.join(commands)}", file=sys.stderr)
         return 2
+    if command == "bridge":  # a server: its own parser, runs until interrupted
+        from studies import bridge
+
+        return bridge.main(rest)
     if command == "study":
         pre = argparse.ArgumentParser(add_help=False)
         pre.add_argument("--sim", choices=sorted(SIMS), default="abstract")

@@ -36,7 +36,7 @@ import numpy as np
 from miil_jax import episode, model, planner
 from miil_jax.perception import Segmentation
 
-__all__ = ["SessionLog", "add_arguments", "run"]
+__all__ = ["VIEWS", "SessionLog", "Steps", "add_arguments", "run", "views_of"]
 
 VIEWS = ((0.3, 0.0, 0.6), (0.35, -0.3, 0.5), (0.35, 0.3, 0.5))  # camera positions, as the study's
 PALETTE = np.array(  # matplotlib's tab10, for the recording
@@ -143,7 +143,7 @@ def _make_robot(args, config: dict):
     from hw import safety
     from hw.arm import Arm
 
-    limits = safety.default_limits(**config.get("safety", {}))
+    limits = safety.limits_from_toml(config.get("safety", {}))
     if args.robot == "sim":
         from hw.sim import SimDriver
 
@@ -155,13 +155,10 @@ def _make_robot(args, config: dict):
     return Arm(driver, limits=limits), driver
 
 
-def _views_of(cloud) -> episode.Views:
+def views_of(cloud) -> episode.Views:
     """A base-frame ``hw.PointCloud`` as ``episode.Views`` (camera-frame points and poses)."""
-    rot, trans = cloud.camera_poses[:, :3, :3], cloud.camera_poses[:, :3, 3]
-    local = np.einsum("vpj,vji->vpi", cloud.points - trans[:, None, :], rot)  # R^T (p - t)
-    local = np.where(cloud.valid[..., None], local, np.nan)
     return episode.Views(
-        jnp.asarray(local, jnp.float32), jnp.asarray(cloud.colors, jnp.float32),
+        jnp.asarray(cloud.in_camera_frames(), jnp.float32), jnp.asarray(cloud.colors, jnp.float32),
         jnp.asarray(cloud.valid, bool), jnp.asarray(cloud.camera_poses, jnp.float32),
     )  # fmt: skip
 
@@ -219,6 +216,7 @@ def _most_likely_objects(q: np.ndarray) -> np.ndarray:
 def run(args: argparse.Namespace) -> dict:
     """Runs (or resumes) a live session; returns its summary (module docstring)."""
     from hw.config import load_config
+    from hw.robot import RobotError
 
     if args.actions < 1 or args.segments < 2 or args.speed <= 0 or args.push_speed <= 0:
         raise ValueError("--actions >= 1, --segments >= 2, --speed > 0 and --push-speed > 0 are required")
@@ -249,6 +247,13 @@ def run(args: argparse.Namespace) -> dict:
     try:
         with robot:
             records = _session(args, robot, driver, steps, cfg, key, log, records, recorder, setting)
+    except RobotError as e:
+        if recorder:
+            recorder.close()
+        done = len(log.read()) - 1
+        raise ValueError(
+            f"the robot failed: {e}; {log.path} holds {done} complete steps (--resume continues)"
+        ) from None
     except KeyboardInterrupt:
         if recorder:
             recorder.close()
@@ -276,7 +281,7 @@ def _session(args, robot, driver, steps, cfg, key, log, records, recorder, setti
         t0 = time.perf_counter()
         cloud = robot.observe(VIEWS)
         t_observe = time.perf_counter() - t0
-        obs = steps.observe(_views_of(cloud), jax.random.fold_in(key, 0))
+        obs = steps.observe(views_of(cloud), jax.random.fold_in(key, 0))
         ep = steps.begin(obs, jax.random.fold_in(key, 1))
         truth = _truth(driver, obs, ep.segmentation, cfg.segments) if args.robot == "sim" else None
         begin = {
@@ -324,7 +329,7 @@ def _session(args, robot, driver, steps, cfg, key, log, records, recorder, setti
             cloud = robot.observe(VIEWS)
             timings["observe_s"] = time.perf_counter() - t0
             t0 = time.perf_counter()
-            obs = steps.observe(_views_of(cloud), jax.random.fold_in(key, 2000 + step))
+            obs = steps.observe(views_of(cloud), jax.random.fold_in(key, 2000 + step))
             seg, seen = steps.track(ep, obs)
             moved = np.asarray(seen.moved)
             ep = jax.block_until_ready(steps.learn(ep, v, jnp.asarray(moved), seg))

@@ -40,19 +40,25 @@ def arm(mjx_rank_promotion):
         robot.close()
 
 
+# Seed 0 puts objects 0 and 1 at y < 0 (front, back), 2 and 3 at y > 0: pushing each one outwards,
+# away from the others, keeps the rod's approach clear of the neighbours.
+OUTWARDS = {0: -1.0, 1: -1.0, 2: 1.0, 3: 1.0}
+
+
 def _object_push(arm, obj=0, **kw):
-    """A push of object ``obj`` from its -y side towards +y (the study's scene, seed 0)."""
-    p = arm.driver.object_positions()[obj].copy()
-    p[2] = 0.03
-    return PushCommand(p - np.array([0.0, 0.04, 0.0]), np.array([0.0, 1.0, 0.0]), **kw)
+    """A push of object ``obj`` at the middle of its inner face, outwards along y (ground truth)."""
+    lower, upper = arm.driver.object_boxes()[obj]
+    sign = OUTWARDS[obj]
+    contact = np.array([(lower[0] + upper[0]) / 2, lower[1] if sign > 0 else upper[1], 0.03])
+    return PushCommand(contact, np.array([0.0, sign, 0.0]), **kw)
 
 
 def test_a_push_moves_the_object_and_reports_done(arm):
     before = arm.driver.object_positions()
-    report = arm.execute(_object_push(arm, 0))
+    report = arm.execute(_object_push(arm, 3))
     assert report.status is PushStatus.DONE, report.reason
     moved = np.linalg.norm(arm.driver.object_positions() - before, axis=1)
-    assert moved[0] > 0.02 and (moved[1:] < 0.01).all()
+    assert moved[3] > 0.02 and (moved[:3] < 0.01).all()
     assert report.trajectory.shape[1] == 7 and report.trajectory.shape[0] > 10
     assert 0 < report.peak_force < arm.limits.force_limit
 
@@ -77,36 +83,51 @@ def test_a_bad_push_is_rejected_and_nothing_is_sent(arm, contact, direction, rul
     assert sent == []
 
 
+def _in_contact(arm, push):
+    """Simulated seconds from now until the rod is in the push phase of ``push``."""
+    plan = arm.kinematics.plan_push(push, arm.driver.joint_state()[0])
+    return float(plan.times[np.argmax(plan.pushing)]) + 0.2
+
+
 def test_a_single_force_spike_does_not_stop_a_push_but_a_sustained_one_does(arm):
-    arm.driver.inject("force_spike", duration=0.004, force=80.0)  # one step over the limit
-    report = arm.execute(_object_push(arm, 2))
+    push = _object_push(arm, 2)
+    # One step over the limit (with the contact force, the filtered mean stays below it).
+    arm.driver.inject("force_spike", duration=0.004, force=60.0, after=_in_contact(arm, push))
+    report = arm.execute(push)
     assert report.status is PushStatus.DONE, report.reason
-    arm.driver.inject("force_spike", duration=30.0, force=80.0)  # sustained: stop and lift
-    report = arm.execute(_object_push(arm, 2))
+    push = _object_push(arm, 2)
+    arm.driver.inject("force_spike", duration=1.0, force=80.0, after=_in_contact(arm, push))  # sustained
+    report = arm.execute(push)
     assert report.status is PushStatus.FORCE_STOP, report.reason
     assert report.peak_force > arm.limits.force_limit
+    assert arm.driver.joint_state()[0] is not None and arm.state().ok  # lifted, ready for the next
 
 
 def test_stale_state_ends_the_push_comms_lost_and_stops_the_arm(arm):
-    arm.driver.inject("stale_state", duration=1.0 * SPEED)
-    report = arm.execute(_object_push(arm, 3))
+    push = _object_push(arm, 1)
+    arm.driver.inject("stale_state", duration=0.5, after=_in_contact(arm, push))
+    report = arm.execute(push)
     assert report.status is PushStatus.COMMS_LOST, report.reason
+    assert "no fresh joint state" in report.reason
+    time.sleep(1.0)  # the state stream is back
     q0, _ = arm.driver.joint_state()
     time.sleep(0.5)
     q1, _ = arm.driver.joint_state()
-    assert np.abs(q1 - q0).max() < 1e-3  # held where it was
+    assert np.abs(q1 - q0).max() < 1e-3  # held where it was stopped
+    assert arm.state().ok
 
 
 def test_protective_stop_needs_an_explicit_recover(arm):
     arm.driver.inject("protective_stop")
-    report = arm.execute(_object_push(arm, 1))
+    report = arm.execute(_object_push(arm, 0))
     assert report.status is PushStatus.PROTECTIVE_STOP
-    assert arm.execute(_object_push(arm, 1)).status is PushStatus.PROTECTIVE_STOP  # never automatic
+    assert arm.execute(_object_push(arm, 0)).status is PushStatus.PROTECTIVE_STOP  # never automatic
     assert not arm.state().ok
     arm.recover()
     arm.stop()
     arm.stop()  # idempotent
-    assert arm.execute(_object_push(arm, 1)).status is PushStatus.DONE
+    report = arm.execute(_object_push(arm, 0))
+    assert report.status is PushStatus.DONE, report.reason
 
 
 def test_observe_returns_base_frame_clouds_of_the_table(arm):
@@ -120,8 +141,8 @@ def test_observe_returns_base_frame_clouds_of_the_table(arm):
 
 
 def _live(out, *extra, timeout=600):
-    cmd = [sys.executable, "-m", "studies.cli", "live", "--robot", "sim", "--speed", str(SPEED), "--segments", "12",
-           "--out", str(out), "--no-rerun", *extra]  # fmt: skip
+    cmd = [sys.executable, "-m", "studies.cli", "live", "--robot", "sim", "--speed", str(SPEED),
+           "--segments", "12", "--out", str(out), "--no-rerun", *extra]  # fmt: skip
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env, cwd=ROOT)
 
@@ -130,7 +151,6 @@ def _records(out):
     return [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
 
 
-@pytest.mark.slow
 def test_miil_live_sim_logs_every_step_and_resumes(tmp_path):
     out = tmp_path / "live"
     first = _live(out, "--actions", "1")
@@ -148,7 +168,6 @@ def test_miil_live_sim_logs_every_step_and_resumes(tmp_path):
     assert (out / "curves.csv").exists() and (out / "steps" / "step_02.png").exists()
 
 
-@pytest.mark.slow
 def test_ctrl_c_during_a_push_stops_the_arm_and_keeps_the_log(tmp_path):
     out = tmp_path / "live"
     cmd = [sys.executable, "-m", "studies.cli", "live", "--robot", "sim", "--speed", "1", "--segments", "12",

@@ -7,6 +7,7 @@ wait is bounded. Ports are the OS's free ones (``port=0``), one per bridge.
 from __future__ import annotations
 
 import base64
+import contextlib
 import json
 import threading
 import time
@@ -47,6 +48,7 @@ class FakeArm:
         self.stop_delay = 0.0
         self.refuse_recover = False
         self.frame = None  # (points, colors, valid, stamp)
+        self.cloud_calls = 0
 
     def connect(self) -> None: ...
 
@@ -93,6 +95,7 @@ class FakeArm:
 
     def cloud(self, after: float):
         with self._lock:
+            self.cloud_calls += 1
             if self.frame is None or not self.frame[3] > after:
                 raise StaleData("no new frame")
             return self.frame
@@ -128,7 +131,10 @@ def client():
     drivers = []
 
     def make(port, config=CFG, connect=True):
-        d = RosDriver(config, host=HOST, port=port)
+        if isinstance(port, str):  # a url
+            d = RosDriver(port, config=config)
+        else:
+            d = RosDriver(config=config, host=HOST, port=port)
         drivers.append(d)
         if connect:
             d.connect()
@@ -142,16 +148,10 @@ def client():
 @pytest.fixture
 def raw():
     """``raw(port) -> websockets sync connection`` (a hand-written client); all closed at teardown."""
-    conns = []
-
-    def make(port):
-        c = ws_connect(f"ws://{HOST}:{port}", open_timeout=5, close_timeout=2, max_size=None)
-        conns.append(c)
-        return c
-
-    yield make
-    for c in conns:
-        c.close()
+    with contextlib.ExitStack() as stack:
+        yield lambda port: stack.enter_context(
+            ws_connect(f"ws://{HOST}:{port}", open_timeout=5, close_timeout=2, max_size=None)
+        )
 
 
 def recv_until(conn, pred, timeout: float = 3.0):
@@ -184,18 +184,26 @@ def test_config_defaults_toml_overrides_and_errors(tmp_path):
     assert c.joint_states_topic == "/joint_states" and c.joint_states_type == "sensor_msgs/JointState"
     assert c.wrench_topic == "/ft_sensor/wrench" and c.cloud_topic == "/camera/depth/points"
     assert c.trajectory_topic == "/arm_controller/joint_trajectory"
-    assert (c.stop_service, c.recover_service, c.service_type) == ("/robot/stop", "/robot/recover", "std_srvs/Trigger")
+    assert (c.stop_service, c.recover_service, c.service_type) == (
+        "/robot/stop",
+        "/robot/recover",
+        "std_srvs/Trigger",
+    )
     assert c.protective_stop_topic == "/robot/protective_stop" and c.protective_stop_type == "std_msgs/Bool"
     assert c.joint_names == tuple(f"joint{i}" for i in range(1, 8))
     assert (c.base_frame, c.camera_frame) == ("base_link", "camera_link")
 
     path = tmp_path / "live.toml"
-    path.write_text('[ros]\nport = 9191\nstate_rate = 25\njoint_names = ["a","b","c","d","e","f","g"]\n'
-                    '[safety]\nmax_force = 15.0\n[live]\nviews = 3\n')  # fmt: skip
+    path.write_text(
+        '[ros]\nport = 9191\nstate_rate = 25\njoint_names = ["a","b","c","d","e","f","g"]\n'
+        "[safety]\nmax_force = 15.0\n[live]\nviews = 3\n"
+    )
     tables = load_config(path)
     assert tables["safety"] == {"max_force": 15.0} and tables["live"] == {"views": 3}
     r = RosConfig.from_toml(path)
-    assert r.port == 9191 and r.state_rate == 25.0 and r.joint_names[0] == "a" and r.cloud_rate == c.cloud_rate
+    assert (
+        r.port == 9191 and r.state_rate == 25.0 and r.joint_names[0] == "a" and r.cloud_rate == c.cloud_rate
+    )
 
     for text, words in [
         ("[ros]\nprot = 1\n", "unknown key"),
@@ -210,7 +218,10 @@ def test_config_defaults_toml_overrides_and_errors(tmp_path):
         with pytest.raises(ValueError, match=words):
             RosConfig.from_toml(path)
     path.write_text("")
-    assert load_config(path) == {"ros": {}, "safety": {}, "live": {}} and RosConfig.from_toml(path) == RosConfig()
+    assert (
+        load_config(path) == {"ros": {}, "safety": {}, "live": {}}
+        and RosConfig.from_toml(path) == RosConfig()
+    )
 
 
 # --------------------------------------------------------------------------- PointCloud2
@@ -226,7 +237,9 @@ def test_pointcloud2_round_trip_100k_json_and_bytes():
         if not binary:
             json.dumps(msg)  # JSON-ready as it is
         c = pc2.decode(msg)
-        assert c.points.shape == (100_000, 3) and c.frame_id == "camera_link" and c.stamp == pytest.approx(12.25)
+        assert (
+            c.points.shape == (100_000, 3) and c.frame_id == "camera_link" and c.stamp == pytest.approx(12.25)
+        )
         np.testing.assert_array_equal(c.valid, valid)
         np.testing.assert_array_equal(c.points[valid], points[valid])
         assert np.all(np.isnan(c.points[~valid]))  # invalid points travel as NaN
@@ -236,7 +249,10 @@ def test_pointcloud2_round_trip_100k_json_and_bytes():
 def test_pointcloud2_organised_padding_endianness_and_rgb_packing():
     points, colors, valid = random_cloud(0, seed=1, shape=(4, 5))
     msg = pc2.encode(points, colors, valid, binary=True, ros_version=2, stamp=3.5)
-    assert (msg["height"], msg["width"], msg["row_step"]) == (4, 5, 80) and msg["header"]["stamp"] == {"sec": 3, "nanosec": 500_000_000}
+    assert (msg["height"], msg["width"], msg["row_step"]) == (4, 5, 80) and msg["header"]["stamp"] == {
+        "sec": 3,
+        "nanosec": 500_000_000,
+    }
     c = pc2.decode(msg)
     assert (c.height, c.width) == (4, 5) and c.stamp == 3.5
     np.testing.assert_array_equal(c.valid.reshape(4, 5), valid)
@@ -249,16 +265,34 @@ def test_pointcloud2_organised_padding_endianness_and_rgb_packing():
 
     # a foreign layout: big endian, float64 xyz in another order, uint32 rgba, 8 bytes of padding per row
     h, w = 2, 3
-    dt = np.dtype({"names": ["z", "x", "y", "rgba"], "formats": [">f8", ">f8", ">f8", ">u4"], "offsets": [0, 8, 16, 24], "itemsize": 32})
+    dt = np.dtype(
+        {
+            "names": ["z", "x", "y", "rgba"],
+            "formats": [">f8", ">f8", ">f8", ">u4"],
+            "offsets": [0, 8, 16, 24],
+            "itemsize": 32,
+        }
+    )
     rec = np.zeros((h, w), dt)
     xyz = np.arange(h * w * 3, dtype=np.float64).reshape(h, w, 3)
     rec["x"], rec["y"], rec["z"], rec["rgba"] = xyz[..., 0], xyz[..., 1], xyz[..., 2], 0x00102030
     rec["z"][1, 2] = np.nan
     rows = np.concatenate([rec.view(np.uint8).reshape(h, w * 32), np.zeros((h, 8), np.uint8)], axis=1)
-    fields = [{"name": n, "offset": o, "datatype": d, "count": 1} for n, o, d in [("z", 0, 8), ("x", 8, 8), ("y", 16, 8), ("rgba", 24, 6)]]
-    msg = {"header": {"stamp": {"secs": 7, "nsecs": 1}, "frame_id": "cam"}, "height": h, "width": w, "fields": fields,
-           "is_bigendian": True, "point_step": 32, "row_step": w * 32 + 8, "data": rows.tobytes().hex(), "is_dense": False}  # fmt: skip
-    msg["data"] = base64.b64encode(bytes.fromhex(msg["data"])).decode()
+    fields = [
+        {"name": n, "offset": o, "datatype": d, "count": 1}
+        for n, o, d in [("z", 0, 8), ("x", 8, 8), ("y", 16, 8), ("rgba", 24, 6)]
+    ]
+    msg = {
+        "header": {"stamp": {"secs": 7, "nsecs": 1}, "frame_id": "cam"},
+        "height": h,
+        "width": w,
+        "fields": fields,
+        "is_bigendian": True,
+        "point_step": 32,
+        "row_step": w * 32 + 8,
+        "data": base64.b64encode(rows.tobytes()).decode(),
+        "is_dense": False,
+    }
     c = pc2.decode(msg)
     np.testing.assert_array_equal(c.points[:5], xyz.reshape(-1, 3)[:5].astype(np.float32))
     assert c.valid.tolist() == [True] * 5 + [False] and c.stamp == pytest.approx(7.000000001)
@@ -266,7 +300,13 @@ def test_pointcloud2_organised_padding_endianness_and_rgb_packing():
     msg["data"] = list(rows.tobytes())  # uint8[] as a list of numbers
     np.testing.assert_array_equal(pc2.decode(msg).valid, c.valid)
 
-    for bad in [{**msg, "data": "!!"}, {**msg, "row_step": 1}, {**msg, "fields": fields[1:]}, {**msg, "height": -1}, "x"]:
+    for bad in [
+        {**msg, "data": "!!"},
+        {**msg, "row_step": 1},
+        {**msg, "fields": fields[1:]},
+        {**msg, "height": -1},
+        "x",
+    ]:
         with pytest.raises(ValueError):
             pc2.decode(bad)
 
@@ -284,16 +324,23 @@ def test_stamp_clock_maps_to_local_and_restarts_on_jumps():
 # --------------------------------------------------------------------------- through the bridge
 
 
-@pytest.mark.parametrize("compression", ["none", "cbor"])
-def test_joint_states_wrench_and_protective_stop_flow(bridge, client, compression):
+@pytest.mark.parametrize(
+    ("compression", "stamp_clock", "ros_version"), [("none", "wall", 1), ("cbor", "driver", 2)]
+)
+def test_joint_states_wrench_and_protective_stop_flow(bridge, client, compression, stamp_clock, ros_version):
     arm = FakeArm()
-    h = bridge(arm)
-    ros = client(h.port, RosConfig(**{**CFG.__dict__, "compression": compression}))
+    cfg = RosConfig(
+        **{**CFG.__dict__, "compression": compression, "stamp_clock": stamp_clock, "ros_version": ros_version}
+    )
+    h = bridge(arm, cfg)
+    ros = client(
+        f"ws://{HOST}:{h.port}", cfg.__dict__
+    )  # the url and a raw [ros] table, as miil live passes them
     assert isinstance(ros, Driver) and ros.connected and ros.compression == compression
     q0, t0 = ros.joint_state()
-    time.sleep(0.1)
+    wait_until(lambda: ros.joint_state()[1] > t0 + 0.1, 2.0, "a joint state 0.1 s later")
     q1, t1 = ros.joint_state()
-    assert q1.shape == (7,) and t1 > t0 and not np.allclose(q0, q1)  # moving, stamps increase
+    assert q1.shape == (7,) and not np.allclose(q0, q1)  # moving, stamps increase
     assert ros.now() - 0.5 < t1 <= ros.now()  # stamps on the client's monotonic clock, not the arm's 1000 s
     # joints fit the arm's law at the (mapped) stamp: the mapping is off by the transport delay only
     arm_t = t1 + (arm.now() - time.monotonic())
@@ -321,7 +368,9 @@ def test_trajectory_reaches_the_driver(bridge, client, ros_version):
     np.testing.assert_allclose(got_t, times, atol=1e-9)
     with pytest.raises(ValueError):
         ros.send_trajectory(joints[:, :6], times)
-    ros.send_trajectory(np.zeros((60, 7)), np.arange(60.0))  # the driver refuses it: an error status comes back
+    ros.send_trajectory(
+        np.zeros((60, 7)), np.arange(60.0)
+    )  # the driver refuses it: an error status comes back
     wait_until(lambda: any("refused" in s.get("msg", "") for s in ros.statuses), 2.0, "the refusal status")
     assert len(arm.trajectories) == 1
 
@@ -347,7 +396,9 @@ def test_stop_and_recover_services(bridge, client):
 def test_point_cloud_of_100k_points_through_the_bridge(bridge, client, compression):
     arm = FakeArm()
     h = bridge(arm)
-    ros = client(h.port, RosConfig(**{**CFG.__dict__, "compression": compression}))
+    ros = client(h.port, RosConfig(**{**CFG.__dict__, "compression": compression, "cloud_idle": 0.3}))
+    time.sleep(0.2)
+    assert arm.cloud_calls == 0  # nobody looks yet: the bridge leaves the camera alone
     with pytest.raises(StaleData):
         ros.cloud(after=ros.now(), timeout=0.2)  # nothing yet
     points, colors, valid = random_cloud(100_000, seed=3)
@@ -361,6 +412,10 @@ def test_point_cloud_of_100k_points_through_the_bridge(bridge, client, compressi
     assert ros.cloud(after=before)[3] == stamp  # the same frame again, decoded once
     with pytest.raises(StaleData):
         ros.cloud(after=stamp, timeout=0.3)  # no newer frame comes
+    time.sleep(1.0)  # cloud_idle after the last call: the client unsubscribes, the bridge stops asking
+    calls = arm.cloud_calls
+    time.sleep(0.3)
+    assert arm.cloud_calls == calls
 
 
 def test_malformed_messages_get_error_status_and_the_server_goes_on(bridge, client, raw):
@@ -377,12 +432,39 @@ def test_malformed_messages_get_error_status_and_the_server_goes_on(bridge, clie
         ('{"op": "dance", "id": "d"}', "d", "unknown op"),
         ('{"op": "auth", "id": "a"}', "a", "not supported"),
         ('{"op": "subscribe", "id": "s"}', "s", "topic"),
-        ('{"op": "subscribe", "id": "s2", "topic": "/joint_states", "type": "std_msgs/String"}', "s2", "type"),
-        ('{"op": "subscribe", "id": "s3", "topic": "/joint_states", "throttle_rate": "fast"}', "s3", "throttle_rate"),
+        (
+            '{"op": "subscribe", "id": "s2", "topic": "/joint_states", "type": "std_msgs/String"}',
+            "s2",
+            "type",
+        ),
+        (
+            '{"op": "subscribe", "id": "s3", "topic": "/joint_states", "throttle_rate": "fast"}',
+            "s3",
+            "throttle_rate",
+        ),
         ('{"op": "publish", "id": "p", "topic": "/elsewhere", "msg": {}}', "p", "advertise"),
-        (json.dumps({"op": "publish", "id": "t1", "topic": traj, "msg": {"joint_names": ["a"], "points": []}}), "t1", "joint_names"),
-        (json.dumps({"op": "publish", "id": "t2", "topic": traj, "msg": {"joint_names": list(CFG.joint_names),
-                     "points": [{"positions": [0.0] * 6, "time_from_start": {"secs": 0, "nsecs": 0}}]}}), "t2", "positions"),  # fmt: skip
+        (
+            json.dumps(
+                {"op": "publish", "id": "t1", "topic": traj, "msg": {"joint_names": ["a"], "points": []}}
+            ),
+            "t1",
+            "joint_names",
+        ),
+        (
+            json.dumps(
+                {
+                    "op": "publish",
+                    "id": "t2",
+                    "topic": traj,
+                    "msg": {
+                        "joint_names": list(CFG.joint_names),
+                        "points": [{"positions": [0.0] * 6, "time_from_start": {"secs": 0, "nsecs": 0}}],
+                    },
+                }
+            ),
+            "t2",
+            "positions",
+        ),
         (json.dumps({"op": "publish", "id": "t3", "topic": traj, "msg": "x"}), "t3", "msg"),
         ('{"op": "call_service", "id": "c", "service": "/nope"}', "c", "unknown service"),
         ('{"op": "set_level", "id": "l", "level": "loud"}', "l", "level"),
@@ -427,12 +509,19 @@ def test_plain_roslibpy_client_topics_services_and_rosapi(bridge):
     got = threading.Event()
     try:
         ros.run(timeout=5)
-        assert "/joint_states" in ros.get_topics() and ros.get_topic_type("/robot/protective_stop") == "std_msgs/Bool"
+        assert (
+            "/joint_states" in ros.get_topics()
+            and ros.get_topic_type("/robot/protective_stop") == "std_msgs/Bool"
+        )
         assert "/robot/stop" in ros.get_services()
-        topic = roslibpy.Topic(ros, "/joint_states", "sensor_msgs/JointState", throttle_rate=50, queue_length=2)
+        topic = roslibpy.Topic(
+            ros, "/joint_states", "sensor_msgs/JointState", throttle_rate=50, queue_length=2
+        )
         topic.subscribe(lambda m: got.set() if len(m["position"]) == 7 else None)
         assert got.wait(3)
-        resp = roslibpy.Service(ros, "/robot/recover", "std_srvs/Trigger").call(roslibpy.ServiceRequest(), timeout=3)
+        resp = roslibpy.Service(ros, "/robot/recover", "std_srvs/Trigger").call(
+            roslibpy.ServiceRequest(), timeout=3
+        )
         assert resp["success"] and arm.recovers == 1
         mine = roslibpy.Topic(ros, "/chatter", "std_msgs/String")  # client-to-client topics are fanned out
         heard = threading.Event()
@@ -468,11 +557,13 @@ def test_restarted_server_on_the_same_port_and_the_client_reconnects(bridge, cli
     h.stop()
     wait_until(lambda: not ros.connected, 2.0, "the drop")
     arm2 = FakeArm()
-    bridge(arm2, port=port)  # same port, new process state
+    bridge(arm2, port=port)  # same port, a fresh bridge and arm (its clock restarts at 1000 s)
+    restarted = ros.now()
     wait_until(lambda: ros.connected, 10.0, "the reconnection", step=0.05)
-    assert ros.reconnects >= 1
+    assert ros.reconnects == 1
     q, t = ros.joint_state()
-    assert ros.now() - t < 0.5
+    assert restarted < t <= ros.now()  # a joint state of the new connection, on the client's clock
+    np.testing.assert_allclose(q, arm2.joints_at(t + arm2.now() - time.monotonic()), atol=0.2 * 0.05)
     ros.send_trajectory(np.zeros((2, 7)), np.array([0.0, 1.0]))
     wait_until(lambda: arm2.trajectories, 2.0, "a trajectory on the new server")
     ros.stop()
@@ -500,3 +591,30 @@ def test_main_serves_for_a_while():
     assert not t.is_alive() and out["rc"] == 0
     with pytest.raises(SystemExit):
         hb.main(["--port", "0", "--duration", "0.1"])  # no driver factory
+
+
+class _GarbledArm(FakeArm):
+    """A driver whose joint states come out of schema (3 positions for 7 joints) after a while."""
+
+    garbled = False
+
+    def joint_state(self):
+        q, t = super().joint_state()
+        return (q[:3], t) if self.garbled else (q, t)
+
+
+def test_out_of_schema_messages_from_the_server_are_dropped_and_counted(bridge, client):
+    """The client never crashes on what the server sends: a JointState that does not fit its type
+    is dropped (counted in ``bad_messages``), and the state then goes stale instead of wrong."""
+    arm = _GarbledArm()
+    h = bridge(arm)
+    ros = client(h.port)
+    wait_until(lambda: ros.joint_state()[1] > 0, 2.0, "a first joint state")
+    arm.garbled = True
+    wait_until(lambda: ros.bad_messages > 0, 3.0, "a dropped message")
+    time.sleep(CFG.stale_after + 0.2)
+    q, stamp = ros.joint_state()
+    assert q.shape == (7,) and ros.now() - stamp > CFG.stale_after  # the last good one, now stale
+    assert not ros.connected  # a stale joint stream reads as no link (the Arm then ends a push comms_lost)
+    arm.garbled = False
+    wait_until(lambda: ros.connected and ros.now() - ros.joint_state()[1] < 0.2, 3.0, "fresh states again")

@@ -1,0 +1,149 @@
+"""The ROS path end to end on loopback: ``miil bridge`` (the simulated PA-10 behind a real rosbridge
+v2 server, its own process) and the real ``roslibpy`` client, through ``miil live --robot ros`` and
+through ``hw.Arm`` for the faults that need a network: the link dropped mid-push, and the bridge
+restarted (the client reconnects by itself).
+
+Every bridge process is stopped by its fixture, also when a test fails; all traffic is on 127.0.0.1.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mujoco")
+pytest.importorskip("roslibpy")
+
+from hw.arm import Arm  # noqa: E402
+from hw.robot import PushCommand, PushStatus  # noqa: E402
+from hw.ros import RosDriver  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+SPEED = 8.0
+ENV = dict(os.environ, JAX_PLATFORMS="cpu")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Bridge:
+    """``miil bridge`` as a subprocess on 127.0.0.1."""
+
+    def __init__(self, port: int):
+        self.port = port
+        self.url = f"ws://127.0.0.1:{port}"
+        self.proc = None
+
+    def start(self, timeout: float = 120.0):
+        cmd = [sys.executable, "-m", "studies.cli", "bridge", "--host", "127.0.0.1", "--port", str(self.port),
+               "--speed", str(SPEED), "--duration", "600"]  # fmt: skip
+        self.proc = subprocess.Popen(
+            cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT, env=ENV
+        )
+        lines = []
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            line = self.proc.stdout.readline()
+            if not line:
+                break
+            lines.append(line)
+            if re.search(r"serving \w+ on ws://", line):
+                threading.Thread(target=self._drain, args=(self.proc.stdout,), daemon=True).start()
+                return self
+        self.stop()
+        raise RuntimeError("miil bridge did not start:\n" + "".join(lines[-30:]))
+
+    @staticmethod
+    def _drain(stream):
+        """Reads the bridge's output until it ends (a full pipe would block the bridge)."""
+        try:
+            for _ in stream:
+                pass
+        except (OSError, ValueError):  # closed by stop()
+            pass
+
+    def kill(self):
+        """A crash: no goodbye to the clients."""
+        if self.proc and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(timeout=30)
+        self._close()
+
+    def stop(self):
+        if self.proc and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=30)
+        self._close()
+
+    def _close(self):
+        if self.proc and self.proc.stdout and not self.proc.stdout.closed:
+            try:
+                self.proc.stdout.close()
+            except OSError:
+                pass
+
+
+@pytest.fixture
+def bridge():
+    b = Bridge(_free_port())
+    try:
+        yield b.start()
+    finally:
+        b.stop()
+
+
+def test_miil_bridge_and_miil_live_run_a_session_over_ros(bridge, tmp_path):
+    out = tmp_path / "live"
+    cmd = [sys.executable, "-m", "studies.cli", "live", "--robot", "ros", "--url", bridge.url, "--actions", "2",
+           "--segments", "12", "--out", str(out), "--no-rerun"]  # fmt: skip
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT, env=ENV)
+    assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-3000:]
+    records = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    assert [r["kind"] for r in records] == ["begin", "step", "step"]
+    assert all(r["report"]["status"] in ("done", "force_stop") for r in records[1:])
+    assert records[0]["points"] > 100  # the cloud came through the bridge
+    assert "step 2/2" in run.stdout
+
+
+def test_link_dropped_mid_push_then_the_bridge_restarts_and_the_client_reconnects(bridge):
+    free = PushCommand(np.array([0.6, 0.32, 0.03]), np.array([0.0, 1.0, 0.0]))  # nothing there
+    arm = Arm(RosDriver(bridge.url))
+    arm.connect()
+    try:
+        result = {}
+        worker = threading.Thread(target=lambda: result.setdefault("report", arm.execute(free)))
+        worker.start()
+        time.sleep(1.0)  # under way (the transfer and descent take seconds of simulated time)
+        bridge.kill()
+        worker.join(timeout=60)
+        assert not worker.is_alive()
+        report = result["report"]
+        assert report.status is PushStatus.COMMS_LOST, report.reason
+        assert arm.execute(free).status is PushStatus.COMMS_LOST  # nothing is sent while the link is down
+        bridge.start()
+        deadline = time.monotonic() + 60
+        while not arm.state().ok:
+            assert time.monotonic() < deadline, "the client did not reconnect"
+            time.sleep(0.1)
+        report = arm.execute(free)
+        assert report.status is PushStatus.DONE, report.reason
+    finally:
+        arm.close()
