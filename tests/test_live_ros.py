@@ -112,8 +112,8 @@ def bridge():
 
 def test_miil_bridge_and_miil_live_run_a_session_over_ros(bridge, tmp_path):
     out = tmp_path / "live"
-    cmd = [sys.executable, "-m", "studies.cli", "live", "--robot", "ros", "--url", bridge.url, "--actions", "2",
-           "--segments", "12", "--out", str(out), "--no-rerun"]  # fmt: skip
+    cmd = [sys.executable, "-m", "studies.cli", "live", "--robot", "ros", "--url", bridge.url,
+           "--actions", "2", "--segments", "12", "--out", str(out), "--no-rerun"]  # fmt: skip
     run = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT, env=ENV)
     assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-3000:]
     records = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
