@@ -1,7 +1,41 @@
-"""Hardware layer for driving a real arm with the same planner (not built yet).
+"""The robot boundary: the interface between the planner and an arm, and its implementations.
 
-Planned shape (see the project map in README.md): nothing here is traced; one module
-converts the robot's messages (point clouds, joint states, force-torque readings) to the
-arrays that ``miil_jax.perception`` and ``miil_jax.planner`` take, and one executes a
-``perception.push_geometry`` push with a force limit. No issue has asked for it yet.
+``hw.robot`` (the ``Robot`` and ``Driver`` interfaces, their messages and errors, re-exported
+here), ``hw.arm`` (``Arm``: a ``Robot`` from any ``Driver``), ``hw.safety`` (the envelope every
+motion passes), ``hw.motion`` (the PA-10's kinematics), ``hw.sim`` (a simulated PA-10), and the
+ROS path (``hw.ros``, ``hw.bridge``, ``hw.pointcloud2``, ``hw.config``). Nothing here is traced;
+see docs/hw.md. The implementations need MuJoCo or roslibpy, so import them by module
+(``from hw.arm import Arm``); this face loads only the interface (NumPy).
 """
+
+from hw.robot import (
+    CommandTimeout,
+    Driver,
+    NotConnected,
+    Plan,
+    PointCloud,
+    PushCommand,
+    PushReport,
+    PushStatus,
+    Robot,
+    RobotError,
+    RobotState,
+    SafetyViolation,
+    StaleData,
+)
+
+__all__ = [
+    "CommandTimeout",
+    "Driver",
+    "NotConnected",
+    "Plan",
+    "PointCloud",
+    "PushCommand",
+    "PushReport",
+    "PushStatus",
+    "Robot",
+    "RobotError",
+    "RobotState",
+    "SafetyViolation",
+    "StaleData",
+]

@@ -302,11 +302,12 @@ def _session(args, robot, driver, steps, cfg, key, log, records, recorder, setti
     truth = records[0].get("truth")
     truth = None if truth is None else (np.asarray(truth["objects"]), np.asarray(truth["evaluated"], bool))
     done = len(records) - 1
+    refused = np.zeros(cfg.segments, bool)  # pushes the envelope rejected since the last observation
     for step in range(done + 1, args.actions + 1):
         timings = {}
         t0 = time.perf_counter()
         push = steps.candidates(ep, 0.06, 0.05)
-        feasible = np.asarray(push.feasible)
+        feasible = np.asarray(push.feasible) & ~refused
         if not feasible.any():
             print(
                 "miil live: no feasible push (no reliable segment inside the workspace); stopping",
@@ -323,6 +324,7 @@ def _session(args, robot, driver, steps, cfg, key, log, records, recorder, setti
         report = robot.execute(command)
         timings["execute_s"] = time.perf_counter() - t0
         learnt = report.status is not PushStatus.REJECTED  # a rejected push sent nothing: no action
+        refused = np.zeros_like(refused) if learnt else refused | (np.arange(cfg.segments) == v)
         moved = np.zeros(cfg.segments, bool)
         if learnt:
             t0 = time.perf_counter()

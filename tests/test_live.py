@@ -22,7 +22,7 @@ pytest.importorskip("mujoco")
 
 from hw import safety  # noqa: E402
 from hw.arm import Arm  # noqa: E402
-from hw.robot import PushCommand, PushStatus, SafetyViolation  # noqa: E402
+from hw.robot import Driver, PushCommand, PushStatus, Robot, SafetyViolation  # noqa: E402
 from hw.sim import SimDriver  # noqa: E402
 
 pytestmark = pytest.mark.usefixtures("mjx_rank_promotion")
@@ -54,6 +54,7 @@ def _object_push(arm, obj=0, **kw):
 
 
 def test_a_push_moves_the_object_and_reports_done(arm):
+    assert isinstance(arm, Robot) and isinstance(arm.driver, Driver)  # the interfaces, structurally
     before = arm.driver.object_positions()
     report = arm.execute(_object_push(arm, 3))
     assert report.status is PushStatus.DONE, report.reason
