@@ -29,7 +29,7 @@ from sims.physics import arm, camera, scene
 
 __all__ = ["SimDriver"]
 
-FAULTS = ("stale_state", "force_spike", "protective_stop")
+FAULTS = ("stale_state", "stale_camera", "force_spike", "protective_stop")
 
 
 class SimDriver:
@@ -152,6 +152,10 @@ class SimDriver:
     def cloud(self, after: float, timeout: float = 2.0):
         """Ray casts one frame from the wrist camera once the simulated clock has passed ``after``."""
         deadline = time.monotonic() + timeout
+        camera_fault = self._faults.get("stale_camera")
+        if camera_fault is not None and camera_fault[0] <= self.now() <= camera_fault[1]:
+            time.sleep(timeout)  # the camera delivers nothing new
+            raise StaleData(f"no camera frame after t = {after:.3f} s within {timeout} s")
         while self.now() <= after:
             if time.monotonic() > deadline:
                 raise StaleData(f"no camera frame after t = {after:.3f} s within {timeout} s")
@@ -176,8 +180,8 @@ class SimDriver:
     # -- faults and truth --------------------------------------------------------------------
     def inject(self, fault: str, duration: float = 0.0, force: float = 0.0, after: float = 0.0) -> None:
         """From ``after`` simulated seconds from now: ``stale_state`` (no new stamps for
-        ``duration`` s), ``force_spike`` (``force`` N added along -z for ``duration`` s) or
-        ``protective_stop`` (at once)."""
+        ``duration`` s), ``stale_camera`` (no new camera frame for ``duration`` s), ``force_spike``
+        (``force`` N added along -z for ``duration`` s) or ``protective_stop`` (at once)."""
         if fault not in FAULTS:
             raise ValueError(f"fault must be one of {FAULTS}; got {fault!r}")
         with self._lock:

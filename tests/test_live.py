@@ -22,7 +22,7 @@ pytest.importorskip("mujoco")
 
 from hw import safety  # noqa: E402
 from hw.arm import Arm  # noqa: E402
-from hw.robot import Driver, PushCommand, PushStatus, Robot, SafetyViolation  # noqa: E402
+from hw.robot import Driver, PushCommand, PushStatus, Robot, SafetyViolation, StaleData  # noqa: E402
 from hw.sim import SimDriver  # noqa: E402
 
 pytestmark = pytest.mark.usefixtures("mjx_rank_promotion")
@@ -129,6 +129,16 @@ def test_protective_stop_needs_an_explicit_recover(arm):
     arm.stop()  # idempotent
     report = arm.execute(_object_push(arm, 0))
     assert report.status is PushStatus.DONE, report.reason
+
+
+def test_a_stale_camera_is_an_error_not_an_old_cloud(arm):
+    arm.driver.inject("stale_camera", duration=60.0)
+    try:
+        with pytest.raises(StaleData):
+            arm.observe([(0.3, 0.0, 0.6)])
+    finally:
+        arm.driver.inject("stale_camera", duration=0.0)  # clears it
+    assert arm.state().ok
 
 
 def test_observe_returns_base_frame_clouds_of_the_table(arm):
