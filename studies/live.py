@@ -35,14 +35,11 @@ import numpy as np
 
 from miil_jax import episode, model, planner
 from miil_jax.perception import Segmentation
+from studies import live_pictures
 
 __all__ = ["VIEWS", "SessionLog", "Steps", "add_arguments", "run", "views_of"]
 
 VIEWS = ((0.3, 0.0, 0.6), (0.35, -0.3, 0.5), (0.35, 0.3, 0.5))  # camera positions, as the study's
-PALETTE = np.array(  # matplotlib's tab10, for the recording
-    [[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189],
-     [140, 86, 75], [227, 119, 194], [127, 127, 127], [188, 189, 34], [23, 190, 207]], np.uint8,
-)  # fmt: skip
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -196,23 +193,6 @@ def _truth(driver, obs, seg, k):
     return g, evaluated & np.asarray(seg.reliable)
 
 
-def _most_likely_objects(q: np.ndarray) -> np.ndarray:
-    """Objects as connected components of the edges with ``q > 0.5``."""
-    k = q.shape[0]
-    parent = list(range(k))
-
-    def find(i):
-        while parent[i] != i:
-            parent[i] = parent[parent[i]]
-            i = parent[i]
-        return i
-
-    for i, j in zip(*np.nonzero(np.triu(q > 0.5, 1)), strict=True):
-        parent[find(i)] = find(j)
-    roots = [find(i) for i in range(k)]
-    return np.unique(roots, return_inverse=True)[1]
-
-
 def run(args: argparse.Namespace) -> dict:
     """Runs (or resumes) a live session; returns its summary (module docstring)."""
     from hw.config import load_config
@@ -242,7 +222,7 @@ def run(args: argparse.Namespace) -> dict:
     steps = Steps(cfg)
     key = jax.random.key(args.seed)
     robot, driver = _make_robot(args, config)
-    recorder = None if args.no_rerun else _Recorder(out, resumed=len(records))
+    recorder = None if args.no_rerun else live_pictures.Recorder(out, resumed=len(records))
     t_session = time.perf_counter()
     try:
         with robot:
@@ -265,7 +245,7 @@ def run(args: argparse.Namespace) -> dict:
     if truth is not None:
         errors = [records[0]["error"], *(r["error"] for r in records[1:])]
         summary["error"] = errors
-        _curve(out, errors)
+        live_pictures.write_curve(out, errors)
     if recorder:
         recorder.close()
     (out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=1) + "\n")
@@ -345,7 +325,9 @@ def _session(args, robot, driver, steps, cfg, key, log, records, recorder, setti
         if recorder and obs is not None:
             recorder.step(step, obs, ep, command, report, v)
         if not args.no_png and obs is not None:
-            _png(Path(args.out) / "steps" / f"step_{step:02d}.png", obs, ep, command, report, v)
+            live_pictures.write_step_png(
+                Path(args.out) / "steps" / f"step_{step:02d}.png", obs, ep, command, report, v
+            )
         err = f", error {record['error']:.4f}" if "error" in record else ""
         print(f"step {step}/{args.actions}: pushed {v} ({report.status.value}), {int(moved.sum())} segments "
               f"moved{err}, {sum(timings.values()):.1f} s", flush=True)  # fmt: skip
@@ -407,87 +389,3 @@ def _rebuild(records, steps, cfg, key):
         if _counts_digest(ep.planner.counts) != r["counts_digest"]:
             raise ValueError(f"--resume: replayed counts differ from the logged ones at step {r['step']}")
     return ep
-
-
-def _curve(out: Path, errors) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    with open(out / "curves.csv", "w") as f:
-        f.write("actions,error\n" + "".join(f"{a},{e:.8g}\n" for a, e in enumerate(errors)))
-    fig, ax = plt.subplots(figsize=(5, 3.5))
-    ax.plot(range(len(errors)), errors, "o-")
-    ax.set_xlabel("actions")
-    ax.set_ylabel("average error per edge")
-    fig.tight_layout()
-    fig.savefig(out / "errors.png", dpi=110)
-    plt.close(fig)
-
-
-def _png(path: Path, obs, ep, command, report, v) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    pts = np.asarray(obs.cloud.points)
-    ok = np.asarray(obs.cloud.valid)
-    labels = np.asarray(ep.segmentation.labels)
-    q = np.asarray(planner.posterior(ep.planner))
-    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 4))
-    a.scatter(pts[ok, 1], pts[ok, 0], c=labels[ok] % 20, cmap="tab20", s=4)
-    c, u = command.contact, command.direction
-    head, tail = c + 0.06 * u, c - 0.05 * u
-    a.annotate("", xy=(head[1], head[0]), xytext=(tail[1], tail[0]), arrowprops={"arrowstyle": "->", "lw": 2})
-    a.set_title(f"pushed segment {v}: {report.status.value}", fontsize=9)
-    a.set_xlabel("y (m)")
-    a.set_ylabel("x (m)")
-    a.invert_xaxis()
-    a.set_aspect("equal")
-    im = b.imshow(q, vmin=0, vmax=1, cmap="viridis")
-    b.set_title("p(same object)", fontsize=9)
-    fig.colorbar(im, ax=b, fraction=0.046)
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-
-
-class _Recorder:
-    """The session as a Rerun recording (``session.rrd``; a resumed session writes another file)."""
-
-    def __init__(self, out: Path, resumed: int):
-        import rerun as rr
-
-        self.rr = rr
-        name = "session.rrd" if not resumed else f"session-from-step-{resumed}.rrd"
-        self.stream = rr.RecordingStream("miil_live")
-        self.stream.save(str(out / name))
-
-    def step(self, step, obs, ep, command, report, v):
-        rr, s = self.rr, self.stream
-        s.set_time("step", sequence=step)
-        pts = np.asarray(obs.cloud.points)
-        ok = np.asarray(obs.cloud.valid)
-        labels = np.asarray(ep.segmentation.labels)[ok]
-        q = np.asarray(planner.posterior(ep.planner))
-        objects = _most_likely_objects(q)
-        palette = PALETTE
-        s.log("world/cloud/segments", rr.Points3D(pts[ok], colors=palette[labels % 10], radii=0.003))
-        s.log(
-            "world/cloud/objects",
-            rr.Points3D(pts[ok], colors=palette[objects[np.maximum(labels, 0)] % 10], radii=0.003),
-        )
-        s.log("posterior", rr.Tensor(q))
-        if command is not None:
-            s.log("world/push", rr.Arrows3D(origins=[command.contact - 0.05 * command.direction],
-                                            vectors=[0.11 * command.direction]))  # fmt: skip
-            s.log("push/status", rr.TextLog(f"segment {v}: {report.status.value} {report.reason}"))
-            for t, f in zip(report.times[: len(report.forces)], report.forces, strict=False):
-                s.set_time("push_time", duration=float(t))
-                s.log("push/force", rr.Scalars(float(f)))
-
-    def close(self):
-        self.stream.flush()

@@ -151,9 +151,9 @@ def test_observe_returns_base_frame_clouds_of_the_table(arm):
         arm.observe([(3.0, 0.0, 0.5)])  # out of reach
 
 
-def _live(out, *extra, timeout=600):
+def _live(out, *extra, timeout=600, rerun=False):
     cmd = [sys.executable, "-m", "studies.cli", "live", "--robot", "sim", "--speed", str(SPEED),
-           "--segments", "12", "--out", str(out), "--no-rerun", *extra]  # fmt: skip
+           "--segments", "12", "--out", str(out), *([] if rerun else ["--no-rerun"]), *extra]  # fmt: skip
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env, cwd=ROOT)
 
@@ -164,9 +164,10 @@ def _records(out):
 
 def test_miil_live_sim_logs_every_step_and_resumes(tmp_path):
     out = tmp_path / "live"
-    first = _live(out, "--actions", "1")
+    first = _live(out, "--actions", "1", rerun=True)
     assert first.returncode == 0, first.stderr[-3000:]
     assert "step 1/1" in first.stdout
+    assert (out / "session.rrd").read_bytes()[:4] == b"RRF2"  # a Rerun recording
     again = _live(out, "--actions", "1")
     assert again.returncode == 2 and "not empty" in again.stderr  # never overwrites a session
     resumed = _live(out, "--actions", "2", "--resume")
