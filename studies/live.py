@@ -231,8 +231,8 @@ def run(args: argparse.Namespace) -> dict:
         if recorder:
             recorder.close()
         done = len(log.read()) - 1
-        raise ValueError(
-            f"the robot failed: {e}; {log.path} holds {done} complete steps (--resume continues)"
+        raise SystemExit(
+            f"miil live: the robot failed: {e}; {log.path} holds {done} complete steps (--resume continues)"
         ) from None
     except KeyboardInterrupt:
         if recorder:

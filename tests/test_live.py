@@ -162,28 +162,13 @@ def _records(out):
     return [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
 
 
-def test_miil_live_sim_logs_every_step_and_resumes(tmp_path):
-    out = tmp_path / "live"
-    first = _live(out, "--actions", "1", rerun=True)
-    assert first.returncode == 0, first.stderr[-3000:]
-    assert "step 1/1" in first.stdout
-    assert (out / "session.rrd").read_bytes()[:4] == b"RRF2"  # a Rerun recording
-    again = _live(out, "--actions", "1")
-    assert again.returncode == 2 and "not empty" in again.stderr  # never overwrites a session
-    resumed = _live(out, "--actions", "2", "--resume")
-    assert resumed.returncode == 0, resumed.stderr[-3000:]
-    records = _records(out)
-    assert [r["kind"] for r in records] == ["begin", "step", "step"]
-    assert [r["step"] for r in records[1:]] == [1, 2]
-    summary = json.loads((out / "summary.json").read_text())
-    assert len(summary["error"]) == 3 and all(0 <= e <= 1 for e in summary["error"])
-    assert (out / "curves.csv").exists() and (out / "steps" / "step_02.png").exists()
-
-
-def test_ctrl_c_during_a_push_stops_the_arm_and_keeps_the_log(tmp_path):
+def test_miil_live_ctrl_c_during_a_push_then_resume(tmp_path):
+    """``miil live --robot sim`` as a user runs it: a SIGINT during the first push stops the arm and
+    leaves a complete log; the same command again is refused (never overwrites a session);
+    ``--resume`` continues and finishes with the curve, the PNGs and a Rerun recording."""
     out = tmp_path / "live"
     cmd = [sys.executable, "-m", "studies.cli", "live", "--robot", "sim", "--speed", "1", "--segments", "12",
-           "--actions", "3", "--out", str(out), "--no-rerun", "--no-png"]  # fmt: skip
+           "--actions", "2", "--out", str(out), "--no-png"]  # fmt: skip
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
                             env=dict(os.environ, JAX_PLATFORMS="cpu"))  # fmt: skip
     try:
@@ -202,10 +187,19 @@ def test_ctrl_c_during_a_push_stops_the_arm_and_keeps_the_log(tmp_path):
     assert proc.returncode == 130, err[-3000:]
     assert "arm was stopped" in err
     records = _records(out)  # every line is complete JSON
-    assert records[0]["kind"] == "begin"
-    resumed = _live(out, "--actions", "1", "--resume", "--no-png")
+    assert [r["kind"] for r in records] == ["begin"]
+    assert (out / "session.rrd").read_bytes()[:4] == b"RRF2"  # a Rerun recording
+    again = _live(out, "--actions", "2")
+    assert again.returncode == 2 and "not empty" in again.stderr  # never overwrites a session
+    resumed = _live(out, "--actions", "2", "--resume")
     assert resumed.returncode == 0, resumed.stderr[-3000:]
-    assert [r["kind"] for r in _records(out)] == ["begin", "step"]
+    assert "step 2/2" in resumed.stdout
+    records = _records(out)
+    assert [r["kind"] for r in records] == ["begin", "step", "step"]
+    assert [r["step"] for r in records[1:]] == [1, 2]
+    summary = json.loads((out / "summary.json").read_text())
+    assert len(summary["error"]) == 3 and all(0 <= e <= 1 for e in summary["error"])
+    assert (out / "curves.csv").exists() and (out / "steps" / "step_02.png").exists()
 
 
 def test_safety_defaults_are_the_pa10s():

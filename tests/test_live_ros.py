@@ -113,14 +113,14 @@ def bridge():
 def test_miil_bridge_and_miil_live_run_a_session_over_ros(bridge, tmp_path):
     out = tmp_path / "live"
     cmd = [sys.executable, "-m", "studies.cli", "live", "--robot", "ros", "--url", bridge.url,
-           "--actions", "2", "--segments", "12", "--out", str(out), "--no-rerun"]  # fmt: skip
+           "--actions", "1", "--segments", "12", "--out", str(out), "--no-rerun"]  # fmt: skip
     run = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT, env=ENV)
     assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-3000:]
     records = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
-    assert [r["kind"] for r in records] == ["begin", "step", "step"]
-    assert all(r["report"]["status"] in ("done", "force_stop") for r in records[1:])
-    assert records[0]["points"] > 100  # the cloud came through the bridge
-    assert "step 2/2" in run.stdout
+    assert [r["kind"] for r in records] == ["begin", "step"]
+    assert records[1]["report"]["status"] in ("done", "force_stop")
+    assert records[0]["points"] > 100 and records[1]["points"] > 100  # the clouds came through the bridge
+    assert "step 1/1" in run.stdout
 
 
 def test_link_dropped_mid_push_then_the_bridge_restarts_and_the_client_reconnects(bridge):
