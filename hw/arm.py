@@ -9,8 +9,9 @@ Every motion goes the same way, for the simulator and for a real arm over ROS:
    - the driver reports a protective stop: ``protective_stop`` (only ``recover()`` clears it);
    - the force, tared when the rod is above the start and filtered over ``force_filter_s``,
      exceeds ``force_limit``: stop, lift the rod straight up, ``force_stop``;
-   - the push runs past its deadline (planned duration times ``deadline_factor`` plus
-     ``deadline_margin_s``): stop, ``timeout``;
+   - the arm has not arrived (every joint within ``ARRIVED_RAD`` of the last waypoint) by the
+     deadline (planned duration times ``deadline_factor`` plus ``deadline_margin_s``): stop,
+     ``timeout``;
 4. report what happened (``PushReport``: status, reason, peak force, duration, joints executed).
 
 ``stop()`` is always allowed and never raises; leaving the ``with`` block on an exception (a
@@ -43,6 +44,7 @@ __all__ = ["Arm", "LOOK_AT"]
 
 LOOK_AT = (0.6, 0.0, 0.03)  # where the camera looks from every viewpoint (the table's centre)
 STALL_S = 2.0  # wall seconds without the driver's clock moving: the driver is gone
+ARRIVED_RAD = 0.02  # a motion is done when its time is up and every joint is this close to the end
 
 
 class Arm:
@@ -222,7 +224,7 @@ class Arm:
                     return report(PushStatus.COMMS_LOST, f"no fresh joint state for {lim.watchdog_s} s")
                 if drv.protective_stop():
                     return report(PushStatus.PROTECTIVE_STOP, "the arm stopped itself; call recover()")
-                if now - start >= duration:
+                if now - start >= duration and np.max(np.abs(q - plan.joints[-1])) <= ARRIVED_RAD:
                     return report(PushStatus.DONE)
                 if deadline.passed(now):
                     self.stop()

@@ -29,7 +29,7 @@ from sims.physics import arm, camera, scene
 
 __all__ = ["SimDriver"]
 
-FAULTS = ("stale_state", "stale_camera", "force_spike", "protective_stop")
+FAULTS = ("stale_state", "stale_camera", "force_spike", "protective_stop", "ignore_commands")
 
 
 class SimDriver:
@@ -133,7 +133,8 @@ class SimDriver:
     def send_trajectory(self, joints, times) -> None:
         joints, times = np.asarray(joints, float), np.asarray(times, float)
         with self._lock:
-            if self._protective:
+            ignore = self._faults.get("ignore_commands")
+            if self._protective or (ignore is not None and ignore[0] <= self.data.time <= ignore[1]):
                 return  # a real arm ignores motion commands in a protective stop
             self._trajectory = (joints, times + self.data.time)
 
@@ -181,7 +182,9 @@ class SimDriver:
     def inject(self, fault: str, duration: float = 0.0, force: float = 0.0, after: float = 0.0) -> None:
         """From ``after`` simulated seconds from now: ``stale_state`` (no new stamps for
         ``duration`` s), ``stale_camera`` (no new camera frame for ``duration`` s), ``force_spike``
-        (``force`` N added along -z for ``duration`` s) or ``protective_stop`` (at once)."""
+        (``force`` N added along -z for ``duration`` s), ``ignore_commands`` (trajectories sent in
+        the next ``duration`` s are dropped: a controller that does not move) or
+        ``protective_stop`` (at once)."""
         if fault not in FAULTS:
             raise ValueError(f"fault must be one of {FAULTS}; got {fault!r}")
         with self._lock:

@@ -118,6 +118,16 @@ def test_stale_state_ends_the_push_comms_lost_and_stops_the_arm(arm):
     assert arm.state().ok
 
 
+def test_an_arm_that_does_not_move_ends_the_push_at_its_deadline(arm):
+    arm.driver.inject("ignore_commands", duration=1000.0)  # trajectories are dropped
+    try:
+        report = arm.execute(_object_push(arm, 3))
+    finally:
+        arm.driver.inject("ignore_commands", duration=0.0)  # clears it
+    assert report.status is PushStatus.TIMEOUT, report.reason
+    assert arm.execute(_object_push(arm, 3)).status is PushStatus.DONE  # the next one goes through
+
+
 def test_protective_stop_needs_an_explicit_recover(arm):
     arm.driver.inject("protective_stop")
     report = arm.execute(_object_push(arm, 0))
