@@ -35,7 +35,7 @@ import numpy as np
 
 from miil_jax import episode, model, planner
 from miil_jax.perception import Segmentation
-from studies import live_pictures
+from studies import live_pictures, options
 
 __all__ = ["VIEWS", "SessionLog", "Steps", "add_arguments", "run", "views_of"]
 
@@ -64,6 +64,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action="store_true", help="continue the session logged in --out")
     parser.add_argument("--no-rerun", action="store_true", help="no Rerun recording")
     parser.add_argument("--no-png", action="store_true", help="no PNG per step")
+    options.add_success_weighted(parser)
 
 
 # ------------------------------------------------------------------------------------- the log
@@ -141,6 +142,11 @@ def _make_robot(args, config: dict):
     from hw.arm import Arm
 
     limits = safety.limits_from_toml(config.get("safety", {}))
+    if args.push_speed > limits.max_cartesian_speed:
+        raise ValueError(
+            f"--push-speed {args.push_speed} m/s is above the safety envelope's max_cartesian_speed "
+            f"{limits.max_cartesian_speed} m/s: every push would be rejected"
+        )
     if args.robot == "sim":
         from hw.sim import SimDriver
 
@@ -210,18 +216,23 @@ def run(args: argparse.Namespace) -> dict:
         raise ValueError(
             f"--out {out} is not empty: pass --resume to continue its session, or another folder"
         )
-    out.mkdir(parents=True, exist_ok=True)
-    if args.resume:
-        log.truncate_to(records)
-    setting = {n: getattr(args, n) for n in ("robot", "segments", "policy", "seed", "objects", "push_speed")}
+    names = ("robot", "segments", "policy", "seed", "objects", "push_speed", "success_weighted")
+    setting = {n: getattr(args, n) for n in names}
     if records and records[0].get("setting") != setting:
         raise ValueError(
             f"--resume: the options differ from the logged session's {records[0].get('setting')}"
         )
-    cfg = episode.EpisodeConfig(segments=args.segments, **config.get("live", {}).get("episode", {}))
+    episode_options = {"success_weighted": args.success_weighted, **config.get("live", {}).get("episode", {})}
+    unknown = sorted(set(episode_options) - set(episode.EpisodeConfig._fields))
+    if unknown:
+        raise ValueError(f"[live.episode] has unknown keys {unknown}; known: {episode.EpisodeConfig._fields}")
+    cfg = episode.EpisodeConfig(segments=args.segments, **episode_options)
+    robot, driver = _make_robot(args, config)  # checks the options against the envelope first
+    out.mkdir(parents=True, exist_ok=True)
+    if args.resume:
+        log.truncate_to(records)
     steps = Steps(cfg)
     key = jax.random.key(args.seed)
-    robot, driver = _make_robot(args, config)
     recorder = None if args.no_rerun else live_pictures.Recorder(out, resumed=len(records))
     t_session = time.perf_counter()
     try:
