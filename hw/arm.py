@@ -20,6 +20,7 @@ Ctrl-C included) stops the arm first.
 
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
@@ -52,7 +53,7 @@ class Arm:
 
     def __init__(
         self, driver: Driver, *, limits: safety.Limits | None = None, kinematics: Kinematics | None = None,
-        look_at=LOOK_AT, poll_s: float = 0.002, connect_timeout_s: float = 10.0,
+        look_at=LOOK_AT, poll_s: float = 0.002, connect_timeout_s: float = 10.0, cancel=None,
     ):  # fmt: skip
         self.driver = driver
         self.limits = limits or safety.default_limits()
@@ -61,6 +62,9 @@ class Arm:
         self.poll_s = poll_s
         self.connect_timeout_s = connect_timeout_s
         self._connected = False
+        # Set (by a signal handler, another thread) to interrupt the motion under way: the arm is
+        # stopped and KeyboardInterrupt raised from the watch loop, a safe point to raise from.
+        self.cancel = cancel if cancel is not None else threading.Event()
 
     # -- lifetime ----------------------------------------------------------------------------
     def connect(self) -> None:
@@ -191,6 +195,8 @@ class Arm:
             drv.send_trajectory(plan.joints, plan.times)
             while True:
                 time.sleep(self.poll_s)
+                if self.cancel.is_set():
+                    raise KeyboardInterrupt  # stopped below, before it propagates
                 now = drv.now()
                 if now > clock:
                     clock, clock_wall = now, time.monotonic()

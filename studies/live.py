@@ -25,6 +25,7 @@ import argparse
 import hashlib
 import json
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -235,6 +236,7 @@ def run(args: argparse.Namespace) -> dict:
     key = jax.random.key(args.seed)
     recorder = None if args.no_rerun else live_pictures.Recorder(out, resumed=len(records))
     t_session = time.perf_counter()
+    previous = signal.signal(signal.SIGINT, _interrupt(robot.cancel))
     try:
         with robot:
             records = _session(args, robot, driver, steps, cfg, key, log, records, recorder, setting)
@@ -251,6 +253,8 @@ def run(args: argparse.Namespace) -> dict:
         print(f"\nmiil live: interrupted; the arm was stopped and {log.path} holds {len(log.read()) - 1} "
               "complete steps (--resume continues)", file=sys.stderr)  # fmt: skip
         raise SystemExit(130) from None
+    finally:
+        signal.signal(signal.SIGINT, previous)
     truth = records[0].get("truth")
     summary = {"steps": len(records) - 1, "seconds": time.perf_counter() - t_session, "log": str(log.path)}
     if truth is not None:
@@ -261,6 +265,23 @@ def run(args: argparse.Namespace) -> dict:
         recorder.close()
     (out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=1) + "\n")
     return summary
+
+
+def _interrupt(cancel):
+    """A SIGINT handler that never loses the interrupt: Python may deliver KeyboardInterrupt
+    inside a callback that swallows it (JAX's garbage-collection hook does), so the handler also
+    sets ``cancel``, which the arm's watch loop and every step check."""
+
+    def handler(signum, frame):
+        cancel.set()
+        raise KeyboardInterrupt
+
+    return handler
+
+
+def _checkpoint(cancel):
+    if cancel.is_set():
+        raise KeyboardInterrupt
 
 
 def _session(args, robot, driver, steps, cfg, key, log, records, recorder, setting):
@@ -295,6 +316,7 @@ def _session(args, robot, driver, steps, cfg, key, log, records, recorder, setti
     done = len(records) - 1
     refused = np.zeros(cfg.segments, bool)  # pushes the envelope rejected since the last observation
     for step in range(done + 1, args.actions + 1):
+        _checkpoint(robot.cancel)
         timings = {}
         t0 = time.perf_counter()
         push = steps.candidates(ep, 0.06, 0.05)
@@ -318,9 +340,11 @@ def _session(args, robot, driver, steps, cfg, key, log, records, recorder, setti
         refused = np.zeros_like(refused) if learnt else refused | (np.arange(cfg.segments) == v)
         moved = np.zeros(cfg.segments, bool)
         if learnt:
+            _checkpoint(robot.cancel)
             t0 = time.perf_counter()
             cloud = robot.observe(VIEWS)
             timings["observe_s"] = time.perf_counter() - t0
+            _checkpoint(robot.cancel)
             t0 = time.perf_counter()
             obs = steps.observe(views_of(cloud), jax.random.fold_in(key, 2000 + step))
             seg, seen = steps.track(ep, obs)
