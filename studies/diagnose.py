@@ -31,6 +31,15 @@ Only ``successes_per_trial``, ``error_after_successes`` and ``perception_vs_simu
 reported for a study written before ``reliable``, ``objects`` and ``evaluated`` were saved.
 
 Nothing here is specific to a simulator except the ground truth it is compared with.
+
+Nothing read is trusted: ``curves.load`` checks every array against the one layout
+(``studies.curves``) and a study with no trial, no action or no stable pair is refused, each with
+a ``ValueError`` that names the file and the field (``miil diagnose: error: ...``, exit code 2).
+``diagnosis.json`` is strict JSON: a rate or mean with nothing to average is ``null``, with a
+``<name>_why`` field next to it saying why. It is written atomically (a temporary file in the
+same folder, then ``os.replace``) and never through a symbolic link: a link at the output's name
+is replaced by the file, and what it pointed to is left alone. Links among the folders above it
+are followed (a results folder may well be a link to a larger disk).
 """
 
 from __future__ import annotations
@@ -38,7 +47,10 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import math
+import os
 import sys
+import tempfile
 from pathlib import Path
 
 import jax
@@ -54,23 +66,37 @@ LABELS = curves.PHYSICS_LABELS  # ground truth per segment; older studies lack t
 NEEDED = ("pushed", "moved", "moved_truth", "unstable", *curves.ERRORS)  # names of curves.PHYSICS
 
 
-def load(results: Path) -> dict:
-    """The arrays of ``results/curves.npz`` (``LABELS`` only where the study saved them)."""
+def load(results: Path) -> curves.Curves:
+    """The checked arrays of ``results/curves.npz`` (``LABELS`` only where the study saved them).
+    Raises ``curves.CurvesError`` (a ``ValueError``) naming the file and the field."""
     try:
-        return curves.load(results, NEEDED, LABELS)
-    except FileNotFoundError as e:
-        raise FileNotFoundError(f"{e}: run `miil study --sim physics --out {results}` first") from None
-    except ValueError as e:
-        raise ValueError(f"{e}: not a physics study's curves.npz") from None
+        data = curves.load(results, NEEDED, LABELS)
+    except curves.CurvesError as e:
+        if e.missing:
+            raise curves.CurvesError(
+                e.path,
+                e.field,
+                f"{e.problem}: run `miil study --sim physics --out {results}` first",
+                missing=True,
+            ) from None
+        if e.field is None and e.problem.startswith("lacks"):
+            raise curves.CurvesError(e.path, None, f"{e.problem}: not a physics study's curves.npz") from None
+        raise
+    if data.sizes["scenes"] == 0:
+        raise curves.CurvesError(data.path, "pushed", "no trials (0 scenes): nothing to diagnose")
+    if data.sizes["actions"] == 0:
+        raise curves.CurvesError(data.path, "pushed", "no actions: nothing to diagnose")
+    return data
 
 
-def combine(datas: list[dict]) -> dict:
+def combine(datas: list) -> dict:
     """Several studies' arrays as one (trials of each policy concatenated; same actions and K)."""
     if len(datas) == 1:
         return datas[0]
     shapes = {d["moved"].shape[1:] for d in datas}
     if len(shapes) > 1:
-        raise ValueError(f"studies differ in (actions, segments): {sorted(shapes)}")
+        where = ", ".join(f"{getattr(d, 'path', i)} {d['moved'].shape[1:]}" for i, d in enumerate(datas))
+        raise ValueError(f"studies differ in (actions, segments): {where}")
     out = {}
     for name in [n for n in (*NEEDED, *LABELS) if all(n in d for d in datas)]:
         if name in ("informed", "random"):
@@ -171,10 +197,15 @@ def _perception(moved, truth, pushed):
     np.put_along_axis(others, pushed[:, :, None], False, 2)
     still, went = others & ~truth, others & truth
     return {
-        "false_positive_rate": float((moved & still).sum() / max(still.sum(), 1)),
-        "miss_rate": float((~moved & went).sum() / max(went.sum(), 1)),
+        "false_positive_rate": float((moved & still).sum() / still.sum()) if still.any() else None,
+        "miss_rate": float((~moved & went).sum() / went.sum()) if went.any() else None,
         "pushed_segment_missed": float((~_at_pushed(moved, pushed) & _at_pushed(truth, pushed)).mean()),
     }
+
+
+def _mean(x):
+    """``x.mean()`` as a float, None when ``x`` is empty (nothing to average)."""
+    return float(x.mean()) if x.size else None
 
 
 def _final_error(q, objects, evaluated):
@@ -183,18 +214,71 @@ def _final_error(q, objects, evaluated):
     valid = evaluated[:, :, None] & evaluated[:, None, :] & np.asarray(model.upper_triangle(K))
     err = np.abs(g - q)
     return {
-        "all": float(np.mean([err[i][valid[i]].mean() for i in range(len(q)) if valid[i].any()])),
-        "same_object_edges": float(err[valid & g].mean()),
-        "different_object_edges": float(err[valid & ~g].mean()),
-        "same_object_edge_share": float((valid & g).sum() / valid.sum()),
+        "all": _mean(np.array([err[i][valid[i]].mean() for i in range(len(q)) if valid[i].any()])),
+        "same_object_edges": _mean(err[valid & g]),
+        "different_object_edges": _mean(err[valid & ~g]),
+        "same_object_edge_share": float((valid & g).sum() / valid.sum()) if valid.any() else None,
     }
+
+
+# Why a reading is null (nothing to count or average), by its name; ``_explain`` adds each as
+# ``<name>_why`` next to the null.
+_WHY = {
+    "successes_per_trial": "no trial",
+    "false_positive_rate": "no segment other than the pushed one stayed still (simulator)",
+    "miss_rate": "no segment other than the pushed one moved (simulator)",
+    "success_when_evaluated": "no push at an evaluated segment",
+    "success_when_left_out": "every push was at an evaluated segment",
+    "share_first_push_at_object": "no push at an evaluated segment",
+    "share_after_only_failures": "no push at an evaluated segment",
+    "share_after_a_success": "no push at an evaluated segment",
+    "success_first_push_at_object": "no push at an object not pushed before",
+    "success_after_only_failures": "no push at an object whose earlier pushes all failed",
+    "success_after_a_success": "no push at an object that an earlier push moved",
+    "same_object": "no successful push at an evaluated segment whose object has another evaluated one",
+    "different_object": "no successful push at an evaluated segment while another object had one evaluated",
+    "all": "no trial has two evaluated segments",
+    "same_object_edges": "no two evaluated segments of one object",
+    "different_object_edges": "no two evaluated segments of different objects",
+    "same_object_edge_share": "no two evaluated segments",
+}
+
+
+def _explain(value, name=None):
+    """``value`` (the report, or a part of it) with every non-finite float made None, and the
+    reason each None is there: ``(value, why)``; a dict gets ``<name>_why`` next to each null."""
+    if isinstance(value, dict):
+        out = {}
+        for key, v in value.items():
+            out[key], why = _explain(v, key)
+            if why:
+                out[key + "_why"] = why
+        return out, None
+    if isinstance(value, list | tuple):
+        parts = [_explain(v, name) for v in value]
+        whys = sorted({why for _, why in parts if why})
+        return [v for v, _ in parts], "; ".join(whys) or None
+    if isinstance(value, float) and not math.isfinite(value):
+        return None, f"computed {value} (not a number JSON can hold)"
+    if value is None:
+        return None, _WHY.get(name, "nothing to count")
+    return value, None
 
 
 def diagnose(data: dict) -> dict:
     """The report described in the module docstring, from ``load``'s arrays."""
-    B = data["pushed"].shape[0]
-    trials = B // 2
+    missing = [name for name in NEEDED if name not in data]
+    if missing:
+        raise ValueError(f"diagnose's arrays lack {', '.join(missing)}")
+    sizes = curves.check(data, "diagnose's arrays")
+    if not sizes["scenes"]:
+        raise ValueError("no trials: nothing to diagnose")
+    if not sizes["actions"]:
+        raise ValueError("no actions: nothing to diagnose")
+    trials = sizes["scenes"] // 2
     keep = ~(data["unstable"][:trials] | data["unstable"][trials:])
+    if not keep.any():
+        raise ValueError(f"every one of the {trials} pairs had an unstable scene: nothing to diagnose")
     out = {"pairs": int(keep.sum())}
     for name, rows in (("informed", slice(0, trials)), ("random", slice(trials, None))):
         pushed = data["pushed"][rows][keep]
@@ -240,7 +324,7 @@ def diagnose(data: dict) -> dict:
         )
     if not all(label in data for label in LABELS):
         out["note"] = f"no {', '.join(LABELS)} in curves.npz (an older study): only the readings without them"
-    return out
+    return _explain(out)[0]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -250,26 +334,62 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def _write_text(path: Path, text: str) -> None:
+    """``text`` to ``path`` atomically, never through a link: a temporary file in the same folder,
+    then ``os.replace``, which replaces a link at ``path`` (not what it points to). The folder is
+    created if need be. Any ``OSError`` becomes a ``ValueError`` naming ``path``.
+
+    (Private for now: ``studies/outputs.py`` is to hold the shared one.)"""
+    if path.is_dir() and not path.is_symlink():
+        raise ValueError(f"cannot write {path}: it is a folder")
+    tmp = None
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp's file is private (0600); a report is not
+        os.replace(tmp, path)
+        tmp = None
+    except OSError as e:
+        raise ValueError(f"cannot write {path}: {e.strerror or e}") from None
+    finally:
+        if tmp is not None:
+            Path(tmp).unlink(missing_ok=True)
+
+
+def _format(x, spec: str) -> str:
+    return "n/a" if x is None else format(x, spec)
+
+
 def run(args: argparse.Namespace) -> None:
-    """Writes the report to ``args.out`` and prints the per-success error curves."""
+    """Writes the report to ``args.out`` and prints the per-success error curves. Raises a
+    ``ValueError`` (``curves.CurvesError`` for a file) for anything it cannot use."""
     if len(args.results) > 1 and args.out is None:
         raise ValueError("--out is required with several studies")
-    try:
-        data = combine([load(r) for r in args.results])
-    except FileNotFoundError as e:
-        raise ValueError(str(e)) from None
-    report = diagnose(data)
-    report["studies"] = [str(r) for r in args.results]
     out = args.out or args.results[0] / "diagnosis.json"
-    out.write_text(json.dumps(report, indent=1) + "\n")
+    datas = [load(r) for r in args.results]
+    if os.path.realpath(out) in {os.path.realpath(d.path) for d in datas}:
+        raise ValueError(f"--out {out} is a study's curves.npz")
+    if not any(d.sizes["trials"] for d in datas):  # the error curves keep the stable pairs only
+        where = ", ".join(str(d.path) for d in datas)
+        raise ValueError(f"{where}: unstable: every pair had an unstable scene: nothing to diagnose")
+    report = diagnose(combine(datas))
+    report["studies"] = [str(r) for r in args.results]
+    text = json.dumps(report, indent=1, allow_nan=False) + "\n"  # strict JSON, the last guard
+    _write_text(Path(out), text)
     for name in ("informed", "random"):
         r = report[name]
         curve = " ".join(
-            f"{row['successes']}:{row['error']:.3f}({row['trials']})"
+            f"{row['successes']}:{_format(row['error'], '.3f')}({row['trials']})"
             for row in r["error_after_successes"][:11]
         )
-        per_trial = r["successes_per_trial"]
-        print(f"{name}: {per_trial:.2f} successful pushes per trial; error after k of them: {curve}")
+        per_trial = _format(r["successes_per_trial"], ".2f")
+        print(f"{name}: {per_trial} successful pushes per trial; error after k of them: {curve}")
     print(f"wrote {out}")
 
 
@@ -284,8 +404,9 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         run(args)
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
+    except ValueError as e:  # as argparse words its errors, without exiting
+        parser.print_usage(sys.stderr)
+        print(f"{parser.prog}: error: {e}", file=sys.stderr)
         return 2
     return 0
 

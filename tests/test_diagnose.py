@@ -1,12 +1,17 @@
 """studies.diagnose on small hand-made study arrays (no physics, no compilation of the loop)."""
 
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from miil_jax import model, planner
-from studies import diagnose
+from studies import curves, diagnose
+
+ROOT = Path(__file__).resolve().parent.parent
 
 K, A = 4, 3
 
@@ -30,6 +35,9 @@ def _data():
         "objects": objects, "evaluated": evaluated, "unstable": np.zeros(4, bool),
         "informed": errors[:2], "random": errors[2:],
     }  # fmt: skip
+
+
+def test_perception_against_the_simulator():
     # The simulator also moved segments 0 and 3 when trial 0 pushed 3 (action 2); perception saw
     # neither: the pushed segment missed in 1 of 6 informed pushes, 1 of 4 other movements missed.
     data = _data()
@@ -125,3 +133,235 @@ def test_miil_diagnose_command(tmp_path, capsys):
     with pytest.raises(SystemExit):  # argparse's error: exit 2 with the message
         cli.main(["diagnose", str(tmp_path / "missing")])
     assert "not found" in capsys.readouterr().err
+
+
+# ---- nothing read is trusted: every bad curves.npz is a clear error naming the file and the field
+
+
+def _study(folder: Path, data=None) -> Path:
+    """``folder`` holding a curves.npz of ``data`` (default: ``_data()``), as the study writes it."""
+    folder.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(folder / "curves.npz", **(_data() if data is None else data))
+    return folder
+
+
+def _refused(folder: Path, capsys, *words) -> str:
+    """``diagnose.main`` on ``folder`` exits 2 with an argparse-style message holding ``words``
+    and writes nothing."""
+    assert diagnose.main([str(folder)]) == 2
+    err = capsys.readouterr().err
+    assert "error: " in err and "Traceback" not in err
+    for word in words:
+        assert word in err, err
+    assert not (folder / "diagnosis.json").exists()
+    return err
+
+
+def _changed(**changes):
+    data = _data()
+    for name, change in changes.items():
+        data[name] = change(data[name].copy())
+    return data
+
+
+def _set(index, value):
+    def change(x):
+        x[index] = value
+        return x
+
+    return change
+
+
+ZERO_SCENES = {name: np.zeros((0, *x.shape[1:]), x.dtype) for name, x in _data().items()}
+
+BAD_ARRAYS = {
+    # name: (arrays, field the message names, words it holds)
+    "pushed_is_K": (_changed(pushed=_set((0, 0), K)), "pushed", ["below K = 4"]),
+    "pushed_negative": (_changed(pushed=_set((1, 2), -1)), "pushed", ["at least 0"]),
+    "pushed_float": (_changed(pushed=lambda x: x.astype(float)), "pushed", ["float64", "int"]),
+    "float_mask": (_changed(moved=lambda x: x.astype(float)), "moved", ["float64", "bool"]),
+    "int_mask": (_changed(evaluated=lambda x: x.astype(int)), "evaluated", ["int64", "bool"]),
+    "nan_curve": (_changed(informed=_set((0, 2), np.nan)), "informed", ["not finite", "nan at (0, 2)"]),
+    "curve_above_one": (_changed(random=_set((1, 1), 1.5)), "random", ["at most 1.0"]),
+    "objects_negative": (_changed(objects=_set((2, 0), -1)), "objects", ["at least 0"]),
+    "wrong_K": (_changed(moved_truth=lambda x: x[:, :, :-1]), "moved_truth", ["K = 3", "moved has K = 4"]),
+    "wrong_actions": (
+        _changed(informed=lambda x: x[:, :-1]),
+        "random",
+        ["actions + 1 = 4", "informed has actions = 2"],
+    ),
+    "wrong_axes": (_changed(unstable=lambda x: x[:, None]), "unstable", ["shape (4, 1)", "(scenes)"]),
+    "odd_scenes": ({k: v[:3] if v.shape[0] == 4 else v for k, v in _data().items()}, "pushed", ["3 scenes"]),
+    "curves_keep_a_dropped_pair": (
+        _changed(unstable=_set(1, True)),
+        "informed",
+        ["2 trials", "leaves 1 of 2"],
+    ),
+    "all_unstable": (
+        _changed(unstable=lambda x: ~x, informed=lambda x: x[:0], random=lambda x: x[:0]),
+        "unstable",
+        ["every pair had an unstable scene", "nothing to diagnose"],
+    ),
+    "zero_trials": (ZERO_SCENES, "pushed", ["no trials (0 scenes)", "nothing to diagnose"]),
+    "zero_actions": (
+        _changed(
+            **{n: (lambda x: x[:, :0]) for n in ("pushed", "moved", "moved_truth", "reliable")},
+            informed=lambda x: x[:, :1],
+            random=lambda x: x[:, :1],
+        ),
+        "pushed",
+        ["no actions", "nothing to diagnose"],
+    ),
+}
+
+
+@pytest.mark.parametrize("case", BAD_ARRAYS)
+def test_bad_arrays_are_refused_naming_file_and_field(tmp_path, capsys, case):
+    data, field, words = BAD_ARRAYS[case]
+    folder = _study(tmp_path / case, data)
+    _refused(folder, capsys, str(folder), f": {field}: ", *words)
+
+
+def _truncated(path):
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
+def _zero_bytes(path):
+    path.write_bytes(b"")
+
+
+def _folder(path):
+    path.unlink()
+    path.mkdir()
+
+
+def _missing(path):
+    path.unlink()
+
+
+def _npy(path):
+    path.unlink()
+    with open(path, "wb") as f:
+        np.save(f, np.zeros(3))
+
+
+def _pickled(path):
+    np.savez(
+        path, pushed=np.array([{"a": 1}], dtype=object), **{k: v for k, v in _data().items() if k != "pushed"}
+    )
+
+
+def _damaged_member(path):
+    """An uncompressed archive whose ``moved`` bytes are overwritten: the zip's CRC check fails."""
+    np.savez(path, **_data())
+    raw = bytearray(path.read_bytes())
+    at = raw.index(b"\x93NUMPY", raw.index(b"moved.npy")) + 128  # past the .npy header: the data
+    raw[at : at + 16] = b"\x07" * 16
+    path.write_bytes(bytes(raw))
+
+
+BAD_FILES = {
+    "truncated": (_truncated, ["not a readable .npz archive"]),
+    "zero_bytes": (_zero_bytes, ["empty (0 bytes)"]),
+    "not_a_zip": (lambda path: path.write_text("results\n"), ["not an .npz archive (no zip signature"]),
+    "folder_in_place_of_file": (_folder, ["not a file"]),
+    "missing": (_missing, ["not found", "run `miil study --sim physics"]),
+    "npy_not_npz": (_npy, ["a single .npy array"]),
+    "object_array": (_pickled, [": pushed: cannot be read", "allow_pickle"]),
+    "damaged_member": (_damaged_member, [": moved: cannot be read"]),
+}
+
+
+@pytest.mark.parametrize("case", BAD_FILES)
+def test_bad_files_are_refused_naming_the_file(tmp_path, capsys, case):
+    damage, words = BAD_FILES[case]
+    folder = _study(tmp_path / case)
+    damage(folder / "curves.npz")
+    _refused(folder, capsys, str(folder / "curves.npz"), *words)
+
+
+def test_a_file_for_the_study_folder_is_refused(tmp_path, capsys):
+    folder = _study(tmp_path / "s")
+    assert diagnose.main([str(folder / "curves.npz")]) == 2
+    assert f"{folder / 'curves.npz'}: not a folder" in capsys.readouterr().err
+
+
+def test_the_layout_reads_every_study_in_docs_results():
+    found = sorted((ROOT / "docs" / "results").glob("*/curves.npz"))
+    assert found
+    for path in found:
+        data = curves.load(path.parent, ["pushed", "unstable", *curves.ERRORS])
+        assert data.sizes["scenes"] == 2 * (data.sizes["scenes"] // 2) and data.sizes["K"] > 0
+    data = diagnose.load(ROOT / "docs" / "results" / "physics-cpu-4trials")
+    assert data.sizes == {"trials": 4, "actions": 10, "scenes": 8, "K": 30} and set(data) >= set(
+        curves.PHYSICS_LABELS
+    )
+
+
+def test_strict_json_null_with_a_reason(tmp_path):
+    """Every segment its own object: no same-object edge, so nothing to average (NaN before)."""
+    data = _data()
+    data["objects"] = np.array([[1, 2, 3, 0]] * 4)
+    data["evaluated"][:] = True
+    folder = _study(tmp_path / "s", data)
+    assert diagnose.main([str(folder)]) == 0
+
+    def no_constants(name):
+        raise AssertionError(f"{name} in diagnosis.json")
+
+    report = json.loads((folder / "diagnosis.json").read_text(), parse_constant=no_constants)
+    final = report["informed"]["final_error"]
+    assert final["same_object_edges"] is None and final["same_object_edge_share"] == 0.0
+    assert final["same_object_edges_why"] == "no two evaluated segments of one object"
+    assert (
+        report["informed"]["pushed_targets"]["success_when_left_out_why"]
+        == "every push was at an evaluated segment"
+    )
+    for policy in ("informed", "random"):  # every null has its reason next to it
+        for part in report[policy].values():
+            if isinstance(part, dict):
+                assert all(k + "_why" in part for k, v in part.items() if v is None), part
+
+
+def test_a_computed_nan_is_null_with_its_reason(monkeypatch):
+    """Should EM's estimate come out NaN, the report says null and why, never a bare NaN."""
+    real = diagnose.replay
+
+    def nan_theta(pushed, moved):
+        q, theta = real(pushed, moved)
+        return q, np.full(theta.shape, np.nan)
+
+    monkeypatch.setattr(diagnose, "replay", nan_theta)
+    co = diagnose.diagnose(_data())["informed"]["co_motion"]
+    assert co["em_theta_final_mean"] == [[None, None], [None, None]]
+    assert co["em_theta_final_mean_why"].startswith("computed nan")
+    json.dumps(co, allow_nan=False)
+
+
+def test_output_symlink_is_replaced_and_its_target_left_alone(tmp_path, capsys):
+    folder = _study(tmp_path / "s")
+    victim = tmp_path / "victim.txt"
+    victim.write_text("keep me\n")
+    (folder / "diagnosis.json").symlink_to(victim)
+    assert diagnose.main([str(folder)]) == 0
+    assert victim.read_text() == "keep me\n"
+    out = folder / "diagnosis.json"
+    assert not out.is_symlink() and json.loads(out.read_text())["pairs"] == 2
+    assert [p.name for p in folder.iterdir() if p.name.endswith(".tmp")] == []  # no temporary left
+    (tmp_path / "outdir").mkdir()
+    assert diagnose.main([str(folder), "--out", str(tmp_path / "outdir")]) == 2  # --out a folder
+    assert "it is a folder" in capsys.readouterr().err
+    assert diagnose.main([str(folder), "--out", str(folder / "curves.npz")]) == 2
+    assert "is a study's curves.npz" in capsys.readouterr().err
+    assert diagnose.main([str(folder), "--out", str(tmp_path / "new" / "d.json")]) == 0  # folder made
+    assert json.loads((tmp_path / "new" / "d.json").read_text())["pairs"] == 2
+
+
+def test_miil_diagnose_subprocess_error_is_argparse_style(tmp_path):
+    folder = _study(tmp_path / "s")
+    _truncated(folder / "curves.npz")
+    miil = Path(sys.executable).with_name("miil")
+    done = subprocess.run([str(miil), "diagnose", str(folder)], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2, done.stderr
+    assert f"miil diagnose: error: {folder / 'curves.npz'}: not a readable .npz archive" in done.stderr
+    assert "Traceback" not in done.stderr and not (folder / "diagnosis.json").exists()
