@@ -10,6 +10,7 @@ and cannot be inspected, so drivers validate their inputs once, before tracing.
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 
@@ -23,9 +24,70 @@ def concrete(x) -> np.ndarray | None:
         return None
 
 
-def check_counts(counts, name: str = "counts") -> int:
-    """Validates a ``(K, K, 4)`` count array laid out ``(n, N, m, M)``; returns K."""
-    shape = np.shape(counts)
+def shape_of(x, name: str) -> tuple[int, ...]:
+    """``np.shape(x)``, or a ``ValueError`` naming ``name`` when ``x`` is ragged or not array-like."""
+    try:
+        return tuple(np.shape(x))
+    except (ValueError, TypeError):
+        raise ValueError(f"{name} must be an array; got a ragged or non-array {type(x).__name__}") from None
+
+
+def dtype_of(x, name: str):
+    """The dtype of ``x`` (a tracer's too), or a ``ValueError`` naming ``name`` when it has none."""
+    dtype = getattr(x, "dtype", None)
+    if dtype is None:
+        try:
+            dtype = np.asarray(x).dtype
+        except (ValueError, TypeError):
+            raise ValueError(
+                f"{name} must be an array; got a ragged or non-array {type(x).__name__}"
+            ) from None
+    return dtype
+
+
+def is_real(dtype, *, allow_bool: bool = False) -> bool:
+    """True for integer and floating dtypes (bfloat16 included), and for bool when ``allow_bool``."""
+    try:
+        if jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key):
+            return False
+        if np.dtype(dtype) == np.bool_:
+            return allow_bool
+        return bool(jnp.issubdtype(dtype, jnp.integer) or jnp.issubdtype(dtype, jnp.floating))
+    except TypeError:
+        return False
+
+
+def check_real(x, name: str, *, allow_bool: bool = False) -> None:
+    """Raises ``ValueError`` naming ``name`` unless ``x`` is a real (integer or float) array."""
+    dtype = dtype_of(x, name)
+    if not is_real(dtype, allow_bool=allow_bool):
+        kinds = "bool, integer or float" if allow_bool else "integer or float"
+        raise ValueError(f"{name} must be a real ({kinds}) array; got dtype {dtype}")
+
+
+def exact_integer_limit(dtype) -> int:
+    """``2**(nmant + 1)``: every whole number up to it is exact in the float ``dtype`` (2**24 in float32)."""
+    return 2 ** (int(jnp.finfo(dtype).nmant) + 1)
+
+
+def check_count_dtype(dtype, name: str = "counts") -> None:
+    """Refuses float dtypes narrower than float32 for counts that grow (float16, bfloat16, ...)."""
+    if jnp.issubdtype(dtype, jnp.floating) and jnp.finfo(dtype).nmant < jnp.finfo(jnp.float32).nmant:
+        raise ValueError(
+            f"{name} has dtype {np.dtype(dtype).name}, which holds whole numbers exactly only up to "
+            f"{exact_integer_limit(dtype)}: counts would silently stop growing; use float32 or float64 counts"
+        )
+
+
+def check_counts(counts, name: str = "counts", dtype=None) -> int:
+    """Validates a ``(K, K, 4)`` count array laid out ``(n, N, m, M)``; returns K.
+
+    ``dtype`` is the float dtype the counts are computed in (default ``jnp.result_type(float)``:
+    float32, float64 under ``jax_enable_x64``). Every off-diagonal count must stay below its
+    exact-integer limit ``2**(nmant + 1)`` (2**24 in float32), so that one more action still adds
+    exactly and no sum over the edges overflows.
+    """
+    shape = shape_of(counts, name)
     if len(shape) != 3 or shape[2] != 4 or shape[0] != shape[1]:
         raise ValueError(f"{name} must have shape (K, K, 4) laid out (n, N, m, M); got shape {shape}")
     k = shape[0]
@@ -45,6 +107,14 @@ def check_counts(counts, name: str = "counts") -> int:
         raise ValueError(f"{name} must be non-negative; found {v.min():g}")
     if np.any(v != np.round(v)):
         raise ValueError(f"{name} must hold whole numbers; found a non-integer count")
+    dtype = jnp.result_type(float) if dtype is None else dtype
+    limit = exact_integer_limit(dtype)
+    if np.any(v >= limit):
+        raise ValueError(
+            f"{name} reach {v.max():.0f}: counts must stay below {limit} (2**{limit.bit_length() - 1}), "
+            f"where {np.dtype(dtype).name} stops holding every whole number (one more action would be "
+            "lost to rounding); use float64 counts (jax_enable_x64)"
+        )
     if np.any(c[..., 0][off] > c[..., 1][off]):
         raise ValueError(f"{name}: n > N on some edge (n counts a subset of the N pushes)")
     if np.any(c[..., 2][off] > c[..., 3][off]):
@@ -56,8 +126,9 @@ def check_counts(counts, name: str = "counts") -> int:
 
 def check_probability(x, name: str, shape: tuple[int, ...]) -> None:
     """Validates an array of probabilities in the closed interval [0, 1]."""
-    if np.shape(x) != shape:
+    if shape_of(x, name) != shape:
         raise ValueError(f"{name} must have shape {shape}; got {np.shape(x)}")
+    check_real(x, name, allow_bool=True)
     v = concrete(x)
     if v is None:
         return
@@ -68,18 +139,25 @@ def check_probability(x, name: str, shape: tuple[int, ...]) -> None:
         raise ValueError(f"{name} must lie in [0, 1]; got {v.tolist()}")
 
 
-def check_params(params) -> None:
+def check_params(params, name: str = "params") -> None:
     """Validates a ``Params`` pytree: ``theta`` ``(2, 2)`` and ``pi`` scalar, in [0, 1]."""
     if not (hasattr(params, "theta") and hasattr(params, "pi")):
-        raise ValueError(f"params must be miil_jax.model.Params(theta, pi); got {type(params).__name__}")
-    check_probability(params.theta, "params.theta", (2, 2))
-    check_probability(params.pi, "params.pi", ())
+        raise ValueError(f"{name} must be miil_jax.model.Params(theta, pi); got {type(params).__name__}")
+    check_probability(params.theta, f"{name}.theta", (2, 2))
+    check_probability(params.pi, f"{name}.pi", ())
 
 
 def check_segment(index, k: int, name: str = "pushed") -> None:
-    """Validates a segment index in ``[0, K)``."""
-    if np.ndim(index) != 0:
+    """Validates a segment index in ``[0, K)`` (an integer, or a float with a whole value; not a bool)."""
+    if shape_of(index, name) != ():
         raise ValueError(f"{name} must be a scalar segment index; got shape {np.shape(index)}")
+    dtype = dtype_of(index, name)
+    if dtype == np.bool_:
+        raise ValueError(
+            f"{name} must be an integer segment index, not a bool ({index!r} would be read as 0/1)"
+        )
+    if not is_real(dtype):
+        raise ValueError(f"{name} must be an integer segment index; got dtype {dtype}")
     v = concrete(index)
     if v is None:
         return
@@ -92,8 +170,9 @@ def check_segment(index, k: int, name: str = "pushed") -> None:
 
 def check_mask(mask, k: int, name: str) -> None:
     """Validates a ``(K,)`` boolean (or 0/1) vector."""
-    if np.shape(mask) != (k,):
+    if shape_of(mask, name) != (k,):
         raise ValueError(f"{name} must have shape ({k},); got {np.shape(mask)}")
+    check_real(mask, name, allow_bool=True)
     v = concrete(mask)
     if v is None or v.dtype == bool:
         return
@@ -107,20 +186,23 @@ def check_cloud(points, colors, valid, leading: tuple[int, ...] = ()) -> int:
     Shape checks always, value checks (sRGB in [0, 1] on the valid rows) when concrete.
     """
     want = len(leading) + 2
-    shape = np.shape(points)
+    shape = shape_of(points, "points")
     if len(shape) != want or shape[-1] != 3 or tuple(shape[: len(leading)]) != leading:
         lead = "".join(f"{n}, " for n in leading)
         hint = " (batch scenes with jax.vmap)" if len(shape) == want + 1 else ""
         raise ValueError(f"points must have shape ({lead}P, 3){hint}; got shape {shape}")
     if shape[-2] == 0:
         raise ValueError("points is an empty cloud (P = 0); pass at least one point (mask with valid)")
-    if np.shape(colors) != shape:
+    if shape_of(colors, "colors") != shape:
         raise ValueError(f"colors must have the shape of points {shape}; got shape {np.shape(colors)}")
-    if valid is not None and np.shape(valid) != shape[:-1]:
-        raise ValueError(f"valid must have shape {shape[:-1]}; got shape {np.shape(valid)}")
+    if valid is not None:
+        if shape_of(valid, "valid") != shape[:-1]:
+            raise ValueError(f"valid must have shape {shape[:-1]}; got shape {np.shape(valid)}")
+        if dtype_of(valid, "valid") != np.bool_:
+            raise ValueError(f"valid must be a bool mask; got dtype {dtype_of(valid, 'valid')}")
     for name, x in (("points", points), ("colors", colors)):
-        dtype = getattr(x, "dtype", None)
-        if dtype is not None and not (np.issubdtype(dtype, np.floating) or np.issubdtype(dtype, np.integer)):
+        dtype = dtype_of(x, name)
+        if not is_real(dtype):
             raise ValueError(f"{name} must be a real numeric array; got dtype {dtype}")
     c = concrete(colors)
     if c is not None:
@@ -140,19 +222,27 @@ def check_key(key) -> None:
     """Validates a single ``jax.random`` key (typed, or a legacy ``(2,)`` uint32 array)."""
     if key is None:
         raise ValueError("key is required (a jax.random key) for seeding")
-    dtype = getattr(key, "dtype", None)
+    try:
+        dtype = getattr(key, "dtype", None)
+        np.shape(key)
+    except (ValueError, TypeError):
+        raise ValueError(f"key must be a jax.random key; got {type(key).__name__}") from None
     if dtype is not None and jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key):
         if np.shape(key) != ():
             raise ValueError(f"key must be a single PRNG key; got shape {np.shape(key)}")
         return
     if np.shape(key) != (2,) or dtype != np.uint32:
-        raise ValueError(f"key must be a jax.random key; got {type(key).__name__} with shape {np.shape(key)}")
+        raise ValueError(
+            f"key must be a jax.random key (jax.random.key(seed) or a legacy (2,) uint32 PRNGKey); "
+            f"got {type(key).__name__} with shape {np.shape(key)} and dtype {dtype}"
+        )
 
 
 def check_vector(x, name: str) -> None:
     """Validates a ``(3,)`` vector, finite when concrete."""
-    if np.shape(x) != (3,):
+    if shape_of(x, name) != (3,):
         raise ValueError(f"{name} must have shape (3,); got {np.shape(x)}")
+    check_real(x, name)
     v = concrete(x)
     if v is not None and not np.all(np.isfinite(v.astype(np.float64))):
         raise ValueError(f"{name} contains NaN or infinite values")
@@ -160,8 +250,46 @@ def check_vector(x, name: str) -> None:
 
 def check_positive(x, name: str) -> None:
     """Validates a scalar, positive and finite when concrete."""
-    v = concrete(x)
-    if np.ndim(x) != 0:
+    if shape_of(x, name) != ():
         raise ValueError(f"{name} must be a scalar; got shape {np.shape(x)}")
+    check_real(x, name)
+    v = concrete(x)
     if v is not None and not (np.isfinite(float(v)) and float(v) > 0):
         raise ValueError(f"{name} must be a positive finite number; got {float(v)}")
+
+
+def check_scalar(x, name: str, *, minimum=None) -> None:
+    """Validates a real scalar, finite (and ``>= minimum`` when given) when concrete."""
+    if shape_of(x, name) != ():
+        raise ValueError(f"{name} must be a scalar; got shape {np.shape(x)}")
+    check_real(x, name)
+    v = concrete(x)
+    if v is None:
+        return
+    v = float(v)
+    if not np.isfinite(v) or (minimum is not None and v < minimum):
+        bound = "" if minimum is None else f" >= {minimum}"
+        raise ValueError(f"{name} must be a finite number{bound}; got {v}")
+
+
+def check_int(x, name: str, minimum: int = 0, *, traced: bool = False):
+    """Validates an integer (Python, NumPy or 0-d integer array; not a bool, not a float) ``>= minimum``.
+
+    Returns it as a Python ``int``. With ``traced=True`` an integer tracer is accepted unchecked
+    and returned as it is (for arguments that are traced, not static).
+    """
+    dtype = getattr(x, "dtype", None)
+    is_int = (isinstance(x, int) and not isinstance(x, bool)) or (
+        dtype is not None and np.ndim(x) == 0 and dtype != np.bool_ and is_real(dtype)
+        and jnp.issubdtype(dtype, jnp.integer)
+    )  # fmt: skip
+    if not is_int:
+        raise ValueError(f"{name} must be an integer >= {minimum}; got {x!r} ({type(x).__name__})")
+    v = concrete(x)
+    if v is None:
+        if traced:
+            return x
+        raise ValueError(f"{name} must be a concrete integer (it sets a static size); got a tracer")
+    if int(v) < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}; got {int(v)}")
+    return int(v)

@@ -20,12 +20,14 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from miil_jax import _checks, model
 from miil_jax.model import Params
 
 __all__ = [
     "BetaPrior",
+    "check_options",
     "check_prior",
     "default_prior",
     "em_step",
@@ -169,33 +171,55 @@ def fit(
         from the previous action's estimate, as Algorithm 1 does.
       prior: None for maximum likelihood (the paper), or a ``BetaPrior`` for MAP-EM
         (``default_prior()`` gives the documented weak pseudo-counts).
-      num_iters: maximum number of EM iterations.
-      tol: stop once no parameter changes by more than ``tol`` in one iteration.
+      num_iters: maximum number of EM iterations, an integer >= 0.
+      tol: stop once no parameter changes by more than ``tol`` (finite, >= 0) in one iteration.
 
     Returns:
       The fitted ``Params``. jit- and vmap-able (``num_iters`` is static).
+
+    Raises:
+      ValueError: naming ``counts``, ``params``, ``prior``, ``num_iters`` or ``tol``.
     """
-    _checks.check_counts(counts)
-    if int(num_iters) != num_iters or num_iters < 0:
-        raise ValueError(f"num_iters must be a non-negative integer; got {num_iters!r}")
-    if not tol >= 0:
-        raise ValueError(f"tol must be >= 0; got {tol!r}")
     params = model.default_params() if params is None else model.as_params(params)
+    _checks.check_counts(counts, dtype=params.pi.dtype)
+    num_iters, tol = check_options(num_iters, tol)
     if prior is not None:
-        check_prior(prior)
+        check_prior(prior, params.pi.dtype)
         prior = BetaPrior(*(jnp.asarray(x, params.pi.dtype) for x in prior))
     counts = jnp.asarray(counts, params.pi.dtype)
-    return _fit_jit(counts, params, prior, int(num_iters), jnp.asarray(tol, params.pi.dtype))
+    return _fit_jit(counts, params, prior, num_iters, jnp.asarray(tol, params.pi.dtype))
 
 
-def check_prior(prior: BetaPrior) -> None:
-    """Raises ``ValueError`` unless ``prior`` is a ``BetaPrior`` of the right shapes, pseudo-counts >= 1."""
+def check_options(num_iters, tol):
+    """Validates EM's ``num_iters`` (an integer >= 0) and ``tol`` (a finite number >= 0).
+
+    Returns ``(num_iters, tol)`` with ``num_iters`` a Python int; ``tol`` may be a tracer.
+    """
+    num_iters = _checks.check_int(num_iters, "num_iters", 0)
+    _checks.check_scalar(tol, "tol", minimum=0)
+    return num_iters, tol
+
+
+def check_prior(prior: BetaPrior, dtype=None, name: str = "prior") -> None:
+    """Raises ``ValueError`` unless ``prior`` is a ``BetaPrior`` of the right shapes, pseudo-counts
+    finite and >= 1, with ``a + b`` far below the largest number of ``dtype`` (default
+    ``jnp.result_type(float)``), so that the M-step's sums cannot overflow."""
     if not isinstance(prior, BetaPrior):
-        raise ValueError(f"prior must be an em.BetaPrior or None; got {type(prior).__name__}")
-    for name, shape in (("theta_a", (2, 2)), ("theta_b", (2, 2)), ("pi_a", ()), ("pi_b", ())):
-        x = getattr(prior, name)
-        if jnp.shape(x) != shape:
-            raise ValueError(f"prior.{name} must have shape {shape}; got {jnp.shape(x)}")
+        raise ValueError(f"{name} must be an em.BetaPrior or None; got {type(prior).__name__}")
+    dtype = jnp.result_type(float) if dtype is None else dtype
+    largest = float(jnp.finfo(dtype).max) / 4
+    for field, shape in (("theta_a", (2, 2)), ("theta_b", (2, 2)), ("pi_a", ()), ("pi_b", ())):
+        x, label = getattr(prior, field), f"{name}.{field}"
+        if _checks.shape_of(x, label) != shape:
+            raise ValueError(f"{label} must have shape {shape}; got {jnp.shape(x)}")
+        _checks.check_real(x, label)
         v = _checks.concrete(x)
-        if v is not None and not (v >= 1).all():
-            raise ValueError(f"prior.{name} must be >= 1 (a mode inside [0, 1]); got {v.tolist()}")
+        if v is None:
+            continue
+        v = v.astype(np.float64)
+        if not np.all(np.isfinite(v)):
+            raise ValueError(f"{label} must be finite; got {v.tolist()}")
+        if not (v >= 1).all():
+            raise ValueError(f"{label} must be >= 1 (a mode inside [0, 1]); got {v.tolist()}")
+        if not (v <= largest).all():
+            raise ValueError(f"{label} must be at most {largest:.3g} (the M-step's sums would overflow)")

@@ -28,11 +28,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from miil_jax import model
+from miil_jax import _checks, model
 from miil_jax.exact_core import (
     PRIORS,
     PosteriorSummary,
     canonical_labels,
+    check_chunk_size,
     chunk_scores,
     edge_weights,
     edges_to_matrix,
@@ -49,8 +50,10 @@ from miil_jax.exact_enum import MAX_K, bell_number, partition_chunks, set_partit
 from miil_jax.model import Params
 
 __all__ = [
+    "GAIN_WORK_BUDGET",
     "MAX_K",
     "PRIORS",
+    "gain_work",
     "bell_number",
     "set_partitions",
     "edge_marginals",
@@ -69,6 +72,46 @@ __all__ = [
     "gain_chunk",
     "log_edge_prior_normaliser",
 ]
+
+
+GAIN_WORK_BUDGET = 2**30
+"""Largest ``gain_work(k)`` that ``expected_info_gain`` runs on a CPU unless told otherwise.
+
+About 1.1e9 (partition, candidate, outcome) triples: k <= 10 (5.9e8 at k = 10, 8.4 s on a
+2-core CPU; docs/exact.md). At that rate k = 11 (7.6e9) would take about 2 minutes and k = 12
+(1.0e11) about 25 (estimates); a GPU does k = 10 in 22 ms (H100).
+"""
+
+_CPU_TRIPLES_PER_S = 7e7  # measured: k = 10 gain, 5.9e8 triples in 8.4 s (2-core x86_64, float32)
+
+
+def gain_work(k: int) -> int:
+    """``Bell(k) * k * 2**(k - 1)``: the (partition, candidate, outcome) triples of the exact gain.
+
+    Each triple costs a few ``exp`` and one step of a ``2E``-long dot product, so the time of
+    ``expected_info_gain`` grows in proportion (docs/exact.md, "Speed").
+    """
+    k = _checks.check_int(k, "k", 1)
+    return bell_number(k) * k * 2 ** (k - 1)
+
+
+def _check_work(k: int, max_work) -> None:
+    if isinstance(max_work, str) and max_work == "auto":
+        if jax.default_backend() != "cpu":
+            return
+        max_work = GAIN_WORK_BUDGET
+    elif max_work is None:
+        return
+    else:
+        max_work = _checks.check_int(max_work, "max_work", 1)
+    work = gain_work(k)
+    if work > max_work:
+        raise ValueError(
+            f"max_work: the exact gain at k = {k} visits Bell({k}) x {k} candidates x 2^{k - 1} outcomes = "
+            f"{work:.2e} (partition, candidate, outcome) triples, above max_work = {max_work:.2e} (about "
+            f"{work / _CPU_TRIPLES_PER_S:,.0f} s on a 2-core CPU); pass max_work=None to run it anyway, "
+            "or use a GPU (where max_work='auto' sets no limit)"
+        )
 
 
 def edge_marginals(counts, params: Params, prior: str = "edge", *, alpha=1.0, chunk_size=None) -> jax.Array:
@@ -128,22 +171,30 @@ def _expected_info_gain_jit(chunks, valid, counts, params, alpha, prior):
 
 
 def expected_info_gain(
-    counts, params: Params, prior: str = "edge", *, alpha=1.0, chunk_size=None
+    counts, params: Params, prior: str = "edge", *, alpha=1.0, chunk_size=None, max_work="auto"
 ) -> jax.Array:
     """Exact expected information gain ``IG*_v`` of pushing each segment (docs/model.md, section 6).
 
     ``IG*_v = sum_o p(o | D, v) KL(p(G | D + (v, o)) || p(G | D))`` over all ``2^(k-1)``
     outcomes, ``p(o | D, v)`` by eq. 4, the update by docs/model.md, section 2, ``params`` fixed.
 
+    The cost is ``gain_work(k) = Bell(k) k 2^(k-1)`` (partition, candidate, outcome) triples,
+    estimated before anything runs: 5.9e8 at k = 10 (8.4 s on a 2-core CPU), 7.6e9 at k = 11,
+    1.0e11 at k = 12 (about 25 minutes on that CPU at the k = 10 rate, an estimate).
+
     Args:
       counts: ``(k, k, 4)``, ``k <= MAX_K``.
       params: ``Params``.
       prior, alpha: as in ``edge_marginals``.
-      chunk_size: partitions per chunk (default ``gain_chunk(k)``).
+      chunk_size: partitions per chunk, an integer >= 1 (default ``gain_chunk(k)``).
+      max_work: refuse (``ValueError``) when ``gain_work(k)`` exceeds it. ``"auto"`` (default)
+        is ``GAIN_WORK_BUDGET`` (2**30, k <= 10) on the CPU backend and no limit on a GPU or
+        TPU; an integer is a limit on any backend; None is no limit.
 
     Returns:
       ``(k,)`` expected KL in nats.
     """
     k, counts, params, alpha = prepare_inputs(counts, params, prior, alpha)
-    chunks, valid = partition_chunks(k, int(chunk_size or gain_chunk(k)))
+    _check_work(k, max_work)
+    chunks, valid = partition_chunks(k, check_chunk_size(chunk_size, k, gain_chunk(k)))
     return _expected_info_gain_jit(chunks, valid, counts, params, alpha, prior)

@@ -34,6 +34,7 @@ import numpy as np
 from miil_jax import _checks, model
 from miil_jax.exact_enum import (
     MAX_K,
+    bell_number,
     default_chunk,
     edge_index,
     log_same_edge_histogram,
@@ -45,6 +46,7 @@ __all__ = [
     "PRIORS",
     "PosteriorSummary",
     "prepare_inputs",
+    "check_chunk_size",
     "marginal_chunk",
     "gain_chunk",
     "edge_weights",
@@ -91,14 +93,25 @@ def prepare_inputs(counts, params, prior, alpha):
     k = _checks.check_counts(counts)
     if k > MAX_K:
         set_partitions(k)  # raises, naming the memory
-    if prior not in PRIORS:
+    if not isinstance(prior, str) or prior not in PRIORS:
         raise ValueError(f"prior must be one of {PRIORS}; got {prior!r}")
     params = model.as_params(params)
-    a = _checks.concrete(alpha)
-    if np.ndim(alpha) != 0 or (a is not None and not (np.isfinite(a) and a > 0)):
+    shape = _checks.shape_of(alpha, "alpha")
+    a = _checks.concrete(alpha) if _checks.is_real(_checks.dtype_of(alpha, "alpha")) else np.asarray(np.nan)
+    if shape != () or (a is not None and not (np.isfinite(float(a)) and float(a) > 0)):
         raise ValueError(f"alpha (the CRP concentration) must be a positive finite scalar; got {alpha!r}")
     dtype = params.pi.dtype
     return k, jnp.asarray(counts, dtype), params, jnp.asarray(alpha, dtype)
+
+
+def check_chunk_size(chunk_size, k: int, default: int) -> int:
+    """Partitions per chunk: ``default`` when None, else an integer >= 1, capped at ``Bell(k)``.
+
+    Raises ``ValueError`` naming ``chunk_size`` for anything else (0, negative, a float, a bool).
+    """
+    if chunk_size is None:
+        return int(default)
+    return min(_checks.check_int(chunk_size, "chunk_size", 1), bell_number(k))
 
 
 def marginal_chunk(k: int) -> int:
@@ -228,13 +241,15 @@ def posterior_summary(counts, params, prior: str = "edge", *, alpha=1.0, chunk_s
       params: ``Params``; ``pi`` is used by the ``"edge"`` prior only.
       prior: ``"edge"`` (restricted edge prior), ``"uniform"`` or ``"crp"``.
       alpha: CRP concentration (``prior="crp"`` only).
-      chunk_size: partitions per chunk (default ``marginal_chunk(k)``).
+      chunk_size: partitions per chunk, an integer >= 1 (default ``marginal_chunk(k)``; values
+        above ``Bell(k)`` mean one chunk).
 
     Raises:
-      ValueError: naming ``counts``, ``prior``, ``params`` or ``alpha`` (``prepare_inputs``).
+      ValueError: naming ``counts``, ``prior``, ``params``, ``alpha`` (``prepare_inputs``) or
+        ``chunk_size``.
     """
     k, counts, params, alpha = prepare_inputs(counts, params, prior, alpha)
-    chunks, valid = partition_chunks(k, int(chunk_size or marginal_chunk(k)))
+    chunks, valid = partition_chunks(k, check_chunk_size(chunk_size, k, marginal_chunk(k)))
     return _posterior_summary_jit(chunks, valid, counts, params, alpha, prior)
 
 

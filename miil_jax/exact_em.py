@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from miil_jax import em, model
+from miil_jax import _checks, em, model
 from miil_jax.exact_core import edges_to_matrix, posterior_summary, prepare_inputs
 from miil_jax.exact_enum import log_same_edge_histogram
 from miil_jax.model import Params
@@ -68,14 +68,21 @@ def fit_restricted_pi(expected_same, k: int, pi_init=0.5, *, num_steps: int = 30
     Returns:
       ``()`` fitted ``pi``.
     """
-    log_hist = jnp.asarray(log_same_edge_histogram(k), jnp.float32)
+    log_hist = jnp.asarray(log_same_edge_histogram(k), jnp.float32)  # checks k
+    _checks.check_scalar(expected_same, "expected_same", minimum=0)
+    _checks.check_probability(pi_init, "pi_init", ())
+    num_steps = _checks.check_int(num_steps, "num_steps", 0)
+    _checks.check_positive(learning_rate, "learning_rate")
     pi_init = jnp.clip(jnp.asarray(pi_init, jnp.float32), 1e-6, 1 - 1e-6)
-    return _fit_pi(jnp.asarray(expected_same, jnp.float32), log_hist, pi_init, learning_rate, int(num_steps))
+    return _fit_pi(jnp.asarray(expected_same, jnp.float32), log_hist, pi_init, learning_rate, num_steps)
 
 
 def em_step(counts, params: Params, prior: str = "edge", *, alpha=1.0, theta_prior=None, pi_steps: int = 300):
     """One exact EM iteration: exact marginals, then ``em.m_step`` for theta and ``fit_restricted_pi``."""
     k, counts, params, alpha = prepare_inputs(counts, params, prior, alpha)
+    if theta_prior is not None:
+        em.check_prior(theta_prior, params.pi.dtype, "theta_prior")
+    pi_steps = _checks.check_int(pi_steps, "pi_steps", 0)
     q_edges = posterior_summary(counts, params, prior, alpha=alpha).q
     new = em.m_step(counts, edges_to_matrix(q_edges, k), params, theta_prior)
     pi = params.pi
@@ -103,15 +110,24 @@ def fit(
       prior: partition prior (``"edge"``, ``"uniform"``, ``"crp"``); ``pi`` is fitted under ``"edge"`` only.
       alpha: CRP concentration.
       theta_prior: optional ``em.BetaPrior`` on theta (MAP-EM); its ``pi`` part is not used.
-      num_iters: maximum iterations (a Python loop over jitted steps).
-      tol: convergence threshold on ``max |change|`` of theta and pi.
-      pi_steps: Adam steps of the ``pi`` update.
+      num_iters: maximum iterations (a Python loop over jitted steps), an integer >= 0.
+      tol: convergence threshold on ``max |change|`` of theta and pi, finite and >= 0.
+      pi_steps: Adam steps of the ``pi`` update, an integer >= 0.
 
     Returns:
       Fitted ``Params``.
+
+    Raises:
+      ValueError: naming the argument (``counts``, ``params``, ``prior``, ``alpha``,
+        ``theta_prior``, ``num_iters``, ``tol`` or ``pi_steps``), before any iteration.
     """
     params = model.default_params() if params is None else model.as_params(params)
-    for _ in range(int(num_iters)):
+    prepare_inputs(counts, params, prior, alpha)
+    num_iters, tol = em.check_options(num_iters, tol)
+    pi_steps = _checks.check_int(pi_steps, "pi_steps", 0)
+    if theta_prior is not None:
+        em.check_prior(theta_prior, params.pi.dtype, "theta_prior")
+    for _ in range(num_iters):
         new = em_step(counts, params, prior, alpha=alpha, theta_prior=theta_prior, pi_steps=pi_steps)
         change = max(float(jnp.max(jnp.abs(new.theta - params.theta))), float(jnp.abs(new.pi - params.pi)))
         params = new

@@ -119,7 +119,7 @@ def expected_info_gain(counts: jax.Array, params: Params, *, precision: str = "h
     """
     _checks.check_counts(counts)
     params = model.as_params(params)
-    if precision not in ("highest", "high", "default"):
+    if not isinstance(precision, str) or precision not in ("highest", "high", "default"):
         raise ValueError(f"precision must be 'highest', 'high' or 'default'; got {precision!r}")
     return _expected_info_gain_jit(jnp.asarray(counts, params.pi.dtype), params, precision)
 
@@ -163,15 +163,18 @@ def expected_info_gain_mc(counts: jax.Array, params: Params, key: jax.Array, num
     Args:
       counts: ``(K, K, 4)``.
       params: ``Params``.
-      key: a ``jax.random`` key.
-      num_samples: outcomes sampled per candidate.
+      key: a ``jax.random`` key (``jax.random.key(seed)``, or a legacy ``jax.random.PRNGKey``).
+      num_samples: outcomes sampled per candidate, an integer >= 1 (static).
 
     Returns:
       ``(K,)`` estimates; unbiased for ``expected_info_gain``, with standard error
       ``O(1 / sqrt(num_samples))``.
+
+    Raises:
+      ValueError: naming ``counts``, ``params``, ``key`` or ``num_samples``.
     """
     _checks.check_counts(counts)
     params = model.as_params(params)
-    if int(num_samples) != num_samples or num_samples < 1:
-        raise ValueError(f"num_samples must be a positive integer; got {num_samples!r}")
-    return _expected_info_gain_mc_jit(jnp.asarray(counts, params.pi.dtype), params, key, int(num_samples))
+    _checks.check_key(key)
+    num_samples = _checks.check_int(num_samples, "num_samples", 1)
+    return _expected_info_gain_mc_jit(jnp.asarray(counts, params.pi.dtype), params, key, num_samples)

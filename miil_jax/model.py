@@ -20,6 +20,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from miil_jax import _checks
 
@@ -72,18 +73,17 @@ def default_params(dtype=jnp.float32) -> Params:
     return Params(jnp.asarray([[0.25, 0.25], [0.75, 0.75]], dtype), jnp.asarray(0.5, dtype))
 
 
-def as_params(params: Params) -> Params:
-    """Validates ``params`` and returns them as float arrays."""
-    _checks.check_params(params)
+def as_params(params: Params, name: str = "params") -> Params:
+    """Validates ``params`` (a ``ValueError`` names ``name``) and returns them as float arrays."""
+    _checks.check_params(params, name)
     dtype = jnp.result_type(float)
     return Params(jnp.asarray(params.theta, dtype), jnp.asarray(params.pi, dtype))
 
 
 def empty_counts(K: int, dtype=jnp.float32) -> jax.Array:
     """Zero counts for ``K`` segments: ``(K, K, 4)`` laid out ``(n, N, m, M)``."""
-    if int(K) != K or K < 2:
-        raise ValueError(f"K must be an integer >= 2; got {K!r}")
-    return jnp.zeros((int(K), int(K), 4), dtype)
+    K = _checks.check_int(K, "K", 2)
+    return jnp.zeros((K, K, 4), dtype)
 
 
 def count_increments(pushed, moved, K: int) -> jax.Array:
@@ -123,19 +123,30 @@ def update_counts(counts: jax.Array, pushed, moved: jax.Array) -> jax.Array:
     """Adds one action's outcome to the counts (Algorithm 1 line 7; docs/model.md, section 2).
 
     Args:
-      counts: ``(K, K, 4)`` counts ``(n, N, m, M)``.
-      pushed: integer index of the pushed segment ``v``.
+      counts: ``(K, K, 4)`` counts ``(n, N, m, M)``; float32 or float64 (integer counts are
+        converted to ``jnp.result_type(float)``). Narrower floats (float16, bfloat16) are
+        refused: they hold whole numbers exactly only up to 2048 and 256.
+      pushed: integer index of the pushed segment ``v`` (not a bool).
       moved: ``(K,)`` bool, the observed movement ``o``.
 
     Returns:
-      ``(K, K, 4)`` updated counts.
+      ``(K, K, 4)`` updated counts, in the dtype of ``counts``.
+
+    Raises:
+      ValueError: naming ``counts``, ``pushed`` or ``moved``; in particular when a count
+        (concrete) has reached the exact-integer limit of its dtype, ``2**(nmant + 1)``
+        (2**24 = 16,777,216 in float32), beyond which adding one is lost to rounding.
     """
-    K = _checks.check_counts(counts)
+    dtype = _checks.dtype_of(counts, "counts")
+    if _checks.is_real(dtype):
+        # Integer counts are converted directly (no int32 wrap-around), float64 to float32 without x64.
+        floating = jnp.issubdtype(dtype, jnp.floating)
+        dtype = jax.dtypes.canonicalize_dtype(dtype if floating else jnp.result_type(float))
+    _checks.check_count_dtype(dtype)
+    K = _checks.check_counts(counts, dtype=dtype if _checks.is_real(dtype) else None)
     _checks.check_segment(pushed, K)
     _checks.check_mask(moved, K, "moved")
-    counts = jnp.asarray(counts)
-    if not jnp.issubdtype(counts.dtype, jnp.floating):
-        counts = counts.astype(jnp.result_type(float))
+    counts = jnp.asarray(counts, dtype)
     return _update_counts_jit(counts, jnp.asarray(pushed, jnp.int32), jnp.asarray(moved))
 
 
@@ -214,12 +225,32 @@ def edge_posterior(counts: jax.Array, params: Params) -> jax.Array:
 def average_edge_error(q: jax.Array, same_object: jax.Array, valid=None) -> jax.Array:
     """Mean over edges ``i < j`` of ``|g_ij - q_ij|`` (docs/model.md, section 7).
 
+    Traceable. Shapes are checked always, values (``q`` in [0, 1], ``same_object`` and
+    ``valid`` boolean or 0/1) when concrete; a ``ValueError`` names the argument.
+
     Args:
       q: ``(K, K)`` edge posterior.
       same_object: ``(K, K)`` bool ground truth ``g``.
       valid: optional ``(K,)`` bool; edges touching an invalid segment are left out
-        (the paper excludes empty or mixed segments).
+        (the paper excludes empty or mixed segments). ``0`` when no edge is left.
     """
+    shape = _checks.shape_of(q, "q")
+    if len(shape) != 2 or shape[0] != shape[1] or shape[0] < 1:
+        raise ValueError(f"q must have shape (K, K); got {shape}")
+    _checks.check_probability(q, "q", shape)
+    if _checks.shape_of(same_object, "same_object") != shape:
+        raise ValueError(f"same_object must have the shape of q {shape}; got {np.shape(same_object)}")
+    _checks.check_real(same_object, "same_object", allow_bool=True)
+    g = _checks.concrete(same_object)
+    if g is not None and g.dtype != bool and not np.all(np.isin(g, (0, 1))):
+        raise ValueError("same_object must be boolean (or 0/1); got values outside {0, 1}")
+    if valid is not None:
+        _checks.check_mask(valid, shape[0], "valid")
+        valid = jnp.asarray(valid, bool)
+    q = jnp.asarray(q)
+    if not jnp.issubdtype(q.dtype, jnp.floating):
+        q = q.astype(jnp.result_type(float))
+    same_object = jnp.asarray(same_object)
     upper = upper_triangle(q.shape[0])
     if valid is not None:
         upper = upper & valid[:, None] & valid[None, :]
@@ -233,5 +264,12 @@ def upper_triangle(K: int) -> jax.Array:
 
 
 def same_object(labels: jax.Array) -> jax.Array:
-    """``(K, K)`` bool ``g`` from ``(K,)`` object labels."""
+    """``(K, K)`` bool ``g`` from ``(K,)`` object labels (traceable; shape checked, finite when concrete)."""
+    if len(_checks.shape_of(labels, "labels")) != 1:
+        raise ValueError(f"labels must have shape (K,); got {np.shape(labels)}")
+    _checks.check_real(labels, "labels", allow_bool=True)
+    v = _checks.concrete(labels)
+    if v is not None and not np.all(np.isfinite(v.astype(np.float64))):
+        raise ValueError("labels contains NaN or infinite values")
+    labels = jnp.asarray(labels)
     return labels[:, None] == labels[None, :]

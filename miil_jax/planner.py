@@ -18,6 +18,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from miil_jax import _checks, em, infogain, model
 from miil_jax.model import Params
@@ -63,11 +64,48 @@ def init(K: int, params: Params | None = None) -> PlannerState:
     """A planner for ``K`` segments with no observations.
 
     ``params`` (default ``model.default_params()``) is the estimate before any action and
-    the starting point of EM after each action.
+    the starting point of EM after each action. ``K`` is an integer >= 2.
     """
+    K = _checks.check_int(K, "K", 2)
     params = model.default_params() if params is None else model.as_params(params)
     counts = model.empty_counts(K, params.pi.dtype)
     return PlannerState(counts, params, jnp.zeros((), jnp.int32), params, jnp.zeros((K, 2), params.pi.dtype))
+
+
+def _check_state(state) -> int:
+    """Validates a ``PlannerState`` (shapes always, values when concrete); returns K."""
+    if not isinstance(state, PlannerState):
+        raise ValueError(
+            f"state must be a planner.PlannerState (see planner.init); got {type(state).__name__}"
+        )
+    leaves = {"counts": state.counts, "num_actions": state.num_actions, "pushes": state.pushes}
+    for part in ("params", "em_start"):
+        for field in ("theta", "pi"):
+            leaves[f"{part}.{field}"] = getattr(getattr(state, part), field, None)
+    for name, x in leaves.items():
+        if not hasattr(x, "dtype"):
+            raise ValueError(f"state.{name} must be an array (build states with planner.init); got {x!r}")
+    dtype = _checks.dtype_of(state.counts, "state.counts")
+    floating = _checks.is_real(dtype) and jnp.issubdtype(dtype, jnp.floating)
+    if floating:
+        _checks.check_count_dtype(dtype, "state.counts")
+    K = _checks.check_counts(state.counts, "state.counts", dtype=dtype if floating else None)
+    _checks.check_params(state.params, "state.params")
+    _checks.check_params(state.em_start, "state.em_start")
+    if _checks.shape_of(state.num_actions, "state.num_actions") != ():
+        raise ValueError(f"state.num_actions must be a scalar; got shape {np.shape(state.num_actions)}")
+    _checks.check_real(state.num_actions, "state.num_actions")
+    if _checks.shape_of(state.pushes, "state.pushes") != (K, 2):
+        raise ValueError(f"state.pushes must have shape ({K}, 2); got {np.shape(state.pushes)}")
+    _checks.check_real(state.pushes, "state.pushes")
+    p = _checks.concrete(state.pushes)
+    if p is not None:
+        p = p.astype(np.float64)
+        if not (np.all(np.isfinite(p)) and np.all(p >= 0) and np.all(p[:, 1] <= p[:, 0])):
+            raise ValueError(
+                "state.pushes must hold finite counts >= 0, (pushed, moved) with moved <= pushed"
+            )
+    return K
 
 
 def choose(scores: jax.Array, key: jax.Array, feasible: jax.Array | None = None, *, rtol: float = 1e-5):
@@ -158,20 +196,23 @@ def select(
 
     Returns:
       int32 index of the segment to push.
+
+    Raises:
+      ValueError: naming ``state``, ``key`` (a ``jax.random`` key is required), ``feasible``,
+        ``policy`` or ``warmup`` (an integer >= 0).
     """
-    if policy not in POLICIES:
+    if not isinstance(policy, str) or policy not in POLICIES:
         raise ValueError(f"policy must be one of {POLICIES}; got {policy!r}")
-    if int(warmup) != warmup or warmup < 0:
-        raise ValueError(f"warmup must be a non-negative integer; got {warmup!r}")
-    K = _checks.check_counts(state.counts, "state.counts")
-    model.as_params(state.params)
+    warmup = _checks.check_int(warmup, "warmup", 0)
+    K = _check_state(state)
+    _checks.check_key(key)
     if feasible is not None:
         _checks.check_mask(feasible, K, "feasible")
         f = _checks.concrete(feasible)
         if f is not None and not f.any():
             raise ValueError("feasible allows no push: at least one segment must be feasible")
         feasible = jnp.asarray(feasible, bool)
-    return _select_jit(state, key, feasible, policy, int(warmup), bool(success_weighted))
+    return _select_jit(state, key, feasible, policy, warmup, bool(success_weighted))
 
 
 def observe_traced(
@@ -209,19 +250,23 @@ def observe(
     pushes the warm-started estimate of ``theta[0, 0]`` often reaches exactly 0 (every
     co-moving segment explained as the same object), and ``theta[0, 0] = 0`` is a fixed
     point of ML-EM on any data (docs/study.md shows the effect on the study).
+
+    Raises:
+      ValueError: naming ``state``, ``pushed``, ``moved``, ``prior``, ``num_iters`` (an integer
+        >= 0) or ``tol`` (finite, >= 0).
     """
-    K = _checks.check_counts(state.counts, "state.counts")
+    K = _check_state(state)
     _checks.check_segment(pushed, K)
     _checks.check_mask(moved, K, "moved")
-    model.as_params(state.params)
+    num_iters, tol = em.check_options(num_iters, tol)
     if prior is not None:
-        em.check_prior(prior)
+        em.check_prior(prior, state.params.pi.dtype)
     return _observe_jit(
         state,
         jnp.asarray(pushed, jnp.int32),
         jnp.asarray(moved, bool),
         prior,
-        int(num_iters),
+        num_iters,
         tol,
         bool(warm_start),
     )
@@ -233,6 +278,7 @@ def _posterior_jit(counts, params):
 
 
 def posterior(state: PlannerState) -> jax.Array:
-    """``(K, K)`` edge posterior ``q`` of the current state (traceable; its inputs were checked
-    when the state was built by ``init`` and ``observe``)."""
+    """``(K, K)`` edge posterior ``q`` of the current state (traceable; the state is checked,
+    values only when concrete)."""
+    _check_state(state)
     return _posterior_jit(state.counts, state.params)

@@ -124,3 +124,38 @@ def test_fit_finite_at_extremes(rng, theta):
         fitted = em.fit(counts, start)
         assert np.all(np.isfinite(np.asarray(fitted.theta))) and np.isfinite(float(fitted.pi))
         assert np.isfinite(float(em.log_likelihood(jnp.asarray(counts), fitted)))
+
+
+@pytest.mark.parametrize(
+    "field, value, message",
+    [
+        ("theta_a", np.full((2, 2), np.inf), "prior.theta_a must be finite"),
+        ("theta_b", np.array([[2.0, np.inf], [2.0, 2.0]]), "prior.theta_b must be finite"),
+        ("pi_a", np.inf, "prior.pi_a must be finite"),
+        ("pi_b", np.nan, "prior.pi_b must be finite"),
+        ("pi_b", 1e38, "prior.pi_b must be at most"),
+        ("theta_a", np.full((2, 2), "a"), "prior.theta_a must be a real"),
+    ],
+)
+def test_fit_refuses_non_finite_prior(field, value, message):
+    """An infinite pseudo-count gave inf / inf = NaN parameters."""
+    prior = em.default_prior()._replace(**{field: value})
+    with pytest.raises(ValueError, match=message):
+        em.fit(model.empty_counts(3), prior=prior)
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"num_iters": 2.5}, "num_iters must be an integer >= 0"),
+        ({"num_iters": True}, "num_iters must be an integer"),
+        ({"num_iters": None}, "num_iters must be an integer"),
+        ({"tol": np.nan}, "tol must be a finite number >= 0"),
+        ({"tol": np.inf}, "tol must be a finite number >= 0"),
+        ({"tol": "small"}, "tol must be a real"),
+        ({"tol": np.zeros(2)}, "tol must be a scalar"),
+    ],
+)
+def test_fit_rejects_bad_option_types(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        em.fit(model.empty_counts(3), **kwargs)

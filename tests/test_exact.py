@@ -396,3 +396,64 @@ def test_every_module_has_all_and_exact_keeps_its_names():
     ]  # fmt: skip
     assert set(kept) <= set(exact.__all__)
     assert exact.fit is exact_em.fit and exact.posterior_summary_traced is exact_core.posterior_summary_traced
+
+
+@pytest.mark.parametrize("chunk_size", [-3, 0, 2.5, True, "4"])
+def test_chunk_size_must_be_a_positive_integer(chunk_size):
+    """-3 failed with a reshape message; 0 silently meant the default; 2.5 was truncated."""
+    counts = np.zeros((4, 4, 4), np.float32)
+    for fn in (exact.edge_marginals, exact.posterior_summary, exact.expected_info_gain):
+        with pytest.raises(ValueError, match="chunk_size must be an integer >= 1"):
+            fn(counts, PARAMS, chunk_size=chunk_size)
+
+
+def test_chunk_size_above_bell_is_one_chunk():
+    """A huge chunk_size would have padded the table to that many rows (10**9 x k bytes)."""
+    _, arr = random_counts(4, 12, 5)
+    np.testing.assert_allclose(
+        exact.edge_marginals(arr, PARAMS, chunk_size=10**9), exact.edge_marginals(arr, PARAMS, chunk_size=15)
+    )
+
+
+def test_gain_work_and_budget():
+    assert [exact.gain_work(k) for k in (1, 3, 10)] == [1, 5 * 3 * 4, 115975 * 10 * 512]
+    assert exact.gain_work(10) <= exact.GAIN_WORK_BUDGET < exact.gain_work(11)
+    with pytest.raises(ValueError, match="k must be an integer >= 1"):
+        exact.gain_work(0)
+
+
+def test_gain_refuses_above_the_budget_before_any_work():
+    """k = 12 on a CPU would run for many minutes with no word (about 25 at the k = 10 rate); now
+    the cost is estimated from Bell(k) first and the call is refused at once, saying how to lift
+    the limit."""
+    import time
+
+    counts = np.zeros((12, 12, 4), np.float32)
+    start = time.perf_counter()
+    assert jax.default_backend() == "cpu"  # the tests run on CPU (conftest)
+    for k in (11, 12):
+        with pytest.raises(ValueError, match=rf"max_work: .* k = {k} .*max_work=None"):
+            exact.expected_info_gain(counts[:k, :k], PARAMS)
+    assert time.perf_counter() - start < 5.0
+    small = np.zeros((3, 3, 4), np.float32)
+    with pytest.raises(ValueError, match="above max_work = 1.00e"):
+        exact.expected_info_gain(small, PARAMS, max_work=10)  # an integer limits any backend
+    lifted = exact.expected_info_gain(small, PARAMS, max_work=None)
+    np.testing.assert_array_equal(lifted, exact.expected_info_gain(small, PARAMS, max_work=60))
+    for bad in (0, -1, 2.5, "big"):
+        with pytest.raises(ValueError, match="max_work must be an integer >= 1"):
+            exact.expected_info_gain(small, PARAMS, max_work=bad)
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"num_iters": -1}, "num_iters"),
+        ({"tol": np.nan}, "tol"),
+        ({"pi_steps": -2}, "pi_steps"),
+        ({"theta_prior": (1, 2)}, "theta_prior must be an em.BetaPrior"),
+    ],
+)
+def test_exact_fit_checks_its_options(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        exact.fit(np.zeros((3, 3, 4), np.float32), **kwargs)

@@ -93,3 +93,18 @@ def test_gain_compile_count_check_can_fail(rng, traced_at_most):
     infogain.expected_info_gain(random_counts(rng, 13), random_params(rng))
     with pytest.raises(AssertionError, match="traced"):
         infogain.expected_info_gain(random_counts(rng, 14), random_params(rng))
+
+
+@pytest.mark.parametrize("key", [None, 0, np.zeros(2, np.int32), jax.random.split(jax.random.key(0), 2)])
+def test_mc_requires_a_key(key):
+    """``key=None`` or ``0`` failed deep inside jax.random; now a ValueError names ``key``."""
+    with pytest.raises(ValueError, match="key"):
+        infogain.expected_info_gain_mc(model.empty_counts(3), model.default_params(), key, 2)
+
+
+def test_mc_accepts_typed_and_legacy_keys():
+    counts, params = model.empty_counts(3), model.default_params()
+    typed = infogain.expected_info_gain_mc(counts, params, jax.random.key(0), 2)
+    legacy = infogain.expected_info_gain_mc(counts, params, jax.random.PRNGKey(0), 2)
+    assert typed.shape == legacy.shape == (3,)
+    np.testing.assert_array_equal(typed, legacy)  # the same key data

@@ -153,3 +153,52 @@ def test_update_counts_under_jit_and_vmap(rng):
         np.testing.assert_array_equal(
             batched[b], loop_update_counts(counts, int(pushed[b]), np.asarray(moved[b]))
         )
+
+
+@pytest.mark.parametrize("dtype", [jnp.float16, jnp.bfloat16])
+def test_update_counts_refuses_counts_narrower_than_float32(dtype):
+    """float16 holds whole numbers exactly only up to 2048 (bfloat16: 256): a count there
+    would silently stop growing, so such counts are refused, naming the dtype."""
+    counts = jnp.zeros((3, 3, 4), dtype)
+    with pytest.raises(ValueError, match=f"counts has dtype {jnp.dtype(dtype).name}.*float32 or float64"):
+        model.update_counts(counts, 0, np.ones(3, bool))
+
+
+def test_update_counts_refuses_a_count_at_the_exact_integer_limit():
+    """float32 adds 1 to 2**24 - 1 exactly, but 2**24 + 1 rounds back to 2**24: at the limit the
+    next action would not be counted, so it is refused (before, the count silently stayed)."""
+    limit = 2**24
+    below = np.zeros((3, 3, 4), np.float32)
+    below[0, 1, 1] = below[1, 0, 1] = limit - 1
+    grown = np.asarray(model.update_counts(jnp.asarray(below), 0, np.ones(3, bool)))
+    assert grown[0, 1, 1] == limit and grown.dtype == np.float32
+    with pytest.raises(ValueError, match=r"counts reach 16777216.*below 16777216 \(2\*\*24\).*float32"):
+        model.update_counts(jnp.asarray(grown), 0, np.ones(3, bool))
+
+
+def test_update_counts_converts_integer_counts_without_wrapping():
+    """int64 counts were converted through int32 (2**40 became 0); now directly to the float dtype:
+    refused at 2**24 in float32, exact in float64 (JAX_ENABLE_X64=1)."""
+    counts = np.zeros((3, 3, 4), np.int64)
+    counts[0, 1, 1] = counts[1, 0, 1] = 2**40
+    if jax.config.jax_enable_x64:
+        got = np.asarray(model.update_counts(counts, 0, np.ones(3, bool)))
+        assert got.dtype == np.float64 and got[0, 1, 1] == 2**40 + 1
+    else:
+        with pytest.raises(ValueError, match="counts reach"):
+            model.update_counts(counts, 0, np.ones(3, bool))
+
+
+@pytest.mark.parametrize("pushed", [True, False, np.bool_(True), jnp.asarray(True)])
+def test_update_counts_refuses_a_bool_index(pushed):
+    """``True`` was read as segment 1."""
+    with pytest.raises(ValueError, match="pushed must be an integer segment index, not a bool"):
+        model.update_counts(model.empty_counts(4), pushed, np.ones(4, bool))
+
+
+@pytest.mark.parametrize(
+    "K, message", [(None, "K must be an integer"), (2.0, "K must be"), (True, "K must be")]
+)
+def test_empty_counts_names_k_for_wrong_types(K, message):
+    with pytest.raises(ValueError, match=message):
+        model.empty_counts(K)

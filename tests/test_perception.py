@@ -475,3 +475,45 @@ def test_large_push_moves_every_segment_of_the_box(before):
     np.testing.assert_array_equal(np.asarray(perception.moved(seg, cur)), on_box)
     majority_after = _majority(cur, _voxel_box(obs, box))
     assert all(majority_after[i][0] == MOVED_BOX for i in np.flatnonzero(on_box))
+
+
+def _tiny_cloud(n=8):
+    rng = np.random.default_rng(1)
+    return rng.uniform(0, 0.2, (n, 3)).astype(np.float32), rng.uniform(0, 1, (n, 3)).astype(np.float32)
+
+
+@pytest.mark.parametrize("min_points", [-1, 0, np.nan, 2.5, True, None])
+def test_min_points_must_be_a_positive_integer(min_points):
+    """-1 or NaN made every segment reliable or none, silently."""
+    points, colors = _tiny_cloud()
+    with pytest.raises(ValueError, match="min_points must be an integer >= 1"):
+        perception.oversegment(points, colors, 2, jax.random.key(0), min_points=min_points)
+    seg = perception.oversegment(points, colors, 2, jax.random.key(0), iterations=2)
+    with pytest.raises(ValueError, match="min_points must be an integer >= 1"):
+        perception.track(points, colors, seg, min_points=min_points)
+
+
+@pytest.mark.parametrize("valid", [np.ones(8, np.float32), np.ones(8, np.int32), np.full(8, 0.5)])
+def test_valid_must_be_a_bool_mask(valid):
+    """A float mask was cast to bool (0.5 -> True) without a word."""
+    points, colors = _tiny_cloud()
+    with pytest.raises(ValueError, match="valid must be a bool mask"):
+        perception.oversegment(points, colors, 2, jax.random.key(0), valid=valid)
+    with pytest.raises(ValueError, match="valid must be a bool mask"):
+        perception.observe_scene(points, colors, valid, lower=LOWER, upper=UPPER, table_height=0.0)
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"num_segments": True}, "num_segments"),
+        ({"iterations": 2.0}, "iterations"),
+        ({"compactness": "x"}, "compactness"),
+        ({"up": ["a", "b", "c"]}, "up"),
+    ],
+)
+def test_oversegment_names_wrong_types(kwargs, message):
+    points, colors = _tiny_cloud()
+    args = {"num_segments": 2, **kwargs}
+    with pytest.raises(ValueError, match=message):
+        perception.oversegment(points, colors, args.pop("num_segments"), jax.random.key(0), **args)

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from miil_jax import infogain, model, planner
+from miil_jax import em, infogain, model, planner
 from sims import abstract
 
 
@@ -167,3 +167,52 @@ def test_success_weighted_select_avoids_a_segment_whose_pushes_failed():
             jax.vmap(lambda k, w=weighted: planner.select_traced(state, k, None, success_weighted=w))(keys)
         )
         assert check((picks == 0).sum()), (weighted, (picks == 0).sum())
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"num_iters": -1}, "num_iters must be an integer >= 0"),
+        ({"num_iters": 2.5}, "num_iters must be an integer >= 0"),
+        ({"tol": np.nan}, "tol must be a finite number >= 0"),
+        ({"tol": -1.0}, "tol must be a finite number >= 0"),
+        ({"prior": em.default_prior()._replace(pi_a=np.inf)}, "prior.pi_a must be finite"),
+    ],
+)
+def test_observe_rejects_bad_em_options(kwargs, message):
+    """These used to skip EM silently (num_iters -1, tol NaN) or truncate (2.5)."""
+    with pytest.raises(ValueError, match=message):
+        planner.observe(planner.init(4), 1, np.ones(4, bool), **kwargs)
+
+
+@pytest.mark.parametrize("key", [None, 0, np.zeros(2, np.int32)])
+def test_select_requires_a_key(key):
+    with pytest.raises(ValueError, match="key"):
+        planner.select(planner.init(4), key)
+
+
+def test_select_accepts_typed_and_legacy_keys():
+    state = planner.init(4)
+    assert int(planner.select(state, jax.random.key(0))) == int(planner.select(state, jax.random.PRNGKey(0)))
+
+
+@pytest.mark.parametrize(
+    "state, message",
+    [
+        ((1, 2), "state must be a planner.PlannerState"),
+        (planner.init(4)._replace(pushes=jnp.zeros((3, 2))), r"state.pushes must have shape \(4, 2\)"),
+        (
+            planner.init(4)._replace(em_start=model.Params(jnp.full((2, 2), 2.0), jnp.asarray(0.5))),
+            "em_start",
+        ),
+        (planner.init(4)._replace(counts=jnp.zeros((4, 4, 4), jnp.float16)), "float16"),
+    ],
+)
+def test_entry_points_check_the_state(state, message):
+    for fn in (
+        lambda: planner.select(state, jax.random.key(0)),
+        lambda: planner.observe(state, 0, np.ones(4, bool)),
+        lambda: planner.posterior(state),
+    ):
+        with pytest.raises(ValueError, match=message):
+            fn()

@@ -15,7 +15,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from miil_jax._checks import check_cloud, check_key, check_positive, check_vector, concrete
+from miil_jax._checks import (
+    check_cloud,
+    check_int,
+    check_key,
+    check_positive,
+    check_scalar,
+    check_vector,
+    concrete,
+    shape_of,
+)
 from miil_jax.perception.cloud import (
     Cloud,
     Plane,
@@ -107,11 +116,12 @@ def observe_scene(
       An :class:`Observation`. If a concrete result has more voxels than ``max_points``, a
       warning says how many were dropped.
     """
-    single = np.ndim(points) == 2
+    single = len(shape_of(points, "points")) == 2
     if single:
+        check_cloud(points, colors, valid)
         points, colors = jnp.asarray(points)[None], jnp.asarray(colors)[None]
         valid = None if valid is None else jnp.asarray(valid)[None]
-    views = np.shape(points)[0] if np.ndim(points) == 3 else 1
+    views = shape_of(points, "points")[0] if len(shape_of(points, "points")) == 3 else 1
     check_cloud(points, colors, valid, leading=(views,))
     if poses is None:
         poses = jnp.broadcast_to(jnp.eye(4), (views, 4, 4))
@@ -130,11 +140,15 @@ def observe_scene(
     if lo is not None and hi is not None and np.any(lo >= hi):
         raise ValueError(f"workspace box is empty: lower {lo.tolist()} must be below upper {hi.tolist()}")
     check_positive(voxel_size, "voxel_size")
-    if not isinstance(max_points, int | np.integer) or max_points < 1:
-        raise ValueError(f"max_points must be a positive integer; got {max_points!r}")
+    max_points = check_int(max_points, "max_points", 1)
+    check_scalar(table_margin, "table_margin")
     known = table_height is not None
-    if not known:
+    if known:
+        check_scalar(table_height, "table_height")
+    else:
         check_key(key)
+    num_hypotheses = check_int(num_hypotheses, "num_hypotheses", 1)
+    sample_size = check_int(sample_size, "sample_size", 1)
     dtype = (
         jnp.asarray(points).dtype if jnp.issubdtype(jnp.asarray(points).dtype, jnp.floating) else jnp.float32
     )

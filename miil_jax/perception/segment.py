@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from miil_jax._checks import check_cloud, check_key, check_positive, check_vector
+from miil_jax._checks import check_cloud, check_int, check_key, check_positive, check_vector
 from miil_jax.perception.cloud import Cloud, make_cloud
 from miil_jax.perception.color import rgb_to_lab_traced
 
@@ -320,18 +320,22 @@ def oversegment(
       compactness: SLIC's ``m``, CIELAB units.
       spacing: SLIC's ``S``, metres.
       iterations: Lloyd iterations (static).
-      min_points: fewest points of a *reliable* segment.
+      min_points: fewest points of a *reliable* segment, an integer >= 1.
       up: ``(3,)`` table normal, to orient segment normals.
       viewpoint: optional ``(3,)`` camera position; near-vertical normals are turned to it.
 
     Returns:
       A :class:`Segmentation` with ``K`` segments.
+
+    Raises:
+      ValueError: naming the argument: ``points``, ``colors``, ``valid`` (a bool mask of shape
+        ``(P,)``), ``num_segments`` (integer >= 1), ``key``, ``iterations`` (integer >= 0),
+        ``min_points`` (integer >= 1), ``compactness``, ``spacing``, ``up``, ``viewpoint``.
     """
     check_cloud(points, colors, valid)
-    if not isinstance(num_segments, int | np.integer) or num_segments < 1:
-        raise ValueError(f"num_segments must be a positive integer; got {num_segments!r}")
-    if not isinstance(iterations, int | np.integer) or iterations < 0:
-        raise ValueError(f"iterations must be a non-negative integer; got {iterations!r}")
+    num_segments = check_int(num_segments, "num_segments", 1)
+    iterations = check_int(iterations, "iterations", 0)
+    min_points = check_int(min_points, "min_points", 1, traced=True)
     check_key(key)
     check_positive(compactness, "compactness")
     check_positive(spacing, "spacing")
@@ -347,8 +351,8 @@ def oversegment(
         min_points,
         up,
         viewpoint,
-        num_segments=int(num_segments),
-        iterations=int(iterations),
+        num_segments=num_segments,
+        iterations=iterations,
     )
 
 
@@ -391,8 +395,8 @@ def track(
     """
     check_cloud(points, colors, valid)
     check_segmentation(previous, "previous")
-    if not isinstance(iterations, int | np.integer) or iterations < 0:
-        raise ValueError(f"iterations must be a non-negative integer; got {iterations!r}")
+    iterations = check_int(iterations, "iterations", 0)
+    min_points = check_int(min_points, "min_points", 1, traced=True)
     check_vector(up, "up")
     if viewpoint is not None:
         check_vector(viewpoint, "viewpoint")
@@ -405,6 +409,6 @@ def track(
         up,
         viewpoint,
         bandwidth,
-        iterations=int(iterations),
+        iterations=iterations,
         propagate=bool(propagate),
     )
