@@ -75,7 +75,7 @@ def main(argv=None):
     # Each stage alone on one chunk (the first chunk's state after the loop), jitted and vmapped.
     carry = full["carry"]
     ep = carry.episode
-    push, _ = jax.vmap(lambda e: loop.candidate_pushes(env_obj, cfg, e))(ep)
+    push = jax.vmap(lambda e, c: loop.candidate_pushes(env_obj, cfg, e, c))(ep, carry.cloud)
     actions = jnp.concatenate([push.contact[:, 0], push.direction[:, 0]], -1)
     t_physics, _ = _time(jax.jit(jax.vmap(env_obj.step)), carry.state, actions, repeats=args.repeats)
     poses = env_obj.camera_poses(cfg.views, cfg.look_at)
@@ -93,13 +93,13 @@ def main(argv=None):
 
     t_perception, moved = _time(jax.jit(jax.vmap(perceive)), images, ep, repeats=args.repeats)
 
-    def plan(ep, key, moved):
-        _, feasible = loop.candidate_pushes(env_obj, cfg, ep)
+    def plan(ep, cloud, key, moved):
+        feasible = loop.candidate_pushes(env_obj, cfg, ep, cloud).feasible
         v = planner.select_traced(ep.planner, key, feasible, "informed")
         return planner.observe_traced(ep.planner, v, moved)
 
     plan_keys = jax.random.split(jax.random.key(2), size)
-    t_planning, _ = _time(jax.jit(jax.vmap(plan)), ep, plan_keys, moved, repeats=args.repeats)
+    t_planning, _ = _time(jax.jit(jax.vmap(plan)), ep, carry.cloud, plan_keys, moved, repeats=args.repeats)
 
     steps = sum(env_obj.config.phase_steps())
     action_s = float(np.median(per_action))

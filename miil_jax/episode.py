@@ -29,10 +29,13 @@ import jax.numpy as jnp
 
 from miil_jax import planner
 from miil_jax.perception import (
+    Aim,
+    Cloud,
     Movement,
     Observation,
     Push,
     Segmentation,
+    aim_pushes,
     movement_traced,
     observe_scene_traced,
     oversegment_traced,
@@ -72,6 +75,7 @@ class EpisodeConfig(NamedTuple):
     table_height: float = 0.0  # the table plane z, known from calibration
     table_margin: float = 0.01  # points less than this above the table are dropped
     success_weighted: bool = False  # informed: weight the gain by the push's estimated success
+    aim: Aim | None = None  # aim pushes from the cloud (perception.aim_pushes); None: centre and normal only
 
 
 class Views(NamedTuple):
@@ -111,14 +115,31 @@ def begin(cfg: EpisodeConfig, obs: Observation, key: jax.Array) -> Episode:
     return Episode(seg, planner.init(cfg.segments))
 
 
-def candidates(cfg: EpisodeConfig, ep: Episode, *, length: float, approach: float) -> Push:
+def candidates(
+    cfg: EpisodeConfig, ep: Episode, *, length: float, approach: float, cloud: Cloud | None = None
+) -> Push:
     """The push of every segment (its centre, against its normal, section III-F).
 
-    ``Push.feasible`` says only what perception knows (a reliable segment, start and end inside
-    the workspace); the caller adds what the arm can do.
+    With ``cfg.aim``, each push is also aimed from ``cloud`` (the observation the segments were
+    last tracked in): height, friction cone, a free path and no neighbour in the way
+    (:func:`~miil_jax.perception.aim_pushes`). ``Push.feasible`` says only what perception knows;
+    ``Push.reason`` why a push was rejected; the caller adds what the arm can do.
     """
-    return push_geometry(
+    push = push_geometry(
         ep.segmentation, cfg.workspace_lower, cfg.workspace_upper, length=length, approach=approach
+    )
+    if cfg.aim is None:
+        return push
+    if cloud is None:
+        raise ValueError("EpisodeConfig.aim needs the observed cloud: pass candidates(..., cloud=obs.cloud)")
+    return aim_pushes(
+        push,
+        ep.segmentation,
+        cloud,
+        length=length,
+        approach=approach,
+        aim=cfg.aim,
+        table_height=cfg.table_height,
     )
 
 

@@ -22,11 +22,12 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import mujoco
 from mujoco import mjx
 
 from sims.physics import arm, camera, scene
 
-__all__ = ["EnvConfig", "PushEnv", "State", "default_config"]
+__all__ = ["LEGACY_PUSH", "EnvConfig", "PushEnv", "State", "configure_model", "default_config"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -34,24 +35,59 @@ class EnvConfig:
     objects: int = 4
     timestep: float = 0.004  # s
     approach_height: float = 0.12  # m above the push start
-    pre_distance: float = 0.05  # m of free travel before the contact
-    push_distance: float = 0.06  # m past the contact
+    pre_distance: float = 0.03  # m of free travel before the contact
+    push_distance: float = 0.05  # m past the contact
     min_height: float = 0.012  # lowest rod-tip height above the table, m
     descend_speed: float = 0.3  # m/s
-    push_speed: float = 0.15  # m/s
+    push_speed: float = 0.05  # m/s over the contact travel `push_distance`
     retract_time: float = 0.4  # s
     settle_time: float = 0.4  # s after the retract
     reset_settle_time: float = 0.0  # s after placing the objects (they are placed at rest)
     push_waypoints: int = 4  # IK points along the push
-    force_limit: float = 60.0  # N, |F - F_tare| that stops a push
+    force_limit: float = 60.0  # N, |F - F_tare| that stops a push (after `force_filter`)
     max_speed: float = 20.0  # |qvel| above this (m/s or rad/s) marks the scene as exploded
+    # Compliance and contacts (docs/physics.md, "Pushes"); LEGACY_PUSH has the values before them.
+    approach_speed: float | None = 0.15  # m/s over the free travel `pre_distance` (None: push_speed)
+    force_filter: float = 0.075  # s, time constant of the low-pass on |F - F_tare| (0: raw, per step)
+    max_lead: float | None = 0.05  # rad: the joint target leads the measured joints by at most this
+    stiffness: float = 1.0  # factor on the arm's joint kp (kv by its square root: same damping ratio)
+    contact_timeconst: float = 0.01  # s, solref[0] of the object geoms (MuJoCo: >= 2 timesteps)
+    cone: str = "pyramidal"  # or "elliptic" friction cones
+    impratio: float = 1.0  # frictional-to-normal impedance ratio (elliptic cones only)
+    rod_friction: float = 0.3  # sliding friction of the rod (MuJoCo takes the pair's maximum)
+    retreat: bool = True  # on a force stop, go back to the push's start (else hold)
 
     def phase_steps(self):
-        """Static numbers of physics steps: descend, push, retract, settle."""
+        """Static numbers of physics steps: descend, push, retract, settle.
+
+        The push phase covers the free travel (`pre_distance` at `approach_speed`) and the
+        contact travel (`push_distance` at `push_speed`)."""
         dt = self.timestep
         descend = math.ceil(self.approach_height / self.descend_speed / dt)
-        push = math.ceil((self.pre_distance + self.push_distance) / self.push_speed / dt)
-        return descend, push, math.ceil(self.retract_time / dt), math.ceil(self.settle_time / dt)
+        return (
+            descend,
+            sum(self.push_steps()),
+            math.ceil(self.retract_time / dt),
+            math.ceil(self.settle_time / dt),
+        )
+
+    def push_steps(self) -> tuple[int, int]:
+        """Steps of the free travel and of the contact travel (one phase at one speed when
+        `approach_speed` is None: then the first number is 0)."""
+        dt = self.timestep
+        if self.approach_speed is None:
+            return 0, math.ceil((self.pre_distance + self.push_distance) / self.push_speed / dt)
+        pre = math.ceil(self.pre_distance / self.approach_speed / dt)
+        return pre, math.ceil(self.push_distance / self.push_speed / dt)
+
+
+# The push set-up before docs/physics.md's "Pushes" study: a stiff arm at 0.15 m/s, contacts
+# stiffer than two steps, a single-step force stop. `default_config(**LEGACY_PUSH)` rebuilds it.
+LEGACY_PUSH = {
+    "pre_distance": 0.05, "push_distance": 0.06, "push_speed": 0.15, "approach_speed": None,
+    "force_filter": 0.0, "max_lead": None, "stiffness": 1.0, "retreat": False,
+    "contact_timeconst": 0.005, "cone": "pyramidal", "impratio": 1.0, "rod_friction": 0.3,
+}  # fmt: skip
 
 
 def default_config(**overrides) -> EnvConfig:
@@ -61,7 +97,35 @@ def default_config(**overrides) -> EnvConfig:
         raise ValueError(f"objects must be >= 1, got {cfg.objects}")
     if cfg.timestep <= 0 or cfg.push_waypoints < 1:
         raise ValueError("timestep must be > 0 and push_waypoints >= 1")
+    positive = {"push_speed": cfg.push_speed, "descend_speed": cfg.descend_speed, "stiffness": cfg.stiffness,
+                "contact_timeconst": cfg.contact_timeconst, "impratio": cfg.impratio,
+                "approach_speed": cfg.approach_speed, "max_lead": cfg.max_lead}  # fmt: skip
+    for name, value in positive.items():
+        if value is not None and not (math.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be a positive number, got {value!r}")
+    if not (math.isfinite(cfg.force_filter) and cfg.force_filter >= 0):
+        raise ValueError(f"force_filter must be >= 0 seconds, got {cfg.force_filter!r}")
+    if cfg.cone not in ("pyramidal", "elliptic"):
+        raise ValueError(f"cone must be 'pyramidal' or 'elliptic', got {cfg.cone!r}")
+    if not (math.isfinite(cfg.rod_friction) and cfg.rod_friction > 0):
+        raise ValueError(f"rod_friction must be > 0, got {cfg.rod_friction!r}")
     return cfg
+
+
+def configure_model(mj_model, info: scene.SceneInfo, cfg: EnvConfig) -> None:
+    """Applies `cfg`'s timestep, contact parameters and arm stiffness to a compiled scene model
+    (in place, before `mjx.put_model`)."""
+    mj_model.opt.timestep = cfg.timestep
+    mj_model.geom_solref[info.object_geoms, 0] = cfg.contact_timeconst
+    mj_model.geom_friction[info.arm.rod_geom, 0] = cfg.rod_friction
+    if cfg.cone == "elliptic":
+        mj_model.opt.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    mj_model.opt.impratio = cfg.impratio
+    if cfg.stiffness != 1.0:
+        arm_actuators = slice(0, arm.NUM_JOINTS)
+        mj_model.actuator_gainprm[arm_actuators, 0] *= cfg.stiffness
+        mj_model.actuator_biasprm[arm_actuators, 1] *= cfg.stiffness
+        mj_model.actuator_biasprm[arm_actuators, 2] *= math.sqrt(cfg.stiffness)
 
 
 @jax.tree_util.register_dataclass
@@ -88,7 +152,7 @@ class PushEnv:
     def __init__(self, config: EnvConfig | None = None):
         self.config = config or default_config()
         self.mj_model, self.info = scene.make_scene(self.config.objects)
-        self.mj_model.opt.timestep = self.config.timestep
+        configure_model(self.mj_model, self.info, self.config)
         self.model = mjx.put_model(self.mj_model)
         self.chain = arm.arm_chain(self.mj_model)
         self.index = self.info.arm
@@ -156,6 +220,7 @@ class PushEnv:
             "max_force": zero,
             "unstable": _unstable(data, self.config.max_speed),
             "speed_ratio": zero,
+            "touched": jnp.zeros(self.info.num_objects + 1, bool),
         }
         obs = {"part_pos": data.geom_xpos[self.info.object_geoms]}  # (parts,) geom centres
         return State(data, params, obs, zero, metrics["unstable"], metrics, {"steps": jnp.asarray(steps)})
@@ -175,34 +240,71 @@ class PushEnv:
 
     # -- push execution ---------------------------------------------------------------------
     def _execute(self, model: mjx.Model, data: mjx.Data, path: arm.PushPath):
-        """Simulates descend, push, retract and settle along the joint waypoints of `path`."""
+        """Simulates descend, push, retract and settle along the joint waypoints of `path`.
+
+        The joint target follows the waypoints in time (descend, free travel, contact travel);
+        with `max_lead` it leads the measured joints by at most that much (a force-limited,
+        compliant approach: the actuator's force is bounded by kp * max_lead). The force is the
+        tared F/T reading, low-passed with `force_filter`; above `force_limit` the push stops: the
+        target holds where it was (or, with `retreat`, goes back to the push's start) until the
+        retract.
+        """
         cfg = self.config
-        n_descend, n_push, n_retract, n_settle = cfg.phase_steps()
+        n_descend, _, n_retract, n_settle = cfg.phase_steps()
+        n_pre, n_contact = cfg.push_steps()
+        n_push = n_pre + n_contact
         total = n_descend + n_push + n_retract + n_settle
         way = path.waypoints  # (W, 7): above, start, along...
         segments = way.shape[0] - 2
         dt = cfg.timestep
         idx = self.index
+        rod, geom_object = idx.rod_geom, jnp.asarray(self.info.geom_object)
+        objects = self.info.num_objects + 1
+        alpha = dt / (cfg.force_filter + dt)
         data = arm.set_arm(data, way[0], idx)
         data = mjx.forward(model, data)
         tare = data.sensordata[idx.force_adr : idx.force_adr + 3]
 
+        def progress_at(t):
+            """Waypoint progress in [0, segments] at push step t (from the descend's end)."""
+            steps = t - n_descend + 1
+            if n_pre == 0:  # one speed: the original timing
+                return jnp.clip(steps / n_push, 0.0, 1.0) * segments
+            pre, push = cfg.pre_distance, cfg.push_distance
+            s = (
+                jnp.clip(steps / n_pre, 0.0, 1.0) * pre
+                + jnp.clip((steps - n_pre) / n_contact, 0.0, 1.0) * push
+            )
+            return s / (pre + push) * segments
+
         def target_at(t, stopped, held):
             s_descend = jnp.clip((t + 1) / n_descend, 0.0, 1.0)
             descend = way[0] + s_descend * (way[1] - way[0])
-            progress = jnp.clip((t - n_descend + 1) / n_push, 0.0, 1.0) * segments
+            progress = progress_at(t)
             k = jnp.clip(jnp.floor(progress).astype(jnp.int32), 0, segments - 1)
             push = way[1 + k] + (progress - k) * (way[2 + k] - way[1 + k])
             moving = jnp.where(t < n_descend, descend, push)
             return jnp.where(stopped, held, moving)
 
+        def touching(d):
+            """(objects,) bool: the rod is in contact with each object (0: the table) now."""
+            con = d._impl.contact  # MJX keeps the contacts in its JAX implementation's fields
+            g0, g1 = con.geom[:, 0], con.geom[:, 1]
+            on_rod = ((g0 == rod) | (g1 == rod)) & (con.dist < 0)
+            other = geom_object[jnp.where(g0 == rod, g1, g0)]
+            hit = jax.nn.one_hot(jnp.where(on_rod & (other >= 0), other, objects), objects + 1)
+            return jnp.any(hit[:, :objects] > 0, axis=0)
+
         def body(carry, t):
-            d, stopped, held, retract_from, max_force, previous = carry
+            d, stopped, held, retract_from, max_force, previous, filtered, touched = carry
             in_motion = t < n_descend + n_push
             wanted = target_at(t, stopped, held)
             s_retract = jnp.clip((t - n_descend - n_push + 1) / n_retract, 0.0, 1.0)
             retract = retract_from + s_retract * (way[0] - retract_from)
             target = jnp.where(in_motion, wanted, retract)
+            if cfg.max_lead is not None:
+                q = d.qpos[idx.qpos]
+                target = q + jnp.clip(target - q, -cfg.max_lead, cfg.max_lead)
             # Joint speed limits: the commanded step may not exceed them (ratio reported).
             speed_ratio = jnp.max(
                 jnp.abs(target - previous) / (jnp.asarray(arm.SPEED_LIMITS, target.dtype) * dt)
@@ -210,23 +312,26 @@ class PushEnv:
             d = d.replace(ctrl=d.ctrl.at[:7].set(target))
             d = mjx.step(model, d)
             force = jnp.linalg.norm(d.sensordata[idx.force_adr : idx.force_adr + 3] - tare)
-            over = in_motion & (force > cfg.force_limit)
+            filtered = force if cfg.force_filter == 0 else filtered + alpha * (force - filtered)
+            over = in_motion & (filtered > cfg.force_limit)
             newly = over & ~stopped
-            held = jnp.where(newly, wanted, held)
+            held = jnp.where(newly, way[1] if cfg.retreat else wanted, held)
             stopped = stopped | over
             retract_from = jnp.where(in_motion, jnp.where(stopped, held, wanted), retract_from)
             max_force = jnp.maximum(max_force, jnp.where(in_motion, force, 0.0))
-            return (d, stopped, held, retract_from, max_force, target), (
-                speed_ratio,
-                _unstable(d, cfg.max_speed),
-            )
+            touched = touched | (touching(d) & in_motion)
+            carry = (d, stopped, held, retract_from, max_force, target, filtered, touched)
+            return carry, (speed_ratio, _unstable(d, cfg.max_speed))
 
-        carry = (data, jnp.zeros((), bool), way[0], way[0], jnp.zeros((), jnp.float32), way[0])
-        (data, stopped, _, _, max_force, _), (ratio, unstable) = jax.lax.scan(body, carry, jnp.arange(total))
+        zero = jnp.zeros((), jnp.float32)
+        carry = (data, jnp.zeros((), bool), way[0], way[0], zero, way[0], zero, jnp.zeros(objects, bool))
+        carry, (ratio, unstable) = jax.lax.scan(body, carry, jnp.arange(total))
+        data, stopped, max_force, touched = carry[0], carry[1], carry[4], carry[7]
         metrics = {
             "stopped": stopped,
             "max_force": max_force,
             "unstable": jnp.any(unstable),
             "speed_ratio": jnp.max(ratio),
+            "touched": touched,
         }
         return data, metrics

@@ -30,11 +30,14 @@ import jax
 import jax.numpy as jnp
 
 from miil_jax import episode, model, planner
-from miil_jax.perception import Push
+from miil_jax.perception import REJECTIONS, Cloud, Push
 from sims.physics import arm, camera
 from sims.physics.env import PushEnv, State
 
-__all__ = ["Carry", "LoopConfig", "Record", "candidate_pushes", "make_loop", "segment_truth"]
+__all__ = ["REJECTIONS", "Carry", "LoopConfig", "Record", "candidate_pushes", "make_loop", "segment_truth"]
+
+# Why a candidate push was rejected (`Record.reason`): perception's reasons, then the arm's.
+REJECTIONS = (*REJECTIONS, "unreachable")
 
 
 class LoopConfig(NamedTuple):
@@ -55,6 +58,7 @@ class Carry(NamedTuple):
     anchor_body: jax.Array  # (K,) int32 body carrying each segment (truth mode)
     anchor_local: jax.Array  # (K, 3) segment centre in that body's frame
     normal_local: jax.Array  # (K, 3) segment normal in that body's frame
+    cloud: Cloud  # the latest observation (pushes are aimed from it)
     key: jax.Array
 
 
@@ -67,6 +71,7 @@ class Record(NamedTuple):
     displacement_truth: jax.Array  # (K,) m, displacement of the segment's point of its part
     reliable: jax.Array  # (K,) bool, enough points before and after (truth mode: all True)
     feasible: jax.Array  # (K,) bool
+    reason: jax.Array  # (K,) int32 why each push was rejected (index into REJECTIONS; 0: feasible)
     action: jax.Array  # (6,)
     stopped: jax.Array  # () bool: the force limit stopped the push
     unstable: jax.Array  # () bool: NaN or exploding state in this trial so far
@@ -106,14 +111,16 @@ def segment_truth(env: PushEnv, cfg: LoopConfig, images, obs, labels):
     return g, evaluated, part
 
 
-def candidate_pushes(env: PushEnv, cfg: LoopConfig, ep: episode.Episode) -> tuple[Push, jax.Array]:
-    """The push of every segment and its (K,) feasibility: inside the workspace and IK-reachable
-    (every waypoint: approach, start and along the push)."""
+def candidate_pushes(env: PushEnv, cfg: LoopConfig, ep: episode.Episode, cloud: Cloud) -> Push:
+    """The push of every segment (`episode.candidates`, aimed from `cloud` when `cfg.episode.aim`
+    is set) with the arm's check added: every waypoint (approach, start, along) IK-reachable.
+    `Push.reason` indexes this module's `REJECTIONS`."""
     push = episode.candidates(
-        cfg.episode, ep, length=env.config.push_distance, approach=env.config.pre_distance
+        cfg.episode, ep, length=env.config.push_distance, approach=env.config.pre_distance, cloud=cloud
     )
     reachable = jax.vmap(lambda c, d: env.plan(c, d).reached)(push.contact, push.direction)
-    return push, push.feasible & reachable
+    reason = jnp.where((push.reason == 0) & ~reachable, REJECTIONS.index("unreachable"), push.reason)
+    return push._replace(feasible=reason == 0, reason=reason)
 
 
 def make_loop(env: PushEnv, cfg: LoopConfig):
@@ -143,7 +150,7 @@ def make_loop(env: PushEnv, cfg: LoopConfig):
         xpos, xmat = body_frames(state)
         local = jnp.einsum("kji,kj->ki", xmat[body], seg.centers - xpos[body])
         normal_local = jnp.einsum("kji,kj->ki", xmat[body], seg.normals)
-        carry = Carry(state, ep, g, evaluated & seg.reliable, body, local, normal_local, k_loop)
+        carry = Carry(state, ep, g, evaluated & seg.reliable, body, local, normal_local, obs.cloud, k_loop)
         return (carry, images, obs) if with_observation else carry
 
     def error(carry):
@@ -152,7 +159,8 @@ def make_loop(env: PushEnv, cfg: LoopConfig):
 
     def act(carry: Carry, informed):
         key, k_choose, k_obs, k_flip = jax.random.split(carry.key, 4)
-        push, feasible = candidate_pushes(env, cfg, carry.episode)
+        push = candidate_pushes(env, cfg, carry.episode, carry.cloud)
+        feasible = push.feasible
         # If nothing is feasible (all segments lost), push any segment: the arm's IK then reports
         # the push as not reached and nothing moves; the trial goes on with an uninformative action.
         feasible = jnp.where(jnp.any(feasible), feasible, jnp.ones_like(feasible))
@@ -177,11 +185,16 @@ def make_loop(env: PushEnv, cfg: LoopConfig):
             seg = carry.episode.segmentation._replace(centers=world, normals=normals)
             ep = episode.learn(carry.episode, pushed, moved, seg)
             displacement, reliable = displacement_truth, jnp.ones_like(moved)
+            # The next pushes are aimed from a new view of the scene (not needed otherwise).
+            cloud = (
+                carry.cloud if cfg.episode.aim is None else _observe(env, cfg, state, poses, k_obs)[1].cloud
+            )
         else:
             _, obs = _observe(env, cfg, state, poses, k_obs)
             ep, seen = episode.update(cfg.episode, carry.episode, pushed, obs)
             moved, displacement, reliable = seen.moved, seen.displacement, seen.reliable
-        carry = carry._replace(state=state, episode=ep, key=key)
+            cloud = obs.cloud
+        carry = carry._replace(state=state, episode=ep, cloud=cloud, key=key)
         record = Record(
             error=error(carry),
             pushed=pushed,
@@ -191,6 +204,7 @@ def make_loop(env: PushEnv, cfg: LoopConfig):
             displacement_truth=displacement_truth,
             reliable=reliable,
             feasible=feasible,
+            reason=push.reason,
             action=action,
             stopped=state.metrics["stopped"],
             unstable=state.metrics["unstable"],
