@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from sims import abstract
-from studies import curves, options, report
+from studies import curves, options, outputs, report
 
 __all__ = ["add_arguments", "config_from_args", "run"]
 
@@ -45,6 +45,37 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     options.add_success_weighted(parser)
 
+    defaults = abstract.StudyConfig._field_defaults
+    parser.add_argument(
+        "--init-theta",
+        type=_four_probabilities,
+        default=defaults["init_theta"],
+        metavar="T00,T01,T10,T11",
+        help="the model's starting theta[h, c] (EM restarts from it after each action): "
+        "h = 0 different objects, 1 same object; c = 0 one of the pair pushed, 1 neither",
+    )
+    parser.add_argument(
+        "--init-pi", type=float, default=defaults["init_pi"], help="the model's starting pi = P(same object)"
+    )
+    parser.add_argument(
+        "--prior-strength",
+        type=float,
+        default=defaults["prior_strength"],
+        help="with --map-prior: scale of em.default_prior()'s pseudo-counts above 1 "
+        "(0: flat, 2: twice as strong)",
+    )
+
+
+def _four_probabilities(text: str) -> tuple[float, float, float, float]:
+    """``"a,b,c,d"`` -> four floats (``--init-theta``)."""
+    try:
+        values = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 4:
+        raise argparse.ArgumentTypeError(f"expected four numbers T00,T01,T10,T11; got {text!r}")
+    return values
+
 
 def config_from_args(args: argparse.Namespace) -> abstract.StudyConfig:
     return abstract.StudyConfig(
@@ -61,18 +92,37 @@ def config_from_args(args: argparse.Namespace) -> abstract.StudyConfig:
         stuck=args.stuck,
         stuck_by=args.stuck_by,
         success_weighted=args.success_weighted,
+        init_theta=tuple(args.init_theta),
+        init_pi=args.init_pi,
+        prior_strength=args.prior_strength,
     )
 
 
 def run(args: argparse.Namespace) -> dict:
-    """Runs the study and writes its outputs to ``args.out``; returns the summary."""
+    """Runs the study and writes its outputs to ``args.out`` (all or nothing, ``studies.outputs``);
+    returns the summary."""
     cfg = config_from_args(args)
     abstract.validate_config(cfg)
-    result = abstract.run_study(cfg, progress=not args.no_progress)
+    with outputs.output_dir(args.out, args.overwrite) as work:
+        result = abstract.run_cells([cfg], progress=not args.no_progress, timings=_Phases())[0]
+        return _write(work, cfg, result)  # phase "write" is in report.write_study_outputs
+
+
+class _Phases(dict):
+    """``run_cells``' timings dict, which marks the phases (``outputs.phase``) as they end: its
+    ``setup`` seconds are stored when compiling starts, its ``compile`` seconds when running does."""
+
+    def __setitem__(self, key, value):
+        super().__setitem__(key, value)
+        if key in ("setup", "compile"):
+            outputs.phase("compile" if key == "setup" else "run")
+
+
+def _write(work, cfg: abstract.StudyConfig, result: dict) -> dict:
     return report.write_study_outputs(
-        args.out,
+        work,
         result,
-        {"sim": "abstract", **cfg._asdict()},
+        {"sim": "abstract", **abstract.config_dict(cfg)},
         title=f"abstract simulation: {cfg.objects} objects, {cfg.segments} segments, flip {cfg.flip}"
         + (
             f", {cfg.stuck:.0%} {'objects' if cfg.stuck_by == 'object' else 'segments'} stuck"

@@ -6,9 +6,12 @@
     miil diagnose RESULTS [...]                     where a physics study's pushes went
     miil live --robot sim|ros [options]             the planner driving an arm, one push at a time
     miil bridge [--host --port]                     the simulated PA-10 served over rosbridge
+    miil sweep CONFIG.toml --out DIR [--ray auto]   many abstract studies into one DuckDB file
 
 Each command writes its results (CSV, NPZ, JSON, PNG) to ``--out`` and prints the
-summary's headline to standard output.
+summary's headline to standard output. ``--out`` appears complete or not at all: the results are
+written to a hidden folder beside it and renamed into place at the end; an existing non-empty
+``--out`` needs ``--overwrite`` (``studies.outputs``). Ctrl-C exits with code 130.
 """
 
 from __future__ import annotations
@@ -18,13 +21,16 @@ import json
 import sys
 import time
 
+from studies import options, outputs
+
 __all__ = ["main"]
 
 # Command -> module of `studies`. Imported when the command runs (the physics ones need MuJoCo,
 # which a user of the abstract study may not have installed); the import contract in
 # pyproject.toml still sees these dependencies, since they are plain imports in `_module`.
 SIMS = ("abstract", "physics")
-COMMANDS = ("validate", "view", "diagnose", "live", "bridge")
+COMMANDS = ("validate", "view", "diagnose", "live", "bridge", "sweep")
+WRITERS = ("study", "validate", "view")  # commands whose --out is written all or nothing
 
 
 def _module(name: str):
@@ -66,9 +72,9 @@ def _study_parser(sim: str) -> argparse.ArgumentParser:
     parser.add_argument("--actions", type=int, default=30, help="pushes per trial")
     parser.add_argument("--objects", type=int, default=8, help="objects per scene")
     parser.add_argument("--segments", type=int, default=60, help="segments per scene (K)")
-    parser.add_argument("--flip", type=float, default=0.1, help="probability that an observed bit is flipped")
+    options.add_flip(parser, extra="; physics: used only with --movement truth" if sim == "physics" else "")
     parser.add_argument("--seed", type=int, default=0, help="random seed (scenes, noise, tie-breaking)")
-    parser.add_argument("--out", default=f"results/study-{sim}", help="output folder")
+    options.add_out(parser, f"results/study-{sim}")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     _module(sim).add_arguments(parser)
     return parser
@@ -105,6 +111,10 @@ def main(argv: list[str] | None = None) -> int:
         from studies import bridge
 
         return bridge.main(rest)
+    if command == "sweep":  # many studies, each cell parsed by the study's parser (docs/sweeps.md)
+        from studies import sweep
+
+        return sweep.main(rest, _study_parser)
     if command == "study":
         pre = argparse.ArgumentParser(add_help=False)
         pre.add_argument("--sim", choices=sorted(SIMS), default="abstract")
@@ -121,15 +131,34 @@ def main(argv: list[str] | None = None) -> int:
         module.add_arguments(parser)
     args = parser.parse_args(rest)
     start = time.perf_counter()
-    try:
-        summary = module.run(args)
-    except ValueError as e:
-        parser.error(str(e))
+    if command not in WRITERS:
+        try:
+            summary = module.run(args)
+        except ValueError as e:
+            parser.error(str(e))
+    else:
+        try:
+            with outputs.interruptible():
+                summary = module.run(args)
+        except ValueError as e:
+            parser.error(str(e))
+        except KeyboardInterrupt:
+            print(f"\n{parser.prog}: interrupted; {_left_in(args.out)}", file=sys.stderr)
+            return 130
     if isinstance(summary, dict):
         _print_headline(summary, args.out, time.perf_counter() - start)
         if getattr(args, "json", False):
-            print(json.dumps(summary, indent=2))
+            print(json.dumps(summary, indent=2, allow_nan=False))
     return 0
+
+
+def _left_in(out: str) -> str:
+    """What an interrupted command left: nothing half-written, maybe a checkpoint to resume."""
+    partial = outputs.partial_dir(out)
+    manifest = outputs.read_checkpoint_manifest(partial / outputs.CHECKPOINT)
+    if manifest is None:
+        return f"nothing half-written to {out}"
+    return f"nothing half-written to {out}; {partial} holds a checkpoint (--resume continues)"
 
 
 if __name__ == "__main__":

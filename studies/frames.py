@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from studies import outputs
+
 __all__ = ["write_frames"]
 
 
@@ -54,7 +56,8 @@ def write_frames(out: Path, frames, count: int) -> list[str]:
         ax.set_title(f"after {a} actions" if a else "initial segments", fontsize=9)
         name = f"frame_{a:02d}.png"
         fig.tight_layout()
-        fig.savefig(out / name)
+        with outputs.atomic_path(Path(out) / name) as tmp:
+            fig.savefig(tmp)
         plt.close(fig)
         names.append(name)
     return names

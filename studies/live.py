@@ -36,7 +36,7 @@ import numpy as np
 
 from miil_jax import episode, model, planner
 from miil_jax.perception import Segmentation
-from studies import live_pictures, options
+from studies import live_pictures, options, outputs
 
 __all__ = ["VIEWS", "SessionLog", "Steps", "add_arguments", "run", "views_of"]
 
@@ -70,13 +70,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 # ------------------------------------------------------------------------------------- the log
 def _jsonable(x):
+    """Plain JSON values (arrays to lists; NaN and infinities, which strict JSON lacks, to null)."""
     if isinstance(x, dict):
         return {k: _jsonable(v) for k, v in x.items()}
     if isinstance(x, list | tuple):
         return [_jsonable(v) for v in x]
-    if hasattr(x, "tolist"):
-        x = x.tolist()
-        return _jsonable(x) if isinstance(x, list) else x
+    if hasattr(x, "tolist"):  # arrays and numpy scalars (a numpy NaN too)
+        return _jsonable(x.tolist())
     if isinstance(x, float) and not np.isfinite(x):
         return None
     return x
@@ -113,14 +113,14 @@ class SessionLog:
         tmp = self.path.with_suffix(".jsonl.tmp")
         with open(tmp, "w") as f:
             for r in records:
-                f.write(json.dumps(r) + "\n")
+                f.write(json.dumps(_jsonable(r), allow_nan=False) + "\n")
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, self.path)
 
     def append(self, record: dict) -> None:
         with open(self.path, "a") as f:
-            f.write(json.dumps(_jsonable(record)) + "\n")
+            f.write(json.dumps(_jsonable(record), allow_nan=False) + "\n")
             f.flush()
             os.fsync(f.fileno())
 
@@ -263,7 +263,7 @@ def run(args: argparse.Namespace) -> dict:
         live_pictures.write_curve(out, errors)
     if recorder:
         recorder.close()
-    (out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=1) + "\n")
+    outputs.write_json(out / "summary.json", _jsonable(summary), indent=1)
     return summary
 
 
@@ -305,7 +305,7 @@ def _session(args, robot, driver, steps, cfg, key, log, records, recorder, setti
         if truth is not None:
             begin["error"] = _error(ep, truth)
         log.append(begin)
-        records = [json.loads(json.dumps(_jsonable(begin)))]
+        records = [json.loads(json.dumps(_jsonable(begin), allow_nan=False))]
         if recorder:
             recorder.step(0, obs, ep, None, None, None)
     else:

@@ -12,23 +12,31 @@ physics.json (timings, failures, stopped pushes, `studies.physics_metrics`), and
 the first informed trial (`studies.frames`).
 
 `--flip` is used only with `--movement truth`, as the probability of flipping each observed bit.
+
+The outputs appear in `--out` complete or not at all (`studies.outputs`): the study works in
+`.OUT.partial` beside it and saves a checkpoint there (`checkpoint/`: the loop state and the
+records so far) every `--checkpoint-every` actions and after every chunk of scenes; an interrupted
+run keeps that folder, and `--resume` continues from its last checkpoint with the same results as
+an uninterrupted run (the options must be the same).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import functools
 import json
 import sys
 import time
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from miil_jax import episode
+from miil_jax.perception import Aim
 from sims.physics import batch, camera, env, loop
-from studies import curves, frames, options, physics_metrics, report
+from studies import curves, frames, options, outputs, physics_metrics, report
 
 __all__ = ["add_arguments", "configs", "run", "ttest_pair"]
 
@@ -58,6 +66,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--frames", type=int, default=3, help="PNG frames of the first informed trial")
     options.add_success_weighted(parser)
+    parser.add_argument(
+        "--push", choices=("careful", "legacy"), default="careful",
+        help="careful: the compliant, slow push aimed from the cloud (docs/physics.md, 'Pushes'); "
+        "legacy: the stiff 0.15 m/s push at the segment centre of the studies before it",
+    )  # fmt: skip
     defaults = env.EnvConfig()
     parser.add_argument(
         "--settle-time", type=float, default=defaults.settle_time,
@@ -72,21 +85,37 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="soft limit in seconds (0: none): no action starts that would run past it; the results "
         "then cover the actions done by every trial",
     )  # fmt: skip
+    parser.add_argument(
+        "--checkpoint-every", type=int, default=5,
+        help="save a checkpoint (in .OUT.partial beside --out) every N actions and after every chunk of "
+        "scenes (0: none)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--resume", action="store_true",
+        help="continue an interrupted run from its last checkpoint (same options; same results as "
+        "an uninterrupted run)",
+    )  # fmt: skip
 
 
 def configs(args):
     if args.settle_time < 0 or args.retract_time < 0 or args.time_limit < 0:
         raise ValueError("--settle-time, --retract-time and --time-limit must be >= 0")
+    legacy = getattr(args, "push", "careful") == "legacy"
     env_cfg = env.default_config(
-        objects=args.objects, settle_time=args.settle_time, retract_time=args.retract_time
-    )
+        objects=args.objects, settle_time=args.settle_time, retract_time=args.retract_time,
+        **(env.LEGACY_PUSH if legacy else {}),
+    )  # fmt: skip
     if args.width < 4 or args.height < 4:
         raise ValueError("--width and --height must be at least 4")
     if args.trials < 1 or args.actions < 1:
         raise ValueError("--trials and --actions must be at least 1")
+    if args.batch < 0 or args.checkpoint_every < 0 or args.frames < 0:
+        raise ValueError("--batch, --checkpoint-every and --frames must be >= 0")
     flip = args.flip if args.movement == "truth" else 0.0
     loop_cfg = loop.LoopConfig(
-        episode=episode.EpisodeConfig(segments=args.segments, success_weighted=args.success_weighted),
+        episode=episode.EpisodeConfig(
+            segments=args.segments, success_weighted=args.success_weighted, aim=None if legacy else Aim()
+        ),
         movement=args.movement, flip=flip, camera=camera.CameraConfig(width=args.width, height=args.height),
     )  # fmt: skip
     return env_cfg, loop_cfg
@@ -105,21 +134,67 @@ def ttest_pair(requested, actions: int) -> tuple[int, int]:
 
 
 def run(args: argparse.Namespace) -> dict:
-    """Runs the study and writes its outputs to `args.out`; returns the summary."""
+    """Runs (or with `args.resume` continues) the study and writes its outputs to `args.out`, all
+    or nothing (module docstring); returns the summary."""
     env_cfg, loop_cfg = configs(args)
     ttest = ttest_pair(args.ttest, args.actions)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    resume = getattr(args, "resume", False)
+    with outputs.output_dir(args.out, args.overwrite, resumable=True, resume=resume) as work:
+        return _run(args, env_cfg, loop_cfg, ttest, work)
+
+
+def checkpoint_config(args, env_cfg, loop_cfg) -> dict:
+    """What a checkpoint must have been made with for `--resume` to give the uninterrupted results."""
+    names = ("trials", "actions", "objects", "segments", "movement", "seed", "width", "height", "batch")
+    config = {n: getattr(args, n) for n in names}
+    config.update(env=dataclasses.asdict(env_cfg), loop=repr(loop_cfg), devices=len(jax.devices()))
+    return json.loads(json.dumps(config, allow_nan=False))  # as the manifest holds it
+
+
+def _push_env(env_cfg: env.EnvConfig) -> env.PushEnv:
+    """One PushEnv per configuration, so that a second run in the process reuses its compiled loop
+    (`sims.physics.batch` caches it per env object and loop config)."""
+    try:
+        return _cached_env(env_cfg)
+    except TypeError:  # a configuration that cannot be hashed
+        return env.PushEnv(env_cfg)
+
+
+_cached_env = functools.lru_cache(maxsize=2)(env.PushEnv)
+
+
+def _run(args, env_cfg, loop_cfg, ttest, out) -> dict:
     t_start = time.perf_counter()
-    env_obj = env.PushEnv(env_cfg)
+    checked = checkpoint_config(args, env_cfg, loop_cfg)
+    resume = None
+    if getattr(args, "resume", False):
+        arrays, manifest = outputs.read_checkpoint(out / outputs.CHECKPOINT)
+        theirs = manifest["config"]
+        differ = sorted(k for k in set(theirs) | set(checked) if theirs.get(k) != checked.get(k))
+        if differ:
+            there = ", ".join(f"{k}: {theirs.get(k)!r} there, {checked.get(k)!r} here" for k in differ)
+            raise ValueError(
+                f"--resume: the options differ from the interrupted run's ({there}); rerun with its "
+                "options, or without --resume and with --overwrite to discard it"
+            )
+        resume = (arrays, manifest["progress"])
+
+    def save(arrays, meta):
+        outputs.check_interrupt()  # a Ctrl-C that a callback swallowed stops the run here
+        outputs.write_checkpoint(out / outputs.CHECKPOINT, arrays, {"config": checked, "progress": meta})
+
+    env_obj = _push_env(env_cfg)
     keys = jax.random.split(jax.random.key(args.seed), args.trials)
     keys = jnp.concatenate([keys, keys])  # paired: the same scenes for both policies
     informed = jnp.arange(2 * args.trials) < args.trials
     timings = {}
+    outputs.phase("run")
     result = batch.run_batches(
         env_obj, loop_cfg, keys, informed, args.actions, batch=args.batch,
         progress=not args.no_progress, timings=timings, time_limit=args.time_limit or None,
+        save=save if args.checkpoint_every else None, checkpoint_every=args.checkpoint_every, resume=resume,
     )  # fmt: skip
+    outputs.phase("write")
     actions = timings["actions_done"]  # fewer than asked when --time-limit was reached
     if actions < 1:
         raise RuntimeError(f"--time-limit {args.time_limit} s was reached before the first action")
@@ -182,8 +257,16 @@ def run(args: argparse.Namespace) -> dict:
         "devices": [str(d) for d in jax.devices()],
         "frames": pngs,
     }
-    with open(out / "physics.json", "w") as f:
-        json.dump(physics, f, indent=2)
+    physics["resumed"] = resume is not None
+    _nulls(physics["movement_vs_truth"], "NaN displacements (unstable physics) in every segment counted")
+    outputs.write_json(out / "physics.json", physics)
     keys = ("pairs_dropped", "wall_s", "simulated_steps_per_s", "movement_vs_truth")
     summary["physics"] = {k: physics[k] for k in keys}
     return summary
+
+
+def _nulls(d: dict, why: str) -> None:
+    """Replaces each non-finite float of `d` by null with `why` beside it (strict JSON)."""
+    for k, v in list(d.items()):
+        if isinstance(v, float) and outputs.finite_or_null(v) is None:
+            d[k], d[f"{k}_why"] = None, why

@@ -8,40 +8,40 @@ which saw the same scenes and noise.
 from __future__ import annotations
 
 import csv
-import json
-import math
+import io
 from pathlib import Path
 
 import numpy as np
 from scipy import stats
 
 from miil_jax.planner import POLICIES
+from studies import outputs
 
 __all__ = ["actions_to_match", "paired_ttest", "plot_curves", "summarise", "write_study_outputs"]
-
-
-def _finite(x):
-    """A JSON-safe float (NaN and infinities become None)."""
-    x = float(x)
-    return x if math.isfinite(x) else None
 
 
 def paired_ttest(informed: np.ndarray, random: np.ndarray) -> dict:
     """Paired two-tailed t-test of ``informed - random`` over trials.
 
     Returns ``t``, ``p``, ``df``, ``mean_difference`` (negative: informed lower) and
-    ``n``. ``t`` and ``p`` are None when every difference is the same (no variance).
+    ``n``. ``t`` and ``p`` are None, with the reason in ``why``, when there are fewer than two
+    trials or every difference is the same (no variance).
     """
     diff = np.asarray(informed, float) - np.asarray(random, float)
     n = diff.size
+    out = {"t": None, "p": None, "df": n - 1, "mean_difference": outputs.finite_or_null(diff.mean()), "n": n}
     if n < 2:
-        return {"t": None, "p": None, "df": n - 1, "mean_difference": _finite(diff.mean()), "n": n}
-    if np.allclose(diff, diff[0]):
-        t = p = None
+        out["why"] = "fewer than 2 trials"
+    elif np.allclose(diff, diff[0]):
+        out["why"] = "every paired difference is the same: no variance"
     else:
         res = stats.ttest_rel(informed, random)
-        t, p = _finite(res.statistic), _finite(res.pvalue)
-    return {"t": t, "p": p, "df": n - 1, "mean_difference": _finite(diff.mean()), "n": n}
+        out.update(t=outputs.finite_or_null(res.statistic), p=outputs.finite_or_null(res.pvalue))
+        if out["t"] is None or out["p"] is None:
+            out["why"] = "the t statistic is not finite"
+    if out["mean_difference"] is None:
+        out["mean_difference_why"] = "a non-finite error in some trial"
+    return out
 
 
 def actions_to_match(informed_mean: np.ndarray, random_mean: np.ndarray) -> list:
@@ -87,18 +87,23 @@ def summarise(errors: dict, config: dict, ttest_actions: tuple[int, int] = (8, 6
         for a in range(1, num_actions + 1)
     ]
     lower = [a for a in range(1, num_actions + 1) if mean["informed"][a] < mean["random"][a]]
-    return {
+    summary = {
         "config": config,
         "trials": trials,
         "actions": num_actions,
-        "mean_error": {p: [_finite(x) for x in mean[p]] for p in POLICIES},
-        "standard_error": {p: [_finite(x) for x in se[p]] for p in POLICIES},
+        "mean_error": {p: [outputs.finite_or_null(x) for x in mean[p]] for p in POLICIES},
+        "standard_error": {p: [outputs.finite_or_null(x) for x in se[p]] for p in POLICIES},
         "paired_ttest": headline,
         "paired_ttest_equal_actions": equal,
         "random_actions_to_match_informed": actions_to_match(mean["informed"], mean["random"]),
         "informed_lower_at_actions": lower,
-        "final_error": {p: _finite(mean[p][-1]) for p in POLICIES},
+        "final_error": {p: outputs.finite_or_null(mean[p][-1]) for p in POLICIES},
     }
+    for key in ("mean_error", "standard_error", "final_error"):
+        values = summary[key].values()
+        if any(v is None or (isinstance(v, list) and None in v) for v in values):
+            summary[f"{key}_why"] = "null: a non-finite error (NaN or infinite) in some trial"
+    return summary
 
 
 def plot_curves(errors: dict, path: Path, title: str) -> None:
@@ -139,26 +144,34 @@ def write_study_outputs(
     ttest_actions: tuple[int, int] = (8, 6),
     extra_arrays: dict | None = None,
 ) -> dict:
-    """Writes ``curves.csv``, ``curves.npz``, ``summary.json`` and ``errors.png`` to ``out_dir``.
+    """Writes ``curves.csv``, ``curves.npz``, ``summary.json`` and ``errors.png`` to ``out_dir``
+    (each atomically; ``out_dir`` is a command's work folder, ``studies.outputs``).
 
     Returns the summary dict.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     summary = summarise(errors, config, ttest_actions)
-    with open(out / "curves.csv", "w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(["actions"] + [f"{p}_{s}" for p in POLICIES for s in ("mean", "se")])
-        for a in range(errors["informed"].shape[1]):
-            row = [a]
-            for p in POLICIES:
-                row += [f"{summary['mean_error'][p][a]:.8g}", f"{summary['standard_error'][p][a]:.8g}"]
-            writer.writerow(row)
+    text = io.StringIO(newline="")
+    writer = csv.writer(text)
+    writer.writerow(["actions"] + [f"{p}_{s}" for p in POLICIES for s in ("mean", "se")])
+    for a in range(errors["informed"].shape[1]):
+        row = [a]
+        for p in POLICIES:
+            row += [_csv_float(summary["mean_error"][p][a]), _csv_float(summary["standard_error"][p][a])]
+        writer.writerow(row)
+    outputs.write_text(out / "curves.csv", text.getvalue())
     arrays = {p: np.asarray(errors[p]) for p in POLICIES}
     arrays.update(extra_arrays or {})
-    np.savez_compressed(out / "curves.npz", **arrays)
+    with outputs.atomic_path(out / "curves.npz") as tmp:
+        np.savez_compressed(tmp, **arrays)
+    outputs.phase("write")  # test hook: between files, the work folder half-written
     summary["files"] = ["curves.csv", "curves.npz", "summary.json", "errors.png"]
-    with open(out / "summary.json", "w") as f:
-        json.dump(summary, f, indent=2)
-    plot_curves(errors, out / "errors.png", title)
+    outputs.write_json(out / "summary.json", summary)
+    with outputs.atomic_path(out / "errors.png") as tmp:
+        plot_curves(errors, tmp, title)
     return summary
+
+
+def _csv_float(x) -> str:
+    return "nan" if x is None else f"{x:.8g}"

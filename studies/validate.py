@@ -20,16 +20,17 @@ with the exact ones, and the regret ``max IG* - IG*[choice]``; the average error
 against the ground truth of the approximate and of the exact marginals; the exact
 probability of the true partition and whether it is the MAP.
 
-Outputs in ``--out``: ``validate.csv`` (one row per k, trial, planner, step),
-``summary.json`` (also returned), ``marginal_error.png``, ``regret.png``,
-``error_curves.png``.
+Outputs in ``--out`` (all or nothing, ``studies.outputs``): ``validate.csv`` (one row per k,
+trial, planner, step), ``summary.json`` (also returned; strict JSON: a mean that is undefined in
+every state, such as the Spearman correlation of the random score, is null with a ``NAME_why``
+beside it), ``marginal_error.png``, ``regret.png``, ``error_curves.png``.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
-import json
+import io
 import os
 import sys
 import time
@@ -44,6 +45,7 @@ from tqdm import tqdm
 from miil_jax import em, exact, infogain, model, planner
 from miil_jax.exact_enum import MAX_K, edge_index, partition_chunks
 from sims.abstract import sample_scene, simulate_push
+from studies import options, outputs
 
 __all__ = ["SCORES", "add_arguments", "cheap_scores", "run", "summarise"]
 
@@ -58,10 +60,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--trials", type=int, default=20, help="scenes per k (paired across planners)")
     parser.add_argument("--actions", type=int, default=12, help="pushes per trial")
     parser.add_argument("--objects", type=int, default=0, help="objects per scene (0: max(2, k // 2))")
-    parser.add_argument("--flip", type=float, default=0.1, help="probability of flipping each observed bit")
+    options.add_flip(parser)
     parser.add_argument("--fit", choices=("fixed", "em"), default="fixed", help="parameters: fixed or EM")
     parser.add_argument("--seed", type=int, default=0, help="base PRNG seed")
-    parser.add_argument("--out", default="results/validate", help="output directory")
+    options.add_out(parser, "results/validate")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
 
@@ -74,8 +76,8 @@ def _check_args(args) -> None:
     for name in ("trials", "actions"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name} must be >= 1; got {getattr(args, name)}")
-    if not 0 <= args.flip < 0.5:
-        raise ValueError(f"--flip must lie in [0, 0.5); got {args.flip}")
+    if not 0 <= args.flip <= options.FLIP_MAX:
+        raise ValueError(f"--flip must lie in [0, {options.FLIP_MAX}]; got {args.flip}")
     if args.objects < 0 or args.objects > args.min_k:
         raise ValueError(f"--objects must be in [0, --min-k]; got {args.objects}")
 
@@ -208,6 +210,25 @@ def _mean(rows, key):
     return float(v.mean()) if v.size else float("nan")
 
 
+_UNDEFINED = "undefined in every state averaged"
+_WHY = {  # why a mean over states can be undefined (null in summary.json)
+    "spearman_random": "the random score ranks nothing: no rank correlation",
+    "spearman": "constant scores (or constant exact gains) in every state: rank correlation undefined",
+}
+
+
+def _put(entry: dict, name: str, value, why: str = _UNDEFINED) -> None:
+    """``entry[name] = value``, or null with the reason in ``entry[name + "_why"]`` when it is not
+    finite (strict JSON, ``studies.outputs``)."""
+    entry[name] = outputs.finite_or_null(value)
+    if entry[name] is None:
+        entry[f"{name}_why"] = why
+
+
+def _why(stat: str, score: str) -> str:
+    return _WHY.get(f"{stat}_{score}", _WHY.get(stat, _UNDEFINED))
+
+
 def summarise(rows, args) -> dict:
     """Per k and per action means (approximate planner's states unless named), plus overall verdicts."""
     out = {
@@ -235,12 +256,13 @@ def summarise(rows, args) -> dict:
             }
             for name in SCORES:
                 for stat in ("regret", "top1", "spearman"):
-                    entry[f"{stat}_{name}"] = _mean(ra, f"{stat}_{name}")
+                    _put(entry, f"{stat}_{name}", _mean(ra, f"{stat}_{name}"), _why(stat, name))
             steps.append(entry)
         acted = [r for r in rk if r["step"] >= 1]
-        overall = {
-            name: {s: _mean(acted, f"{s}_{name}") for s in ("regret", "top1", "spearman")} for name in SCORES
-        }
+        overall = {name: {} for name in SCORES}
+        for name in SCORES:
+            for stat in ("regret", "top1", "spearman"):
+                _put(overall[name], stat, _mean(acted, f"{stat}_{name}"), _why(stat, name))
         cheap = [n for n in SCORES if n != "random"]
         final = args.actions
         ea = np.array([r["err_approx_q"] for r in rk if r["step"] == final and r["planner"] == "approx"])
@@ -251,7 +273,7 @@ def summarise(rows, args) -> dict:
             "objects": rk[0]["objects"],
             "per_action": steps,
             "overall": overall,
-            "lowest_regret_cheap_score": min(cheap, key=lambda n: overall[n]["regret"]),
+            "lowest_regret_cheap_score": min(cheap, key=lambda n: _or_inf(overall[n]["regret"])),
             "mean_best_exact_gain": _mean(acted, "best_exact_gain"),
             "marg_mean_abs_all_states": _mean(rk, "marg_mean_abs"),
             "marg_max_abs_all_states": float(max(r["marg_max_abs"] for r in rk)),
@@ -266,6 +288,10 @@ def summarise(rows, args) -> dict:
         }
     out["per_k"] = per_k
     return out
+
+
+def _or_inf(x):
+    return float("inf") if x is None else x
 
 
 def _figures(summary, out_dir):
@@ -302,34 +328,37 @@ def _figures(summary, out_dir):
         ax.set_ylabel(ylabel)
         ax.legend(fontsize=6, ncol=2)
         fig.tight_layout()
-        fig.savefig(os.path.join(out_dir, fname), dpi=120)
+        with outputs.atomic_path(os.path.join(out_dir, fname)) as tmp:
+            fig.savefig(tmp, dpi=120)
         plt.close(fig)
 
 
 def run(args: argparse.Namespace) -> dict:
     """Runs the study, writes CSV, ``summary.json`` and figures to ``args.out``; returns the summary."""
     _check_args(args)
-    os.makedirs(args.out, exist_ok=True)
-    ks = list(range(args.min_k, args.max_k + 1))
-    start = time.perf_counter()
-    rows = []
-    with tqdm(
-        total=len(ks) * (args.actions + 1), disable=args.no_progress, desc="validate", unit="step"
-    ) as bar:
-        for k in ks:
-            bar.set_postfix(k=k)
-            rows.extend(_run_k(k, args, bar))
-    with open(os.path.join(args.out, "validate.csv"), "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+    with outputs.output_dir(args.out, getattr(args, "overwrite", False)) as work:
+        ks = list(range(args.min_k, args.max_k + 1))
+        start = time.perf_counter()
+        rows = []
+        outputs.phase("run")
+        with tqdm(
+            total=len(ks) * (args.actions + 1), disable=args.no_progress, desc="validate", unit="step"
+        ) as bar:
+            for k in ks:
+                bar.set_postfix(k=k)
+                rows.extend(_run_k(k, args, bar))
+        text = io.StringIO(newline="")
+        writer = csv.DictWriter(text, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
-    summary = summarise(rows, args)
-    summary["seconds"] = time.perf_counter() - start
-    with open(os.path.join(args.out, "summary.json"), "w") as f:
-        json.dump(summary, f, indent=1)
-    if not getattr(args, "no_figures", False):
-        _figures(summary, args.out)
-    return summary
+        outputs.write_text(work / "validate.csv", text.getvalue())
+        outputs.phase("write")
+        summary = summarise(rows, args)
+        summary["seconds"] = time.perf_counter() - start
+        outputs.write_json(work / "summary.json", summary, indent=1)
+        if not getattr(args, "no_figures", False):
+            _figures(summary, work)
+        return summary
 
 
 def main(argv=None) -> dict:

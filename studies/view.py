@@ -15,6 +15,7 @@ import numpy as np
 
 from miil_jax import episode
 from sims.physics import camera, env, loop
+from studies import options, outputs
 
 __all__ = ["add_arguments", "run"]
 
@@ -25,7 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="scene seed")
     parser.add_argument("--width", type=int, default=96, help="image width (pixels)")
     parser.add_argument("--height", type=int, default=72, help="image height (pixels)")
-    parser.add_argument("--out", default="results/view", help="output folder")
+    options.add_out(parser, "results/view")
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -36,12 +37,21 @@ def run(args: argparse.Namespace) -> dict:
 
     if args.width < 4 or args.height < 4:
         raise ValueError("--width and --height must be at least 4")
-    env_obj = env.PushEnv(env.default_config(objects=args.objects))
+    if args.segments < 2 or args.objects < 1:
+        raise ValueError("--segments must be at least 2 and --objects at least 1")
+    env_cfg = env.default_config(objects=args.objects)  # checks the options before any work
+    with outputs.output_dir(args.out, getattr(args, "overwrite", False)) as work:
+        return _render(args, env_cfg, work, plt)
+
+
+def _render(args, env_cfg, out: Path, plt) -> dict:
+    env_obj = env.PushEnv(env_cfg)
     cfg = loop.LoopConfig(
         episode=episode.EpisodeConfig(segments=args.segments),
         camera=camera.CameraConfig(width=args.width, height=args.height),
     )
     init, _, _ = loop.make_loop(env_obj, cfg)
+    outputs.phase("compile")
     carry, images, obs = jax.jit(lambda key: init(key, with_observation=True))(jax.random.key(args.seed))
     labels = np.asarray(carry.episode.segmentation.labels)
     row = np.asarray(obs.index).reshape(images.valid.shape)
@@ -61,13 +71,13 @@ def run(args: argparse.Namespace) -> dict:
             ax.imshow(img, interpolation="nearest")
             ax.set_title(f"view {v}: {title}", fontsize=8)
             ax.axis("off")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    outputs.phase("write")
     fig.tight_layout()
-    fig.savefig(out / "scene.png", dpi=100)
+    with outputs.atomic_path(out / "scene.png") as tmp:
+        fig.savefig(tmp, dpi=100)
     plt.close(fig)
     info = {
-        "png": str(out / "scene.png"),
+        "png": str(Path(args.out) / "scene.png"),
         "segments_valid": int(np.asarray(carry.episode.segmentation.valid).sum()),
         "segments_evaluated": int(np.asarray(carry.evaluated).sum()),
     }

@@ -165,6 +165,32 @@ def test_unstable_state_is_reported_per_scene(pushed):
     assert np.isfinite(end[0]).all()
 
 
+def test_the_rod_touched_the_pushed_object_and_not_a_distant_one(push_env, pushed):
+    start, _, after, hinged = pushed
+    info = push_env.info
+    touched = np.asarray(after.metrics["touched"][0])  # (objects + 1,): table, then the objects
+    assert touched.shape == (info.num_objects + 1,)
+    assert touched[hinged] and not touched[0]  # the rod never reaches the table (min_height)
+    centre = start[0, info.part_object == hinged].mean(0)
+    far = max(
+        range(1, info.num_objects + 1),
+        key=lambda o: np.linalg.norm(start[0, info.part_object == o][0] - centre),
+    )
+    assert not touched[far]
+
+
+def test_push_phases_and_config_checks():
+    legacy = env.default_config(**env.LEGACY_PUSH)
+    assert legacy.push_steps() == (0, 184)  # 11 cm at 0.15 m/s in 4 ms steps, one phase
+    cfg = env.default_config(pre_distance=0.03, approach_speed=0.15, push_distance=0.05, push_speed=0.05)
+    assert cfg.push_steps() == (50, 250)
+    assert cfg.phase_steps()[1] == 300
+    for bad in ({"push_speed": 0}, {"max_lead": -1.0}, {"force_filter": float("nan")}, {"cone": "round"},
+                {"contact_timeconst": 0.0}, {"rod_friction": -0.1}):  # fmt: skip
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            env.default_config(**bad)
+
+
 def _mj_scene(push_env, key):
     """The scene of `key` in plain MuJoCo (no MJX compile): model fields set, forward run."""
     params = jax.tree_util.tree_map(np.asarray, scene.randomize(key, push_env.mj_model, push_env.info))
@@ -429,3 +455,161 @@ def test_tiny_study_on_two_devices_in_chunks(tmp_path):
         physics = json.load(f)
     assert physics["chunk_scenes"] == 2 and len(physics["init_s"]) == 2
     assert len(physics["devices"]) == 2
+
+
+# ---------------------------------------------------------------------------------------------
+# Checkpoints and --resume (studies.outputs)
+
+
+@pytest.mark.slow
+def test_study_resumes_from_its_checkpoints_with_identical_results(tmp_path, monkeypatch):
+    """`--resume` from a checkpoint taken mid-chunk (after action 1 of 2) and from one taken at the
+    chunk's end writes what the uninterrupted run wrote (equal arrays), and a run interrupted while
+    writing keeps its checkpoint (exit code 130). The checkpoints are the uninterrupted run's own,
+    copied aside as it saves them, so that the test runs 3 actions in all; the options are those of
+    test_tiny_study_end_to_end, whose compiled loop is reused (cached per env and loop config).
+    Slow (3 MJX actions: about 4 minutes on a busy 2-core CPU); the default suite has the stand-in
+    loop's test_run_batches_resumes_from_every_checkpoint."""
+    import shutil
+
+    from studies import cli, frames, outputs
+
+    argv = "study --sim physics --trials 2 --actions 2 --segments 8 --width 16 --height 12 --frames 1"
+    argv = [*argv.split(), "--no-progress", "--checkpoint-every", "1"]
+    whole = tmp_path / "whole"
+    write, write_frames, saved = outputs.write_checkpoint, frames.write_frames, []
+
+    def write_and_copy(folder, arrays, manifest):
+        write(folder, arrays, manifest)
+        saved.append(tmp_path / f"checkpoint{len(saved)}")
+        shutil.copytree(folder, saved[-1])
+
+    monkeypatch.setattr(outputs, "write_checkpoint", write_and_copy)
+    assert cli.main([*argv, "--out", str(whole)]) == 0
+    monkeypatch.setattr(outputs, "write_checkpoint", write)
+    assert len(saved) == 2 and not outputs.partial_dir(whole).exists()
+
+    def results(folder):
+        curves = np.load(folder / "curves.npz")
+        summary = json.loads((folder / "summary.json").read_text())
+        return sorted(p.name for p in folder.iterdir()), {n: curves[n] for n in curves.files}, summary
+
+    reference = results(whole)
+
+    def interrupted(*args):
+        raise KeyboardInterrupt
+
+    for i, done in ((0, 1), (1, None)):  # the checkpoint; actions done in the chunk under way
+        cut = tmp_path / f"cut{i}"
+        partial = outputs.partial_dir(cut)
+        shutil.copytree(saved[i], partial / outputs.CHECKPOINT)  # as an interrupted run leaves it
+        manifest = outputs.read_checkpoint_manifest(partial / outputs.CHECKPOINT)
+        assert (manifest["progress"]["carry"] or {}).get("done") == done
+        with pytest.raises(SystemExit) as refused:  # other options: refused, the checkpoint kept
+            cli.main([*argv, "--seed", "1", "--resume", "--out", str(cut)])
+        assert refused.value.code == 2 and partial.exists()
+        if i == 1:  # Ctrl-C while writing the results: nothing in --out, the checkpoint kept
+            monkeypatch.setattr(frames, "write_frames", interrupted)
+            assert cli.main([*argv, "--resume", "--out", str(cut)]) == 130
+            monkeypatch.setattr(frames, "write_frames", write_frames)
+            assert not cut.exists() and outputs.read_checkpoint_manifest(partial / outputs.CHECKPOINT)
+        assert cli.main([*argv, "--resume", "--out", str(cut)]) == 0
+        assert not partial.exists()
+        files, curves, summary = results(cut)
+        assert files == reference[0] and summary == reference[2] and curves.keys() == reference[1].keys()
+        for name, x in curves.items():
+            assert np.array_equal(x, reference[1][name], equal_nan=x.dtype.kind == "f"), name
+        assert json.loads((cut / "physics.json").read_text())["resumed"] is True
+
+
+def test_run_batches_resumes_from_every_checkpoint(arm_model, tmp_path, monkeypatch):
+    """`batch.run_batches` with a stand-in loop (no physics: seconds), 5 scenes in chunks of 2 and
+    3 actions, resumed from each of its 9 checkpoints (after every action and every chunk, each
+    through the files `studies.outputs` writes), returns exactly what the uninterrupted run
+    returned. The stand-in's state holds what makes the real one hard to save: MJX data (whose
+    tree structure shows objects' addresses), a PRNG key and a weakly typed counter (which must not
+    make the step compile again for a restored state)."""
+    from typing import NamedTuple
+
+    from sims.physics import batch, loop
+    from studies import outputs
+
+    k = 5
+    model = mjx.put_model(arm_model[0])
+
+    class Seg(NamedTuple):
+        centers: jax.Array
+        valid: jax.Array
+
+    class Ep(NamedTuple):
+        segmentation: Seg
+
+    class Carry(NamedTuple):
+        episode: Ep
+        g: jax.Array
+        evaluated: jax.Array
+        data: object
+        steps: object
+        key: jax.Array
+
+    def make_loop(env_obj, cfg):
+        def init(key):
+            k1, k2 = jax.random.split(key)
+            c = jax.random.uniform(k1, (k, 3))
+            data = mjx.make_data(model)
+            return Carry(Ep(Seg(c, c[:, 0] > 0.2)), jnp.arange(k) % 3, c[:, 1] > 0.3, data, 0, k2)
+
+        def act(carry, informed):
+            traced.append(1)
+            key, k1, k2 = jax.random.split(carry.key, 3)
+            moved = jax.random.uniform(k1, (k,)) < 0.5
+            seg = carry.episode.segmentation
+            seg = seg._replace(centers=seg.centers + 0.01 * moved[:, None])
+            data = carry.data.replace(qpos=carry.data.qpos + 0.1)
+            carry = carry._replace(episode=Ep(seg), data=data, steps=carry.steps + 1, key=key)
+            noise = jax.random.uniform(k2, (k,))
+            record = loop.Record(**{f: noise for f in loop.Record._fields})._replace(
+                error=seg.centers.mean() + informed, pushed=jnp.argmax(noise), moved=moved,
+                unstable=noise[0] > 2, action=jnp.arange(6.0) * data.qpos[0],
+            )  # fmt: skip
+            return carry, record
+
+        return init, act, lambda carry: carry.episode.segmentation.centers.sum()
+
+    monkeypatch.setattr(loop, "make_loop", make_loop)
+    keys = jax.random.split(jax.random.key(3), k)
+    informed = jnp.arange(k) < 2
+    env_obj, cfg = object(), ("stand-in", 1)  # a cache entry of their own
+    saved, traced = [], []
+
+    def save(arrays, meta):
+        saved.append(tmp_path / f"checkpoint{len(saved)}")
+        outputs.write_checkpoint(saved[-1], arrays, {"progress": meta})
+
+    run = dict(batch=2, progress=False, checkpoint_every=1)
+    whole = batch.run_batches(env_obj, cfg, keys, informed, 3, save=save, **run)
+    assert len(saved) == 3 * 3  # per chunk: after actions 1 and 2, and at its end
+
+    def same(a, b):
+        assert a.keys() == b.keys()
+        for name, x in a.items():
+            if name == "frames":
+                assert len(x) == len(b[name]) == 4
+                for fa, fb in zip(x, b[name], strict=True):
+                    assert fa.keys() == fb.keys() and all(np.array_equal(fa[n], fb[n]) for n in fa), name
+            else:
+                assert np.array_equal(x, b[name]), name
+
+    def resumed(folder, change=None):
+        arrays, manifest = outputs.read_checkpoint(folder)
+        if change:
+            change(manifest["progress"])
+        resume = (arrays, manifest["progress"])
+        return batch.run_batches(env_obj, cfg, keys, informed, 3, resume=resume, **run)
+
+    assert len(traced) == 1
+    for folder in saved:
+        same(resumed(folder), whole)
+    assert len(traced) == 1  # a restored state has the types of a computed one: no new compile
+    with pytest.raises(ValueError, match="structured unlike"):
+        resumed(saved[0], lambda meta: meta["carry"].update(treedef="another structure"))

@@ -44,7 +44,13 @@ def test_validate_end_to_end(tmp_path):
     with open(tmp_path / "validate.csv") as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == 2 * 2 * 3 * 2  # k values x trials x (actions + 1) x planners
-    assert json.loads((tmp_path / "summary.json").read_text())["per_k"].keys() == {"4", "5"}
+    # Strict JSON (no NaN): an undefined mean is null with the reason beside it.
+    saved = json.loads((tmp_path / "summary.json").read_text(), parse_constant=_refuse)
+    assert saved["per_k"].keys() == {"4", "5"}
+    overall = saved["per_k"]["4"]["overall"]["random"]
+    assert overall["spearman"] is None and "ranks nothing" in overall["spearman_why"]
+    step0 = saved["per_k"]["4"]["per_action"][0]  # no data: every score is constant
+    assert step0["spearman_approx"] is None and "constant" in step0["spearman_approx_why"]
     for d in summary["per_k"].values():
         steps = d["per_action"]
         assert len(steps) == 3
@@ -58,6 +64,18 @@ def test_validate_end_to_end(tmp_path):
         assert d["lowest_regret_cheap_score"] in ("approx", "mi_pushed", "entropy_pushed")
     # With no data every push is equally informative (symmetry), so every choice is an exact arg-max.
     assert all(int(r["top1_random"]) == 1 for r in rows if r["step"] == "0")
+
+
+def _refuse(name):
+    raise AssertionError(f"summary.json holds {name}, which is not JSON")
+
+
+def test_flip_one_half_is_accepted(tmp_path):
+    """--flip is one rule for every command, [0, 0.5] (studies.options): 0.5 is pure noise, not an
+    error (it was refused here, accepted by the abstract study)."""
+    validate._check_args(_args(tmp_path, flip=0.5))
+    with pytest.raises(ValueError, match="flip"):
+        validate._check_args(_args(tmp_path, flip=0.6))
 
 
 def test_cheap_scores_pushed_mutual_information():

@@ -4,13 +4,23 @@
 traced flag `informed`) and returns every record as numpy arrays. The batch is split into chunks
 of `batch` scenes (bounding device memory), each padded to a multiple of the device count and
 sharded along its batch axis (`jax.sharding.NamedSharding` over a 1-D mesh), so the same code uses
-one GPU or several; every chunk reuses the same compiled step.
+one GPU or several; every chunk reuses the same compiled step (and so does a later call with the
+same `env` object and loop config: the jitted functions are cached).
+
+Checkpoints: `run_batches(..., save=f, checkpoint_every=n)` calls `f(arrays, meta)` after every
+`n` actions of a chunk and at the end of every chunk, with the run's progress as flat numpy arrays
+(the finished chunks' records, the current chunk's records, and the leaves of its loop state,
+flattened generically, PRNG keys as their key data) and a JSON-able `meta` (where the run stands,
+the loop state's tree structure as a string, the timings). `run_batches(..., resume=(arrays, meta))`
+continues from such a checkpoint and returns what the uninterrupted run would have returned; a
+checkpoint whose structure differs from this code's loop state is refused (`ValueError`).
 """
 
 from __future__ import annotations
 
 import functools
 import math
+import re
 import sys
 import time
 
@@ -49,16 +59,52 @@ def chunk_size(batch: int, requested: int, devices: int) -> int:
     return math.ceil(size / devices) * devices
 
 
+def _compiled(env_obj, loop_cfg):
+    """The jitted, vmapped, sharded `init`, `act` and `error` of a loop, once per (env, config)
+    (every time for a config that cannot be hashed)."""
+    try:
+        hash((env_obj, loop_cfg))
+    except TypeError:
+        return _jitted(env_obj, loop_cfg)
+    return _jitted_cached(env_obj, loop_cfg)
+
+
+def _jitted(env_obj, loop_cfg):
+    init, act, error = loop.make_loop(env_obj, loop_cfg)
+    sharding, n_dev = device_sharding()
+
+    def act_strong(carry, informed):
+        carry, record = act(carry, informed)
+        return _strong(carry), record
+
+    init_b = jax.jit(jax.vmap(lambda key: _strong(init(key))), out_shardings=sharding)
+    act_b = jax.jit(jax.vmap(act_strong), out_shardings=sharding)
+    return sharding, n_dev, init_b, act_b, jax.jit(jax.vmap(error))
+
+
+def _strong(tree):
+    """`tree` with no weakly typed leaf (same dtypes): a loop state restored from a checkpoint has
+    none, and a weak type in the state would make `act` compile again for it."""
+    return jax.tree.map(lambda x: jax.lax.convert_element_type(x, jnp.result_type(x)), tree)
+
+
+_jitted_cached = functools.lru_cache(maxsize=4)(_jitted)
+
+
 def run_batches(
     env_obj, loop_cfg, keys, informed, actions, *, batch=0, progress=True, timings=None, keep_carry=False,
-    time_limit=None,
+    time_limit=None, save=None, checkpoint_every=0, resume=None,
 ):  # fmt: skip
     """Runs trials (one per key, `informed` (B,) bool) for `actions` actions.
 
     `time_limit` (seconds, None: none) is soft: an action is not started if the previous one's
     time would take the run past it; later chunks then run only as many actions as completed, and
     every chunk is cut to the fewest actions done, so all trials stay paired and equally long
-    (`timings["actions_done"]`).
+    (`timings["actions_done"]`). After a `resume` the limit counts from the resumed call.
+
+    `save(arrays, meta)` (None: no checkpoints) is called after every `checkpoint_every` actions
+    of a chunk (0: only at chunk ends) and at the end of every chunk; `resume=(arrays, meta)`, as
+    saved, continues the run (module docstring). `keep_carry` cannot be combined with `resume`.
 
     Returns:
       dict of numpy arrays: errors (B, actions + 1), unstable (B,), stopped, pushed, feasible
@@ -67,13 +113,9 @@ def run_batches(
       trial 0 (segment centres, truth, actions); with `keep_carry`, `carry`: the first chunk's
       final loop state (padded, on the devices).
     """
-    init, act, error = loop.make_loop(env_obj, loop_cfg)
-    sharding, n_dev = device_sharding()
+    sharding, n_dev, init_b, act_b, err_b = _compiled(env_obj, loop_cfg)
     total = keys.shape[0]
     size = chunk_size(total, batch, n_dev)
-    init_b = jax.jit(jax.vmap(init), out_shardings=sharding)
-    act_b = jax.jit(jax.vmap(act), out_shardings=sharding)
-    err_b = jax.jit(jax.vmap(error))
     timings = {} if timings is None else timings
     timings.setdefault("init_s", [])
     timings.setdefault("action_s", [])
@@ -81,24 +123,41 @@ def run_batches(
     timings["devices"] = n_dev
     chunks = []
     frames = []
+    start, restored = 0, None
+    if resume is not None:
+        if keep_carry:
+            raise ValueError("keep_carry cannot be combined with resume")
+        start, actions, chunks, frames, restored = _restore(resume, size, total, sharding, init_b, keys)
+        for name in ("init_s", "action_s"):
+            timings[name][:0] = resume[1]["timings"][name]
     deadline = None if time_limit is None else time.perf_counter() + time_limit
     bar = tqdm(
         total=actions * math.ceil(total / size), desc="physics study (actions)", unit="action",
-        disable=not progress,
+        disable=not progress, initial=actions * len(chunks) + (len(restored[2]) if restored else 0),
     )  # fmt: skip
-    for lo in range(0, total, size):
+
+    def checkpoint(lo, carry=None, errors=None, records=None):
+        if save is not None:
+            save(*_progress(chunks, frames, lo, actions, size, total, timings, carry, errors, records))
+
+    for lo in range(start, total, size):
         n = min(size, total - lo)
-        k = jax.device_put(pad_batch(keys[lo : lo + n], size), sharding)
         inf = jax.device_put(pad_batch(informed[lo : lo + n], size), sharding)
-        t0 = time.perf_counter()
-        carry = jax.block_until_ready(init_b(k))
-        timings["init_s"].append(time.perf_counter() - t0)
-        errors = [np.asarray(err_b(carry))]
+        if restored is not None:  # the chunk the checkpoint was taken in
+            carry, errors, records = restored
+            restored = None
+        else:
+            k = jax.device_put(pad_batch(keys[lo : lo + n], size), sharding)
+            t0 = time.perf_counter()
+            carry = jax.block_until_ready(init_b(k))
+            timings["init_s"].append(time.perf_counter() - t0)
+            errors = [np.asarray(err_b(carry))]
+            records = []
+            if lo == 0:
+                frames.append(_frame(carry, None, 0))
         if lo == 0:
-            frames.append(_frame(carry, None, 0))
             first = carry
-        records = []
-        for _ in range(actions):
+        while len(records) < actions:
             last = timings["action_s"][-1] if timings["action_s"] else 0.0
             if deadline is not None and time.perf_counter() + last > deadline:
                 actions = len(records)  # later chunks run only as many
@@ -114,6 +173,8 @@ def run_batches(
                 frames.append(_frame(carry, records[-1], 0))
                 first = carry
             bar.update(1)
+            if checkpoint_every and len(records) % checkpoint_every == 0 and len(records) < actions:
+                checkpoint(lo, carry, errors, records)
         stack = functools.partial(_stack, records, n)
         chunks.append(
             {
@@ -131,6 +192,7 @@ def run_batches(
                 "objects": np.asarray(carry.g)[:n],
             }
         )
+        checkpoint(lo + size)
     bar.close()
     result, done = combine_chunks(chunks)
     timings["actions_done"] = done
@@ -139,6 +201,84 @@ def run_batches(
         result["carry"] = first
     result["segments_evaluated"] = result["evaluated"].sum(-1)
     return result
+
+
+def _progress(chunks, frames, lo, actions, size, total, timings, carry, errors, records):
+    """A checkpoint of `run_batches`: (arrays, meta) (module docstring). `lo`: the first scene of
+    the chunk under way (with `carry`, `errors` and `records` of its actions so far) or, without
+    `carry`, of the next chunk."""
+    arrays = {f"chunk{i}.{name}": x for i, c in enumerate(chunks) for name, x in c.items()}
+    frame_keys = sorted(frames[0]) if frames else []
+    for i, f in enumerate(frames):
+        arrays.update({f"frame{i}.{k}": np.asarray(v) for k, v in f.items() if v is not None})
+    meta = {
+        "next_scene": lo, "actions": actions, "chunk_scenes": size, "scenes": total, "chunks": len(chunks),
+        "chunk_names": sorted(chunks[0]) if chunks else [], "frames": len(frames), "frame_keys": frame_keys,
+        "timings": {"init_s": list(timings["init_s"]), "action_s": list(timings["action_s"])},
+        "carry": None,
+    }  # fmt: skip
+    if carry is not None:
+        leaves, treedef = jax.tree.flatten(carry)
+        key_leaves = {}
+        for j, leaf in enumerate(leaves):
+            if jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key):
+                key_leaves[str(j)] = str(jax.random.key_impl(leaf))
+                leaf = jax.random.key_data(leaf)
+            arrays[f"carry.{j}"] = np.asarray(leaf)
+        arrays["errors"] = np.stack(errors, 1)
+        fields = list(type(records[0])._fields) if records else []
+        arrays.update({f"record.{f}": np.stack([getattr(r, f) for r in records], 1) for f in fields})
+        meta["carry"] = {
+            "treedef": _structure(treedef), "leaves": len(leaves), "keys": key_leaves, "done": len(records),
+            "record_fields": fields,
+        }  # fmt: skip
+    return arrays, meta
+
+
+def _structure(treedef) -> str:
+    """The tree structure as a string, without the object addresses that some nodes' static data
+    shows (MJX's hashed numpy arrays), so that it is the same in every process."""
+    return re.sub(r" at 0x[0-9a-fA-F]+", "", str(treedef))
+
+
+def _restore(resume, size, total, sharding, init_b, keys):
+    """(first scene to run, actions, chunks, frames, (carry, errors, records) or None) of a checkpoint."""
+    arrays, meta = resume
+    if meta["chunk_scenes"] != size or meta["scenes"] != total:
+        raise ValueError(
+            f"the checkpoint has {meta['scenes']} scenes in chunks of {meta['chunk_scenes']}, "
+            f"not {total} in chunks of {size}"
+        )
+    chunks = [{n: arrays[f"chunk{i}.{n}"] for n in meta["chunk_names"]} for i in range(meta["chunks"])]
+    frames = []
+    for i in range(meta["frames"]):
+        f = {k: arrays.get(f"frame{i}.{k}") for k in meta["frame_keys"]}
+        frames.append({k: v.item() if v is not None and v.ndim == 0 else v for k, v in f.items()})
+    c = meta["carry"]
+    if c is None:
+        return meta["next_scene"], meta["actions"], chunks, frames, None
+    lo = meta["next_scene"]
+    k = pad_batch(keys[lo : lo + min(size, total - lo)], size)
+    template = jax.eval_shape(init_b, k)  # the structure (and shapes) this code's loop state has
+    like, treedef = jax.tree.flatten(template)
+    if _structure(treedef) != c["treedef"] or len(like) != c["leaves"]:
+        raise ValueError("the checkpoint's loop state is structured unlike this code's (another version?)")
+    leaves = []
+    for j, t in enumerate(like):
+        x = arrays[f"carry.{j}"]
+        if str(j) in c["keys"]:
+            x = jax.random.wrap_key_data(x, impl=c["keys"][str(j)])
+        if x.shape != t.shape or x.dtype != t.dtype:
+            raise ValueError(f"checkpoint's loop state leaf {j}: {x.dtype}{x.shape}, not {t.dtype}{t.shape}")
+        leaves.append(jax.device_put(x, sharding))
+    carry = jax.tree.unflatten(treedef, leaves)
+    done = c["done"]
+    if c["record_fields"] and c["record_fields"] != list(loop.Record._fields):
+        raise ValueError("the checkpoint's records have other fields than this code's (another version?)")
+    errors = [arrays["errors"][:, t] for t in range(done + 1)]
+    fields = c["record_fields"]
+    records = [loop.Record(**{f: arrays[f"record.{f}"][:, t] for f in fields}) for t in range(done)]
+    return lo, meta["actions"], chunks, frames, (carry, errors, records)
 
 
 def combine_chunks(chunks):
