@@ -5,7 +5,7 @@
     python3 run.py test  [pytest options]       the test suite (what CI runs)
     python3 run.py miil  COMMAND [options]      any other `miil` command (validate, view, ...)
 
-The first call creates ./.venv and installs the package with its test, physics and live
+The first call creates ./.venv and installs the package with its test, physics, live and ray
 extras; later calls reinstall only when pyproject.toml changes.
 """
 
@@ -35,7 +35,7 @@ def ensure_environment() -> None:
         venv.EnvBuilder(with_pip=True).create(VENV)
     pip = [str(BIN / "python"), "-m", "pip", "install", "--disable-pip-version-check", "-q"]
     print("installing miil-jax and its dependencies (first run only; a few minutes)", flush=True)
-    subprocess.run([*pip, "-e", f"{ROOT}[test,physics,live]"], check=True)
+    subprocess.run([*pip, "-e", f"{ROOT}[test,physics,live,ray]"], check=True)
     STAMP.write_text(want)
 
 

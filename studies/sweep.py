@@ -1,0 +1,645 @@
+"""``miil sweep CONFIG.toml --out DIR``: many abstract studies ("cells") into one DuckDB file.
+
+A TOML configuration names the study, a ``[base]`` table of study options (``miil study``'s
+names, dashes as underscores), an ``[axes]`` table of options to vary over a full grid, and
+optionally ``[[cells]]``, explicit cells added after the grid (docs/sweeps.md). Every cell is
+turned into ``miil study`` arguments and parsed by the study's own parser and checks, so an
+unknown option or a bad value stops the sweep before anything runs, and a cell's numbers are
+those of ``miil study`` run alone with the same arguments.
+
+Cells of one ``sims.abstract.batch_key`` (trials, segments, actions, ML or MAP and the prior's
+strength, success weighting, warm start) run together, their trials side by side in one batch
+(``sims.abstract.run_cells``): flip, stuck segments, objects, seed, warm-up, EM iterations and the
+model's starting point may differ inside a batch. Each shape compiles once (a batch's last chunk
+is padded with copies of its cells). Results go to ``DIR/sweep.duckdb`` (``studies.sweep_db``),
+one transaction per cell; ``--resume`` skips the committed cells. With ``--ray`` the batches are
+Ray tasks (one per CPU, or per GPU where the cluster has them); the driver is the only writer.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import math
+import os
+import shlex
+import socket
+import sys
+import time
+import tomllib
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from sims import abstract as sim
+from studies import abstract as study
+from studies import report, sweep_db
+
+__all__ = [
+    "FAULT_ENV",
+    "Cell",
+    "SweepConfig",
+    "SweepError",
+    "add_arguments",
+    "batch_limit",
+    "cell_rows",
+    "load_config",
+    "main",
+    "plan_batches",
+    "run_batch",
+    "run_sweep",
+]
+
+STUDIES = ("abstract",)
+NOT_YET = ("validate", "physics")
+TOP_LEVEL = ("study", "base", "axes", "cells", "sweep", "figures")
+SWEEP_KEYS = ("batch_trials", "shard")
+FIGURE_KEYS = ("x", "y", "action", "informed")
+# Test hooks (docs/sweeps.md): "exit-worker-once:PATH" makes the first batch to start os._exit(1)
+# (creating PATH first, so the retry runs); "interrupt-after:N" raises KeyboardInterrupt in the
+# driver after N cells are committed; "exit-after:N" os._exit(1)s the driver there instead.
+FAULT_ENV = "MIIL_SWEEP_FAULT"
+
+
+class SweepError(ValueError):
+    """A configuration or a DB that the sweep refuses, with the reason."""
+
+
+@dataclass
+class Cell:
+    """One study of the sweep: its id (order in the sweep), the options it sets, the ``miil study``
+    arguments that reproduce it, and its parsed configuration."""
+
+    cell_id: int
+    options: dict
+    argv: list[str]
+    config: sim.StudyConfig
+
+    @property
+    def shape_key(self) -> str:
+        trials, segments, actions, strength, weighted, warm = sim.batch_key(self.config)
+        parts = [
+            f"T{trials}",
+            f"K{segments}",
+            f"A{actions}",
+            "ml" if strength is None else f"map{strength:g}",
+        ]
+        return "-".join(parts + ["sw"] * weighted + ["ws"] * warm)
+
+
+@dataclass
+class SweepConfig:
+    """A parsed configuration: ``raw`` is the TOML as read (stored in the DB, compared on resume)."""
+
+    study: str
+    raw: dict
+    axes: list[str]  # the columns of `cells` beyond the fixed ones: [axes] keys, then [[cells]] keys
+    cells: list[Cell]
+    batch_trials: int | None = None
+    figures: dict = field(default_factory=dict)
+    shard: bool = False  # split each batch over the local devices (last bits may differ)
+
+
+def _fail(where: str, message: str):
+    raise SweepError(f"{where}: {message}")
+
+
+def _normalise(table: dict, where: str) -> dict:
+    if not isinstance(table, dict):
+        _fail(where, f"expected a table of options; got {type(table).__name__}")
+    out = {}
+    for key, value in table.items():
+        name = key.replace("-", "_")
+        if name in out:
+            _fail(where, f"option {name!r} is given twice")
+        out[name] = value
+    return out
+
+
+def _format(value, where: str, name: str) -> str:
+    if isinstance(value, bool):
+        _fail(where, f"{name} = {value!r}: true/false only for on/off options")
+    if isinstance(value, int | float):
+        return repr(float(value)) if isinstance(value, float) else str(value)
+    if isinstance(value, str):
+        return value
+    if isinstance(value, list):
+        return ",".join(_format(v, where, name) for v in value)
+    _fail(where, f"{name} = {value!r}: unsupported value type {type(value).__name__}")
+
+
+class _ParseError(Exception):
+    pass
+
+
+def _raise(message: str):
+    raise _ParseError(message)
+
+
+def _cell_argv(options: dict, defaults: dict, where: str) -> list[str]:
+    """``miil study`` arguments for the options (flags for true/false options)."""
+    argv = ["--sim=abstract"]
+    for name, value in options.items():
+        flag = "--" + name.replace("_", "-")
+        if isinstance(defaults[name], bool):
+            if not isinstance(value, bool):
+                _fail(where, f"{name} is an on/off option: use true or false; got {value!r}")
+            if value != defaults[name]:
+                if not value:
+                    _fail(where, f"{name} is on by default and cannot be turned off")
+                argv.append(flag)
+        else:
+            argv.append(f"{flag}={_format(value, where, name)}")
+    return argv
+
+
+def _describe(options: dict) -> str:
+    return ", ".join(f"{k}={v!r}" for k, v in options.items())
+
+
+def load_config(path, study_parser) -> SweepConfig:
+    """Reads and checks a sweep configuration; raises ``SweepError`` naming what is wrong.
+
+    ``study_parser(sim)`` builds ``miil study``'s parser (``studies.cli`` passes its own): each
+    cell's arguments are parsed by it and checked by ``sims.abstract.validate_config``."""
+    path = Path(path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise SweepError(f"{path}: no such file") from None
+    except tomllib.TOMLDecodeError as e:
+        raise SweepError(f"{path}: not valid TOML: {e}") from None
+    where = str(path)
+    unknown = sorted(set(raw) - set(TOP_LEVEL))
+    if unknown:
+        _fail(where, f"unknown top-level key(s) {unknown}; expected some of {list(TOP_LEVEL)}")
+    study_name = raw.get("study")
+    if study_name is None:
+        _fail(where, f'study is missing: say which study to sweep (study = "abstract"); one of {STUDIES}')
+    if study_name in NOT_YET:
+        _fail(where, f'study = "{study_name}" is not yet supported by miil sweep; only "abstract" is')
+    if study_name not in STUDIES:
+        _fail(where, f"study = {study_name!r} is not a study; one of {STUDIES}")
+
+    parser = study_parser(study_name)
+    parser.error = _raise  # the parser's messages, as exceptions instead of an exit
+    defaults = vars(parser.parse_args(["--sim=abstract"]))
+    settable = [name for name in defaults if name in sim.StudyConfig._fields]
+    base = _normalise(raw.get("base", {}), f"{where} [base]")
+    axes = _normalise(raw.get("axes", {}), f"{where} [axes]")
+    explicit = raw.get("cells", [])
+    if not isinstance(explicit, list):
+        _fail(where, "cells must be an array of tables ([[cells]])")
+    explicit = [_normalise(c, f"{where} [[cells]] #{i + 1}") for i, c in enumerate(explicit)]
+
+    def check_names(table: dict, what: str):
+        for name in table:
+            if name not in settable:
+                hint = "" if name in defaults else " (not an option of miil study)"
+                _fail(
+                    f"{where} {what}",
+                    f"{name!r} is not a study option a sweep can set{hint}; options: {', '.join(settable)}",
+                )
+
+    check_names(base, "[base]")
+    check_names(axes, "[axes]")
+    for i, c in enumerate(explicit):
+        check_names(c, f"[[cells]] #{i + 1}")
+    for name, values in axes.items():
+        if not isinstance(values, list) or not values:
+            _fail(f"{where} [axes]", f"{name} must be a non-empty list of values; got {values!r}")
+        if name in base:
+            _fail(f"{where} [axes]", f"{name} is both in [base] and in [axes]; keep one")
+    for name, value in base.items():
+        if isinstance(value, list) and name != "init_theta":
+            _fail(f"{where} [base]", f"{name} = {value!r} is a list: put the values to sweep in [axes]")
+
+    combos = [dict(zip(axes, values, strict=True)) for values in itertools.product(*axes.values())]
+    if not axes:  # no grid: the explicit cells alone, or the base as the one cell
+        combos = [] if explicit else [{}]
+    cells = []
+    for i, own in enumerate(combos + explicit):
+        options = {**base, **own}
+        label = f"cell {i} ({_describe(own)})" if own else f"cell {i}"
+        argv = _cell_argv(options, defaults, f"{where} {label}")
+        try:
+            args = parser.parse_args(argv)
+        except _ParseError as e:
+            raise SweepError(f"{where} {label}: {e}") from None
+        cfg = study.config_from_args(args)
+        try:
+            sim.validate_config(cfg)
+        except ValueError as e:
+            raise SweepError(f"{where} {label}: {e}") from None
+        cells.append(Cell(i, own, argv, cfg))
+    seen = {}
+    for cell in cells:
+        other = seen.setdefault(cell.config, cell.cell_id)
+        if other != cell.cell_id:
+            _fail(where, f"cells {other} and {cell.cell_id} are the same study ({shlex.join(cell.argv)})")
+
+    runner = _normalise(raw.get("sweep", {}), f"{where} [sweep]")
+    for key in runner:
+        if key not in SWEEP_KEYS:
+            _fail(f"{where} [sweep]", f"unknown key {key!r}; expected some of {list(SWEEP_KEYS)}")
+    batch_trials = runner.get("batch_trials")
+    if batch_trials is not None and (isinstance(batch_trials, bool) or not isinstance(batch_trials, int)):
+        _fail(f"{where} [sweep]", f"batch_trials must be a positive integer; got {batch_trials!r}")
+    if batch_trials is not None and batch_trials < 1:
+        _fail(f"{where} [sweep]", f"batch_trials must be a positive integer; got {batch_trials!r}")
+    shard = runner.get("shard", False)
+    if not isinstance(shard, bool):
+        _fail(f"{where} [sweep]", f"shard must be true or false; got {shard!r}")
+    figures = _normalise(raw.get("figures", {}), f"{where} [figures]")
+    for key in figures:
+        if key not in FIGURE_KEYS:
+            _fail(f"{where} [figures]", f"unknown key {key!r}; expected some of {list(FIGURE_KEYS)}")
+    columns = list(axes) + [name for c in explicit for name in c if name not in axes]
+    columns = list(dict.fromkeys(columns))
+    for key in ("x", "y"):
+        if key in figures and figures[key] not in columns:
+            _fail(f"{where} [figures]", f"{key} = {figures[key]!r} is not an axis; axes: {columns}")
+    return SweepConfig(study_name, raw, columns, cells, batch_trials, figures, shard)
+
+
+def batch_limit(segments: int, trials: int, batch_trials: int | None, accelerator: bool) -> int:
+    """Trials per batch: ``batch_trials``, else about 2**24 / K**2 on an accelerator and 2**19 / K**2
+    on CPU, where larger batches ran slower per trial (docs/sweeps.md); at least one cell."""
+    if batch_trials is None:
+        batch_trials = (2**24 if accelerator else 2**19) // segments**2
+    return max(trials, batch_trials)
+
+
+def plan_batches(
+    cells: list[Cell], slots: int = 1, batch_trials: int | None = None, accelerator: bool = False
+) -> list[list[Cell]]:
+    """Cells grouped by ``batch_key`` (in order of first appearance), each group cut into chunks of
+    at most ``batch_limit`` trials and into at least ``slots`` chunks where it has that many cells;
+    the chunks of a group are of near-equal size (``run_batch`` pads them to one size)."""
+    groups: dict[tuple, list[Cell]] = {}
+    for cell in cells:
+        groups.setdefault(sim.batch_key(cell.config), []).append(cell)
+    batches = []
+    for group in groups.values():
+        cfg = group[0].config
+        per_batch = max(1, batch_limit(cfg.segments, cfg.trials, batch_trials, accelerator) // cfg.trials)
+        chunks = max(math.ceil(len(group) / per_batch), min(slots, len(group)))
+        sizes = [len(group) // chunks + (i < len(group) % chunks) for i in range(chunks)]
+        starts = np.cumsum([0, *sizes])
+        batches += [group[a:b] for a, b in zip(starts[:-1], starts[1:], strict=True)]
+    return batches
+
+
+def _payload(batch: list[Cell], pad_to: int, fault: str | None, shard: bool) -> dict:
+    return {
+        "cells": [(c.cell_id, sim.config_dict(c.config, full=True)) for c in batch],
+        "pad_to": pad_to,
+        "fault": fault,
+        "shard": shard,
+    }
+
+
+def _config_from_dict(d: dict) -> sim.StudyConfig:
+    return sim.StudyConfig(**{**d, "init_theta": tuple(d["init_theta"])})
+
+
+def run_batch(payload: dict) -> dict:
+    """Runs one batch (in this process or as a Ray task): its cells, padded to ``pad_to`` cells with
+    copies of the last (one compiled shape per group). Returns each cell's per-trial arrays and
+    the batch's timings."""
+    fault = payload.get("fault") or ""
+    if fault.startswith("exit-worker-once:"):
+        marker = Path(fault.partition(":")[2])
+        if not marker.exists():
+            marker.write_text(f"{os.getpid()}\n")
+            os._exit(1)
+    started = datetime.now(UTC).replace(tzinfo=None)
+    ids = [cell_id for cell_id, _ in payload["cells"]]
+    cfgs = [_config_from_dict(d) for _, d in payload["cells"]]
+    padded = cfgs + [cfgs[-1]] * max(0, payload["pad_to"] - len(cfgs))
+    timings: dict = {}
+    results = sim.run_cells(padded, progress=False, timings=timings, shard=payload.get("shard", False))
+    results = results[: len(cfgs)]
+    keep = ("informed", "random", "pushed_informed", "pushed_random")
+    return {
+        "cells": [(i, {k: r[k] for k in keep}) for i, r in zip(ids, results, strict=True)],
+        "padded_cells": len(padded),
+        "timings": timings,
+        "worker": f"{socket.gethostname()}:{os.getpid()}",
+        "started_at": started,
+        "finished_at": datetime.now(UTC).replace(tzinfo=None),
+    }
+
+
+def cell_rows(result: dict) -> dict:
+    """The ``curves``, ``tests`` and ``trials`` columns of one cell from its per-trial arrays, with
+    the statistics of ``miil study``'s summary (``studies.report.summarise``)."""
+    errors = {p: np.asarray(result[p]) for p in ("informed", "random")}
+    summary = report.summarise(errors, {})
+    trials, columns = errors["informed"].shape
+    curves = {"policy": [], "action": [], "mean": [], "stderr": []}
+    for p in ("informed", "random"):
+        curves["policy"] += [p] * columns
+        curves["action"] += list(range(columns))
+        curves["mean"] += summary["mean_error"][p]
+        curves["stderr"] += summary["standard_error"][p]
+    head = summary["paired_ttest"]
+    match = summary["random_actions_to_match_informed"]
+    rows = [("headline", head["informed_actions"], head["random_actions"], head, None)]
+    rows += [
+        ("equal", t["action"], t["action"], t, match[t["action"]])
+        for t in summary["paired_ttest_equal_actions"]
+    ]
+    tests = {
+        "kind": [r[0] for r in rows],
+        "informed_actions": [r[1] for r in rows],
+        "random_actions": [r[2] for r in rows],
+        "t": [r[3]["t"] for r in rows],
+        "p": [r[3]["p"] for r in rows],
+        "df": [r[3]["df"] for r in rows],
+        "mean_difference": [r[3]["mean_difference"] for r in rows],
+        "n": [r[3]["n"] for r in rows],
+        "random_to_match": [r[4] for r in rows],
+    }
+    per = []
+    for p in ("informed", "random"):
+        pushed = np.asarray(result[f"pushed_{p}"])
+        pushed = np.concatenate([np.full((trials, 1), -1, np.int64), pushed.astype(np.int64)], axis=1)
+        per.append(
+            {
+                "policy": np.full(trials * columns, p, dtype=object),
+                "trial": np.repeat(np.arange(trials), columns),
+                "action": np.tile(np.arange(columns), trials),
+                "error": errors[p].astype(np.float64).ravel(),
+                "pushed": np.ma.masked_less(pushed.ravel(), 0),
+            }
+        )
+    trial_rows = {
+        k: (np.ma.concatenate if k == "pushed" else np.concatenate)([d[k] for d in per]) for k in per[0]
+    }
+    return {"curves": curves, "tests": tests, "trials": trial_rows}
+
+
+def _ray_start(address: str):
+    """Connects to Ray (``auto``: a running cluster, else a new local one bound to 127.0.0.1);
+    returns whether this call started it (and so must shut it down)."""
+    try:
+        import ray
+    except ImportError:
+        raise SweepError("--ray needs Ray: pip install 'miil-jax[ray]'") from None
+    if ray.is_initialized():
+        return False
+    if address == "auto":
+        try:
+            ray.init(address="auto")
+        except ConnectionError:
+            ray.init(include_dashboard=False, _node_ip_address="127.0.0.1")
+    else:
+        ray.init(address=address)
+    return True
+
+
+def _ray_batches(batches, payloads, on_done):
+    """Runs the payloads as Ray tasks; calls ``on_done(batch, result)`` as each comes back."""
+    import ray
+
+    resources = ray.cluster_resources()
+    gpus = int(resources.get("GPU", 0))
+    task = ray.remote(num_cpus=1, num_gpus=1 if gpus else 0, max_retries=3)(run_batch)
+    pending = {task.remote(p): b for b, p in zip(batches, payloads, strict=True)}
+    try:
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            batch = pending.pop(done[0])
+            on_done(batch, ray.get(done[0]))
+    finally:
+        for ref in pending:
+            ray.cancel(ref, force=True)
+
+
+def _ray_slots() -> tuple[int, bool]:
+    """Task slots of the cluster (GPUs, else CPUs) and whether they are GPUs."""
+    import ray
+
+    resources = ray.cluster_resources()
+    gpus = int(resources.get("GPU", 0))
+    return max(1, gpus or int(resources.get("CPU", 1))), gpus > 0
+
+
+def run_sweep(
+    config_path,
+    out,
+    study_parser,
+    *,
+    ray: str | None = None,
+    resume: bool = False,
+    export: str | None = None,
+    progress: bool = True,
+    figures: bool = True,
+    dry_run: bool = False,
+) -> dict:
+    """Runs the sweep of ``config_path`` into ``out/sweep.duckdb``; returns what it did
+    (``cells``, ``computed``, ``skipped``, ``seconds``, ``timings``, ``db``, ``figures``, ``exports``).
+    ``dry_run`` checks the configuration and returns the plan (``shapes``: cells per shape) only."""
+    start = time.perf_counter()
+    config = load_config(config_path, study_parser)
+    if dry_run:
+        shapes = {}
+        for cell in config.cells:
+            shapes[cell.shape_key] = shapes.get(cell.shape_key, 0) + 1
+        return {"cells": len(config.cells), "axes": config.axes, "shapes": shapes}
+    out = Path(out)
+    db_path = out / sweep_db.DB_NAME
+    if db_path.exists() and not resume:
+        raise SweepError(
+            f"{db_path} exists: pass --resume to finish it (committed cells are skipped), "
+            "or choose another --out"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    fault = os.environ.get(FAULT_ENV) or None
+    columns = {name: sweep_db.column_type(sim.StudyConfig._field_defaults[name]) for name in config.axes}
+    cells = {c.cell_id: c for c in config.cells}
+    db = sweep_db.SweepDB.open(
+        db_path,
+        study=config.study,
+        config=config.raw,
+        cells={i: sim.config_dict(c.config, full=True) for i, c in cells.items()},
+        axes=columns,
+    )
+    timings = {"setup": 0.0, "compile": 0.0, "run": 0.0, "statistics": 0.0, "write": 0.0}
+    computed = 0
+    try:
+        done = db.committed()
+        todo = [c for c in config.cells if c.cell_id not in done]
+        started_ray = False
+        if todo and ray is not None:
+            started_ray = _ray_start(ray)
+        try:
+            if todo and ray is not None:
+                slots, accelerator = _ray_slots()
+            else:
+                slots, accelerator = 1, bool(todo) and jax.default_backend() != "cpu"
+            batches = plan_batches(todo, slots, config.batch_trials, accelerator)
+            sizes = {}
+            for b in batches:
+                key = sim.batch_key(b[0].config)
+                sizes[key] = max(sizes.get(key, 0), len(b))
+            payloads = [_payload(b, sizes[sim.batch_key(b[0].config)], fault, config.shard) for b in batches]
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=len(todo), desc="sweep", unit="cell", disable=not progress)
+
+            def on_done(batch, result):
+                nonlocal computed
+                for k in ("setup", "compile", "run"):
+                    timings[k] += result["timings"].get(k, 0.0)
+                cell_seconds = sum(result["timings"].values()) / len(batch)
+                batch_id = db.next_batch_id()
+                write_seconds = stats_seconds = 0.0
+                for cell_id, arrays in result["cells"]:
+                    cell = cells[cell_id]
+                    clock = time.perf_counter()
+                    rows = cell_rows(arrays)
+                    stats_seconds += time.perf_counter() - clock
+                    clock = time.perf_counter()
+                    db.write_cell(
+                        cell_id,
+                        axes={name: getattr(cell.config, name) for name in config.axes},
+                        config=sim.config_dict(cell.config, full=True),
+                        argv=shlex.join(["miil", "study", *cell.argv]),
+                        shape_key=cell.shape_key,
+                        batch_id=batch_id,
+                        seconds=cell_seconds,
+                        started_at=result["started_at"],
+                        finished_at=result["finished_at"],
+                        worker=result["worker"],
+                        rows=rows,
+                    )
+                    write_seconds += time.perf_counter() - clock
+                    computed += 1
+                    bar.update(1)
+                    if fault == f"interrupt-after:{computed}":
+                        raise KeyboardInterrupt(f"{FAULT_ENV}={fault}")
+                    if fault == f"exit-after:{computed}":
+                        os._exit(1)
+                timings["statistics"] += stats_seconds
+                timings["write"] += write_seconds
+                db.write_batch(
+                    batch_id,
+                    shape_key=batch[0].shape_key,
+                    cells=len(batch),
+                    padded_cells=result["padded_cells"],
+                    trials_per_cell=batch[0].config.trials,
+                    timings=result["timings"],
+                    statistics_seconds=stats_seconds,
+                    write_seconds=write_seconds,
+                    worker=result["worker"],
+                    started_at=result["started_at"],
+                    finished_at=result["finished_at"],
+                )
+
+            with bar:
+                if ray is None:
+                    for batch, payload in zip(batches, payloads, strict=True):
+                        bar.set_postfix(shape=batch[0].shape_key, cells=len(batch))
+                        on_done(batch, run_batch(payload))
+                else:
+                    _ray_batches(batches, payloads, on_done)
+        finally:
+            if started_ray:
+                import ray as ray_module
+
+                ray_module.shutdown()
+        exports = db.export(export, out) if export else []
+    finally:
+        db.close()
+    made = []
+    if figures:
+        from studies import sweep_figures
+
+        made = sweep_figures.make_figures(db_path, out, config.figures)
+    return {
+        "cells": len(config.cells),
+        "computed": computed,
+        "skipped": len(config.cells) - len(todo),
+        "seconds": time.perf_counter() - start,
+        "timings": timings,
+        "db": str(db_path),
+        "figures": [str(p) for p in made],
+        "exports": [str(p) for p in exports],
+    }
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("config", help="the sweep's configuration (TOML; docs/sweeps.md)")
+    parser.add_argument(
+        "--out", help="folder of sweep.duckdb, figures and exports (required unless --dry-run)"
+    )
+    parser.add_argument(
+        "--ray",
+        metavar="auto|ADDRESS",
+        help="run batches as Ray tasks: auto (a running cluster, else a local one) or a cluster address",
+    )
+    parser.add_argument("--resume", action="store_true", help="finish a sweep in --out: skip committed cells")
+    parser.add_argument("--export", choices=("parquet", "csv"), help="also write every table next to the DB")
+    parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    parser.add_argument(
+        "--dry-run", action="store_true", help="check the configuration, print the cells; run nothing"
+    )
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def main(argv: list[str], study_parser) -> int:
+    """``miil sweep``; ``study_parser(sim)`` is ``miil study``'s parser (from ``studies.cli``)."""
+    parser = argparse.ArgumentParser(
+        prog="miil sweep",
+        description=__doc__.strip().splitlines()[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    if args.out is None and not args.dry_run:
+        parser.error("--out DIR is required (the folder of sweep.duckdb)")
+    try:
+        done = run_sweep(
+            args.config,
+            args.out,
+            study_parser,
+            ray=args.ray,
+            resume=args.resume,
+            export=args.export,
+            progress=not args.no_progress,
+            figures=not args.no_figures,
+            dry_run=args.dry_run,
+        )
+    except (SweepError, sweep_db.SweepDBError) as e:
+        parser.error(str(e))
+    except KeyboardInterrupt:
+        print(
+            f"\nmiil sweep: interrupted; the cells committed so far are in "
+            f"{Path(args.out) / sweep_db.DB_NAME} (--resume finishes the sweep)",
+            file=sys.stderr,
+        )
+        return 130
+    if args.dry_run:
+        print(f"{args.config}: {done['cells']} cells over axes {', '.join(done['axes']) or '(none)'}")
+        for shape, count in done["shapes"].items():
+            print(f"  {shape}: {count} cells")
+        return 0
+    t = done["timings"]
+    print(
+        f"wrote {done['db']}: {done['cells']} cells ({done['computed']} computed, {done['skipped']} already "
+        f"there) in {done['seconds']:.1f} s"
+    )
+    if done["computed"]:
+        print(
+            "time: "
+            + ", ".join(f"{k} {t[k]:.1f} s" for k in ("setup", "compile", "run", "statistics", "write"))
+            + (" (summed over workers)" if args.ray else "")
+        )
+    for path in done["figures"] + done["exports"]:
+        print(f"wrote {path}")
+    return 0

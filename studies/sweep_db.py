@@ -1,0 +1,326 @@
+"""The DuckDB file of a sweep (``DIR/sweep.duckdb``): its schema, one transaction per cell, resume.
+
+Tables (docs/sweeps.md has every column):
+
+- ``sweep``: one row, the configuration the sweep was started with (compared on resume).
+- ``cells``: one row per finished cell: its id, one column per axis, its configuration (JSON),
+  the ``miil study`` command that reproduces it, its shape, batch, seconds and timestamps.
+- ``curves``: mean and standard error of the average error per edge, per cell, policy, action.
+- ``tests``: per cell, the paired t-test of 6 informed vs 8 random actions (``headline``) and at
+  each equal count (``equal``), with the random actions needed to match n informed.
+- ``trials``: every trial's curve: error per cell, policy, trial and action (and the push).
+- ``batches``: where a batch's time went (setup, compile, run, statistics, DB writes).
+
+A cell's rows in ``cells``, ``curves``, ``tests`` and ``trials`` are written in one transaction:
+a row in ``cells`` means the cell is complete, and a crash loses only the cells not yet committed.
+"""
+
+from __future__ import annotations
+
+import json
+from datetime import UTC, datetime
+from importlib import metadata
+from pathlib import Path
+
+import duckdb
+import numpy as np
+
+__all__ = ["DB_NAME", "SCHEMA_VERSION", "TABLES", "SweepDB", "SweepDBError", "canonical", "column_type"]
+
+DB_NAME = "sweep.duckdb"
+SCHEMA_VERSION = 1
+TABLES = ("sweep", "cells", "curves", "tests", "trials", "batches")
+
+
+class SweepDBError(ValueError):
+    """A DB the sweep cannot use (another configuration, another process holds it, ...)."""
+
+
+def canonical(obj) -> str:
+    """JSON with sorted keys and no spaces: equal configurations give equal text."""
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)
+
+
+def column_type(default) -> str:
+    """The DuckDB type of an axis column from the option's default value."""
+    if isinstance(default, bool):
+        return "BOOLEAN"
+    if isinstance(default, int):
+        return "BIGINT"
+    if isinstance(default, float):
+        return "DOUBLE"
+    if isinstance(default, tuple | list):
+        return "DOUBLE[]"
+    return "VARCHAR"
+
+
+def _now():
+    return datetime.now(UTC).replace(tzinfo=None)
+
+
+def _version() -> str:
+    try:
+        return metadata.version("miil-jax")
+    except metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def _quote(name: str) -> str:
+    return '"' + name.replace('"', '""') + '"'
+
+
+def _schema(axes: dict) -> list[str]:
+    axis_columns = "".join(f",\n  {_quote(name)} {kind}" for name, kind in axes.items())
+    return [
+        """CREATE TABLE sweep (
+  schema_version INTEGER NOT NULL,
+  study VARCHAR NOT NULL,
+  config VARCHAR NOT NULL,
+  axes VARCHAR NOT NULL,
+  cells INTEGER NOT NULL,
+  created_at TIMESTAMP NOT NULL,
+  miil_version VARCHAR
+)""",
+        f"""CREATE TABLE cells (
+  cell_id INTEGER PRIMARY KEY{axis_columns},
+  config VARCHAR NOT NULL,
+  argv VARCHAR NOT NULL,
+  shape_key VARCHAR NOT NULL,
+  batch_id INTEGER NOT NULL,
+  seconds DOUBLE,
+  started_at TIMESTAMP,
+  finished_at TIMESTAMP,
+  committed_at TIMESTAMP NOT NULL,
+  worker VARCHAR
+)""",
+        """CREATE TABLE curves (
+  cell_id INTEGER NOT NULL,
+  policy VARCHAR NOT NULL,
+  action INTEGER NOT NULL,
+  mean DOUBLE,
+  stderr DOUBLE,
+  PRIMARY KEY (cell_id, policy, action)
+)""",
+        """CREATE TABLE tests (
+  cell_id INTEGER NOT NULL,
+  kind VARCHAR NOT NULL,
+  informed_actions INTEGER NOT NULL,
+  random_actions INTEGER NOT NULL,
+  t DOUBLE,
+  p DOUBLE,
+  df INTEGER,
+  mean_difference DOUBLE,
+  n INTEGER,
+  random_to_match INTEGER,
+  PRIMARY KEY (cell_id, kind, informed_actions)
+)""",
+        """CREATE TABLE trials (
+  cell_id INTEGER NOT NULL,
+  policy VARCHAR NOT NULL,
+  trial INTEGER NOT NULL,
+  action INTEGER NOT NULL,
+  error DOUBLE NOT NULL,
+  pushed INTEGER
+)""",
+        """CREATE TABLE batches (
+  batch_id INTEGER PRIMARY KEY,
+  shape_key VARCHAR NOT NULL,
+  cells INTEGER NOT NULL,
+  padded_cells INTEGER NOT NULL,
+  trials_per_cell INTEGER NOT NULL,
+  setup_seconds DOUBLE,
+  compile_seconds DOUBLE,
+  run_seconds DOUBLE,
+  statistics_seconds DOUBLE,
+  write_seconds DOUBLE,
+  worker VARCHAR,
+  started_at TIMESTAMP,
+  finished_at TIMESTAMP
+)""",
+    ]
+
+
+def _column(values, kind: str):
+    """A column for DuckDB's scan of a dict of arrays: None and NaN become NULL."""
+    if isinstance(values, np.ndarray | np.ma.MaskedArray) and kind != "float":
+        return values
+    if kind == "float":
+        arr = np.array([np.nan if v is None else v for v in values], float)
+        return np.ma.masked_invalid(arr)
+    if kind == "int":
+        return np.ma.masked_array([0 if v is None else v for v in values], mask=[v is None for v in values])
+    return np.array(values, dtype=object)
+
+
+class SweepDB:
+    """The single writer of a sweep's DuckDB file."""
+
+    def __init__(self, con, path: Path, axes: dict):
+        self.con = con
+        self.path = path
+        self.axes = axes
+        self._batch = con.execute(
+            "SELECT coalesce(max(b), -1) + 1 FROM (SELECT max(batch_id) AS b FROM cells "
+            "UNION ALL SELECT max(batch_id) FROM batches)"
+        ).fetchone()[0]
+
+    @classmethod
+    def open(cls, path, *, study: str, config: dict, cells: dict, axes: dict) -> SweepDB:
+        """Creates the DB, or opens one to resume: its study, configuration and axes must be those
+        given, and every committed cell's configuration that of the cell of the same id."""
+        path = Path(path)
+        try:
+            con = duckdb.connect(str(path))
+        except duckdb.IOException as e:
+            raise SweepDBError(f"cannot open {path} (is another miil sweep writing it?): {e}") from None
+        try:
+            tables = {
+                r[0] for r in con.execute("SELECT table_name FROM information_schema.tables").fetchall()
+            }
+            if "sweep" not in tables:
+                con.begin()
+                for statement in _schema(axes):
+                    con.execute(statement)
+                con.execute(
+                    "INSERT INTO sweep VALUES (?, ?, ?, ?, ?, ?, ?)",
+                    [
+                        SCHEMA_VERSION,
+                        study,
+                        canonical(config),
+                        canonical(list(axes)),
+                        len(cells),
+                        _now(),
+                        _version(),
+                    ],
+                )
+                con.commit()
+            else:
+                cls._check(con, path, study, config, cells, axes)
+        except BaseException:
+            con.close()
+            raise
+        return cls(con, path, axes)
+
+    @staticmethod
+    def _check(con, path, study, config, cells, axes):
+        version, old_study, old_config, old_axes = con.execute(
+            "SELECT schema_version, study, config, axes FROM sweep"
+        ).fetchone()
+        if version != SCHEMA_VERSION:
+            raise SweepDBError(f"{path} has schema version {version}; this miil writes {SCHEMA_VERSION}")
+        old = json.loads(old_config)
+        if old_study != study or old_config != canonical(config):
+            keys = set(old) | set(config)
+            changed = sorted(k for k in keys if canonical(old.get(k)) != canonical(config.get(k)))
+            raise SweepDBError(
+                f"{path} was started with another configuration (it differs in "
+                f"{', '.join(changed) or 'study'}): resume with the configuration it was started with, "
+                "or choose another --out"
+            )
+        if json.loads(old_axes) != list(axes):
+            raise SweepDBError(f"{path} has axes {json.loads(old_axes)}; the configuration has {list(axes)}")
+        for cell_id, stored in con.execute("SELECT cell_id, config FROM cells ORDER BY cell_id").fetchall():
+            if cell_id not in cells or canonical(cells[cell_id]) != stored:
+                raise SweepDBError(
+                    f"{path}: committed cell {cell_id} was run as {stored}; the configuration now gives "
+                    f"{canonical(cells.get(cell_id))} (the study's defaults changed?): choose another --out"
+                )
+
+    def committed(self) -> set[int]:
+        """Ids of the cells whose results are committed."""
+        return {r[0] for r in self.con.execute("SELECT cell_id FROM cells").fetchall()}
+
+    def next_batch_id(self) -> int:
+        self._batch += 1
+        return self._batch - 1
+
+    def write_cell(
+        self, cell_id: int, *, axes: dict, config: dict, argv: str, shape_key: str, batch_id: int,
+        seconds: float, started_at, finished_at, worker: str, rows: dict,
+    ) -> None:  # fmt: skip
+        """Writes one cell's rows of every table in one transaction (``rows`` from ``sweep.cell_rows``)."""
+        con = self.con
+        row = {
+            "cell_id": cell_id,
+            **{name: list(v) if isinstance(v, tuple) else v for name, v in axes.items()},
+            "config": canonical(config),
+            "argv": argv,
+            "shape_key": shape_key,
+            "batch_id": batch_id,
+            "seconds": seconds,
+            "started_at": started_at,
+            "finished_at": finished_at,
+            "committed_at": _now(),
+            "worker": worker,
+        }
+        names, values = list(row), list(row.values())
+        curves, tests, trials = rows["curves"], rows["tests"], rows["trials"]
+        tables = {
+            "curves": {
+                "policy": _column(curves["policy"], "str"),
+                "action": np.asarray(curves["action"], np.int64),
+                "mean": _column(curves["mean"], "float"),
+                "stderr": _column(curves["stderr"], "float"),
+            },
+            "tests": {
+                "kind": _column(tests["kind"], "str"),
+                "informed_actions": np.asarray(tests["informed_actions"], np.int64),
+                "random_actions": np.asarray(tests["random_actions"], np.int64),
+                "t": _column(tests["t"], "float"),
+                "p": _column(tests["p"], "float"),
+                "df": _column(tests["df"], "int"),
+                "mean_difference": _column(tests["mean_difference"], "float"),
+                "n": _column(tests["n"], "int"),
+                "random_to_match": _column(tests["random_to_match"], "int"),
+            },
+            "trials": trials,
+        }
+        con.begin()
+        try:
+            con.execute(
+                f"INSERT INTO cells ({', '.join(map(_quote, names))}) VALUES ({', '.join('?' * len(names))})",
+                values,
+            )
+            for table, columns in tables.items():
+                n = len(next(iter(columns.values())))
+                data = {"cell_id": np.full(n, cell_id, np.int64), **columns}
+                con.register("miil_rows", data)
+                try:
+                    cols = ", ".join(map(_quote, data))
+                    con.execute(f"INSERT INTO {table} ({cols}) SELECT {cols} FROM miil_rows")
+                finally:
+                    con.unregister("miil_rows")
+            con.commit()
+        except BaseException:
+            con.rollback()
+            raise
+
+    def write_batch(
+        self, batch_id: int, *, shape_key: str, cells: int, padded_cells: int, trials_per_cell: int,
+        timings: dict, statistics_seconds: float, write_seconds: float, worker: str, started_at, finished_at,
+    ) -> None:  # fmt: skip
+        """One row of ``batches`` (after its cells are committed; informational)."""
+        self.con.execute(
+            "INSERT INTO batches VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            [
+                batch_id, shape_key, cells, padded_cells, trials_per_cell, timings.get("setup"),
+                timings.get("compile"), timings.get("run"), statistics_seconds, write_seconds, worker,
+                started_at, finished_at,
+            ],
+        )  # fmt: skip
+
+    def export(self, fmt: str, out) -> list[Path]:
+        """Writes every table to ``out/<table>.<fmt>`` (``parquet`` or ``csv``) with DuckDB's COPY."""
+        if fmt not in ("parquet", "csv"):
+            raise SweepDBError(f"export format must be parquet or csv; got {fmt!r}")
+        paths = []
+        for table in TABLES:
+            path = Path(out) / f"{table}.{fmt}"
+            options = "FORMAT parquet" if fmt == "parquet" else "FORMAT csv, HEADER"
+            target = str(path).replace("'", "''")
+            self.con.execute(f"COPY (SELECT * FROM {table} ORDER BY ALL) TO '{target}' ({options})")
+            paths.append(path)
+        return paths
+
+    def close(self) -> None:
+        self.con.close()

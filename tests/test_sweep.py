@@ -1,0 +1,379 @@
+"""``miil sweep``: configuration checks, the DuckDB file (queried with SQL), equality with ``miil
+study``, crash and resume, and Ray (a real local cluster on 127.0.0.1)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shlex
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import duckdb
+import numpy as np
+import pytest
+
+from sims import abstract
+from studies import cli, sweep
+
+# Six tiny cells. The grid's four ML cells and the explicit ML cell run in two batches of three
+# (batch_trials = 12, four trials a cell), so the explicit cell (other seed, stuck objects,
+# warm-up, EM iterations and starting point) shares a batch with a cell of another flip and
+# stuck fraction; the MAP cell (prior strength 2) compiles on its own.
+CONFIG = """
+study = "abstract"
+
+[base]
+trials = 4
+actions = 5
+objects = 3
+segments = 8
+
+[axes]
+stuck = [0.0, 0.3]
+flip = [0.05, 0.2]
+
+[[cells]]
+map_prior = true
+prior-strength = 2.0
+
+[[cells]]
+init_theta = [0.1, 0.2, 0.8, 0.9]
+init_pi = 0.3
+seed = 4
+warmup = 1
+em_iters = 30
+stuck = 0.2
+stuck_by = "object"
+
+[sweep]
+batch_trials = 12
+"""
+ROOT = Path(__file__).resolve().parent.parent
+CELLS = 6
+ACTIONS = 5
+TRIALS = 4
+
+
+def _sweep(*args) -> int:
+    return cli.main(["sweep", *map(str, args), "--no-progress"])
+
+
+def _query(db: Path, sql: str, params=()):
+    con = duckdb.connect(str(db), read_only=True)
+    try:
+        return con.execute(sql, list(params)).fetchall()
+    finally:
+        con.close()
+
+
+def _trials(db: Path):
+    return _query(db, "SELECT cell_id, policy, trial, action, error, pushed FROM trials ORDER BY ALL")
+
+
+def _curve(db: Path, cell_id: int, policy: str) -> np.ndarray:
+    rows = _query(
+        db,
+        "SELECT trial, action, error FROM trials WHERE cell_id = ? AND policy = ? ORDER BY trial, action",
+        (cell_id, policy),
+    )
+    out = np.full((TRIALS, ACTIONS + 1), np.nan)
+    for trial, action, error in rows:
+        out[trial, action] = error
+    return out
+
+
+@pytest.fixture(scope="module")
+def config_file(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("sweep-config") / "tiny.toml"
+    path.write_text(CONFIG)
+    return path
+
+
+@pytest.fixture(scope="module")
+def reference(config_file, tmp_path_factory) -> Path:
+    """The sweep run in this process, with a CSV export: its DB is the reference for the others."""
+    out = tmp_path_factory.mktemp("sweep-reference")
+    assert _sweep(config_file, "--out", out, "--export", "csv") == 0
+    return out / "sweep.duckdb"
+
+
+def test_sweep_tables_hold_every_cell(reference):
+    db = reference
+    assert _query(db, "SELECT study, cells FROM sweep") == [("abstract", CELLS)]
+    columns = [
+        r[0]
+        for r in _query(db, "SELECT column_name FROM information_schema.columns WHERE table_name = 'cells'")
+    ]
+    for axis in ("stuck", "flip", "map_prior", "prior_strength", "init_theta", "init_pi", "seed", "warmup"):
+        assert axis in columns, columns
+    grid = _query(db, "SELECT stuck, flip FROM cells WHERE cell_id < 4 ORDER BY cell_id")
+    assert grid == [(0.0, 0.05), (0.0, 0.2), (0.3, 0.05), (0.3, 0.2)]  # last axis fastest
+    assert _query(db, "SELECT map_prior, prior_strength, shape_key FROM cells WHERE cell_id = 4") == [
+        (True, 2.0, "T4-K8-A5-map2")
+    ]
+    assert _query(db, "SELECT init_theta, init_pi, stuck_by FROM cells WHERE cell_id = 5")[0][:2] == (
+        [0.1, 0.2, 0.8, 0.9],
+        0.3,
+    )
+    # every table, every cell: curves per policy and action, tests at each count, per-trial curves
+    assert _query(db, "SELECT count(*) FROM curves") == [(CELLS * 2 * (ACTIONS + 1),)]
+    assert _query(db, "SELECT count(*) FROM tests WHERE kind = 'equal'") == [(CELLS * ACTIONS,)]
+    assert _query(db, "SELECT count(*) FROM tests WHERE kind = 'headline' AND random_actions = 8") == [
+        (CELLS,)
+    ]
+    assert _query(db, "SELECT count(*) FROM trials") == [(CELLS * 2 * TRIALS * (ACTIONS + 1),)]
+    assert _query(db, "SELECT count(*) FROM trials WHERE action = 0 AND pushed IS NOT NULL") == [(0,)]
+    # before any action both policies have the same error (paired scenes)
+    assert _query(
+        db,
+        """SELECT count(*) FROM curves i JOIN curves r USING (cell_id, action)
+        WHERE i.policy = 'informed' AND r.policy = 'random' AND action = 0 AND i.mean <> r.mean""",
+    ) == [(0,)]
+    # two ML batches of three cells (the second padded with a copy) and one MAP batch
+    batches = _query(db, "SELECT shape_key, cells, padded_cells FROM batches ORDER BY batch_id")
+    assert sorted(batches) == [("T4-K8-A5-map2", 1, 1), ("T4-K8-A5-ml", 2, 3), ("T4-K8-A5-ml", 3, 3)]
+    assert _query(db, "SELECT count(DISTINCT batch_id) FROM cells WHERE cell_id IN (3, 5)") == [(1,)]
+    out = db.parent
+    for name in ("heatmap.png", "curves.png", "cells.csv", "curves.csv", "tests.csv", "trials.csv"):
+        assert (out / name).stat().st_size > 0, name
+
+
+def test_a_cell_equals_miil_study_alone(reference, tmp_path):
+    """Cell 5 ran in a batch with cell 3 (other flip, stuck fraction, seed and starting point);
+    its numbers are bit for bit those of `miil study` with the command stored for it."""
+    db = reference
+    (argv,) = _query(db, "SELECT argv FROM cells WHERE cell_id = 5")[0]
+    words = shlex.split(argv)
+    assert words[:2] == ["miil", "study"]
+    out = tmp_path / "alone"
+    assert cli.main([*words[1:], "--out", str(out), "--no-progress"]) == 0
+    alone = np.load(out / "curves.npz")
+    summary = json.loads((out / "summary.json").read_text())
+    for policy in ("informed", "random"):
+        assert np.array_equal(_curve(db, 5, policy), alone[policy]), policy
+        pushed = _query(
+            db,
+            "SELECT pushed FROM trials WHERE cell_id = 5 AND policy = ? AND action > 0 "
+            "ORDER BY trial, action",
+            (policy,),
+        )
+        assert np.array_equal(
+            np.array([p for (p,) in pushed]).reshape(TRIALS, ACTIONS), alone[f"pushed_{policy}"]
+        )
+        means = _query(
+            db, "SELECT mean FROM curves WHERE cell_id = 5 AND policy = ? ORDER BY action", (policy,)
+        )
+        assert [m for (m,) in means] == summary["mean_error"][policy]
+    t = _query(db, "SELECT t FROM tests WHERE cell_id = 5 AND kind = 'equal' ORDER BY informed_actions")
+    assert [x for (x,) in t] == [e["t"] for e in summary["paired_ttest_equal_actions"]]
+    match = _query(
+        db, "SELECT random_to_match FROM tests WHERE cell_id = 5 AND kind = 'equal' ORDER BY 1 NULLS LAST"
+    )
+    assert sorted(m for (m,) in match if m is not None) == sorted(
+        m for m in summary["random_actions_to_match_informed"][1:] if m is not None
+    )
+
+
+def test_an_interrupt_loses_no_committed_cell_and_resume_finishes(reference, config_file, tmp_path, capsys):
+    """Ctrl-C (a KeyboardInterrupt raised in the driver after two commits) exits 130 with the two
+    cells in the DB; without --resume the sweep refuses the DB; --resume computes the rest, equal to
+    the reference; a second --resume computes nothing; a changed configuration is refused."""
+    out = tmp_path / "interrupted"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv(sweep.FAULT_ENV, "interrupt-after:2")
+        assert _sweep(config_file, "--out", out) == 130
+    assert "--resume finishes the sweep" in capsys.readouterr().err
+    db = out / "sweep.duckdb"
+    committed = _query(db, "SELECT cell_id, committed_at FROM cells ORDER BY cell_id")
+    assert [c for c, _ in committed] == [0, 1]
+    assert _query(db, "SELECT DISTINCT cell_id FROM trials ORDER BY 1") == [(0,), (1,)]  # nothing of cell 2
+
+    with pytest.raises(SystemExit) as e:
+        _sweep(config_file, "--out", out)
+    assert e.value.code == 2 and "exists: pass --resume" in capsys.readouterr().err
+
+    assert _sweep(config_file, "--out", out, "--resume", "--no-figures") == 0
+    assert "4 computed, 2 already there" in capsys.readouterr().out
+    assert _trials(db) == _trials(reference)
+    for table in ("curves", "tests"):
+        sql = f"SELECT * FROM {table} ORDER BY ALL"
+        assert _query(db, sql) == _query(reference, sql), table
+
+    assert _sweep(config_file, "--out", out, "--resume", "--no-figures") == 0
+    assert "0 computed, 6 already there" in capsys.readouterr().out
+    assert _query(db, "SELECT cell_id, committed_at FROM cells WHERE cell_id < 2 ORDER BY 1") == committed
+
+    changed = tmp_path / "changed.toml"
+    changed.write_text(CONFIG.replace("actions = 5", "actions = 6"))
+    with pytest.raises(SystemExit) as e:
+        _sweep(changed, "--out", out, "--resume")
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "another configuration" in err and "base" in err, err
+
+
+@pytest.mark.slow
+def test_a_hard_crash_loses_no_committed_cell(reference, config_file, tmp_path):
+    """A real `miil sweep` process that dies (os._exit, no clean-up) after two commits: the DB
+    holds exactly those two cells, and --resume finishes it equal to the reference."""
+    out = tmp_path / "crashed"
+    env = dict(os.environ, **{sweep.FAULT_ENV: "exit-after:2"})
+    res = subprocess.run(
+        [sys.executable, "-m", "studies.cli", "sweep", str(config_file), "--out", str(out), "--no-progress"],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert res.returncode == 1, res.stderr
+    db = out / "sweep.duckdb"
+    assert _query(db, "SELECT cell_id FROM cells ORDER BY 1") == [(0,), (1,)]
+    assert _query(db, "SELECT DISTINCT cell_id FROM trials ORDER BY 1") == [(0,), (1,)]
+    assert _sweep(config_file, "--out", out, "--resume", "--no-figures") == 0
+    assert _trials(db) == _trials(reference)
+
+
+def test_a_db_held_by_another_process_is_refused(config_file, tmp_path, capsys):
+    out = tmp_path / "held"
+    out.mkdir()
+    holder = subprocess.Popen(
+        [sys.executable, "-c", f"import duckdb, time; c = duckdb.connect({str(out / 'sweep.duckdb')!r}); "
+         "print('ready', flush=True); time.sleep(60)"],
+        stdout=subprocess.PIPE,
+        text=True,
+    )  # fmt: skip
+    try:
+        assert holder.stdout.readline().strip() == "ready"
+        with pytest.raises(SystemExit) as e:
+            _sweep(config_file, "--out", out, "--resume")
+        assert e.value.code == 2 and "is another miil sweep writing it?" in capsys.readouterr().err
+    finally:
+        holder.kill()
+        holder.wait()
+        holder.stdout.close()
+
+
+BAD = {
+    "unknown option": ("[base]\nflips = 0.1\n", "'flips' is not a study option"),
+    "not settable": ("[base]\nout = 'x'\n", "'out' is not a study option a sweep can set"),
+    "bad value": ("[axes]\nflip = [0.1, 0.7]\n", "cell 1 (flip=0.7)"),
+    "value rule of the study": (
+        "[base]\nobjects = 9\nsegments = 4\n",
+        "objects (9) cannot exceed segments (4)",
+    ),
+    "wrong type": ("[base]\ntrials = 2.5\n", "invalid int value"),
+    "flag not boolean": ("[base]\nmap_prior = 1\n", "map_prior is an on/off option"),
+    "list in base": ("[base]\nflip = [0.1, 0.2]\n", "put the values to sweep in [axes]"),
+    "strength without MAP": ("[base]\nprior_strength = 2.0\n", "needs map_prior"),
+    "init theta": ("[base]\ninit_theta = [0.8, 0.2, 0.1, 0.9]\n", "theta[1,0] must exceed theta[0,0]"),
+    "empty axis": ("[axes]\nseed = []\n", "non-empty list"),
+    "same cell twice": ("[axes]\nseed = [0, 0]\n", "cells 0 and 1 are the same study"),
+    "unknown table": ("[sweeps]\nbatch_trials = 3\n", "unknown top-level key"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_configs_are_clear_errors(case, tmp_path, capsys):
+    body, message = BAD[case]
+    path = tmp_path / "bad.toml"
+    path.write_text('study = "abstract"\n' + body)
+    with pytest.raises(SystemExit) as e:
+        _sweep(path, "--out", tmp_path / "out")
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and message in err, err
+    assert not (tmp_path / "out").exists()  # refused before anything ran or was written
+
+
+@pytest.mark.parametrize("study", ["physics", "validate"])
+def test_other_studies_are_not_yet_supported(study, tmp_path, capsys):
+    path = tmp_path / "other.toml"
+    path.write_text(f'study = "{study}"\n')
+    with pytest.raises(SystemExit):
+        _sweep(path, "--out", tmp_path / "out")
+    assert "not yet supported" in capsys.readouterr().err
+
+
+def test_cli_refuses_a_bad_config_with_exit_2(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text('study = "abstract"\n[base]\ntrials = 4\n[axes]\nstuck = [0.0, 1.5]\n')
+    res = subprocess.run(
+        [sys.executable, "-m", "studies.cli", "sweep", str(path), "--out", str(tmp_path / "out")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert res.returncode == 2
+    assert (
+        "miil sweep: error:" in res.stderr
+        and "cell 1 (stuck=1.5)" in res.stderr
+        and "stuck must lie" in res.stderr
+    )
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("example", sorted(p.name for p in (ROOT / "sweeps").glob("*.toml")))
+def test_example_configs_are_valid(example, capsys):
+    assert _sweep(ROOT / "sweeps" / example, "--dry-run") == 0
+    assert " cells over axes " in capsys.readouterr().out
+
+
+def test_plan_batches_balances_chunks_and_slots():
+    base = abstract.StudyConfig(trials=4, actions=5, objects=3, segments=8)
+    configs = [base._replace(seed=i) for i in range(5)] + [base._replace(map_prior=True)]
+    cells = [sweep.Cell(i, {}, [], cfg) for i, cfg in enumerate(configs)]
+    sizes = [len(b) for b in sweep.plan_batches(cells, slots=1, batch_trials=12)]
+    assert sizes == [3, 2, 1]  # five ML cells as 3 + 2 (padded to 3), then MAP alone
+    assert [len(b) for b in sweep.plan_batches(cells, slots=4, batch_trials=1000)] == [2, 1, 1, 1, 1]
+    assert [len(b) for b in sweep.plan_batches(cells, slots=1, batch_trials=1000)] == [5, 1]
+    assert [len(b) for b in sweep.plan_batches(cells[:1] * 3, slots=1, batch_trials=4)] == [1, 1, 1]
+
+
+@pytest.fixture(scope="module")
+def ray_local():
+    """A local Ray of two CPUs bound to 127.0.0.1, shut down after the module."""
+    ray = pytest.importorskip("ray")
+    with pytest.MonkeyPatch.context() as mp, warnings.catch_warnings():
+        mp.setenv("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+        # Ray starts its processes with a preexec_fn (a fork then exec); once this process has used
+        # JAX, JAX warns at every fork. The child only execs Ray's binaries: no JAX runs in it.
+        warnings.filterwarnings("ignore", "os.fork\\(\\) was called", RuntimeWarning)
+        ray.init(num_cpus=2, include_dashboard=False, _node_ip_address="127.0.0.1", log_to_driver=False)
+        try:
+            yield ray
+        finally:
+            ray.shutdown()
+
+
+def test_ray_sweep_equals_in_process_and_survives_a_killed_worker(
+    ray_local, reference, config_file, tmp_path
+):
+    """Batches as Ray tasks on two workers; the first batch's worker dies (os._exit) once and Ray
+    retries it: every cell is committed, cell for cell equal to the in-process sweep."""
+    marker = tmp_path / "worker-died"
+    out = tmp_path / "ray"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv(sweep.FAULT_ENV, f"exit-worker-once:{marker}")
+        assert _sweep(config_file, "--out", out, "--ray", "auto", "--no-figures") == 0
+    assert marker.exists()  # a worker did die
+    db = out / "sweep.duckdb"
+    assert _trials(db) == _trials(reference)
+    workers = {w for (w,) in _query(db, "SELECT DISTINCT worker FROM cells")}
+    assert all(not w.endswith(f":{os.getpid()}") for w in workers), workers
+    assert int(marker.read_text()) not in {int(w.rpartition(":")[2]) for w in workers}
+
+
+@pytest.mark.slow
+def test_ray_sweep_resumes_after_an_interrupt(ray_local, reference, config_file, tmp_path, capsys):
+    """Ctrl-C in the driver (raised after the first commit) keeps the committed cell; --resume with
+    Ray finishes the sweep, equal to the in-process one."""
+    out = tmp_path / "ray-resume"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv(sweep.FAULT_ENV, "interrupt-after:1")
+        assert _sweep(config_file, "--out", out, "--ray", "auto", "--no-figures") == 130
+    db = out / "sweep.duckdb"
+    assert _query(db, "SELECT count(*) FROM cells") == [(1,)]
+    assert _sweep(config_file, "--out", out, "--ray", "auto", "--resume", "--no-figures") == 0
+    assert "5 computed, 1 already there" in capsys.readouterr().out
+    assert _trials(db) == _trials(reference)
