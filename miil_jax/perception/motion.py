@@ -192,7 +192,7 @@ class Aim(NamedTuple):
     friction: float = 0.4  # the lowest friction coefficient expected between pusher and objects
     height: tuple = (1 / 3, 1 / 2)  # push at this fraction of the object's height above the table
     column_radius: float = 0.02  # the object's height is the highest point this close (horizontally)
-    corridor: float = 0.03  # half-width of the swept corridor checked ahead of and behind the contact
+    corridor: float = 0.03  # half-width of the corridor checked ahead of the contact
     cell: float = 0.005  # resolution of the corridor's occupancy along the push
     gap: float = 0.01  # an empty stretch this long ends the pushed object
     clearance: float = 0.015  # free space wanted beyond the push's end
@@ -222,7 +222,7 @@ def aim_pushes(
       their fallback direction) are rejected the same way.
     * Height: the push passes through the segment's centre horizontally, at a height between the
       ``aim.height`` fractions of the object's height there (the highest cloud point within
-      ``column_radius``), and never below the centre's own height fraction range.
+      ``column_radius``): the centre's height, clipped to that range.
     * Start: nothing may lie where the pusher comes down, ``approach`` before the contact (what
       it meets on its way to the contact it pushes along: often the same object's lower part).
     * Neighbour: along the corridor ahead, the pushed object ends at the first empty stretch of
@@ -282,9 +282,7 @@ def aim_pushes(
     for shift in range(1, gap_cells):  # a gap starts at cell c when cells c .. c + gap_cells - 1 are empty
         run = run & jnp.concatenate([empty[:, shift:], jnp.ones((empty.shape[0], shift), bool)], -1)
     c = jnp.arange(cells)
-    gap_start = jnp.min(
-        jnp.where(run & (c[None] >= 1), c[None], cells), -1
-    )  # (K,) where the pushed object ends
+    gap_start = jnp.min(jnp.where(run & (c[None] >= 1), c[None], cells), -1)  # (K,) object's end
     sweep = int(np.ceil((length + aim.clearance) / aim.cell))
     hit = occupied & (c[None] >= gap_start[:, None]) & (c[None] < gap_start[:, None] + gap_cells + sweep)
     no_neighbour = (gap_start < cells) & ~jnp.any(hit, -1)
