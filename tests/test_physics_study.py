@@ -31,6 +31,7 @@ def arm_model():
 # Tiny study end to end
 
 
+@pytest.mark.slow  # ~3 CPU-minutes of MJX compile: CI time (run `-m slow` after physics changes)
 def test_tiny_study_end_to_end(tmp_path):
     """`miil study --sim physics` (perception movement, the default) with 2 trials and 2 actions."""
     from studies import cli
