@@ -50,7 +50,6 @@ import json
 import math
 import os
 import sys
-import tempfile
 from pathlib import Path
 
 import jax
@@ -58,7 +57,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from miil_jax import model, planner
-from studies import curves
+from studies import curves, outputs
 
 __all__ = ["add_arguments", "combine", "diagnose", "error_after_successes", "load", "main", "replay", "run"]
 
@@ -335,31 +334,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _write_text(path: Path, text: str) -> None:
-    """``text`` to ``path`` atomically, never through a link: a temporary file in the same folder,
-    then ``os.replace``, which replaces a link at ``path`` (not what it points to). The folder is
-    created if need be. Any ``OSError`` becomes a ``ValueError`` naming ``path``.
-
-    (Private for now: ``studies/outputs.py`` is to hold the shared one.)"""
+    """``text`` to ``path`` atomically and never through a link (``outputs.write_text``: a
+    temporary file beside it, then ``os.replace``, which replaces a link at ``path``, not what it
+    points to). The folder is created if need be; an ``OSError`` becomes a ``ValueError`` naming
+    ``path``."""
     if path.is_dir() and not path.is_symlink():
         raise ValueError(f"cannot write {path}: it is a folder")
-    tmp = None
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp's file is private (0600); a report is not
-        os.replace(tmp, path)
-        tmp = None
+        outputs.write_text(path, text)
     except OSError as e:
         raise ValueError(f"cannot write {path}: {e.strerror or e}") from None
-    finally:
-        if tmp is not None:
-            Path(tmp).unlink(missing_ok=True)
 
 
 def _format(x, spec: str) -> str:
