@@ -70,8 +70,14 @@ def _compiled(env_obj, loop_cfg):
 
 
 def _jitted(env_obj, loop_cfg):
-    init, act, error = loop.make_loop(env_obj, loop_cfg)
     sharding, n_dev = device_sharding()
+    if getattr(env_obj, "engine", "mjx") == "mujoco":  # the native engine: host physics between stages
+        from sims.physics import native
+
+        steps = native.NativeLoop(env_obj, loop_cfg)
+        one = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+        return one, 1, steps.init, steps.act, steps.error
+    init, act, error = loop.make_loop(env_obj, loop_cfg)
 
     def act_strong(carry, informed):
         carry, record = act(carry, informed)
@@ -259,7 +265,10 @@ def _restore(resume, size, total, sharding, init_b, keys):
         return meta["next_scene"], meta["actions"], chunks, frames, None
     lo = meta["next_scene"]
     k = pad_batch(keys[lo : lo + min(size, total - lo)], size)
-    template = jax.eval_shape(init_b, k)  # the structure (and shapes) this code's loop state has
+    # The structure (and shapes) this code's loop state has; the native engine's physics state is
+    # a NumPy leaf (float64) that stays on the host.
+    steps = getattr(init_b, "__self__", None)
+    template = steps.template(k) if hasattr(steps, "template") else jax.eval_shape(init_b, k)
     like, treedef = jax.tree.flatten(template)
     if _structure(treedef) != c["treedef"] or len(like) != c["leaves"]:
         raise ValueError("the checkpoint's loop state is structured unlike this code's (another version?)")
@@ -270,7 +279,7 @@ def _restore(resume, size, total, sharding, init_b, keys):
             x = jax.random.wrap_key_data(x, impl=c["keys"][str(j)])
         if x.shape != t.shape or x.dtype != t.dtype:
             raise ValueError(f"checkpoint's loop state leaf {j}: {x.dtype}{x.shape}, not {t.dtype}{t.shape}")
-        leaves.append(jax.device_put(x, sharding))
+        leaves.append(np.asarray(x) if isinstance(t, np.ndarray) else jax.device_put(x, sharding))
     carry = jax.tree.unflatten(treedef, leaves)
     done = c["done"]
     if c["record_fields"] and c["record_fields"] != list(loop.Record._fields):

@@ -28,10 +28,12 @@ __all__ = [
     "CameraConfig",
     "Image",
     "camera_pose",
+    "image_from_hits",
     "pixel_rays",
     "render",
     "render_views",
     "viewpoint_joints",
+    "world_rays",
 ]
 
 VISIBLE_GROUPS = (1, 0, 0, 0, 0, 0)  # table and objects only
@@ -85,7 +87,7 @@ def camera_pose(chain: arm.Chain, q: jax.Array) -> jax.Array:
 def render(
     model: mjx.Model, data: mjx.Data, pose: jax.Array, key: jax.Array, geom_object, config: CameraConfig
 ):
-    """Ray-casts one noisy RGB-D frame.
+    """Ray-casts one noisy RGB-D frame (`mjx.ray`, then `image_from_hits`).
 
     Args:
       model, data: MJX model and data with current geom poses (`data.geom_xpos`, `geom_xmat`).
@@ -97,10 +99,22 @@ def render(
     Returns:
       Image.
     """
-    rays_cam = jnp.asarray(pixel_rays(config), pose.dtype)
-    rays_world = rays_cam @ pose[:3, :3].T
+    rays_world = world_rays(pose, config)
     origin = pose[:3, 3]
     dist, geom = jax.vmap(lambda v: mjx.ray(model, data, origin, v, geomgroup=VISIBLE_GROUPS))(rays_world)
+    return image_from_hits(dist, geom, model.geom_rgba, key, geom_object, config)
+
+
+def world_rays(pose: jax.Array, config: CameraConfig):
+    """(P, 3) world directions of every pixel's ray from the camera at `pose` (4, 4)."""
+    return jnp.asarray(pixel_rays(config), pose.dtype) @ pose[:3, :3].T
+
+
+def image_from_hits(dist, geom, geom_rgba, key, geom_object, config: CameraConfig) -> Image:
+    """The noisy RGB-D frame of ray hits: `dist` (P,) along each pixel's unit ray and `geom` (P,)
+    the geom hit (-1: none). The sensor model of both engines (MJX's `mjx.ray`, native MuJoCo's
+    `mj_multiRay`): depth noise growing with depth squared, holes, colour noise, a range limit."""
+    rays_cam = jnp.asarray(pixel_rays(config), dist.dtype)
     k_depth, k_hole, k_color = jax.random.split(key, 3)
     hit = geom >= 0
     depth = dist * rays_cam[:, 2]
@@ -109,7 +123,7 @@ def render(
     valid = hit & ~holes & (depth > 0) & (depth < config.max_depth)
     points = rays_cam * (noisy / rays_cam[:, 2])[:, None]
     points = jnp.where(valid[:, None], points, jnp.nan)
-    rgb = model.geom_rgba[jnp.maximum(geom, 0), :3]
+    rgb = jnp.asarray(geom_rgba)[jnp.maximum(geom, 0), :3]
     rgb = jnp.clip(rgb + config.color_noise * jax.random.normal(k_color, rgb.shape, rgb.dtype), 0.0, 1.0)
     rgb = jnp.where(valid[:, None], rgb, 0.0)
     obj = jnp.where(valid, jnp.asarray(geom_object)[jnp.maximum(geom, 0)], -1)

@@ -25,9 +25,11 @@ import jax.numpy as jnp
 import mujoco
 from mujoco import mjx
 
-from sims.physics import arm, camera, scene
+from sims.physics import arm, camera, control, scene
 
-__all__ = ["LEGACY_PUSH", "EnvConfig", "PushEnv", "State", "configure_model", "default_config"]
+__all__ = [
+    "LEGACY_PUSH", "EnvConfig", "PushEnv", "PushSetup", "State", "configure_model", "default_config",
+]  # fmt: skip
 
 
 @dataclasses.dataclass(frozen=True)
@@ -146,14 +148,17 @@ def _unstable(data: mjx.Data, max_speed: float) -> jax.Array:
     return ~finite | (jnp.max(jnp.abs(data.qvel)) > max_speed)
 
 
-class PushEnv:
-    """PA-10 pushing multi-part objects on a table (see the module docstring)."""
+class PushSetup:
+    """What both engines share about a scene set-up: the configuration, the compiled nominal
+    scene (`mj_model`, `info`), the arm's chain, push planning, camera poses and ground truth.
+    `PushEnv` (MJX) and `sims.physics.native.NativeEnv` (CPU MuJoCo) add the simulation."""
+
+    engine = "none"
 
     def __init__(self, config: EnvConfig | None = None):
         self.config = config or default_config()
         self.mj_model, self.info = scene.make_scene(self.config.objects)
         configure_model(self.mj_model, self.info, self.config)
-        self.model = mjx.put_model(self.mj_model)
         self.chain = arm.arm_chain(self.mj_model)
         self.index = self.info.arm
 
@@ -181,11 +186,6 @@ class PushEnv:
             raise ValueError(f"camera viewpoints {missing} are not reachable")
         return jax.vmap(lambda q: camera.camera_pose(self.chain, q))(jnp.asarray(view_q))
 
-    def render(self, state: State, poses: jax.Array, key: jax.Array, config: camera.CameraConfig):
-        """`camera.Image` of every pose (V, 4, 4) of the scene in `state` (ray casting)."""
-        model = scene.apply_params(self.model, state.params)
-        return camera.render_views(model, state.data, poses, key, self.info.geom_object, config)
-
     def point_truth(self, images) -> tuple[jax.Array, jax.Array]:
         """Ground truth of every pixel of `images` (flattened): its object (0 table, -1 none or arm)
         and its part (-1 none), from the geom its ray hit."""
@@ -199,6 +199,27 @@ class PushEnv:
     @property
     def num_parts(self) -> int:
         return len(self.info.part_body)
+
+
+
+class PushEnv(PushSetup):
+    """PA-10 pushing multi-part objects on a table in MJX (see the module docstring)."""
+
+    engine = "mjx"
+
+    def __init__(self, config: EnvConfig | None = None):
+        super().__init__(config)
+        self.model = mjx.put_model(self.mj_model)
+
+    def render(self, state: State, poses: jax.Array, key: jax.Array, config: camera.CameraConfig):
+        """`camera.Image` of every pose (V, 4, 4) of the scene in `state` (ray casting)."""
+        model = scene.apply_params(self.model, state.params)
+        return camera.render_views(model, state.data, poses, key, self.info.geom_object, config)
+
+    @staticmethod
+    def frames(state: State):
+        """World positions (nbody, 3) and rotation matrices (nbody, 3, 3) of every body."""
+        return state.data.xpos, state.data.xmat
 
     # -- playground interface ---------------------------------------------------------------
     @arm.full_precision
@@ -240,51 +261,18 @@ class PushEnv:
 
     # -- push execution ---------------------------------------------------------------------
     def _execute(self, model: mjx.Model, data: mjx.Data, path: arm.PushPath):
-        """Simulates descend, push, retract and settle along the joint waypoints of `path`.
-
-        The joint target follows the waypoints in time (descend, free travel, contact travel);
-        with `max_lead` it leads the measured joints by at most that much (a force-limited,
-        compliant approach: the actuator's force is bounded by kp * max_lead). The force is the
-        tared F/T reading, low-passed with `force_filter`; above `force_limit` the push stops: the
-        target holds where it was (or, with `retreat`, goes back to the push's start) until the
-        retract.
-        """
+        """Simulates descend, push, retract and settle along the joint waypoints of `path`, under
+        the push controller of `sims.physics.control` (the native engine runs the same law)."""
         cfg = self.config
-        n_descend, _, n_retract, n_settle = cfg.phase_steps()
-        n_pre, n_contact = cfg.push_steps()
-        n_push = n_pre + n_contact
-        total = n_descend + n_push + n_retract + n_settle
+        tm = control.timing(cfg)
         way = path.waypoints  # (W, 7): above, start, along...
-        segments = way.shape[0] - 2
-        dt = cfg.timestep
         idx = self.index
         rod, geom_object = idx.rod_geom, jnp.asarray(self.info.geom_object)
         objects = self.info.num_objects + 1
-        alpha = dt / (cfg.force_filter + dt)
+        limits = jnp.asarray(arm.SPEED_LIMITS, way.dtype)
         data = arm.set_arm(data, way[0], idx)
         data = mjx.forward(model, data)
         tare = data.sensordata[idx.force_adr : idx.force_adr + 3]
-
-        def progress_at(t):
-            """Waypoint progress in [0, segments] at push step t (from the descend's end)."""
-            steps = t - n_descend + 1
-            if n_pre == 0:  # one speed: the original timing
-                return jnp.clip(steps / n_push, 0.0, 1.0) * segments
-            pre, push = cfg.pre_distance, cfg.push_distance
-            s = (
-                jnp.clip(steps / n_pre, 0.0, 1.0) * pre
-                + jnp.clip((steps - n_pre) / n_contact, 0.0, 1.0) * push
-            )
-            return s / (pre + push) * segments
-
-        def target_at(t, stopped, held):
-            s_descend = jnp.clip((t + 1) / n_descend, 0.0, 1.0)
-            descend = way[0] + s_descend * (way[1] - way[0])
-            progress = progress_at(t)
-            k = jnp.clip(jnp.floor(progress).astype(jnp.int32), 0, segments - 1)
-            push = way[1 + k] + (progress - k) * (way[2 + k] - way[1 + k])
-            moving = jnp.where(t < n_descend, descend, push)
-            return jnp.where(stopped, held, moving)
 
         def touching(d):
             """(objects,) bool: the rod is in contact with each object (0: the table) now."""
@@ -296,40 +284,19 @@ class PushEnv:
             return jnp.any(hit[:, :objects] > 0, axis=0)
 
         def body(carry, t):
-            d, stopped, held, retract_from, max_force, previous, filtered, touched = carry
-            in_motion = t < n_descend + n_push
-            wanted = target_at(t, stopped, held)
-            s_retract = jnp.clip((t - n_descend - n_push + 1) / n_retract, 0.0, 1.0)
-            retract = retract_from + s_retract * (way[0] - retract_from)
-            target = jnp.where(in_motion, wanted, retract)
-            if cfg.max_lead is not None:
-                q = d.qpos[idx.qpos]
-                target = q + jnp.clip(target - q, -cfg.max_lead, cfg.max_lead)
-            # Joint speed limits: the commanded step may not exceed them (ratio reported).
-            speed_ratio = jnp.max(
-                jnp.abs(target - previous) / (jnp.asarray(arm.SPEED_LIMITS, target.dtype) * dt)
-            )
-            d = d.replace(ctrl=d.ctrl.at[:7].set(target))
-            d = mjx.step(model, d)
+            d, cs, touched = carry
+            target, wanted, ratio = control.command(cfg, tm, way, cs, t, d.qpos[idx.qpos], limits, jnp)
+            d = mjx.step(model, d.replace(ctrl=d.ctrl.at[:7].set(target)))
             force = jnp.linalg.norm(d.sensordata[idx.force_adr : idx.force_adr + 3] - tare)
-            filtered = force if cfg.force_filter == 0 else filtered + alpha * (force - filtered)
-            over = in_motion & (filtered > cfg.force_limit)
-            newly = over & ~stopped
-            held = jnp.where(newly, way[1] if cfg.retreat else wanted, held)
-            stopped = stopped | over
-            retract_from = jnp.where(in_motion, jnp.where(stopped, held, wanted), retract_from)
-            max_force = jnp.maximum(max_force, jnp.where(in_motion, force, 0.0))
-            touched = touched | (touching(d) & in_motion)
-            carry = (d, stopped, held, retract_from, max_force, target, filtered, touched)
-            return carry, (speed_ratio, _unstable(d, cfg.max_speed))
+            cs = control.sense(cfg, tm, way, cs, t, target, wanted, force, jnp)
+            touched = touched | (touching(d) & (t < tm.descend + tm.push))
+            return (d, cs, touched), (ratio, _unstable(d, cfg.max_speed))
 
-        zero = jnp.zeros((), jnp.float32)
-        carry = (data, jnp.zeros((), bool), way[0], way[0], zero, way[0], zero, jnp.zeros(objects, bool))
-        carry, (ratio, unstable) = jax.lax.scan(body, carry, jnp.arange(total))
-        data, stopped, max_force, touched = carry[0], carry[1], carry[4], carry[7]
+        carry = (data, control.initial_state(way, jnp), jnp.zeros(objects, bool))
+        (data, cs, touched), (ratio, unstable) = jax.lax.scan(body, carry, jnp.arange(tm.total))
         metrics = {
-            "stopped": stopped,
-            "max_force": max_force,
+            "stopped": cs.stopped,
+            "max_force": cs.max_force,
             "unstable": jnp.any(unstable),
             "speed_ratio": jnp.max(ratio),
             "touched": touched,

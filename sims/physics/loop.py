@@ -32,9 +32,12 @@ import jax.numpy as jnp
 from miil_jax import episode, model, planner
 from miil_jax.perception import REJECTIONS, Cloud, Push
 from sims.physics import arm, camera
-from sims.physics.env import PushEnv, State
+from sims.physics.env import PushEnv, PushSetup, State
 
-__all__ = ["REJECTIONS", "Carry", "LoopConfig", "Record", "candidate_pushes", "make_loop", "segment_truth"]
+__all__ = [
+    "REJECTIONS", "Carry", "Keys", "LoopConfig", "Record", "candidate_pushes", "check_config", "choose",
+    "error", "learn", "look", "make_loop", "needs_look_after", "segment_truth", "start",
+]  # fmt: skip
 
 # Why a candidate push was rejected (`Record.reason`): perception's reasons, then the arm's.
 REJECTIONS = (*REJECTIONS, "unreachable")
@@ -82,11 +85,22 @@ def _observe(env: PushEnv, cfg: LoopConfig, state: State, poses, key):
     """Renders every viewpoint and reduces them to one table-free cloud."""
     k_cam, k_obs = jax.random.split(key)
     images = env.render(state, poses, k_cam, cfg.camera)
+    return images, look(cfg, images, poses, k_obs)
+
+
+def look(cfg: LoopConfig, images: camera.Image, poses, key) -> episode.Observation:
+    """One table-free cloud of the images of every viewpoint (V, ...) taken at `poses` (V, 4, 4)."""
     views = episode.Views(images.points, images.colors, images.valid, poses)
-    return images, episode.observe(cfg.episode, views, k_obs)
+    return episode.observe(cfg.episode, views, key)
 
 
-def segment_truth(env: PushEnv, cfg: LoopConfig, images, obs, labels):
+def needs_look_after(cfg: LoopConfig) -> bool:
+    """Whether an action observes the scene after its push (perception movement, or aimed pushes
+    in truth mode, which aim from a new view)."""
+    return cfg.movement != "truth" or cfg.episode.aim is not None
+
+
+def segment_truth(env: PushSetup, cfg: LoopConfig, images, obs, labels):
     """Majority object and part of every segment from the points' hit geoms.
 
     Returns:
@@ -111,7 +125,7 @@ def segment_truth(env: PushEnv, cfg: LoopConfig, images, obs, labels):
     return g, evaluated, part
 
 
-def candidate_pushes(env: PushEnv, cfg: LoopConfig, ep: episode.Episode, cloud: Cloud) -> Push:
+def candidate_pushes(env: PushSetup, cfg: LoopConfig, ep: episode.Episode, cloud: Cloud) -> Push:
     """The push of every segment (`episode.candidates`, aimed from `cloud` when `cfg.episode.aim`
     is set) with the arm's check added: every waypoint (approach, start, along) IK-reachable.
     `Push.reason` indexes this module's `REJECTIONS`."""
@@ -123,19 +137,120 @@ def candidate_pushes(env: PushEnv, cfg: LoopConfig, ep: episode.Episode, cloud: 
     return push._replace(feasible=reason == 0, reason=reason)
 
 
-def make_loop(env: PushEnv, cfg: LoopConfig):
-    """Builds the traceable `init(key) -> Carry` and `act(carry, informed) -> (Carry, Record)`."""
+def check_config(cfg: LoopConfig) -> None:
+    """Raises `ValueError` for a loop configuration no engine can run."""
     if cfg.movement not in ("perception", "truth"):
         raise ValueError(f"movement must be 'perception' or 'truth', got {cfg.movement!r}")
     if cfg.episode.segments < 2:
         raise ValueError(f"segments must be >= 2, got {cfg.episode.segments}")
     if not 0.0 <= cfg.flip <= 1.0:
         raise ValueError(f"flip must be in [0, 1], got {cfg.flip}")
-    poses = env.camera_poses(cfg.views, cfg.look_at)
+
+
+class Keys(NamedTuple):
+    """The keys of one action, split from the trial's key before the push."""
+
+    carry: jax.Array  # the trial's key after this action
+    look: jax.Array  # the observation after the push
+    flip: jax.Array  # truth mode's flipped bits
+
+
+def start(env: PushSetup, cfg: LoopConfig, state, frames, images, obs, k_seg, k_loop) -> Carry:
+    """The trial's first loop state from its first observation (any engine).
+
+    Args:
+      state: the engine's state of the scene (kept in the carry); frames: `(xpos (nbody, 3),
+        xmat (nbody, 3, 3))` of its bodies; images: the first `camera.Image` of every view;
+      obs: `look` of them.
+    """
+    ep = episode.begin(cfg.episode, obs, k_seg)
+    seg = ep.segmentation
+    g, evaluated, part = segment_truth(env, cfg, images, obs, seg.labels)
+    body = env.part_body(part)
+    xpos, xmat = frames
+    local = jnp.einsum("kji,kj->ki", xmat[body], seg.centers - xpos[body])
+    normal_local = jnp.einsum("kji,kj->ki", xmat[body], seg.normals)
+    return Carry(state, ep, g, evaluated & seg.reliable, body, local, normal_local, obs.cloud, k_loop)
+
+
+def choose(env: PushSetup, cfg: LoopConfig, carry: Carry, informed):
+    """The planner's push of this action (any engine).
+
+    Returns (pushed () int32, action (6,) contact and direction, push: every candidate, Keys)."""
+    key, k_choose, k_obs, k_flip = jax.random.split(carry.key, 4)
+    push = candidate_pushes(env, cfg, carry.episode, carry.cloud)
+    feasible = push.feasible
+    # If nothing is feasible (all segments lost), push any segment: the arm's IK then reports
+    # the push as not reached and nothing moves; the trial goes on with an uninformative action.
+    feasible = jnp.where(jnp.any(feasible), feasible, jnp.ones_like(feasible))
+    push = push._replace(feasible=feasible)
+    pushed = episode.select(cfg.episode, carry.episode, k_choose, feasible, informed)
+    action = jnp.concatenate([push.contact[pushed], push.direction[pushed]])
+    return pushed, action, push, Keys(key, k_obs, k_flip)
+
+
+def learn(cfg: LoopConfig, carry: Carry, pushed, action, push: Push, keys: Keys, state, before, after,
+          metrics, obs) -> tuple[Carry, Record]:  # fmt: skip
+    """The loop state and record after the push (any engine).
+
+    Args:
+      state: the engine's state after the push; before, after: body frames `(xpos, xmat)` before
+        and after it; metrics: the push's `stopped`, `unstable` (so far in the trial) and
+        `max_force`; obs: `look` after the push (None when `needs_look_after` is False).
+    """
     threshold = cfg.episode.move_threshold
 
-    def body_frames(state):
-        return state.data.xpos, state.data.xmat
+    def anchors(frames):
+        xpos, xmat = frames
+        return xpos[carry.anchor_body] + jnp.einsum("kij,kj->ki", xmat[carry.anchor_body], carry.anchor_local)
+
+    world = anchors(after)
+    # Ground-truth movement in both modes (perception mode reports its accuracy against it):
+    # the point of the segment's part that carried its centre at the first observation.
+    displacement_truth = jnp.linalg.norm(world - anchors(before), axis=-1)
+    moved_truth = displacement_truth > threshold
+    if cfg.movement == "truth":
+        moved = moved_truth ^ (jax.random.uniform(keys.flip, moved_truth.shape) < cfg.flip)
+        normals = jnp.einsum("kij,kj->ki", after[1][carry.anchor_body], carry.normal_local)
+        seg = carry.episode.segmentation._replace(centers=world, normals=normals)
+        ep = episode.learn(carry.episode, pushed, moved, seg)
+        displacement, reliable = displacement_truth, jnp.ones_like(moved)
+        # The next pushes are aimed from a new view of the scene (not needed otherwise).
+        cloud = carry.cloud if obs is None else obs.cloud
+    else:
+        ep, seen = episode.update(cfg.episode, carry.episode, pushed, obs)
+        moved, displacement, reliable = seen.moved, seen.displacement, seen.reliable
+        cloud = obs.cloud
+    carry = carry._replace(state=state, episode=ep, cloud=cloud, key=keys.carry)
+    record = Record(
+        error=error(carry),
+        pushed=pushed,
+        moved=moved,
+        moved_truth=moved_truth,
+        displacement=displacement,
+        displacement_truth=displacement_truth,
+        reliable=reliable,
+        feasible=push.feasible,
+        reason=push.reason,
+        action=action,
+        stopped=metrics["stopped"],
+        unstable=metrics["unstable"],
+        max_force=metrics["max_force"],
+    )
+    return carry, record
+
+
+def error(carry: Carry):
+    """() average error per edge of the planner's posterior against the truth."""
+    q = planner.posterior(carry.episode.planner)
+    return model.average_edge_error(q, model.same_object(carry.g), carry.evaluated)
+
+
+def make_loop(env: PushEnv, cfg: LoopConfig):
+    """Builds the traceable `init(key) -> Carry` and `act(carry, informed) -> (Carry, Record)` of
+    the MJX engine (`sims.physics.native` composes the same stages around CPU MuJoCo)."""
+    check_config(cfg)
+    poses = env.camera_poses(cfg.views, cfg.look_at)
 
     def init(key, with_observation: bool = False):
         """The trial's first state; `with_observation` also returns the camera images and the
@@ -143,74 +258,15 @@ def make_loop(env: PushEnv, cfg: LoopConfig):
         k_scene, k_obs, k_seg, k_loop = jax.random.split(key, 4)
         state = env.reset(k_scene)
         images, obs = _observe(env, cfg, state, poses, k_obs)
-        ep = episode.begin(cfg.episode, obs, k_seg)
-        seg = ep.segmentation
-        g, evaluated, part = segment_truth(env, cfg, images, obs, seg.labels)
-        body = env.part_body(part)
-        xpos, xmat = body_frames(state)
-        local = jnp.einsum("kji,kj->ki", xmat[body], seg.centers - xpos[body])
-        normal_local = jnp.einsum("kji,kj->ki", xmat[body], seg.normals)
-        carry = Carry(state, ep, g, evaluated & seg.reliable, body, local, normal_local, obs.cloud, k_loop)
+        carry = start(env, cfg, state, env.frames(state), images, obs, k_seg, k_loop)
         return (carry, images, obs) if with_observation else carry
 
-    def error(carry):
-        q = planner.posterior(carry.episode.planner)
-        return model.average_edge_error(q, model.same_object(carry.g), carry.evaluated)
-
     def act(carry: Carry, informed):
-        key, k_choose, k_obs, k_flip = jax.random.split(carry.key, 4)
-        push = candidate_pushes(env, cfg, carry.episode, carry.cloud)
-        feasible = push.feasible
-        # If nothing is feasible (all segments lost), push any segment: the arm's IK then reports
-        # the push as not reached and nothing moves; the trial goes on with an uninformative action.
-        feasible = jnp.where(jnp.any(feasible), feasible, jnp.ones_like(feasible))
-        pushed = episode.select(cfg.episode, carry.episode, k_choose, feasible, informed)
-        action = jnp.concatenate([push.contact[pushed], push.direction[pushed]])
+        pushed, action, push, keys = choose(env, cfg, carry, informed)
         state = env.step(carry.state, action)
-
-        def anchors(s):
-            xpos, xmat = body_frames(s)
-            return xpos[carry.anchor_body] + jnp.einsum(
-                "kij,kj->ki", xmat[carry.anchor_body], carry.anchor_local
-            )
-
-        world = anchors(state)
-        # Ground-truth movement in both modes (perception mode reports its accuracy against it):
-        # the point of the segment's part that carried its centre at the first observation.
-        displacement_truth = jnp.linalg.norm(world - anchors(carry.state), axis=-1)
-        moved_truth = displacement_truth > threshold
-        if cfg.movement == "truth":
-            moved = moved_truth ^ (jax.random.uniform(k_flip, moved_truth.shape) < cfg.flip)
-            normals = jnp.einsum("kij,kj->ki", state.data.xmat[carry.anchor_body], carry.normal_local)
-            seg = carry.episode.segmentation._replace(centers=world, normals=normals)
-            ep = episode.learn(carry.episode, pushed, moved, seg)
-            displacement, reliable = displacement_truth, jnp.ones_like(moved)
-            # The next pushes are aimed from a new view of the scene (not needed otherwise).
-            cloud = (
-                carry.cloud if cfg.episode.aim is None else _observe(env, cfg, state, poses, k_obs)[1].cloud
-            )
-        else:
-            _, obs = _observe(env, cfg, state, poses, k_obs)
-            ep, seen = episode.update(cfg.episode, carry.episode, pushed, obs)
-            moved, displacement, reliable = seen.moved, seen.displacement, seen.reliable
-            cloud = obs.cloud
-        carry = carry._replace(state=state, episode=ep, cloud=cloud, key=key)
-        record = Record(
-            error=error(carry),
-            pushed=pushed,
-            moved=moved,
-            moved_truth=moved_truth,
-            displacement=displacement,
-            displacement_truth=displacement_truth,
-            reliable=reliable,
-            feasible=feasible,
-            reason=push.reason,
-            action=action,
-            stopped=state.metrics["stopped"],
-            unstable=state.metrics["unstable"],
-            max_force=state.metrics["max_force"],
-        )
-        return carry, record
+        obs = _observe(env, cfg, state, poses, keys.look)[1] if needs_look_after(cfg) else None
+        before, after = env.frames(carry.state), env.frames(state)
+        return learn(cfg, carry, pushed, action, push, keys, state, before, after, state.metrics, obs)
 
     full = arm.full_precision
     return full(init), full(act), full(error)

@@ -1,0 +1,536 @@
+"""The native engine: the physics study's scenes in CPU MuJoCo, stepped in worker processes.
+
+The same scenes as MJX (`scene.randomize` of the same keys, each compiled as its own MuJoCo
+model by `compile_scene`, so that every derived quantity of a randomised size or mass is exact),
+the same push plan (`env.PushSetup.plan`), the same controller law and force filter
+(`sims.physics.control`) and the same camera model (`mujoco.mj_multiRay`, then
+`camera.image_from_hits`). Perception and the planner stay in JAX, batched across scenes
+(`sims.physics.loop`'s stages); only physics and ray casting run here.
+
+    world = World(cfg, params, workers=2)   # params: a batch of `scene.SceneParams` (numpy)
+    world.cast(poses, rays)                 # (n, V, P) hit distances and geoms
+    metrics = world.push(waypoints)         # (n, W, 7) joint waypoints of one push per scene
+    world.frames()                          # body poses; world.state() / world.restore(s)
+
+MuJoCo's Python bindings hold the GIL while stepping (measured: two threads step no faster than
+one), so scenes run in processes: `workers` processes each own a fixed block of scenes, all of
+whose scenes step in lockstep under one controller call per physics step. Each scene's result
+depends on that scene alone, so any number of workers gives the same numbers.
+
+Divergence: MuJoCo's automatic reset is disabled, so an unstable state is never silently replaced
+by the model's initial one; a scene is `unstable` when any velocity exceeds `max_speed`, is not
+finite, or MuJoCo warned of a bad acceleration. An unstable scene stops stepping (its state stays
+as it was when detected) and stays marked.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import pickle
+import signal
+import subprocess
+import sys
+import traceback
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from sims.physics import arm, camera, control, loop, scene
+from sims.physics.env import EnvConfig, PushSetup, configure_model
+
+__all__ = [
+    "SOLVER", "NativeEnv", "NativeLoop", "Scenes", "Snapshot", "World", "compile_scene", "default_workers",
+]  # fmt: skip
+
+# Solver settings of the native engine (MJX keeps the MJCF's 6 iterations for speed): converged
+# contact forces (docs/physics.md, "A world that does not blow up").
+SOLVER = {"iterations": 50, "ls_iterations": 20}
+
+
+def default_workers() -> int:
+    """Every core this process may use."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def compile_scene(cfg: EnvConfig, params: scene.SceneParams) -> mujoco.MjModel:
+    """The MuJoCo model of one randomised scene (`params`: one scene's `SceneParams`, numpy).
+
+    Sizes, densities, friction and colours are written into the scene's MJCF (through
+    `mujoco.MjSpec`) and compiled, so that MuJoCo derives masses, inertias, bounding volumes and
+    the solver's reference weights from them, as for any model. (Writing randomised sizes into an
+    already compiled model, as MJX batches them, leaves those derived fields at their nominal
+    values: native MuJoCo's collision uses them.) The masses and inertias come out as
+    `scene.randomize` computed them (a test checks it).
+    """
+    nominal, info = _nominal(cfg.objects)
+    spec = mujoco.MjSpec.from_string(scene.scene_xml(cfg.objects))
+    scale = np.asarray(params.scale, float)
+    for o in range(info.num_objects):
+        name, s = f"object{o + 1}", float(scale[o])
+        root = nominal.body(name).id
+        factor = float(params.body_mass[root]) / (float(nominal.body_mass[root]) * s**3)
+        for p in range(len(scene.KINDS[info.kinds[o]])):
+            g = spec.geom(f"{name}_part{p + 1}")
+            gid = nominal.geom(f"{name}_part{p + 1}").id
+            if g.type == mujoco.mjtGeom.mjGEOM_CAPSULE:
+                g.fromto = np.asarray(g.fromto) * s
+                g.size = np.asarray(g.size) * np.array([s, 1.0, 1.0])
+            else:
+                g.size = np.asarray(g.size) * s
+                g.pos = np.asarray(g.pos) * s
+            g.density = g.density * factor
+            g.friction = np.array([float(params.geom_friction[gid, 0]), *np.asarray(g.friction)[1:]])
+            g.rgba = np.asarray(params.geom_rgba[gid], float)
+        if info.kinds[o] == "hinged":
+            child = spec.body(f"{name}_b")
+            child.pos = np.asarray(child.pos) * s
+    spec.geom("table").rgba = np.asarray(params.geom_rgba[info.table_geom], float)
+    model = spec.compile()
+    configure_model(model, info, cfg)
+    model.opt.iterations = SOLVER["iterations"]
+    model.opt.ls_iterations = SOLVER["ls_iterations"]
+    model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
+    return model
+
+
+@functools.lru_cache(maxsize=4)
+def _nominal(objects: int):
+    """The nominal scene model and its `SceneInfo` (compiled once per object count)."""
+    return scene.make_scene(objects)
+
+
+def _rows(params: scene.SceneParams, n: int) -> list[scene.SceneParams]:
+    return [scene.SceneParams(*(np.asarray(x)[i] for x in params)) for i in range(n)]
+
+
+STATE = mujoco.mjtState.mjSTATE_INTEGRATION
+
+
+class Scenes:
+    """A block of scenes stepped in this process (see the module docstring)."""
+
+    def __init__(self, cfg: EnvConfig, params: list[scene.SceneParams]):
+        self.cfg = cfg
+        self.timing = control.timing(cfg)
+        self.models = [compile_scene(cfg, p) for p in params]
+        self.datas = [mujoco.MjData(m) for m in self.models]
+        _, self.info = _nominal(cfg.objects)
+        self.index = self.info.arm
+        self.geom_object = np.asarray(self.info.geom_object)
+        self.unstable = np.zeros(len(params), bool)
+        for m, d, p in zip(self.models, self.datas, params, strict=True):
+            d.qpos[:] = np.asarray(p.qpos, float)
+            self._place_arm(d, d.qpos[self.index.qpos].copy())
+            mujoco.mj_forward(m, d)
+
+    def __len__(self) -> int:
+        return len(self.datas)
+
+    def _place_arm(self, d, q):
+        d.qpos[self.index.qpos] = q
+        d.qvel[self.index.dof] = 0.0
+        d.ctrl[: arm.NUM_JOINTS] = q
+
+    # -- readings -----------------------------------------------------------------------------
+    def frames(self):
+        """Body positions (n, nbody, 3) and rotation matrices (n, nbody, 3, 3)."""
+        xpos = np.stack([d.xpos for d in self.datas])
+        return xpos, np.stack([d.xmat.reshape(-1, 3, 3) for d in self.datas])
+
+    def cast(self, poses: np.ndarray, rays: np.ndarray):
+        """Every pixel's ray from every camera pose (V, 4, 4); `rays` (P, 3) in the camera frame.
+
+        Returns (dist (n, V, P) float32, -1 where nothing is hit; geom (n, V, P) int32)."""
+        poses = np.asarray(poses, float)
+        v, p = poses.shape[0], rays.shape[0]
+        dist = np.empty((len(self), v, p), np.float32)
+        geom = np.empty((len(self), v, p), np.int32)
+        groups = np.asarray(camera.VISIBLE_GROUPS, np.uint8)
+        g_buf, d_buf = np.zeros(p, np.int32), np.zeros(p, np.float64)
+        for i, (m, d) in enumerate(zip(self.models, self.datas, strict=True)):
+            for j in range(v):
+                vec = (rays @ poses[j, :3, :3].T).reshape(-1)
+                origin = poses[j, :3, 3].copy()
+                mujoco.mj_multiRay(m, d, origin, vec, groups, 1, -1, g_buf, d_buf, None, p, 10.0)
+                dist[i, j], geom[i, j] = np.where(g_buf >= 0, d_buf, -1.0), g_buf
+        return dist, geom
+
+    def state(self) -> np.ndarray:
+        """(n, S) float64: every scene's full integration state (`mj_getState`)."""
+        out = []
+        for m, d in zip(self.models, self.datas, strict=True):
+            s = np.empty(mujoco.mj_stateSize(m, STATE))
+            mujoco.mj_getState(m, d, s, STATE)
+            out.append(s)
+        return np.stack(out)
+
+    def restore(self, states: np.ndarray, unstable: np.ndarray) -> None:
+        """Sets every scene to its row of `states` (from `state`) and its unstable flag."""
+        for m, d, s in zip(self.models, self.datas, np.asarray(states, float), strict=True):
+            mujoco.mj_setState(m, d, s, STATE)
+            mujoco.mj_forward(m, d)
+        self.unstable = np.asarray(unstable, bool).copy()
+
+    # -- a push -------------------------------------------------------------------------------
+    def push(self, waypoints: np.ndarray) -> dict:
+        """Executes one push per scene along its joint waypoints (n, W, 7), as `env.PushEnv.step`:
+        the arm placed at row 0, then descend, push, retract and settle under `control`.
+
+        Returns the push's metrics, (n,) arrays: stopped, max_force, speed_ratio, unstable (so
+        far), touched (n, objects + 1)."""
+        cfg, tm, idx = self.cfg, self.timing, self.index
+        way = np.asarray(waypoints, float)
+        n = len(self)
+        fa = idx.force_adr
+        rod, qadr = idx.rod_geom, idx.qpos
+        objects = self.info.num_objects + 1
+        tare = np.zeros((n, 3))
+        for i, (m, d) in enumerate(zip(self.models, self.datas, strict=True)):
+            if not self.unstable[i]:
+                self._place_arm(d, way[i, 0])
+                mujoco.mj_forward(m, d)
+            tare[i] = d.sensordata[fa : fa + 3]
+        cs = control.initial_state(way, np)
+        limits = np.asarray(arm.SPEED_LIMITS, float)
+        touched = np.zeros((n, objects), bool)
+        ratio = np.zeros(n)
+        q = np.stack([d.qpos[qadr] for d in self.datas])
+        pushing_until = tm.descend + tm.push
+        bad_qacc = int(mujoco.mjtWarning.mjWARN_BADQACC)
+        for t in range(tm.total):
+            target, wanted, r = control.command(cfg, tm, way, cs, t, q, limits, np)
+            ratio = np.maximum(ratio, r)
+            force = np.zeros(n)
+            for i, (m, d) in enumerate(zip(self.models, self.datas, strict=True)):
+                if self.unstable[i]:
+                    continue
+                d.ctrl[: arm.NUM_JOINTS] = target[i]
+                mujoco.mj_step(m, d)
+                speed = np.abs(d.qvel).max()
+                if not speed <= cfg.max_speed or d.warning[bad_qacc].number:
+                    self.unstable[i] = True
+                q[i] = d.qpos[qadr]
+                f = d.sensordata[fa : fa + 3] - tare[i]
+                force[i] = np.sqrt(f @ f)
+                if t < pushing_until and d.ncon:
+                    geoms = d.contact.geom
+                    on_rod = ((geoms[:, 0] == rod) | (geoms[:, 1] == rod)) & (d.contact.dist < 0)
+                    if on_rod.any():
+                        hit = np.where(geoms[:, 0] == rod, geoms[:, 1], geoms[:, 0])[on_rod]
+                        other = self.geom_object[hit]
+                        touched[i, other[other >= 0]] = True
+            cs = control.sense(cfg, tm, way, cs, t, target, wanted, force, np)
+        return {
+            "stopped": cs.stopped.copy(),
+            "max_force": cs.max_force.astype(np.float32),
+            "speed_ratio": ratio.astype(np.float32),
+            "unstable": self.unstable.copy(),
+            "touched": touched,
+        }
+
+
+# ----------------------------------------------------------------------------------- the workers
+def _serve(inbox, outbox) -> None:
+    """A worker process (`python -m sims.physics.native FD_IN FD_OUT`): builds its block of scenes
+    from the first message, then runs the `Scenes` calls it is sent, pickled over two pipes."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and stops the workers
+
+    def reply(status, value):
+        pickle.dump((status, value), outbox, protocol=pickle.HIGHEST_PROTOCOL)
+        outbox.flush()
+
+    try:
+        cfg, params = pickle.load(inbox)
+        scenes = Scenes(cfg, params)
+        reply("ok", len(scenes))
+    except BaseException:  # noqa: BLE001 (reported to the parent, which raises it)
+        reply("error", traceback.format_exc())
+        return
+    while True:
+        try:
+            name, args = pickle.load(inbox)
+        except EOFError:
+            return
+        if name == "close":
+            return
+        try:
+            reply("ok", getattr(scenes, name)(*args))
+        except BaseException:  # noqa: BLE001
+            reply("error", traceback.format_exc())
+
+
+class World:
+    """A batch of scenes over `workers` processes (1: in this process); the `Scenes` calls,
+    batched along the scene axis in the order of `params`.
+
+    Workers are plain subprocesses (`python -m sims.physics.native`), not `multiprocessing`
+    children, so that a user's script needs no `if __name__ == "__main__"` guard."""
+
+    def __init__(self, cfg: EnvConfig, params: scene.SceneParams, workers: int | None = None):
+        n = int(np.asarray(params.qpos).shape[0])
+        rows = _rows(params, n)
+        workers = default_workers() if workers is None else int(workers)
+        if workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
+        workers = min(workers, n)
+        self._local, self._pipes, self._procs = None, [], []
+        if workers == 1:
+            self._local = Scenes(cfg, rows)
+            return
+        bounds = np.linspace(0, n, workers + 1).astype(int)
+        self._blocks = [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+        root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join([root, os.environ.get("PYTHONPATH", "")])}
+        env["JAX_PLATFORMS"] = "cpu"  # a worker only imports JAX (through the scene module)
+        try:
+            for a, b in self._blocks:
+                to_child, from_parent = os.pipe()[::-1]
+                from_child, to_parent = os.pipe()
+                proc = subprocess.Popen(
+                    [sys.executable, "-m", "sims.physics.native", str(from_parent), str(to_parent)],
+                    pass_fds=(from_parent, to_parent), env=env, stdout=subprocess.DEVNULL,
+                )  # fmt: skip
+                os.close(from_parent)
+                os.close(to_parent)
+                self._procs.append(proc)
+                self._pipes.append((os.fdopen(to_child, "wb"), os.fdopen(from_child, "rb")))
+                self._send(len(self._pipes) - 1, (cfg, rows[a:b]))
+            self._gather()
+        except BaseException:
+            self.close()
+            raise
+
+    def _send(self, b, message):
+        out = self._pipes[b][0]
+        pickle.dump(message, out, protocol=pickle.HIGHEST_PROTOCOL)
+        out.flush()
+
+    def _gather(self):
+        out = []
+        for (_, inbox), proc in zip(self._pipes, self._procs, strict=True):
+            try:
+                status, value = pickle.load(inbox)
+            except EOFError:
+                raise RuntimeError(
+                    f"native physics worker {proc.pid} died (exit {proc.poll()})"
+                ) from None
+            if status != "ok":
+                raise RuntimeError(f"native physics worker {proc.pid} failed:\n{value}")
+            out.append(value)
+        return out
+
+    def _call(self, name, *per_block):
+        """Calls `Scenes.name` on every block; `per_block[k]` holds the k-th argument per block."""
+        for b in range(len(self._pipes)):
+            self._send(b, (name, tuple(arg[b] for arg in per_block)))
+        return self._gather()
+
+    def _split(self, x):
+        if self._local is not None:
+            return [x]
+        return [x[a:b] for a, b in self._blocks]
+
+    def frames(self):
+        if self._local is not None:
+            return self._local.frames()
+        parts = self._call("frames")
+        return tuple(np.concatenate([p[k] for p in parts]) for k in range(2))
+
+    def cast(self, poses, rays):
+        if self._local is not None:
+            return self._local.cast(poses, rays)
+        every = [poses] * len(self._pipes), [rays] * len(self._pipes)
+        parts = self._call("cast", *every)
+        return tuple(np.concatenate([p[k] for p in parts]) for k in range(2))
+
+    def push(self, waypoints) -> dict:
+        if self._local is not None:
+            return self._local.push(waypoints)
+        parts = self._call("push", self._split(np.asarray(waypoints)))
+        return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+    def state(self) -> np.ndarray:
+        if self._local is not None:
+            return self._local.state()
+        return np.concatenate(self._call("state"))
+
+    def restore(self, states, unstable) -> None:
+        if self._local is not None:
+            return self._local.restore(states, unstable)
+        self._call("restore", self._split(np.asarray(states)), self._split(np.asarray(unstable)))
+
+    def close(self) -> None:
+        for b in range(len(self._pipes)):
+            try:
+                self._send(b, ("close", ()))
+            except (BrokenPipeError, OSError, ValueError):
+                pass
+        for (out, inbox), proc in zip(self._pipes, self._procs, strict=True):
+            for f in (out, inbox):
+                try:
+                    f.close()
+                except OSError:
+                    pass
+            try:
+                proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        self._pipes, self._procs = [], []
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+# ------------------------------------------------------------------------------ the study's loop
+class Snapshot(NamedTuple):
+    """The native engine's state of a scene in the loop's carry (`loop.Carry.state`).
+
+    `physics` is the MuJoCo integration state (float64, NumPy: it never enters JAX, which would
+    round it to float32); the JAX stages see the snapshot with `physics=None`."""
+
+    params: scene.SceneParams
+    xpos: jax.Array  # (nbody, 3)
+    xmat: jax.Array  # (nbody, 3, 3)
+    unstable: jax.Array  # () bool, in this trial so far
+    physics: np.ndarray | None  # (S,) float64
+
+
+class NativeEnv(PushSetup):
+    """The push environment in CPU MuJoCo: `PushSetup` plus `workers` processes (None: every
+    core). `sims.physics.batch.run_batches` runs it like `env.PushEnv`."""
+
+    engine = "mujoco"
+
+    def __init__(self, config: EnvConfig | None = None, workers: int | None = None):
+        super().__init__(config)
+        self.workers = default_workers() if workers is None else int(workers)
+        if self.workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
+
+
+def _without_physics(carry):
+    return carry._replace(state=carry.state._replace(physics=None))
+
+
+class NativeLoop:
+    """The study's batched `init(keys) -> carry`, `act(carry, informed) -> (carry, record)` and
+    `error(carry)` on the native engine: `loop`'s stages jitted and vmapped over scenes, physics
+    and ray casting in a `World` between them. Every call reads the world's state from the carry
+    (and writes it back), so a carry restored from a checkpoint continues exactly."""
+
+    def __init__(self, env: NativeEnv, cfg: loop.LoopConfig):
+        loop.check_config(cfg)
+        self.env, self.cfg = env, cfg
+        self.poses = env.camera_poses(cfg.views, cfg.look_at)
+        self._poses_np = np.asarray(self.poses, float)
+        self.rays = camera.pixel_rays(cfg.camera)
+        self._world, self._world_id = None, None
+        info, geom_object = env.info, env.info.geom_object
+        full = arm.full_precision
+
+        def images_of(dist, geom, rgba, key):
+            keys = jax.random.split(key, dist.shape[0])  # as camera.render_views
+            hits = jax.vmap(lambda d, g, k: camera.image_from_hits(d, g, rgba, k, geom_object, cfg.camera))
+            return hits(dist, geom, keys)
+
+        def observe(dist, geom, rgba, key):  # as loop._observe
+            k_cam, k_obs = jax.random.split(key)
+            images = images_of(dist, geom, rgba, k_cam)
+            return images, loop.look(cfg, images, self.poses, k_obs)
+
+        def split(key):
+            return tuple(jax.random.split(key, 4))
+
+        def begin(state, dist, geom, k_obs, k_seg, k_loop):
+            images, obs = observe(dist, geom, state.params.geom_rgba, k_obs)
+            frames = (state.xpos, state.xmat)
+            return loop.start(env, cfg, state, frames, images, obs, k_seg, k_loop)
+
+        def learn(carry, pushed, action, push, keys, state, metrics, dist, geom):
+            obs = None if dist is None else observe(dist, geom, state.params.geom_rgba, keys.look)[1]
+            before, after = (carry.state.xpos, carry.state.xmat), (state.xpos, state.xmat)
+            return loop.learn(cfg, carry, pushed, action, push, keys, state, before, after, metrics, obs)
+
+        self._split = jax.jit(jax.vmap(split))
+        self._randomize = jax.jit(jax.vmap(lambda k: scene.randomize(k, env.mj_model, info)))
+        self._begin = jax.jit(jax.vmap(full(begin)))
+        self._choose = jax.jit(jax.vmap(full(lambda c, i: loop.choose(env, cfg, c, i))))
+        self._plan = jax.jit(jax.vmap(full(lambda a: env.plan(a[:3], a[3:6]).waypoints)))
+        self._learn = jax.jit(jax.vmap(full(learn)))
+        self.error = jax.jit(jax.vmap(loop.error))
+
+    # -- the world of a batch -------------------------------------------------------------------
+    def _world_for(self, params) -> World:
+        ident = hash((np.asarray(params.qpos).tobytes(), np.asarray(params.geom_size).tobytes()))
+        if self._world is None or self._world_id != ident:
+            self.close()
+            self._world = World(self.env.config, jax.tree.map(np.asarray, params), self.env.workers)
+            self._world_id = ident
+        return self._world
+
+    def close(self) -> None:
+        if self._world is not None:
+            self._world.close()
+        self._world, self._world_id = None, None
+
+    def _look(self, world):
+        if not loop.needs_look_after(self.cfg):
+            return None, None
+        return world.cast(self._poses_np, self.rays)
+
+    # -- the loop -------------------------------------------------------------------------------
+    def init(self, keys) -> loop.Carry:
+        k_scene, k_obs, k_seg, k_loop = self._split(keys)
+        params = self._randomize(k_scene)
+        world = self._world_for(params)
+        xpos, xmat = world.frames()
+        dist, geom = world.cast(self._poses_np, self.rays)
+        n = xpos.shape[0]
+        state = Snapshot(params, jnp.asarray(xpos, jnp.float32), jnp.asarray(xmat, jnp.float32),
+                         jnp.zeros(n, bool), None)  # fmt: skip
+        carry = self._begin(state, dist, geom, k_obs, k_seg, k_loop)
+        return carry._replace(state=carry.state._replace(physics=world.state()))
+
+    def act(self, carry: loop.Carry, informed):
+        world = self._world_for(carry.state.params)
+        world.restore(carry.state.physics, np.asarray(carry.state.unstable))
+        jc = _without_physics(carry)
+        pushed, action, push, keys = self._choose(jc, informed)
+        metrics = world.push(np.asarray(self._plan(action)))
+        xpos, xmat = world.frames()
+        dist, geom = self._look(world)
+        state = Snapshot(jc.state.params, jnp.asarray(xpos, jnp.float32), jnp.asarray(xmat, jnp.float32),
+                         jnp.asarray(metrics["unstable"]), None)  # fmt: skip
+        report = {k: jnp.asarray(metrics[k]) for k in ("stopped", "unstable", "max_force")}
+        new, record = self._learn(jc, pushed, action, push, keys, state, report, dist, geom)
+        return new._replace(state=new.state._replace(physics=world.state())), record
+
+    def template(self, keys):
+        """The carry's structure, shapes and dtypes for `keys` (n,) without running anything
+        (`jax.eval_shape`; the physics leaf as a NumPy array of zeros)."""
+        n = keys.shape[0]
+        params = jax.eval_shape(self._randomize, jax.eval_shape(self._split, keys)[0])
+        v, p, nbody = self._poses_np.shape[0], self.rays.shape[0], self.env.mj_model.nbody
+        like = jax.ShapeDtypeStruct
+        state = Snapshot(params, like((n, nbody, 3), jnp.float32), like((n, nbody, 3, 3), jnp.float32),
+                         like((n,), bool), None)  # fmt: skip
+        hits = like((n, v, p), jnp.float32), like((n, v, p), jnp.int32)
+        split = jax.eval_shape(self._split, keys)
+        carry = jax.eval_shape(self._begin, state, *hits, *split[1:])
+        size = mujoco.mj_stateSize(_nominal(self.env.config.objects)[0], STATE)  # the same for every scene
+        return carry._replace(state=carry.state._replace(physics=np.zeros((n, size))))
+
+
+if __name__ == "__main__":  # a worker of `World`
+    _serve(os.fdopen(int(sys.argv[1]), "rb"), os.fdopen(int(sys.argv[2]), "wb"))
