@@ -79,6 +79,7 @@ class SceneInfo(NamedTuple):
     body_object: np.ndarray  # (bodies,) object (1-based) of each of `object_bodies`
     object_geoms: np.ndarray  # (geoms,) ids of all object geoms
     hinge_qpos: np.ndarray  # (hinges,) qpos addresses of the soft hinges
+    hinge_dof: np.ndarray  # (hinges,) their dof addresses
     slots: np.ndarray  # (objects, 2) nominal xy of each placement slot
     table_geom: int
     arm: arm.ArmIndex
@@ -171,7 +172,8 @@ def make_scene(num_objects: int = 4) -> tuple[mujoco.MjModel, SceneInfo]:
         if kinds[o] == "hinged":
             object_bodies.append(model.body(f"{name}_b").id)
             body_object.append(o + 1)
-            hinges.append(int(model.joint(f"{name}_hinge").qposadr[0]))
+            hinge = model.joint(f"{name}_hinge")
+            hinges.append((int(hinge.qposadr[0]), int(hinge.dofadr[0])))
     info = SceneInfo(
         num_objects=num_objects,
         kinds=kinds,
@@ -186,7 +188,8 @@ def make_scene(num_objects: int = 4) -> tuple[mujoco.MjModel, SceneInfo]:
         object_bodies=np.array(object_bodies),
         body_object=np.array(body_object),
         object_geoms=np.array(object_geoms),
-        hinge_qpos=np.array(hinges, dtype=np.int64),
+        hinge_qpos=np.array([q for q, _ in hinges], dtype=np.int64),
+        hinge_dof=np.array([d for _, d in hinges], dtype=np.int64),
         slots=slot_positions(num_objects),
         table_geom=table,
         arm=arm.arm_index(model),
@@ -206,6 +209,14 @@ class SceneParams(NamedTuple):
     geom_rbound: jax.Array  # (ngeom,)
     body_pos: jax.Array  # (nbody, 3) in the parent frame
     body_ipos: jax.Array  # (nbody, 3) centre of mass in the body frame
+    # Fields MuJoCo's compiler derives from sizes and masses (the constraint solver's reference
+    # weights, bounding boxes), scaled as the object is: without them a randomised scene keeps
+    # the nominal scene's values, and its contacts are softer or stiffer than the MJCF says.
+    body_invweight0: jax.Array  # (nbody, 2) translational and rotational inverse weight
+    dof_invweight0: jax.Array  # (nv,)
+    dof_M0: jax.Array  # (nv,) diagonal of the mass matrix at qpos0
+    body_subtreemass: jax.Array  # (nbody,)
+    geom_aabb: jax.Array  # (ngeom, 6) centre and half-sizes in the geom frame
     scale: jax.Array  # (objects,) the size factor of each object
     qpos: jax.Array  # (nq,) initial configuration: arm at rest posture, objects placed
 
@@ -289,11 +300,37 @@ def randomize(
 
     factor = jax.random.uniform(k_mass, (n,), minval=mass_range[0], maxval=mass_range[1])
     m_body = jnp.ones(model.nbody).at[info.object_bodies].set(factor[body_object - 1])
-    mass = jnp.asarray(model.body_mass, jnp.float32) * m_body * s_body**3
-    inertia = jnp.asarray(model.body_inertia, jnp.float32) * (m_body * s_body**5)[:, None]
+    linear, angular = m_body * s_body**3, m_body * s_body**5  # how masses and inertias scale
+    mass = jnp.asarray(model.body_mass, jnp.float32) * linear
+    inertia = jnp.asarray(model.body_inertia, jnp.float32) * angular[:, None]
+    # An object magnified by s with its density times f has the mass matrix D M D, D = sqrt(f s^3)
+    # on its translations and sqrt(f s^5) on its rotations, so the derived weights scale exactly.
+    invweight = jnp.asarray(model.body_invweight0, jnp.float32) / jnp.stack([linear, angular], -1)
+    dof_scale = _dof_scale(info, model.nv, factor, size)
+    dof_invweight = jnp.asarray(model.dof_invweight0, jnp.float32) / dof_scale
+    dof_m0 = jnp.asarray(model.dof_M0, jnp.float32) * dof_scale
+    subtree = mass
+    for b in range(model.nbody - 1, 0, -1):  # children have larger ids than their parents
+        subtree = subtree.at[int(model.body_parentid[b])].add(subtree[b])
+    aabb = jnp.asarray(model.geom_aabb, jnp.float32) * s_geom[:, None]
     return SceneParams(
-        rgba, friction, mass, inertia, geom_size, geom_pos, rbound, body_pos, body_ipos, size, qpos
-    )
+        rgba, friction, mass, inertia, geom_size, geom_pos, rbound, body_pos, body_ipos, invweight,
+        dof_invweight, dof_m0, subtree, aabb, size, qpos,
+    )  # fmt: skip
+
+
+def _dof_scale(info: SceneInfo, nv: int, factor, size):
+    """(nv,) how each degree of freedom's mass scales: f s^3 for an object's translations, f s^5
+    for its rotations and its hinge, 1 for the arm."""
+    out = jnp.ones(nv)
+    for o in range(info.num_objects):
+        a = int(info.object_dof[o])
+        out = out.at[a : a + 3].set(factor[o] * size[o] ** 3)
+        out = out.at[a + 3 : a + 6].set(factor[o] * size[o] ** 5)
+    hinged = [o for o in range(info.num_objects) if info.kinds[o] == "hinged"]
+    for o, dof in zip(hinged, info.hinge_dof, strict=True):
+        out = out.at[int(dof)].set(factor[o] * size[o] ** 5)
+    return out
 
 
 def _first_part(info: SceneInfo, p: int) -> int:
@@ -313,4 +350,9 @@ def apply_params(model, params: SceneParams):
         geom_rbound=params.geom_rbound,
         body_pos=params.body_pos,
         body_ipos=params.body_ipos,
+        body_invweight0=params.body_invweight0,
+        dof_invweight0=params.dof_invweight0,
+        dof_M0=params.dof_M0,
+        body_subtreemass=params.body_subtreemass,
+        geom_aabb=params.geom_aabb,
     )
