@@ -66,7 +66,7 @@ def _study_parser(sim: str) -> argparse.ArgumentParser:
         "--sim",
         choices=sorted(SIMS),
         default="abstract",
-        help="abstract: the paper's bit-flip simulation; physics: MuJoCo MJX arm and camera",
+        help="abstract: the paper's bit-flip simulation; physics: a simulated PA-10 arm and camera (MuJoCo)",
     )
     parser.add_argument("--trials", type=int, default=100, help="paired trials per policy")
     parser.add_argument("--actions", type=int, default=30, help="pushes per trial")

@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import argparse
 
-__all__ = ["FLIP_MAX", "add_flip", "add_out", "add_success_weighted", "flip_probability"]
+__all__ = [
+    "ENGINES", "FLIP_MAX", "add_engine", "add_flip", "add_out", "add_success_weighted", "engine_of",
+    "flip_probability",
+]  # fmt: skip
 
 # Every command's --flip lies in [0, FLIP_MAX]: at 0.5 an observed bit says nothing about the push;
 # above it the bit is more often wrong than right, which is the same experiment with the observation
@@ -56,3 +59,30 @@ def add_success_weighted(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="informed policy: weight each push's gain by its estimated chance of moving the segment",
     )
+
+
+ENGINES = ("auto", "mujoco", "mjx")
+
+
+def add_engine(parser: argparse.ArgumentParser) -> None:
+    """``--engine`` and ``--workers`` of the commands that simulate physics."""
+    parser.add_argument(
+        "--engine", choices=ENGINES, default="auto",
+        help="physics engine: mujoco (native MuJoCo on the CPU, in worker processes), mjx (MuJoCo MJX "
+        "under JAX, for GPUs), auto (mjx where JAX has a GPU, else mujoco); the same scenes, push and "
+        "camera either way (docs/physics.md)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--workers", type=int, default=0,
+        help="native engine: worker processes stepping the scenes (0: one per core); results are the "
+        "same for any number",
+    )  # fmt: skip
+
+
+def engine_of(args) -> str:
+    """The engine ``--engine`` names (``auto`` resolved against JAX's backend)."""
+    if args.engine != "auto":
+        return args.engine
+    import jax
+
+    return "mjx" if jax.default_backend() != "cpu" else "mujoco"

@@ -35,10 +35,10 @@ import numpy as np
 
 from miil_jax import episode
 from miil_jax.perception import Aim
-from sims.physics import batch, camera, env, loop
+from sims.physics import batch, camera, env, loop, native
 from studies import curves, frames, options, outputs, physics_metrics, report
 
-__all__ = ["add_arguments", "configs", "run", "ttest_pair"]
+__all__ = ["add_arguments", "configs", "push_env", "run", "ttest_pair"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -66,6 +66,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--frames", type=int, default=3, help="PNG frames of the first informed trial")
     options.add_success_weighted(parser)
+    options.add_engine(parser)
     parser.add_argument(
         "--push", choices=("careful", "legacy"), default="careful",
         help="careful: the compliant, slow push aimed from the cloud (docs/physics.md, 'Pushes'); "
@@ -109,8 +110,8 @@ def configs(args):
         raise ValueError("--width and --height must be at least 4")
     if args.trials < 1 or args.actions < 1:
         raise ValueError("--trials and --actions must be at least 1")
-    if args.batch < 0 or args.checkpoint_every < 0 or args.frames < 0:
-        raise ValueError("--batch, --checkpoint-every and --frames must be >= 0")
+    if args.batch < 0 or args.checkpoint_every < 0 or args.frames < 0 or getattr(args, "workers", 0) < 0:
+        raise ValueError("--batch, --checkpoint-every, --frames and --workers must be >= 0")
     flip = args.flip if args.movement == "truth" else 0.0
     loop_cfg = loop.LoopConfig(
         episode=episode.EpisodeConfig(
@@ -147,20 +148,32 @@ def checkpoint_config(args, env_cfg, loop_cfg) -> dict:
     """What a checkpoint must have been made with for `--resume` to give the uninterrupted results."""
     names = ("trials", "actions", "objects", "segments", "movement", "seed", "width", "height", "batch")
     config = {n: getattr(args, n) for n in names}
-    config.update(env=dataclasses.asdict(env_cfg), loop=repr(loop_cfg), devices=len(jax.devices()))
+    engine = options.engine_of(args)
+    config.update(env=dataclasses.asdict(env_cfg), loop=repr(loop_cfg), engine=engine)
+    if engine == "mjx":  # the native engine's results do not depend on its workers or devices
+        config["devices"] = len(jax.devices())
     return json.loads(json.dumps(config, allow_nan=False))  # as the manifest holds it
 
 
-def _push_env(env_cfg: env.EnvConfig) -> env.PushEnv:
-    """One PushEnv per configuration, so that a second run in the process reuses its compiled loop
-    (`sims.physics.batch` caches it per env object and loop config)."""
+def push_env(env_cfg: env.EnvConfig, engine: str = "mjx", workers: int = 0) -> env.PushSetup:
+    """The environment of `engine` ("mjx": `env.PushEnv`, "mujoco": `native.NativeEnv` with
+    `workers` processes, 0: one per core), one per configuration, so that a second run in the
+    process reuses its compiled loop (`sims.physics.batch` caches it per env object and loop config)."""
     try:
-        return _cached_env(env_cfg)
+        return _cached_env(env_cfg, engine, workers)
     except TypeError:  # a configuration that cannot be hashed
+        return _make_env(env_cfg, engine, workers)
+
+
+def _make_env(env_cfg, engine, workers):
+    if engine == "mjx":
         return env.PushEnv(env_cfg)
+    if engine == "mujoco":
+        return native.NativeEnv(env_cfg, workers=workers or None)
+    raise ValueError(f"engine must be 'mujoco' or 'mjx', got {engine!r}")
 
 
-_cached_env = functools.lru_cache(maxsize=2)(env.PushEnv)
+_cached_env = functools.lru_cache(maxsize=2)(_make_env)
 
 
 def _run(args, env_cfg, loop_cfg, ttest, out) -> dict:
@@ -183,7 +196,8 @@ def _run(args, env_cfg, loop_cfg, ttest, out) -> dict:
         outputs.check_interrupt()  # a Ctrl-C that a callback swallowed stops the run here
         outputs.write_checkpoint(out / outputs.CHECKPOINT, arrays, {"config": checked, "progress": meta})
 
-    env_obj = _push_env(env_cfg)
+    engine = options.engine_of(args)
+    env_obj = push_env(env_cfg, engine, getattr(args, "workers", 0))
     keys = jax.random.split(jax.random.key(args.seed), args.trials)
     keys = jnp.concatenate([keys, keys])  # paired: the same scenes for both policies
     informed = jnp.arange(2 * args.trials) < args.trials
@@ -208,6 +222,7 @@ def _run(args, env_cfg, loop_cfg, ttest, out) -> dict:
     errors = {"informed": result["errors"][:n][keep], "random": result["errors"][n:][keep]}
     config = {
         "sim": "physics",
+        "engine": engine,
         "trials": n,
         "actions": actions,
         "actions_requested": args.actions,
@@ -254,6 +269,8 @@ def _run(args, env_cfg, loop_cfg, ttest, out) -> dict:
         "physics_steps_per_action": steps_per_action,
         "simulated_steps_per_s": timings["chunk_scenes"] * steps_per_action / median if median else None,
         "wall_s": wall,
+        "engine": engine,
+        "workers": getattr(env_obj, "workers", None),
         "devices": [str(d) for d in jax.devices()],
         "frames": pngs,
     }
