@@ -27,19 +27,31 @@ Files are written through ``atomic_path`` (a temporary file in the same folder, 
 reason ``KEY_why`` beside it) and ``write_text``; ``np.savez`` and ``savefig`` write into
 ``atomic_path``'s temporary path, which keeps the file's suffix.
 
+A failed write (a full disk, a file-size limit, a read-only folder) raises ``WriteError``, an
+``OSError`` whose message is one line naming the file and the cause; ``miil`` prints it and exits
+with code 1, and the work folder is deleted as for any failure, so ``--out`` is as it was.
+
+A work folder is locked (``flock``) by the process that made it. A run into ``--out`` first deletes
+the work folders beside it that dead runs left (``.NAME.tmp-PID`` whose PID is gone and whose lock
+is free; ``.NAME.partial`` whose lock is free and that holds no checkpoint), never one of a live run.
+
 ``interruptible()`` makes a Ctrl-C impossible to lose (a ``KeyboardInterrupt`` raised inside a
 callback that swallows it, as JAX's garbage-collection hook does, is raised again at the next
 ``phase`` and before the commit). ``phase(name)`` is also a test hook: with the environment variable
 ``MIIL_TEST_PAUSE_AT`` set, it prints ``miil: phase NAME`` to standard error, and at the phase it
-names it sleeps for a minute, so that a test can interrupt the command there.
+names it sleeps for a minute, so that a test can interrupt the command there. SIGTERM is handled
+as SIGINT is: the ``Interrupted`` exception (a ``KeyboardInterrupt``) carries the signal's number.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
+import fcntl
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import sys
@@ -52,11 +64,16 @@ import numpy as np
 
 __all__ = [
     "CHECKPOINT",
+    "CHECKPOINT_KEYS",
     "PAUSE_ENV",
+    "SIGNALS",
+    "Interrupted",
     "OutputError",
+    "WriteError",
     "atomic_path",
     "check_interrupt",
     "check_out",
+    "clean_dead_work",
     "finite_or_null",
     "interruptible",
     "output_dir",
@@ -72,11 +89,47 @@ __all__ = [
 CHECKPOINT = "checkpoint"  # the subfolder of a resumable work folder that holds the checkpoint
 PAUSE_ENV = "MIIL_TEST_PAUSE_AT"  # test hook (module docstring)
 
-_interrupted = threading.Event()  # set by interruptible()'s SIGINT handler
+CHECKPOINT_KEYS = ("config", "progress")  # what a checkpoint's manifest holds beside sequence and state
+SIGNALS = (signal.SIGINT, signal.SIGTERM)  # handled by interruptible(), blocked during the commit
+
+_interrupted = threading.Event()  # set by interruptible()'s handler
+_signum = [signal.SIGINT]  # the signal that set it
 
 
 class OutputError(ValueError):
     """``--out`` cannot take the results (the message says why and what to do)."""
+
+
+class WriteError(OSError):
+    """A file could not be written: ``str()`` is one line naming the file and the cause."""
+
+    def __init__(self, path, cause: BaseException):
+        reason = getattr(cause, "strerror", None) or str(cause) or type(cause).__name__
+        super().__init__(getattr(cause, "errno", None) or errno.EIO, " ".join(str(reason).split()))
+        self.path = str(path)
+        self.reason = " ".join(str(reason).split())
+
+    def __str__(self) -> str:
+        return f"cannot write {self.path}: {self.reason}"
+
+
+class Interrupted(KeyboardInterrupt):
+    """A SIGINT or SIGTERM under ``interruptible``; ``signum`` says which."""
+
+    def __init__(self, signum: int = signal.SIGINT):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = int(signum)
+
+
+@contextlib.contextmanager
+def _writing(path) -> Iterator[None]:
+    """Turns an ``OSError`` of the body into a ``WriteError`` naming ``path``."""
+    try:
+        yield
+    except WriteError:
+        raise
+    except OSError as e:
+        raise WriteError(path, e) from e
 
 
 # ------------------------------------------------------------------------------------ values
@@ -96,17 +149,18 @@ def atomic_path(path) -> Iterator[Path]:
     path = Path(path)
     tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
     try:
-        yield tmp
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
+        with _writing(path):
+            yield tmp
+            with open(tmp, "rb+") as f:
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
     finally:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
 
 
 def write_text(path, text: str) -> None:
-    """Writes ``text`` to ``path`` atomically."""
+    """Writes ``text`` to ``path`` atomically (``WriteError`` when it cannot)."""
     with atomic_path(path) as tmp:
         tmp.write_text(text)
 
@@ -151,6 +205,74 @@ def check_out(out, overwrite: bool = False) -> Path:
     return out
 
 
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def _lock(folder: Path) -> int | None:
+    """An exclusive ``flock`` on ``folder`` (its descriptor), or None when another process holds it."""
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        return None
+    return fd
+
+
+def _unlock(fd: int | None) -> None:
+    if fd is not None:
+        os.close(fd)  # releases the flock
+
+
+def _work_of_dead_run(folder: Path) -> bool:
+    """Whether no process holds ``folder``'s lock (true of a folder that a killed run left)."""
+    try:
+        fd = _lock(folder)
+    except OSError:
+        return False
+    _unlock(fd)
+    return fd is not None
+
+
+def clean_dead_work(out) -> list[Path]:
+    """Deletes the work folders beside ``out`` that dead runs left (module docstring): every
+    ``.NAME.tmp-PID`` whose PID is gone and whose lock is free, and a ``.NAME.partial`` whose lock
+    is free and that holds no checkpoint. Returns what it deleted."""
+    out = Path(out)
+    parent = out.absolute().parent
+    pattern = re.compile(re.escape(f".{out.name}.tmp-") + r"(\d+)")
+    deleted = []
+    try:
+        names = os.listdir(parent)
+    except OSError:
+        return deleted
+    for name in names:
+        m = pattern.fullmatch(name)
+        path = parent / name
+        if m is None or not path.is_dir() or path.is_symlink():
+            continue
+        if int(m.group(1)) != os.getpid() and not _pid_alive(int(m.group(1))) and _work_of_dead_run(path):
+            shutil.rmtree(path, ignore_errors=True)
+            deleted.append(path)
+    partial = partial_dir(parent / out.name)
+    if partial.is_dir() and not partial.is_symlink() and _work_of_dead_run(partial):
+        try:
+            manifest = read_checkpoint_manifest(partial / CHECKPOINT)
+        except OutputError:
+            manifest = "damaged"  # kept: --resume names it, --overwrite discards it
+        if manifest is None:
+            shutil.rmtree(partial, ignore_errors=True)
+            deleted.append(partial)
+    return deleted
+
+
 @contextlib.contextmanager
 def output_dir(
     out, overwrite: bool = False, *, resumable: bool = False, resume: bool = False
@@ -158,10 +280,14 @@ def output_dir(
     """Yields the work folder for ``out``'s results and renames it into place when the body returns
     (module docstring). ``resumable``: the work folder is ``partial_dir(out)``, kept on failure
     when it holds a checkpoint; without ``resume`` an existing one is refused (``overwrite``
-    discards it); ``resume``: it must hold a checkpoint (``read_checkpoint``)."""
+    discards it); ``resume``: it must hold a checkpoint (``read_checkpoint``). A work folder of a
+    run that is still going is never touched: it is refused (``.partial``) or left alone."""
     out = check_out(out, overwrite)
+    clean_dead_work(out)
     if resumable:
         work = partial_dir(out)
+        if work.is_dir() and not _work_of_dead_run(work):
+            raise OutputError(f"{work} is being written by another miil run for --out {out}: wait for it")
         if resume and read_checkpoint_manifest(work / CHECKPOINT) is None:
             raise OutputError(f"--resume: {work} holds no checkpoint of an interrupted run to continue")
         if not resume and work.exists():
@@ -171,35 +297,44 @@ def output_dir(
                     "--overwrite discards it"
                 )
             shutil.rmtree(work)
-        work.mkdir(parents=True, exist_ok=True)
+        with _writing(work):
+            work.mkdir(parents=True, exist_ok=True)
     else:
         if resume:
             raise OutputError("--resume: this command cannot resume")
         work = out.with_name(f".{out.name}.tmp-{os.getpid()}")
         if work.exists():  # left by a killed process that had our pid
             shutil.rmtree(work)
-        work.mkdir(parents=True)
+        with _writing(work):
+            work.mkdir(parents=True)
+    lock = _lock(work)
     committed = False
     try:
         yield work
-        _commit(work, out, overwrite, drop=CHECKPOINT if resumable else None)
+        with _writing(out):
+            _commit(work, out, overwrite, drop=CHECKPOINT if resumable else None)
         committed = True
     finally:
+        _unlock(lock)
         if not committed and work.exists():
-            if not (resumable and read_checkpoint_manifest(work / CHECKPOINT) is not None):
+            try:
+                keep = resumable and read_checkpoint_manifest(work / CHECKPOINT) is not None
+            except OutputError:
+                keep = True  # a damaged checkpoint: named by the next --resume, not deleted unasked
+            if not keep:
                 shutil.rmtree(work, ignore_errors=True)
 
 
 def _commit(work: Path, out: Path, overwrite: bool, drop: str | None) -> None:
     """Renames ``work`` to ``out`` (the old ``out`` away first, then deleted) and deletes the
     subfolder ``drop`` of the result (the checkpoint: kept in ``work`` until the rename, so that a
-    failed rename leaves it resumable), SIGINT blocked throughout."""
+    failed rename leaves it resumable), SIGINT and SIGTERM blocked throughout."""
     blocked = threading.current_thread() is threading.main_thread()
     if blocked:
-        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+        signal.pthread_sigmask(signal.SIG_BLOCK, set(SIGNALS))
     try:
         if _interrupted.is_set():  # a Ctrl-C that a callback swallowed: never commit after one
-            raise KeyboardInterrupt
+            raise Interrupted(_signum[0])
         old = None
         if out.is_dir() and any(out.iterdir()):
             if not overwrite:  # filled since check_out
@@ -219,7 +354,7 @@ def _commit(work: Path, out: Path, overwrite: bool, drop: str | None) -> None:
             shutil.rmtree(old, ignore_errors=True)
     finally:
         if blocked:
-            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, set(SIGNALS))
 
 
 def _fsync_dir(path: Path) -> None:
@@ -232,11 +367,16 @@ def _fsync_dir(path: Path) -> None:
 
 # ------------------------------------------------------------------------------- checkpoints
 def write_checkpoint(folder, arrays: dict, manifest: dict) -> None:
-    """Writes ``arrays`` (name -> numpy array) and ``manifest`` (strict JSON) as the checkpoint in
-    ``folder``: ``state-N.npz`` first, then ``manifest.json`` naming it (both atomic), then the
-    older states are deleted, so the manifest always names a complete state."""
+    """Writes ``arrays`` (name -> numpy array) and ``manifest`` (strict JSON, holding
+    ``CHECKPOINT_KEYS``) as the checkpoint in ``folder``: ``state-N.npz`` first, then
+    ``manifest.json`` naming it (both atomic), then the older states are deleted, so the manifest
+    always names a complete state."""
+    missing = [k for k in CHECKPOINT_KEYS if k not in manifest]
+    if missing:
+        raise ValueError(f"a checkpoint's manifest needs {', '.join(missing)}")
     folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
+    with _writing(folder):
+        folder.mkdir(parents=True, exist_ok=True)
     previous = read_checkpoint_manifest(folder)
     n = previous["sequence"] + 1 if previous else 0
     state = f"state-{n}.npz"
@@ -248,50 +388,79 @@ def write_checkpoint(folder, arrays: dict, manifest: dict) -> None:
             p.unlink(missing_ok=True)
 
 
+def _damaged(path, why: str):
+    raise OutputError(f"{path}: damaged checkpoint ({why}); --overwrite discards the interrupted run")
+
+
 def read_checkpoint_manifest(folder) -> dict | None:
-    """The manifest of the checkpoint in ``folder``, or None when there is none."""
+    """The manifest of the checkpoint in ``folder``, or None when there is none (no manifest, or one
+    naming a state that was never written). A manifest that is not what ``write_checkpoint`` writes
+    (not JSON, not an object, no ``sequence``, ``state`` or ``CHECKPOINT_KEYS``) raises
+    ``OutputError`` naming the file."""
     path = Path(folder) / "manifest.json"
     if not path.is_file():
         return None
-    manifest = json.loads(path.read_text())
-    return manifest if (Path(folder) / manifest["state"]).is_file() else None
+    try:
+        manifest = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        _damaged(path, f"not JSON: {' '.join(str(e).split())}")
+    if not isinstance(manifest, dict):
+        _damaged(path, f"a JSON {type(manifest).__name__}, not an object")
+    sequence, state = manifest.get("sequence"), manifest.get("state")
+    if isinstance(sequence, bool) or not isinstance(sequence, int) or sequence < 0:
+        _damaged(path, f"sequence must be a count; got {sequence!r}")
+    if not isinstance(state, str) or re.fullmatch(r"state-\d+\.npz", state) is None:
+        _damaged(path, f"state must name a state-N.npz beside it; got {state!r}")
+    missing = [k for k in CHECKPOINT_KEYS if k not in manifest]
+    if missing:
+        _damaged(path, f"no {', '.join(missing)}")
+    return manifest if (Path(folder) / state).is_file() else None
 
 
 def read_checkpoint(folder) -> tuple[dict, dict] | None:
-    """``(arrays, manifest)`` of the checkpoint in ``folder`` (``write_checkpoint``), or None."""
+    """``(arrays, manifest)`` of the checkpoint in ``folder`` (``write_checkpoint``), or None; a
+    damaged manifest or state raises ``OutputError`` naming the file."""
     manifest = read_checkpoint_manifest(folder)
     if manifest is None:
         return None
-    with np.load(Path(folder) / manifest["state"], allow_pickle=False) as f:
-        arrays = {name: f[name] for name in f.files}
+    path = Path(folder) / manifest["state"]
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            arrays = {name: f[name] for name in f.files}
+    except Exception as e:  # zipfile, numpy's format, the OS: all mean the state cannot be used
+        _damaged(path, f"{type(e).__name__}: {' '.join(str(e).split())}")
     return arrays, manifest
 
 
 # ------------------------------------------------------------------------------- interrupts
 @contextlib.contextmanager
 def interruptible() -> Iterator[None]:
-    """While active, SIGINT raises ``KeyboardInterrupt`` and also sets a flag that ``phase``,
-    ``check_interrupt`` and the commit check, so that an interrupt swallowed by a callback is not
-    lost (nor reported as an "Exception ignored" traceback: it is raised again at the next check)."""
+    """While active, SIGINT and SIGTERM raise ``Interrupted`` (a ``KeyboardInterrupt``) and also set
+    a flag that ``phase``, ``check_interrupt`` and the commit check, so that an interrupt swallowed
+    by a callback is not lost (nor reported as an "Exception ignored" traceback: it is raised again
+    at the next check)."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
 
     def handler(signum, frame):
+        _signum[0] = signum
         _interrupted.set()
-        raise KeyboardInterrupt
+        raise Interrupted(signum)
 
     def unraisable(info):  # an interrupt raised in a gc callback: flagged, raised again later
         if not (isinstance(info.exc_value, KeyboardInterrupt) and _interrupted.is_set()):
             previous_hook(info)
 
     _interrupted.clear()
-    previous, previous_hook = signal.signal(signal.SIGINT, handler), sys.unraisablehook
-    sys.unraisablehook = unraisable
+    _signum[0] = signal.SIGINT
+    previous = {s: signal.signal(s, handler) for s in SIGNALS}
+    previous_hook, sys.unraisablehook = sys.unraisablehook, unraisable
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for s, h in previous.items():
+            signal.signal(s, h)
         sys.unraisablehook = previous_hook
         _interrupted.clear()
 
@@ -299,7 +468,7 @@ def interruptible() -> Iterator[None]:
 def check_interrupt() -> None:
     """Raises ``KeyboardInterrupt`` if a Ctrl-C came (under ``interruptible``) and was swallowed."""
     if _interrupted.is_set():
-        raise KeyboardInterrupt
+        raise Interrupted(_signum[0])
 
 
 def phase(name: str) -> None:

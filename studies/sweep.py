@@ -14,6 +14,12 @@ model's starting point may differ inside a batch. Each shape compiles once (a ba
 is padded with copies of its cells). Results go to ``DIR/sweep.duckdb`` (``studies.sweep_db``),
 one transaction per cell; ``--resume`` skips the committed cells. With ``--ray`` the batches are
 Ray tasks (one per CPU, or per GPU where the cluster has them); the driver is the only writer.
+
+``--out`` follows the rule of every command: a new or empty folder is filled; a folder that holds
+this sweep's DB is continued with ``--resume`` (``sweep_db.SweepDB.open`` checks that it is a
+sweep's DB of the same configuration); anything else is refused unless ``--overwrite``, which
+deletes what the folder holds first. A grid of more than ``[sweep] max_cells`` cells (``MAX_CELLS``
+unless raised) is refused from the axes' lengths, before any cell is built.
 """
 
 from __future__ import annotations
@@ -23,6 +29,8 @@ import itertools
 import math
 import os
 import shlex
+import shutil
+import signal
 import socket
 import sys
 import time
@@ -31,21 +39,24 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 
+import duckdb
 import jax
 import numpy as np
 
 from sims import abstract as sim
 from studies import abstract as study
-from studies import report, sweep_db
+from studies import outputs, report, sweep_db
 
 __all__ = [
     "FAULT_ENV",
+    "MAX_CELLS",
     "Cell",
     "SweepConfig",
     "SweepError",
     "add_arguments",
     "batch_limit",
     "cell_rows",
+    "check_out",
     "load_config",
     "main",
     "plan_batches",
@@ -56,7 +67,8 @@ __all__ = [
 STUDIES = ("abstract",)
 NOT_YET = ("validate", "physics")
 TOP_LEVEL = ("study", "base", "axes", "cells", "sweep", "figures")
-SWEEP_KEYS = ("batch_trials", "shard")
+SWEEP_KEYS = ("batch_trials", "shard", "max_cells")
+MAX_CELLS = 10_000  # cells a configuration may give unless its [sweep] max_cells raises the limit
 FIGURE_KEYS = ("x", "y", "action", "informed")
 # Test hooks (docs/sweeps.md): "exit-worker-once:PATH" makes the first batch to start os._exit(1)
 # (creating PATH first, so the retry runs); "interrupt-after:N" raises KeyboardInterrupt in the
@@ -217,6 +229,30 @@ def load_config(path, study_parser) -> SweepConfig:
         if isinstance(value, list) and name != "init_theta":
             _fail(f"{where} [base]", f"{name} = {value!r} is a list: put the values to sweep in [axes]")
 
+    runner = _normalise(raw.get("sweep", {}), f"{where} [sweep]")
+    for key in runner:
+        if key not in SWEEP_KEYS:
+            _fail(f"{where} [sweep]", f"unknown key {key!r}; expected some of {list(SWEEP_KEYS)}")
+    batch_trials = runner.get("batch_trials")
+    if batch_trials is not None and (isinstance(batch_trials, bool) or not isinstance(batch_trials, int)):
+        _fail(f"{where} [sweep]", f"batch_trials must be a positive integer; got {batch_trials!r}")
+    if batch_trials is not None and batch_trials < 1:
+        _fail(f"{where} [sweep]", f"batch_trials must be a positive integer; got {batch_trials!r}")
+    shard = runner.get("shard", False)
+    if not isinstance(shard, bool):
+        _fail(f"{where} [sweep]", f"shard must be true or false; got {shard!r}")
+    max_cells = runner.get("max_cells", MAX_CELLS)
+    if isinstance(max_cells, bool) or not isinstance(max_cells, int) or max_cells < 1:
+        _fail(f"{where} [sweep]", f"max_cells must be a positive integer; got {max_cells!r}")
+    size = math.prod(len(v) for v in axes.values()) if axes else (0 if explicit else 1)
+    if size + len(explicit) > max_cells:
+        lengths = " x ".join(f"{len(v)} {k}" for k, v in axes.items()) or "no axes"
+        _fail(
+            where,
+            f"the sweep has {size + len(explicit):,} cells (a grid of {lengths}, and {len(explicit)} "
+            f"[[cells]]), more than the limit of {max_cells:,}: shorten an axis, or raise the limit "
+            f"with max_cells = {size + len(explicit)} in [sweep]",
+        )
     combos = [dict(zip(axes, values, strict=True)) for values in itertools.product(*axes.values())]
     if not axes:  # no grid: the explicit cells alone, or the base as the one cell
         combos = [] if explicit else [{}]
@@ -241,18 +277,6 @@ def load_config(path, study_parser) -> SweepConfig:
         if other != cell.cell_id:
             _fail(where, f"cells {other} and {cell.cell_id} are the same study ({shlex.join(cell.argv)})")
 
-    runner = _normalise(raw.get("sweep", {}), f"{where} [sweep]")
-    for key in runner:
-        if key not in SWEEP_KEYS:
-            _fail(f"{where} [sweep]", f"unknown key {key!r}; expected some of {list(SWEEP_KEYS)}")
-    batch_trials = runner.get("batch_trials")
-    if batch_trials is not None and (isinstance(batch_trials, bool) or not isinstance(batch_trials, int)):
-        _fail(f"{where} [sweep]", f"batch_trials must be a positive integer; got {batch_trials!r}")
-    if batch_trials is not None and batch_trials < 1:
-        _fail(f"{where} [sweep]", f"batch_trials must be a positive integer; got {batch_trials!r}")
-    shard = runner.get("shard", False)
-    if not isinstance(shard, bool):
-        _fail(f"{where} [sweep]", f"shard must be true or false; got {shard!r}")
     figures = _normalise(raw.get("figures", {}), f"{where} [figures]")
     for key in figures:
         if key not in FIGURE_KEYS:
@@ -429,6 +453,49 @@ def _ray_slots() -> tuple[int, bool]:
     return max(1, gpus or int(resources.get("CPU", 1))), gpus > 0
 
 
+def check_out(out, *, resume: bool = False, overwrite: bool = False) -> Path:
+    """Raises ``SweepError`` unless ``out`` can take this sweep (module docstring): a new or empty
+    folder; with ``resume`` one holding a ``sweep.duckdb`` (``SweepDB.open`` then checks whose it
+    is); with ``overwrite`` any folder (not a file or a link). Creates nothing."""
+    if resume and overwrite:
+        raise SweepError("--resume continues the sweep in --out, --overwrite starts it again: choose one")
+    out = outputs.check_out(out, overwrite=True)  # a file, a link, an unwritable parent: refused
+    db = out / sweep_db.DB_NAME
+    filled = out.is_dir() and any(out.iterdir())
+    if resume and filled and not db.is_file():
+        raise SweepError(
+            f"--resume: {out} holds no {sweep_db.DB_NAME}, so it is not a sweep's folder: "
+            "choose the sweep's --out, or --overwrite to replace the folder"
+        )
+    if filled and not resume and not overwrite:
+        if db.exists():
+            raise SweepError(
+                f"{db} exists: pass --resume to finish it (committed cells are skipped), --overwrite to "
+                "start again, or choose another --out"
+            )
+        raise SweepError(
+            f"--out {out} is not empty and holds no sweep: pass --overwrite to replace it, or choose "
+            "another --out"
+        )
+    return out
+
+
+def _replace_folder(out: Path) -> None:
+    """``--overwrite``: empties ``out`` (refused while another process holds its DB)."""
+    db = out / sweep_db.DB_NAME
+    if db.is_file():
+        try:
+            duckdb.connect(str(db)).close()
+        except duckdb.Error as e:
+            if "lock" in str(e).lower():
+                why = " ".join(str(e).split())
+                raise SweepError(f"--overwrite: {db} is in use by another process: {why}") from None
+    if out.is_dir():
+        old = out.with_name(f".{out.name}.old-{os.getpid()}")
+        os.rename(out, old)
+        shutil.rmtree(old)
+
+
 def run_sweep(
     config_path,
     out,
@@ -436,6 +503,7 @@ def run_sweep(
     *,
     ray: str | None = None,
     resume: bool = False,
+    overwrite: bool = False,
     export: str | None = None,
     progress: bool = True,
     figures: bool = True,
@@ -445,19 +513,17 @@ def run_sweep(
     (``cells``, ``computed``, ``skipped``, ``seconds``, ``timings``, ``db``, ``figures``, ``exports``).
     ``dry_run`` checks the configuration and returns the plan (``shapes``: cells per shape) only."""
     start = time.perf_counter()
+    if not dry_run:
+        out = check_out(out, resume=resume, overwrite=overwrite)
     config = load_config(config_path, study_parser)
     if dry_run:
         shapes = {}
         for cell in config.cells:
             shapes[cell.shape_key] = shapes.get(cell.shape_key, 0) + 1
         return {"cells": len(config.cells), "axes": config.axes, "shapes": shapes}
-    out = Path(out)
     db_path = out / sweep_db.DB_NAME
-    if db_path.exists() and not resume:
-        raise SweepError(
-            f"{db_path} exists: pass --resume to finish it (committed cells are skipped), "
-            "or choose another --out"
-        )
+    if overwrite:
+        _replace_folder(out)
     out.mkdir(parents=True, exist_ok=True)
     fault = os.environ.get(FAULT_ENV) or None
     columns = {name: sweep_db.column_type(sim.StudyConfig._field_defaults[name]) for name in config.axes}
@@ -584,6 +650,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="run batches as Ray tasks: auto (a running cluster, else a local one) or a cluster address",
     )
     parser.add_argument("--resume", action="store_true", help="finish a sweep in --out: skip committed cells")
+    parser.add_argument(
+        "--overwrite", action="store_true", help="delete what --out holds and start the sweep again"
+    )
     parser.add_argument("--export", choices=("parquet", "csv"), help="also write every table next to the DB")
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     parser.add_argument(
@@ -610,6 +679,7 @@ def main(argv: list[str], study_parser) -> int:
             study_parser,
             ray=args.ray,
             resume=args.resume,
+            overwrite=args.overwrite,
             export=args.export,
             progress=not args.no_progress,
             figures=not args.no_figures,
@@ -617,13 +687,28 @@ def main(argv: list[str], study_parser) -> int:
         )
     except (SweepError, sweep_db.SweepDBError) as e:
         parser.error(str(e))
-    except KeyboardInterrupt:
-        print(
-            f"\nmiil sweep: interrupted; the cells committed so far are in "
-            f"{Path(args.out) / sweep_db.DB_NAME} (--resume finishes the sweep)",
-            file=sys.stderr,
+    except (OSError, duckdb.Error) as e:  # a full disk, a file-size limit, a folder gone
+        kept = f"; the cells committed before are kept in {Path(args.out) / sweep_db.DB_NAME}"
+        if isinstance(e, outputs.WriteError):
+            what = str(e)
+        elif isinstance(e, OSError):
+            what = f"{e.filename}: {e.strerror or e}" if e.filename else str(e)
+        else:
+            what = f"cannot write {Path(args.out) / sweep_db.DB_NAME}: {e}"
+        what = " ".join(what.split())
+        print(f"miil sweep: error: {what}{kept} (--resume finishes the sweep)", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt as e:
+        signum = getattr(e, "signum", signal.SIGINT)
+        word = "interrupted" if signum == signal.SIGINT else "terminated"
+        where = (
+            "nothing was written"
+            if args.out is None
+            else f"the cells committed so far are in {Path(args.out) / sweep_db.DB_NAME} "
+            "(--resume finishes the sweep)"
         )
-        return 130
+        print(f"\nmiil sweep: {word}; {where}", file=sys.stderr)
+        return 128 + signum
     if args.dry_run:
         print(f"{args.config}: {done['cells']} cells over axes {', '.join(done['axes']) or '(none)'}")
         for shape, count in done["shapes"].items():

@@ -13,6 +13,11 @@ Tables (docs/sweeps.md has every column):
 
 A cell's rows in ``cells``, ``curves``, ``tests`` and ``trials`` are written in one transaction:
 a row in ``cells`` means the cell is complete, and a crash loses only the cells not yet committed.
+
+``SweepDB.open`` continues only a sweep's own DB: exactly these tables, their columns and types,
+one ``sweep`` row of ``SCHEMA_VERSION``, and the same configuration; an empty DuckDB file (a sweep
+stopped before its schema was committed) is taken as new. Anything else is refused naming the file
+as another program's DB, a damaged file, or one in use by another process (DuckDB's lock).
 """
 
 from __future__ import annotations
@@ -34,6 +39,42 @@ TABLES = ("sweep", "cells", "curves", "tests", "trials", "batches")
 
 class SweepDBError(ValueError):
     """A DB the sweep cannot use (another configuration, another process holds it, ...)."""
+
+
+def _one_line(e: BaseException) -> str:
+    return " ".join(str(e).split())
+
+
+def _opening_error(path: Path, e: BaseException) -> SweepDBError:
+    """What a failed ``duckdb.connect`` means: the file is in use (DuckDB's lock) or damaged."""
+    text = _one_line(e)
+    if "Could not set lock" in text or "Conflicting lock" in text:
+        return SweepDBError(f"cannot open {path}: another process is using it (a miil sweep?): {text}")
+    return SweepDBError(
+        f"{path} is damaged or not a DuckDB file ({text}): choose another --out, or --overwrite"
+    )
+
+
+def _columns(con) -> dict:
+    """table -> [(column, type), ...] of the DB's main schema, in order."""
+    rows = con.execute(
+        "SELECT table_name, column_name, data_type FROM information_schema.columns "
+        "WHERE table_schema = 'main' ORDER BY table_name, ordinal_position"
+    ).fetchall()
+    out: dict = {}
+    for table, column, kind in rows:
+        out.setdefault(table, []).append((column, kind))
+    return out
+
+
+def _expected_columns(axes: dict) -> dict:
+    con = duckdb.connect(":memory:")
+    try:
+        for statement in _schema(axes):
+            con.execute(statement)
+        return _columns(con)
+    finally:
+        con.close()
 
 
 def canonical(obj) -> str:
@@ -166,49 +207,65 @@ class SweepDB:
 
     @classmethod
     def open(cls, path, *, study: str, config: dict, cells: dict, axes: dict) -> SweepDB:
-        """Creates the DB, or opens one to resume: its study, configuration and axes must be those
-        given, and every committed cell's configuration that of the cell of the same id."""
+        """Creates the DB, or opens one to resume: it must be a sweep's DB (module docstring), its
+        study, configuration and axes those given, and every committed cell's configuration that of
+        the cell of the same id."""
         path = Path(path)
         try:
             con = duckdb.connect(str(path))
-        except duckdb.IOException as e:
-            raise SweepDBError(f"cannot open {path} (is another miil sweep writing it?): {e}") from None
+        except duckdb.Error as e:
+            raise _opening_error(path, e) from None
         try:
-            tables = {
-                r[0] for r in con.execute("SELECT table_name FROM information_schema.tables").fetchall()
-            }
-            if "sweep" not in tables:
-                con.begin()
-                for statement in _schema(axes):
-                    con.execute(statement)
-                con.execute(
-                    "INSERT INTO sweep VALUES (?, ?, ?, ?, ?, ?, ?)",
-                    [
-                        SCHEMA_VERSION,
-                        study,
-                        canonical(config),
-                        canonical(list(axes)),
-                        len(cells),
-                        _now(),
-                        _version(),
-                    ],
-                )
-                con.commit()
-            else:
-                cls._check(con, path, study, config, cells, axes)
+            try:
+                found = _columns(con)
+                if not found:
+                    con.begin()
+                    for statement in _schema(axes):
+                        con.execute(statement)
+                    con.execute(
+                        "INSERT INTO sweep VALUES (?, ?, ?, ?, ?, ?, ?)",
+                        [
+                            SCHEMA_VERSION,
+                            study,
+                            canonical(config),
+                            canonical(list(axes)),
+                            len(cells),
+                            _now(),
+                            _version(),
+                        ],
+                    )
+                    con.commit()
+                else:
+                    cls._check(con, path, found, study, config, cells, axes)
+            except duckdb.Error as e:
+                raise SweepDBError(
+                    f"{path} is damaged ({_one_line(e)}): choose another --out, or --overwrite"
+                ) from None
         except BaseException:
             con.close()
             raise
         return cls(con, path, axes)
 
     @staticmethod
-    def _check(con, path, study, config, cells, axes):
-        version, old_study, old_config, old_axes = con.execute(
-            "SELECT schema_version, study, config, axes FROM sweep"
-        ).fetchone()
+    def _check(con, path, found, study, config, cells, axes):
+        expected = _expected_columns(axes)
+        if set(found) != set(TABLES) or found["sweep"] != expected["sweep"]:
+            raise SweepDBError(
+                f"{path} is not a miil sweep's DB (its tables: {', '.join(sorted(found))}): "
+                "choose another --out, or --overwrite to replace it"
+            )
+        rows = con.execute("SELECT schema_version, study, config, axes FROM sweep").fetchall()
+        if len(rows) != 1:
+            raise SweepDBError(f"{path} is damaged: its sweep table has {len(rows)} rows, not 1")
+        version, old_study, old_config, old_axes = rows[0]
         if version != SCHEMA_VERSION:
             raise SweepDBError(f"{path} has schema version {version}; this miil writes {SCHEMA_VERSION}")
-        old = json.loads(old_config)
+        try:
+            old, old_axes = json.loads(old_config), json.loads(old_axes)
+        except ValueError:
+            raise SweepDBError(f"{path} is damaged: its sweep row is not the JSON a sweep writes") from None
+        if not isinstance(old, dict):
+            raise SweepDBError(f"{path} is damaged: its configuration is not a table")
         if old_study != study or old_config != canonical(config):
             keys = set(old) | set(config)
             changed = sorted(k for k in keys if canonical(old.get(k)) != canonical(config.get(k)))
@@ -217,8 +274,14 @@ class SweepDB:
                 f"{', '.join(changed) or 'study'}): resume with the configuration it was started with, "
                 "or choose another --out"
             )
-        if json.loads(old_axes) != list(axes):
-            raise SweepDBError(f"{path} has axes {json.loads(old_axes)}; the configuration has {list(axes)}")
+        if old_axes != list(axes):
+            raise SweepDBError(f"{path} has axes {old_axes}; the configuration has {list(axes)}")
+        if found != expected:
+            differ = sorted(t for t in TABLES if found.get(t) != expected.get(t))
+            raise SweepDBError(
+                f"{path} is damaged or not a sweep's DB: the columns of {', '.join(differ)} are not "
+                "those a sweep writes"
+            )
         for cell_id, stored in con.execute("SELECT cell_id, config FROM cells ORDER BY cell_id").fetchall():
             if cell_id not in cells or canonical(cells[cell_id]) != stored:
                 raise SweepDBError(
@@ -292,7 +355,12 @@ class SweepDB:
                     con.unregister("miil_rows")
             con.commit()
         except BaseException:
-            con.rollback()
+            # The error that stopped the transaction is the one to report: a failed write or commit
+            # can have ended the transaction already, and rollback then raises "no transaction".
+            try:
+                con.rollback()
+            except duckdb.Error:
+                pass
             raise
 
     def write_batch(

@@ -45,7 +45,7 @@ from tqdm import tqdm
 from miil_jax import em, exact, infogain, model, planner
 from miil_jax.exact_enum import MAX_K, edge_index, partition_chunks
 from sims.abstract import sample_scene, simulate_push
-from studies import options, outputs
+from studies import options, outputs, seeds
 
 __all__ = ["SCORES", "add_arguments", "cheap_scores", "run", "summarise"]
 
@@ -62,7 +62,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--objects", type=int, default=0, help="objects per scene (0: max(2, k // 2))")
     options.add_flip(parser)
     parser.add_argument("--fit", choices=("fixed", "em"), default="fixed", help="parameters: fixed or EM")
-    parser.add_argument("--seed", type=int, default=0, help="base PRNG seed")
+    parser.add_argument(
+        "--seed", type=seeds.seed, default=0, help=f"base PRNG seed, an integer in [0, {seeds.SEED_MAX}]"
+    )
     options.add_out(parser, "results/validate")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")

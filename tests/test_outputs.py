@@ -19,6 +19,7 @@ from sims import abstract
 from studies import cli, options, outputs, report
 
 ROOT = Path(__file__).resolve().parent.parent
+KEYS = {"config": {}, "progress": {}}  # what a checkpoint manifest holds (outputs.CHECKPOINT_KEYS)
 STUDY = "study --trials 4 --actions 5 --objects 3 --segments 8 --no-progress".split()
 
 
@@ -210,8 +211,8 @@ def test_rejected_physics_options_leave_no_out(tmp_path, capsys):
 def test_a_checkpoint_is_complete_or_the_previous_one(tmp_path):
     folder = tmp_path / "checkpoint"
     assert outputs.read_checkpoint(folder) is None
-    outputs.write_checkpoint(folder, {"x": np.arange(3)}, {"done": 1})
-    outputs.write_checkpoint(folder, {"x": np.arange(4)}, {"done": 2})
+    outputs.write_checkpoint(folder, {"x": np.arange(3)}, {"done": 1, **KEYS})
+    outputs.write_checkpoint(folder, {"x": np.arange(4)}, {"done": 2, **KEYS})
     arrays, manifest = outputs.read_checkpoint(folder)
     assert manifest["done"] == 2 and arrays["x"].tolist() == [0, 1, 2, 3]
     assert sorted(os.listdir(folder)) == ["manifest.json", "state-1.npz"]
@@ -225,7 +226,7 @@ def test_resume_needs_a_checkpoint_and_an_interrupted_run_is_not_overwritten(tmp
         with outputs.output_dir(out, resumable=True, resume=True):
             pass
     with pytest.raises(KeyboardInterrupt), outputs.output_dir(out, resumable=True) as work:
-        outputs.write_checkpoint(work / outputs.CHECKPOINT, {}, {})
+        outputs.write_checkpoint(work / outputs.CHECKPOINT, {}, KEYS)
         raise KeyboardInterrupt
     assert outputs.partial_dir(out).exists() and not out.exists()  # kept for --resume
     with pytest.raises(outputs.OutputError, match="--resume continues it"):

@@ -248,7 +248,7 @@ def test_a_db_held_by_another_process_is_refused(config_file, tmp_path, capsys):
         assert holder.stdout.readline().strip() == "ready"
         with pytest.raises(SystemExit) as e:
             _sweep(config_file, "--out", out, "--resume")
-        assert e.value.code == 2 and "is another miil sweep writing it?" in capsys.readouterr().err
+        assert e.value.code == 2 and "another process is using it" in capsys.readouterr().err
     finally:
         holder.kill()
         holder.wait()
