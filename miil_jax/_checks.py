@@ -218,6 +218,30 @@ def check_cloud(points, colors, valid, leading: tuple[int, ...] = ()) -> int:
     return shape[-2]
 
 
+def check_extent(points, valid, weight, name: str = "points") -> None:
+    """Refuses a concrete cloud whose spread makes its squared distances overflow: the k-means
+    distance ``weight^2 |dx|^2`` summed over the points must stay below the largest float of the
+    dtype the cloud is computed in (``jnp.result_type(float)``), else every distance is infinite
+    and the clustering silently degenerates (one segment)."""
+    p, w = concrete(points), concrete(weight)
+    if p is None or w is None:
+        return
+    p = p.astype(np.float64)
+    ok = np.all(np.isfinite(p), -1)
+    if valid is not None and concrete(valid) is not None:
+        ok &= np.asarray(valid, bool)
+    if not np.any(ok):
+        return
+    spread = float(np.max(p[ok].max(0) - p[ok].min(0)))
+    largest = float(jnp.finfo(jnp.result_type(float)).max)
+    far = not np.all(np.abs(p[ok]) < np.sqrt(largest))  # a coordinate's own square overflows
+    if far or (float(w) * spread) ** 2 * 3 * int(ok.sum()) >= largest:
+        raise ValueError(
+            f"{name} spread over {spread:.3g} m: its squared distances (times the colour/space weight "
+            f"{float(w):.3g} squared) overflow {jnp.result_type(float).name}; give positions in metres"
+        )
+
+
 def check_key(key) -> None:
     """Validates a single ``jax.random`` key (typed, or a legacy ``(2,)`` uint32 array)."""
     if key is None:

@@ -66,7 +66,8 @@ def memory_estimate(k: int) -> dict:
 
 
 def _check_k(k) -> int:
-    if isinstance(k, bool) or int(k) != k or k < 1:
+    numeric = isinstance(k, int | float | np.integer | np.floating) and not isinstance(k, bool)
+    if not numeric or (isinstance(k, float | np.floating) and not np.isfinite(k)) or int(k) != k or k < 1:
         raise ValueError(f"k must be an integer >= 1; got {k!r}")
     k = int(k)
     if k > MAX_K:

@@ -336,15 +336,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _write_text(path: Path, text: str) -> None:
     """``text`` to ``path`` atomically and never through a link (``outputs.write_text``: a
     temporary file beside it, then ``os.replace``, which replaces a link at ``path``, not what it
-    points to). The folder is created if need be; an ``OSError`` becomes a ``ValueError`` naming
-    ``path``."""
-    if path.is_dir() and not path.is_symlink():
-        raise ValueError(f"cannot write {path}: it is a folder")
+    points to). ``path``'s folder must exist (``_check_out``); an ``OSError`` becomes a
+    ``ValueError`` naming ``path``."""
+    _check_out(path)
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
         outputs.write_text(path, text)
     except OSError as e:
         raise ValueError(f"cannot write {path}: {e.strerror or e}") from None
+
+
+def _check_out(path: Path) -> None:
+    """Refuses a JSON path that is a folder or whose folder does not exist (nothing is created)."""
+    if path.is_dir() and not path.is_symlink():
+        raise ValueError(f"cannot write {path}: it is a folder")
+    parent = path.absolute().parent
+    if not parent.is_dir():
+        what = "is a file, not a folder" if parent.exists() else "does not exist (create it first)"
+        raise ValueError(f"--out {path}: {parent} {what}")
 
 
 def _format(x, spec: str) -> str:
@@ -357,6 +365,8 @@ def run(args: argparse.Namespace) -> None:
     if len(args.results) > 1 and args.out is None:
         raise ValueError("--out is required with several studies")
     out = args.out or args.results[0] / "diagnosis.json"
+    if args.out is not None:
+        _check_out(Path(out))  # before any work (the default's folder is checked by load)
     datas = [load(r) for r in args.results]
     if os.path.realpath(out) in {os.path.realpath(d.path) for d in datas}:
         raise ValueError(f"--out {out} is a study's curves.npz")

@@ -353,7 +353,12 @@ def test_output_symlink_is_replaced_and_its_target_left_alone(tmp_path, capsys):
     assert "it is a folder" in capsys.readouterr().err
     assert diagnose.main([str(folder), "--out", str(folder / "curves.npz")]) == 2
     assert "is a study's curves.npz" in capsys.readouterr().err
-    assert diagnose.main([str(folder), "--out", str(tmp_path / "new" / "d.json")]) == 0  # folder made
+    # A missing folder is refused, never created (issue 21); an existing one takes the file.
+    assert diagnose.main([str(folder), "--out", str(tmp_path / "new" / "deeper" / "d.json")]) == 2
+    assert f"{tmp_path / 'new' / 'deeper'} does not exist" in capsys.readouterr().err
+    assert not (tmp_path / "new").exists()
+    (tmp_path / "new").mkdir()
+    assert diagnose.main([str(folder), "--out", str(tmp_path / "new" / "d.json")]) == 0
     assert json.loads((tmp_path / "new" / "d.json").read_text())["pairs"] == 2
 
 

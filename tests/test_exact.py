@@ -457,3 +457,10 @@ def test_gain_refuses_above_the_budget_before_any_work():
 def test_exact_fit_checks_its_options(kwargs, message):
     with pytest.raises(ValueError, match=message):
         exact.fit(np.zeros((3, 3, 4), np.float32), **kwargs)
+
+
+@pytest.mark.parametrize("k", [float("nan"), float("inf"), "3", 2.5, True, None])
+def test_set_partitions_names_k_for_a_non_integer(k):
+    """NaN used to fail inside int() with a message that named nothing (issue 21)."""
+    with pytest.raises(ValueError, match="k must be an integer >= 1"):
+        set_partitions(k)

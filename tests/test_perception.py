@@ -517,3 +517,18 @@ def test_oversegment_names_wrong_types(kwargs, message):
     args = {"num_segments": 2, **kwargs}
     with pytest.raises(ValueError, match=message):
         perception.oversegment(points, colors, args.pop("num_segments"), jax.random.key(0), **args)
+
+
+def test_a_cloud_whose_distances_overflow_is_refused_not_one_segment():
+    """Eight well-separated clusters give eight segments; the same cloud scaled by 1e30 overflowed
+    float32 in the squared distances and silently gave one segment (issue 21): now refused, naming
+    points. A scale whose distances stay finite still finds the eight."""
+    rng = np.random.default_rng(3)
+    centres = np.array([[x, y, z] for x in (0, 0.3) for y in (0, 0.3) for z in (0, 0.3)])
+    points = np.concatenate([rng.normal(c, 0.005, (20, 3)) for c in centres]).astype(np.float32)
+    colors = rng.uniform(0, 1, points.shape).astype(np.float32)
+    for scale in (1.0, 1e6):
+        seg = perception.oversegment(points * scale, colors, 8, jax.random.key(0), spacing=0.02 * scale)
+        assert int(np.sum(np.asarray(seg.counts) > 0)) == 8, scale
+    with pytest.raises(ValueError, match="points spread over .* overflow float32"):
+        perception.oversegment(points * 1e30, colors, 8, jax.random.key(0))

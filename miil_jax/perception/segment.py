@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from miil_jax._checks import check_cloud, check_int, check_key, check_positive, check_vector
+from miil_jax._checks import check_cloud, check_extent, check_int, check_key, check_positive, check_vector
 from miil_jax.perception.cloud import Cloud, make_cloud
 from miil_jax.perception.color import rgb_to_lab_traced
 
@@ -342,6 +342,7 @@ def oversegment(
     check_vector(up, "up")
     if viewpoint is not None:
         check_vector(viewpoint, "viewpoint")
+    check_extent(points, valid, np.float64(compactness) / np.float64(spacing))
     cloud = make_cloud(points, colors, valid)
     weight = jnp.asarray(compactness, cloud.points.dtype) / jnp.asarray(spacing, cloud.points.dtype)
     return _oversegment_jit(
