@@ -3,11 +3,23 @@
 from __future__ import annotations
 
 import argparse
+import math
+import os
+import resource
 
 from sims import abstract
 from studies import curves, options, outputs, report
 
-__all__ = ["add_arguments", "config_from_args", "run"]
+__all__ = [
+    "BYTES_PER_TRIAL_EDGE", "add_arguments", "check_memory", "config_from_args", "memory_available",
+    "memory_needed", "run",
+]  # fmt: skip
+
+# Memory of the compiled study step per trial and ordered pair of segments (K^2), both policies:
+# its arguments (two policies' states, 16 K^2 bytes each), outputs (the same) and temporaries. XLA's
+# own count (``memory_analysis`` of the compiled step) was 93-97 bytes on CPU for K = 64..512;
+# tests/test_study.py checks the estimate against it.
+BYTES_PER_TRIAL_EDGE = 96
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -98,11 +110,95 @@ def config_from_args(args: argparse.Namespace) -> abstract.StudyConfig:
     )
 
 
+def memory_needed(segments: int, trials: int) -> int:
+    """Bytes the study step needs for a batch of ``trials`` trials of ``segments`` segments."""
+    return BYTES_PER_TRIAL_EDGE * int(trials) * int(segments) ** 2
+
+
+def _meminfo_available() -> int | None:
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def _cgroup_available() -> int | None:
+    try:
+        limit = open("/sys/fs/cgroup/memory.max").read().strip()
+        used = int(open("/sys/fs/cgroup/memory.current").read().strip())
+    except (OSError, ValueError):
+        return None
+    return None if limit == "max" else max(0, int(limit) - used)
+
+
+def _address_space_available() -> int | None:
+    soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+    if soft == resource.RLIM_INFINITY:
+        return None
+    try:
+        with open(f"/proc/{os.getpid()}/status") as f:
+            size = next(int(line.split()[1]) * 1024 for line in f if line.startswith("VmSize:"))
+    except (OSError, StopIteration, ValueError):
+        size = 0
+    return max(0, soft - size)
+
+
+def memory_available() -> tuple[int | None, str]:
+    """Bytes the study can still use and where that limit comes from: the accelerator's memory
+    (JAX's ``bytes_limit`` less what is in use), else the least of the host's available memory,
+    the cgroup's limit and the address-space limit (``ulimit -v``); ``(None, ...)`` if unknown."""
+    import jax
+
+    stats = jax.local_devices()[0].memory_stats() or {}
+    if "bytes_limit" in stats:
+        return stats["bytes_limit"] - stats.get(
+            "bytes_in_use", 0
+        ), f"{jax.local_devices()[0].device_kind} memory"
+    found = [
+        (v, name)
+        for v, name in (
+            (_meminfo_available(), "available host memory"),
+            (_cgroup_available(), "the cgroup's memory limit"),
+            (_address_space_available(), "the address-space limit (ulimit -v)"),
+        )
+        if v is not None
+    ]
+    return min(found) if found else (None, "unknown")
+
+
+def _gib(n: float) -> str:
+    return f"{n / 2**30:.3g} GiB"
+
+
+def check_memory(segments: int, trials: int, *, batch: str = "trials") -> int:
+    """Raises ``ValueError`` when a batch of ``trials`` trials of ``segments`` segments needs more
+    memory than ``memory_available``, saying what fits; ``batch`` names what sets the batch's trials
+    (``--trials``, or a sweep's ``[sweep] batch_trials``). Returns the bytes needed."""
+    need = memory_needed(segments, trials)
+    have, where = memory_available()
+    if have is None or need <= have:
+        return need
+    fit_trials = have // (BYTES_PER_TRIAL_EDGE * segments**2)
+    fit_segments = math.isqrt(max(0, have // (BYTES_PER_TRIAL_EDGE * trials)))
+    fits = [f"segments <= {fit_segments} at {trials} trials" if fit_segments >= 2 else None]
+    fits.append(f"{batch} <= {fit_trials} at {segments} segments" if fit_trials >= 1 else None)
+    fits = [f for f in fits if f] or ["nothing at these sizes"]
+    raise ValueError(
+        f"{segments} segments x {trials} trials need about {_gib(need)} ({BYTES_PER_TRIAL_EDGE} bytes per "
+        f"trial and pair of segments); {where} has {_gib(have)}: what fits is {' or '.join(fits)}"
+    )
+
+
 def run(args: argparse.Namespace) -> dict:
     """Runs the study and writes its outputs to ``args.out`` (all or nothing, ``studies.outputs``);
-    returns the summary."""
+    returns the summary. Checks the memory the study needs (``check_memory``) before compiling."""
     cfg = config_from_args(args)
     abstract.validate_config(cfg)
+    check_memory(cfg.segments, cfg.trials, batch="--trials")
     with outputs.output_dir(args.out, args.overwrite) as work:
         result = abstract.run_cells([cfg], progress=not args.no_progress, timings=_Phases())[0]
         return _write(work, cfg, result)  # phase "write" is in report.write_study_outputs

@@ -425,7 +425,7 @@ def read_checkpoint(folder) -> tuple[dict, dict] | None:
         return None
     path = Path(folder) / manifest["state"]
     try:
-        with np.load(path, allow_pickle=False) as f:
+        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as f:  # closed also when np.load fails
             arrays = {name: f[name] for name in f.files}
     except Exception as e:  # zipfile, numpy's format, the OS: all mean the state cannot be used
         _damaged(path, f"{type(e).__name__}: {' '.join(str(e).split())}")

@@ -496,6 +496,20 @@ def _replace_folder(out: Path) -> None:
         shutil.rmtree(old)
 
 
+def _check_memory(config: SweepConfig, ray: bool) -> None:
+    """The largest batch of each shape must fit this machine's memory (``study.check_memory``; a
+    Ray cluster's workers are not measured from here)."""
+    if ray:
+        return
+    batches = plan_batches(config.cells, 1, config.batch_trials, jax.default_backend() != "cpu")
+    for batch in batches:
+        cfg = batch[0].config
+        try:
+            study.check_memory(cfg.segments, cfg.trials * len(batch), batch="[sweep] batch_trials")
+        except ValueError as e:
+            raise SweepError(f"{config.raw.get('study')} cells of shape {batch[0].shape_key}: {e}") from None
+
+
 def run_sweep(
     config_path,
     out,
@@ -517,10 +531,12 @@ def run_sweep(
         out = check_out(out, resume=resume, overwrite=overwrite)
     config = load_config(config_path, study_parser)
     if dry_run:
+        _check_memory(config, ray is not None)
         shapes = {}
         for cell in config.cells:
             shapes[cell.shape_key] = shapes.get(cell.shape_key, 0) + 1
         return {"cells": len(config.cells), "axes": config.axes, "shapes": shapes}
+    _check_memory(config, ray is not None)  # before the DB, before any compile
     db_path = out / sweep_db.DB_NAME
     if overwrite:
         _replace_folder(out)

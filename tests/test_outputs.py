@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 import os
+import re
+import resource
 import selectors
 import signal
 import subprocess
@@ -16,7 +18,8 @@ import numpy as np
 import pytest
 
 from sims import abstract
-from studies import cli, options, outputs, report
+from studies import abstract as study
+from studies import cli, options, outputs, report, seeds
 
 ROOT = Path(__file__).resolve().parent.parent
 KEYS = {"config": {}, "progress": {}}  # what a checkpoint manifest holds (outputs.CHECKPOINT_KEYS)
@@ -306,3 +309,263 @@ def test_ctrl_c_in_every_phase_leaves_the_old_results_or_none(tmp_path, tmp_path
     assert set(_snapshot(old)) == set(reference) and sorted(os.listdir(tmp_path)) == ["old"]
     summary = _strict((old / "summary.json").read_text())
     assert summary["config"]["seed"] == 1 and summary["final_error"]["informed"] is not None
+
+
+# ------------------------------------------------------------------ issue 21: seeds, signals, disks
+SEED_CASES = [str(2**32), "-1", str(2**63), str(2**64 + 5)]
+
+
+@pytest.mark.parametrize("seed", SEED_CASES)
+@pytest.mark.parametrize("command", ["study", "validate", "view", "live", "bridge"])
+def test_a_seed_outside_the_range_is_refused_by_every_command(tmp_path, capsys, monkeypatch, command, seed):
+    """2**32 gave seed 0's results, -1 those of 2**32 - 1, and 2**63 an OverflowError traceback:
+    every command that takes --seed refuses them before any work, naming the range."""
+    _no_work(monkeypatch)
+    argv = STUDY if command == "study" else [command]
+    with pytest.raises(SystemExit) as e:
+        cli.main([*argv, "--seed", seed, "--out", str(tmp_path / "out")])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "--seed" in err and f"outside [0, {seeds.SEED_MAX}]" in err, err
+    assert os.listdir(tmp_path) == []
+
+
+def test_seeds_in_the_range_give_distinct_keys_and_the_summary_records_the_seed(tmp_path):
+    """The documented rule: key(seed) = [0, seed] for 0 <= seed <= 2**32 - 1, so distinct seeds in
+    the range give distinct keys; the ends of the range are accepted."""
+    import jax
+
+    for s in (0, 1, 2**31, seeds.SEED_MAX):
+        assert seeds.check_seed(s) == s
+        assert np.asarray(jax.random.key_data(jax.random.PRNGKey(s))).tolist() == [0, s]
+    for bad in (seeds.SEED_MAX + 1, -1, 2**63, True, 1.0, "3", None):
+        with pytest.raises(ValueError, match="--seed"):
+            seeds.check_seed(bad)
+    args = cli._study_parser("abstract").parse_args(
+        [*STUDY[1:], "--seed", str(seeds.SEED_MAX), "--out", str(tmp_path / "o")]
+    )
+    assert study.config_from_args(args).seed == seeds.SEED_MAX
+
+
+def _popen_miil(argv, cache: Path | None = None, pause: str | None = None, **kwargs) -> subprocess.Popen:
+    path = os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))
+    env = dict(os.environ, PYTHONPATH=path)
+    if cache is not None:
+        env.update(JAX_COMPILATION_CACHE_DIR=str(cache), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+        env.update(JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+    if pause is not None:
+        env[outputs.PAUSE_ENV] = pause
+    return subprocess.Popen(
+        [sys.executable, "-m", "studies.cli", *map(str, argv)],
+        cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, **kwargs,
+    )  # fmt: skip
+
+
+def _wait_for(proc: subprocess.Popen, marker: str, timeout: float = 120) -> bytes:
+    """Reads ``proc``'s standard error until ``marker`` (a line) appears; returns what it read."""
+    err = b""
+    with selectors.DefaultSelector() as sel:
+        sel.register(proc.stderr, selectors.EVENT_READ)
+        deadline = time.monotonic() + timeout
+        while f"{marker}\n".encode() not in err:
+            assert time.monotonic() < deadline and proc.poll() is None, err.decode()
+            if sel.select(timeout=1):
+                err += os.read(proc.stderr.fileno(), 65536)
+    return err
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.kill()
+    proc.wait()
+    proc.stderr.close()
+
+
+def _lines(err: str) -> list[str]:
+    return [line for line in err.splitlines() if line.strip() and not line.startswith("miil: phase")]
+
+
+def test_sigterm_is_handled_like_ctrl_c(tmp_path, tmp_path_factory):
+    """SIGTERM while the study runs: exit 143 (128 + 15) with one line, nothing half-written and no
+    hidden work folder left (before: exit -15, no message, an empty .OUT.tmp-PID folder)."""
+    cache = tmp_path_factory.mktemp("jax-cache")
+    out = tmp_path / "out"
+    proc = _popen_miil([*STUDY, "--out", out], cache, pause="run")
+    try:
+        err = _wait_for(proc, "miil: phase run")
+        proc.send_signal(signal.SIGTERM)
+        _, rest = proc.communicate(timeout=60)
+        err = (err + rest).decode()
+        assert proc.returncode == 143, err
+        assert _lines(err) == [f"miil study: terminated; nothing half-written to {out}"], err
+        assert os.listdir(tmp_path) == []
+    finally:
+        _stop(proc)
+
+
+def _interrupt_after(delay: float, out: Path, cache: Path) -> tuple[int, str]:
+    """SIGINT ``delay`` seconds into the study's run phase (no pause: the computation is in flight)."""
+    proc = _popen_miil([*LONG_STUDY, "--out", out, "--overwrite"], cache, pause="-")
+    try:
+        err = _wait_for(proc, "miil: phase run")
+        time.sleep(delay)
+        proc.send_signal(signal.SIGINT)
+        _, rest = proc.communicate(timeout=60)
+        return proc.returncode, (err + rest).decode()
+    finally:
+        _stop(proc)
+
+
+LONG_STUDY = "study --trials 16 --actions 40 --objects 4 --segments 30 --no-progress".split()
+
+
+def _ctrl_c_at(delays, tmp_path, cache) -> None:
+    out = tmp_path / "out"
+    for delay in delays:
+        code, err = _interrupt_after(delay, out, cache)
+        assert code in (130, 0), (delay, code, err)  # 0: it finished before the signal
+        if code == 130:
+            assert _lines(err) == [f"miil study: interrupted; nothing half-written to {out}"], (delay, err)
+        assert "Traceback" not in err and "Fatal Python error" not in err, err
+        assert [p for p in os.listdir(tmp_path) if p != "out"] == [], delay
+
+
+def test_ctrl_c_while_jax_computes_exits_130_without_a_crash(tmp_path, tmp_path_factory):
+    """Interrupted while XLA's threads run the step, the interpreter's shutdown used to crash under
+    them (exit -11 in 5 of 12 tries 8-10.5 s into a run): now the process leaves with os._exit once
+    the outputs are safe. Four points of the run phase here; 50 in the slow test below."""
+    _ctrl_c_at([0.2, 0.6, 1.0, 1.5], tmp_path, tmp_path_factory.mktemp("jax-cache"))
+
+
+@pytest.mark.slow
+def test_ctrl_c_at_fifty_points_never_crashes(tmp_path, tmp_path_factory):
+    _ctrl_c_at(np.linspace(0.0, 3.0, 50), tmp_path, tmp_path_factory.mktemp("jax-cache"))
+
+
+@pytest.mark.parametrize("delay", [0.0, 0.05, 0.2, 0.5])
+def test_ctrl_c_during_start_up_gives_one_line_and_no_traceback(tmp_path, delay):
+    """A Ctrl-C while miil imports numpy, JAX and the study (a KeyboardInterrupt traceback before):
+    one line, exit 130, nothing written."""
+    out = tmp_path / "out"
+    proc = _popen_miil([*STUDY, "--out", out], pause="-")
+    try:
+        err = _wait_for(proc, "miil: phase start", timeout=60)
+        time.sleep(delay)
+        proc.send_signal(signal.SIGINT)
+        _, rest = proc.communicate(timeout=60)
+        err = (err + rest).decode()
+        assert proc.returncode == 130, err
+        assert "Traceback" not in err and len(_lines(err)) == 1, err
+        assert _lines(err)[0] in (
+            "miil: interrupted while starting; nothing written",
+            f"miil study: interrupted; nothing half-written to {out}",
+        ), err
+        assert os.listdir(tmp_path) == []
+    finally:
+        _stop(proc)
+
+
+def test_work_folders_of_dead_runs_are_cleaned_never_those_of_a_live_run(tmp_path, tmp_path_factory):
+    """A SIGKILLed run leaves its hidden work folder; the next run into the same --out deletes it,
+    and a dead run's .partial that holds no checkpoint, but not the work folder of a run that is
+    still going, nor a .partial that holds a checkpoint (--resume continues it)."""
+    out = tmp_path / "out"
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    orphan = tmp_path / f".out.tmp-{dead.pid}"  # a killed run's folder, its PID gone
+    orphan.mkdir()
+    (orphan / "curves.csv").write_text("half")
+    partial = outputs.partial_dir(out)
+    partial.mkdir()
+    (partial / "junk").write_text("no checkpoint")
+    other = tmp_path / ".other.tmp-1"  # another --out's: not ours to touch
+    other.mkdir()
+    live = _popen_miil([*STUDY, "--out", out], tmp_path_factory.mktemp("jax-cache"), pause="run")
+    try:
+        _wait_for(live, "miil: phase run")
+        theirs = tmp_path / f".out.tmp-{live.pid}"
+        assert theirs.is_dir()
+        with outputs.output_dir(out) as work:
+            (work / "a.txt").write_text("new")
+        assert sorted(os.listdir(tmp_path)) == sorted([".other.tmp-1", theirs.name, "out"])
+        live.kill()  # SIGKILL: nothing of the run can clean up
+        live.wait()
+        assert theirs.is_dir()
+    finally:
+        _stop(live)
+    with pytest.raises(KeyboardInterrupt), outputs.output_dir(out, True, resumable=True) as work:
+        outputs.write_checkpoint(work / outputs.CHECKPOINT, {}, KEYS)  # an interrupted resumable run
+        raise KeyboardInterrupt
+    assert sorted(os.listdir(tmp_path)) == [".other.tmp-1", ".out.partial", "out"]  # the dead run's gone
+    outputs.clean_dead_work(out)
+    assert partial.is_dir()  # it holds a checkpoint: kept for --resume
+
+
+DAMAGED = {
+    "empty object": "{}",
+    "a list": "[1, 2]",
+    "no config": json.dumps({"sequence": 0, "state": "state-0.npz", "progress": {}}),
+    "not JSON": '{"sequence": 0, "state": ',
+    "a path for the state": json.dumps({"sequence": 0, "state": "../../x.npz", **KEYS}),
+}
+
+
+@pytest.mark.parametrize("case", sorted(DAMAGED))
+def test_a_damaged_checkpoint_manifest_is_one_line_naming_the_file(tmp_path, capsys, case):
+    """KeyError and TypeError tracebacks, or messages naming no file, before (issue 21)."""
+    out = tmp_path / "out"
+    folder = outputs.partial_dir(out) / outputs.CHECKPOINT
+    folder.mkdir(parents=True)
+    np.savez(folder / "state-0.npz", x=np.arange(2))
+    (folder / "manifest.json").write_text(DAMAGED[case])
+    manifest = folder / "manifest.json"
+    with pytest.raises(outputs.OutputError, match="damaged checkpoint") as e:
+        outputs.read_checkpoint(folder)
+    assert str(manifest) in str(e.value) and "\n" not in str(e.value)
+    with pytest.raises(outputs.OutputError, match="damaged checkpoint"):
+        with outputs.output_dir(out, resumable=True, resume=True):
+            pass
+    outputs.clean_dead_work(out)
+    assert manifest.exists()  # never deleted unasked
+    pytest.importorskip("mujoco")
+    argv = ["study", "--sim", "physics", "--no-progress", "--resume", "--out", str(out)]
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(argv)
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and f"error: {manifest}: damaged checkpoint" in err, err
+
+
+def test_a_damaged_state_file_is_named(tmp_path):
+    folder = tmp_path / "checkpoint"
+    outputs.write_checkpoint(folder, {"x": np.arange(3)}, KEYS)
+    (folder / "state-0.npz").write_bytes(b"PK\x03\x04 truncated")
+    with pytest.raises(outputs.OutputError, match=f"{folder / 'state-0.npz'}: damaged checkpoint"):
+        outputs.read_checkpoint(folder)
+
+
+def _file_size_limit(limit: int):
+    def apply():  # in the child: a file-size limit standing in for a full disk; EFBIG, not SIGXFSZ
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    return apply
+
+
+def test_a_write_failure_is_one_line_naming_the_file_and_the_old_results_stay(tmp_path):
+    """Under a real file-size limit, `miil study` ended in a raw OSError traceback from PIL or
+    zipfile: now one line naming the file and the cause, exit 1, and --out as it was."""
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "old.txt").write_text("old results")
+    proc = _popen_miil([*STUDY, "--out", out, "--overwrite"], preexec_fn=_file_size_limit(4096))
+    try:
+        _, err = proc.communicate(timeout=300)
+        err = err.decode()
+    finally:
+        _stop(proc)
+    assert proc.returncode == 1, err
+    assert "Traceback" not in err and len(_lines(err)) == 1, err
+    line = _lines(err)[0]
+    work = re.escape(str(tmp_path / ".out.tmp-"))  # the file that failed, in the work folder
+    assert re.fullmatch(rf"miil study: error: cannot write {work}\d+/[\w.]+: File too large", line), err
+    assert _snapshot(out) == {"old.txt": b"old results"} and os.listdir(tmp_path) == ["out"]
