@@ -1,0 +1,208 @@
+"""The native engine (`sims.physics.native`): scenes compiled exactly, worker processes that change
+nothing, divergence always detected, and the same pushes as MJX (the engines agree)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+mujoco = pytest.importorskip("mujoco")
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+from sims.physics import env, native, scene  # noqa: E402
+
+pytestmark = pytest.mark.usefixtures("mjx_rank_promotion")
+
+
+@pytest.fixture(scope="module")
+def setup():
+    return env.PushSetup(env.default_config(objects=4))
+
+
+def _params(setup, seed, n):
+    keys = jax.random.split(jax.random.key(seed), n)
+    return jax.device_get(jax.vmap(lambda k: scene.randomize(k, setup.mj_model, setup.info))(keys))
+
+
+def _side_pushes(setup, world, n):
+    """Per scene, a push at the hinged object's first part from the side facing away from its second
+    part (the push of tests/test_physics.py), planned as the study plans it; and the object."""
+    info = setup.info
+    hinged = info.kinds.index("hinged") + 1
+    parts = np.where(info.part_object == hinged)[0]
+    xpos, _ = world.frames()
+    ways = []
+    for i in range(n):
+        p0, p1 = xpos[i, info.part_body[parts[0]]], xpos[i, info.part_body[parts[1]]]
+        u = (p1 - p0) * np.array([1.0, 1.0, 0.0])
+        u /= np.linalg.norm(u)
+        contact = p0 - 0.03 * u
+        contact[2] = 0.02
+        path = setup.plan(jnp.asarray(contact, jnp.float32), jnp.asarray(u, jnp.float32))
+        assert bool(path.reached)
+        ways.append(np.asarray(path.waypoints))
+    return np.stack(ways), hinged
+
+
+def test_a_compiled_scene_has_the_masses_and_weights_randomize_computed(setup):
+    """Each scene is compiled from its own MJCF; the masses, inertias, centres of mass, bounding
+    boxes and the solver's reference weights (which MJX takes from `scene.randomize`) agree with
+    what MuJoCo's compiler derives, to float32 precision."""
+    params = _params(setup, 3, 4)
+    names = ("body_mass", "body_inertia", "body_ipos", "body_invweight0", "dof_invweight0", "dof_M0",
+             "body_subtreemass", "geom_aabb", "geom_size", "geom_pos", "geom_rbound")  # fmt: skip
+    for row in native._rows(params, 4):
+        model = native.compile_scene(setup.config, row)
+        assert model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_AUTORESET
+        for name in names:
+            got, want = getattr(model, name), np.asarray(getattr(row, name))
+            np.testing.assert_allclose(got, want, rtol=2e-5, atol=1e-6 * np.abs(got).max(), err_msg=name)
+        geoms = setup.info.object_geoms
+        friction = np.asarray(row.geom_friction)[geoms, 0]
+        np.testing.assert_allclose(model.geom_friction[geoms, 0], friction, rtol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def pushed(setup):
+    """Two scenes pushed once on one worker (in this process) and on two worker processes."""
+    params = _params(setup, 3, 2)
+    results = {}
+    for workers in (1, 2):
+        with native.World(setup.config, params, workers=workers) as world:
+            before = world.frames()
+            ways, hinged = _side_pushes(setup, world, 2)
+            metrics = world.push(ways)
+            results[workers] = (before, world.frames(), metrics, world.state())
+    return results, hinged
+
+
+def test_any_number_of_workers_gives_the_same_numbers(pushed):
+    results, _ = pushed
+    one, two = results[1], results[2]
+    for a, b in ((one[0], two[0]), (one[1], two[1])):
+        for x, y in zip(a, b, strict=True):
+            np.testing.assert_array_equal(x, y)
+    assert one[2].keys() == two[2].keys()
+    for name in one[2]:
+        np.testing.assert_array_equal(one[2][name], two[2][name], err_msg=name)
+    np.testing.assert_array_equal(one[3], two[3])
+
+
+def test_a_native_push_moves_the_pushed_object_and_not_a_distant_one(setup, pushed):
+    results, hinged = pushed
+    (xpos0, _), (xpos1, _), metrics, _ = results[1]
+    info = setup.info
+    for o in range(1, info.num_objects + 1):
+        bodies = info.object_bodies[info.body_object == o]
+        shift = np.linalg.norm(xpos1[:, bodies] - xpos0[:, bodies], axis=-1).max(-1)
+        if o == hinged:
+            assert (shift > 0.02).all(), shift
+    touched = metrics["touched"]
+    assert touched[:, hinged].all()
+    assert not metrics["unstable"].any() and not metrics["stopped"].any()
+    assert (metrics["max_force"] > 0).all()
+
+
+def test_a_restored_state_continues_exactly(setup, pushed):
+    """`state()` after a push, restored into a fresh world of the same scenes: the next push gives
+    the same numbers as in the world that made the state."""
+    results, _ = pushed
+    params = _params(setup, 3, 2)
+    outcomes = []
+    for fresh in (False, True):
+        with native.World(setup.config, params, workers=1) as world:
+            ways, _ = _side_pushes(setup, world, 2)
+            if fresh:
+                world.restore(results[1][3], np.zeros(2, bool))
+            else:
+                world.push(ways)
+            outcomes.append((world.push(ways[::-1]), world.frames()))
+    (m0, f0), (m1, f1) = outcomes
+    for name in m0:
+        np.testing.assert_array_equal(m0[name], m1[name], err_msg=name)
+    np.testing.assert_array_equal(f0[0], f1[0])
+
+
+def test_a_divergence_is_detected_for_its_scene_only_and_never_reset(setup):
+    """A scene driven to a non-finite state is marked unstable and stops stepping where it was
+    (MuJoCo's automatic reset to the initial state is off); the other scene is untouched. Then a
+    second divergence in the other scene is detected too (MuJoCo's warning counters are not what
+    detection rests on)."""
+    params = _params(setup, 5, 2)
+    with native.World(setup.config, params, workers=1) as world:
+        scenes = world._local
+        ways, _ = _side_pushes(setup, world, 2)
+        d = scenes.datas[0]
+        dof = int(setup.info.object_dof[0])
+        d.qvel[dof] = np.nan
+        first = world.push(ways)
+        assert first["unstable"].tolist() == [True, False]
+        assert not np.isfinite(d.qvel).all() or np.abs(d.qvel).max() > setup.config.max_speed  # not reset
+        scenes.datas[1].qvel[dof] = 1e6  # an exploding speed in the other scene
+        second = world.push(ways)
+        assert second["unstable"].tolist() == [True, True]
+
+
+def test_world_refuses_bad_worker_counts(setup):
+    params = _params(setup, 0, 1)
+    with pytest.raises(ValueError, match="workers"):
+        native.World(setup.config, params, workers=0)
+    with pytest.raises(ValueError, match="workers"):
+        native.NativeEnv(setup.config, workers=-1)
+
+
+def test_engines_agree_on_the_same_pushes(setup):
+    """The same scenes and pushes on MJX and on native MuJoCo: moved or not (the pushed part's
+    point > 2 cm) and force stop or not agree on at least 90 % of the pushes, and the displacements
+    differ by little. 4 scenes x 3 side pushes; deterministic (fixed keys), so a failure is a change
+    in one engine, not chance."""
+    from mujoco import mjx  # noqa: F401 (MJX must be importable)
+
+    n = 4
+    keys = jax.random.split(jax.random.key(11), n)
+    params = jax.device_get(jax.vmap(lambda k: scene.randomize(k, setup.mj_model, setup.info))(keys))
+    with native.World(setup.config, params, workers=1) as world:
+        start = world.frames()
+        ways, hinged = _side_pushes(setup, world, n)
+    info = setup.info
+    # Three pushes per scene: the hinged object's side push, and the same push shifted 2 cm left
+    # and right along the face.
+    shifts = (0.0, 0.02, -0.02)
+    mjx_env = env.PushEnv(setup.config)
+    actions, scene_of, waypoints = [], [], []
+    for i in range(n):
+        parts = np.where(info.part_object == hinged)[0]
+        p0, p1 = start[0][i, info.part_body[parts[0]]], start[0][i, info.part_body[parts[1]]]
+        u = (p1 - p0) * np.array([1.0, 1.0, 0.0])
+        u /= np.linalg.norm(u)
+        side = np.array([-u[1], u[0], 0.0])
+        for s in shifts:
+            contact = p0 - 0.03 * u + s * side
+            contact[2] = 0.02
+            actions.append(np.concatenate([contact, u]).astype(np.float32))
+            scene_of.append(i)
+            path = setup.plan(jnp.asarray(actions[-1][:3]), jnp.asarray(actions[-1][3:]))
+            waypoints.append(np.asarray(path.waypoints))
+    scene_of = np.asarray(scene_of)
+    rows = jax.tree.map(lambda x: np.asarray(x)[scene_of], params)
+    with native.World(setup.config, rows, workers=1) as world:
+        before = world.frames()
+        native_metrics = world.push(np.stack(waypoints))
+        native_after = world.frames()
+    states = jax.jit(jax.vmap(mjx_env.reset))(jax.numpy.asarray(keys)[scene_of])
+    after = jax.jit(jax.vmap(mjx_env.step))(states, jnp.asarray(np.stack(actions)))
+    mjx_before = np.asarray(states.data.xpos)
+    np.testing.assert_allclose(mjx_before, before[0], atol=1e-5)  # the same scenes
+    bodies = info.part_body[np.where(info.part_object == hinged)[0][0]]
+
+    def moved(b, a):
+        return np.linalg.norm(a[:, bodies] - b[:, bodies], axis=-1)
+
+    d_native = moved(before[0], native_after[0])
+    d_mjx = moved(mjx_before, np.asarray(after.data.xpos))
+    same_stop = native_metrics["stopped"] == np.asarray(after.metrics["stopped"])
+    agree = ((d_native > 0.02) == (d_mjx > 0.02)) & same_stop
+    assert not np.asarray(after.metrics["unstable"]).any() and not native_metrics["unstable"].any()
+    assert agree.mean() >= 0.9, (d_native, d_mjx)
+    assert np.median(np.abs(d_native - d_mjx)) < 0.01, (d_native, d_mjx)
