@@ -459,7 +459,10 @@ def check_out(out, *, resume: bool = False, overwrite: bool = False) -> Path:
     is); with ``overwrite`` any folder (not a file or a link). Creates nothing."""
     if resume and overwrite:
         raise SweepError("--resume continues the sweep in --out, --overwrite starts it again: choose one")
-    out = outputs.check_out(out, overwrite=True)  # a file, a link, an unwritable parent: refused
+    try:
+        out = outputs.check_out(out, overwrite=True)  # a file, a link, an unwritable parent: refused
+    except outputs.OutputError as e:
+        raise SweepError(str(e)) from None
     db = out / sweep_db.DB_NAME
     filled = out.is_dir() and any(out.iterdir())
     if resume and filled and not db.is_file():
@@ -553,6 +556,7 @@ def run_sweep(
     )
     timings = {"setup": 0.0, "compile": 0.0, "run": 0.0, "statistics": 0.0, "write": 0.0}
     computed = 0
+    finished = False
     try:
         done = db.committed()
         todo = [c for c in config.cells if c.cell_id not in done]
@@ -636,8 +640,9 @@ def run_sweep(
 
                 ray_module.shutdown()
         exports = db.export(export, out) if export else []
+        finished = True
     finally:
-        db.close()
+        db.close(checkpoint=finished)
     made = []
     if figures:
         from studies import sweep_figures

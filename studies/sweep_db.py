@@ -390,5 +390,12 @@ class SweepDB:
             paths.append(path)
         return paths
 
-    def close(self) -> None:
-        self.con.close()
+    def close(self, checkpoint: bool = True) -> None:
+        """Checkpoints the WAL into the file (so that a failure to write it is raised, not lost in
+        DuckDB's silent checkpoint on close) and closes the connection. ``checkpoint=False`` after
+        an error: the error in flight is the one to report."""
+        try:
+            if checkpoint:
+                self.con.execute("CHECKPOINT")
+        finally:
+            self.con.close()

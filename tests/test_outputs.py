@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import resource
 import selectors
 import signal
 import subprocess
@@ -543,12 +542,15 @@ def test_a_damaged_state_file_is_named(tmp_path):
         outputs.read_checkpoint(folder)
 
 
-def _file_size_limit(limit: int):
-    def apply():  # in the child: a file-size limit standing in for a full disk; EFBIG, not SIGXFSZ
-        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
-        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
-
-    return apply
+def _limited(limit: int, *argv) -> list[str]:
+    """``miil ARGV`` under a real file-size limit standing in for a full disk (set in a launcher that
+    then execs: no fork of this multithreaded process); SIGXFSZ ignored, so a write fails with EFBIG."""
+    launcher = (
+        "import os, resource, signal, sys; signal.signal(signal.SIGXFSZ, signal.SIG_IGN); "
+        f"resource.setrlimit(resource.RLIMIT_FSIZE, ({limit}, {limit})); "
+        "os.execv(sys.executable, [sys.executable, *sys.argv[1:]])"
+    )
+    return [sys.executable, "-c", launcher, "-m", "studies.cli", *map(str, argv)]
 
 
 def test_a_write_failure_is_one_line_naming_the_file_and_the_old_results_stay(tmp_path):
@@ -557,13 +559,11 @@ def test_a_write_failure_is_one_line_naming_the_file_and_the_old_results_stay(tm
     out = tmp_path / "out"
     out.mkdir()
     (out / "old.txt").write_text("old results")
-    proc = _popen_miil([*STUDY, "--out", out, "--overwrite"], preexec_fn=_file_size_limit(4096))
-    try:
-        _, err = proc.communicate(timeout=300)
-        err = err.decode()
-    finally:
-        _stop(proc)
-    assert proc.returncode == 1, err
+    res = subprocess.run(
+        _limited(4096, *STUDY, "--out", out, "--overwrite"), cwd=ROOT, capture_output=True, timeout=300
+    )
+    err = res.stderr.decode()
+    assert res.returncode == 1, err
     assert "Traceback" not in err and len(_lines(err)) == 1, err
     line = _lines(err)[0]
     work = re.escape(str(tmp_path / ".out.tmp-"))  # the file that failed, in the work folder

@@ -8,6 +8,7 @@ import os
 import shlex
 import subprocess
 import sys
+import time
 import warnings
 from pathlib import Path
 
@@ -377,3 +378,165 @@ def test_ray_sweep_resumes_after_an_interrupt(ray_local, reference, config_file,
     assert _sweep(config_file, "--out", out, "--ray", "auto", "--resume", "--no-figures") == 0
     assert "5 computed, 1 already there" in capsys.readouterr().out
     assert _trials(db) == _trials(reference)
+
+
+# ------------------------------------------------------------------------------------ issue 21
+TINY = (
+    'study = "abstract"\n[base]\ntrials = 2\nactions = 2\nobjects = 2\nsegments = 4\n'
+    "[axes]\nflip = [0.1, 0.2]\n"
+)
+
+
+@pytest.fixture
+def tiny(tmp_path) -> Path:
+    path = tmp_path / "tiny.toml"
+    path.write_text(TINY)
+    return path
+
+
+def _limited(limit: int, *argv) -> list[str]:
+    """``miil ARGV`` under a real file-size limit (standing in for a full disk; SIGXFSZ ignored, as
+    Python does anyway, so a write past it fails with EFBIG), set in a launcher that then execs."""
+    launcher = (
+        "import os, resource, signal, sys; signal.signal(signal.SIGXFSZ, signal.SIG_IGN); "
+        f"resource.setrlimit(resource.RLIMIT_FSIZE, ({limit}, {limit})); "
+        "os.execv(sys.executable, [sys.executable, *sys.argv[1:]])"
+    )
+    return [sys.executable, "-c", launcher, "-m", "studies.cli", *map(str, argv)]
+
+
+def _refused(capsys, *args) -> str:
+    with pytest.raises(SystemExit) as e:
+        _sweep(*args)
+    err = capsys.readouterr().err
+    assert e.value.code == 2, err
+    return err
+
+
+def test_out_that_is_not_this_sweeps_is_refused_unless_overwrite(tiny, tmp_path, capsys):
+    """A study's folder was filled with the sweep's files (its curves.csv replaced): now refused,
+    also with --resume; --overwrite replaces the folder whole."""
+    out = tmp_path / "study"
+    out.mkdir()
+    (out / "curves.csv").write_text("the study's curves")
+    assert "is not empty and holds no sweep: pass --overwrite" in _refused(capsys, tiny, "--out", out)
+    assert "holds no sweep.duckdb" in _refused(capsys, tiny, "--out", out, "--resume")
+    assert "choose one" in _refused(capsys, tiny, "--out", out, "--resume", "--overwrite")
+    assert (
+        sorted(os.listdir(out)) == ["curves.csv"] and (out / "curves.csv").read_text() == "the study's curves"
+    )
+    assert _sweep(tiny, "--out", out, "--overwrite", "--no-figures", "--export", "csv") == 0
+    assert "sweep.duckdb" in os.listdir(out) and "the study's" not in (out / "curves.csv").read_text()
+    capsys.readouterr()
+    assert "exists: pass --resume" in _refused(capsys, tiny, "--out", out)
+    assert _sweep(tiny, "--out", out, "--resume", "--no-figures") == 0
+    assert "0 computed, 2 already there" in capsys.readouterr().out
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    assert "is a file" in _refused(capsys, tiny, "--out", afile, "--overwrite")
+
+
+def _foreign_db(path: Path, sql: str) -> None:
+    con = duckdb.connect(str(path))
+    con.execute(sql)
+    con.close()
+
+
+FOREIGN = {
+    "only unrelated tables": "CREATE TABLE measurements (x INTEGER); INSERT INTO measurements VALUES (1)",
+    "an unrelated sweep table": "CREATE TABLE sweep (name VARCHAR, value DOUBLE)",
+}
+
+
+@pytest.mark.parametrize("case", sorted(FOREIGN))
+def test_resume_refuses_another_programs_duckdb_file(tiny, tmp_path, capsys, case):
+    """One with only unrelated tables was adopted silently; one with an unrelated sweep table ended
+    in a BinderException traceback. Both are named as not a sweep's DB, and left as they were."""
+    out = tmp_path / "out"
+    out.mkdir()
+    db = out / "sweep.duckdb"
+    _foreign_db(db, FOREIGN[case])
+    before = _query(db, "SELECT table_name FROM information_schema.tables ORDER BY 1")
+    err = _refused(capsys, tiny, "--out", out, "--resume")
+    assert f"{db} is not a miil sweep's DB" in err and "another process" not in err, err
+    assert _query(db, "SELECT table_name FROM information_schema.tables ORDER BY 1") == before
+
+
+@pytest.mark.parametrize("cut", ["half", "garbage"])
+def test_a_damaged_db_is_named_damaged_not_in_use(tiny, tmp_path, capsys, cut):
+    """A half-truncated sweep.duckdb ended in an IOException traceback, or was called "in use"."""
+    out = tmp_path / "out"
+    assert _sweep(tiny, "--out", out, "--no-figures") == 0
+    db = out / "sweep.duckdb"
+    data = db.read_bytes()
+    db.write_bytes(data[: len(data) // 2] if cut == "half" else b"not a database" * 100)
+    err = _refused(capsys, tiny, "--out", out, "--resume")
+    assert f"{db} is damaged" in err and "another process" not in err and "Traceback" not in err, err
+
+
+def test_a_full_disk_while_writing_cells_is_one_line_and_keeps_the_committed_cells(tmp_path):
+    """Under a real file-size limit the rollback raised "no transaction is active" and hid the real
+    error (the WAL could not be written): now one line naming the DB and the cause, exit 1, and the
+    cells committed before the failure are in the DB for --resume."""
+    config = tmp_path / "wide.toml"
+    config.write_text(
+        TINY.replace("trials = 2", "trials = 40").replace("actions = 2", "actions = 20")
+        .replace("flip = [0.1, 0.2]", "seed = [0, 1, 2, 3, 4, 5]")
+    )  # fmt: skip
+    out = tmp_path / "out"
+    # 100 kB: the schema and the first cells' WAL fit, not all six cells' (about 380 kB of WAL).
+    res = subprocess.run(
+        _limited(100_000, "sweep", config, "--out", out, "--no-progress", "--no-figures"),
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    lines = [line for line in res.stderr.splitlines() if line.strip()]
+    assert res.returncode == 1 and len(lines) == 1, res.stderr
+    assert lines[0].startswith("miil sweep: error: ") and "File too large" in lines[0], res.stderr
+    assert "no transaction" not in res.stderr and "Traceback" not in res.stderr
+    assert f"{out / 'sweep.duckdb'}" in lines[0]
+    committed = [c for (c,) in _query(out / "sweep.duckdb", "SELECT cell_id FROM cells ORDER BY 1")]
+    assert committed == list(range(len(committed))) and len(committed) < 6
+    assert _query(out / "sweep.duckdb", "SELECT DISTINCT cell_id FROM trials ORDER BY 1") == [
+        (c,) for c in committed
+    ]
+
+
+def test_seeds_that_would_wrap_are_refused_in_a_sweep(tmp_path, capsys):
+    """seed = [0, 4294967296, -1, 4294967295] made two identical pairs that the duplicate check
+    missed; 2**63 failed after --dry-run passed, leaving an empty sweep.duckdb."""
+    for seed in (2**32, -1, 2**63):
+        path = tmp_path / "seeds.toml"
+        path.write_text(TINY.replace("flip = [0.1, 0.2]", f"seed = [0, {seed}]"))
+        err = _refused(capsys, path, "--dry-run")
+        assert f"cell 1 (seed={seed})" in err and "outside [0, 4294967295]" in err, err
+        _refused(capsys, path, "--out", tmp_path / "out")
+        assert not (tmp_path / "out").exists()
+
+
+def test_a_grid_too_large_is_refused_from_the_axes_lengths(tmp_path, capsys):
+    """A 10**6-cell grid was accepted (--dry-run took 143 s and 1.4 GB to print the count); now the
+    count from the axes' lengths is checked before any cell is built, and max_cells raises it."""
+    values = {
+        "seed": map(str, range(100)),
+        "flip": (f"{i / 1000}" for i in range(100)),
+        "stuck": (f"{i / 1000}" for i in range(100)),
+    }
+    axes = "[axes]\n" + "".join(f"{k} = [{', '.join(v)}]\n" for k, v in values.items())
+    path = tmp_path / "huge.toml"
+    path.write_text('study = "abstract"\n' + axes)
+    clock = time.perf_counter()
+    err = _refused(capsys, path, "--dry-run")
+    assert time.perf_counter() - clock < 5
+    assert "1,000,000 cells" in err and "100 seed x 100 flip x 100 stuck" in err and "max_cells" in err, err
+    path.write_text('study = "abstract"\n[sweep]\nmax_cells = 3\n' + TINY.split("\n", 1)[1])
+    assert _sweep(path, "--dry-run") == 0  # 2 cells: under the raised (here lowered) limit
+    path.write_text('study = "abstract"\n[sweep]\nmax_cells = 1\n' + TINY.split("\n", 1)[1])
+    assert "the sweep has 2 cells" in _refused(capsys, path, "--dry-run")
+
+
+def test_a_sweep_that_cannot_fit_in_memory_is_refused_before_the_db(tmp_path, capsys):
+    path = tmp_path / "big.toml"
+    path.write_text(TINY.replace("segments = 4", "segments = 200000"))
+    err = _refused(capsys, path, "--out", tmp_path / "out")
+    assert "200000 segments" in err and "what fits is segments <=" in err, err
+    assert not (tmp_path / "out").exists()
