@@ -586,3 +586,80 @@ def test_track(data):
         d.bad,
         lambda seg: _segmentation_ok(seg, 2),
     )  # fmt: skip
+
+
+# ------------------------------------------------------------- seeds and sweep configurations
+SEED_INTS = st.one_of(
+    st.integers(-(2**70), 2**70),
+    st.sampled_from([0, 1, 2**31 - 1, 2**31, 2**32 - 1, 2**32, 2**32 + 1, -1, 2**63, 2**64]),
+)
+
+
+@SETTINGS
+@given(SEED_INTS, SEED_INTS)
+def test_seeds_in_the_range_give_distinct_keys_and_the_rest_are_refused(a, b):
+    """The documented rule (studies.seeds): 0 <= seed <= 2**32 - 1 is accepted and its key is
+    [0, seed], so two distinct accepted seeds never share a key; any other integer is refused."""
+    from studies import seeds
+
+    keys = []
+    for s in (a, b):
+        if 0 <= s <= seeds.SEED_MAX:
+            assert seeds.check_seed(s) == s and seeds.seed(str(s)) == s
+            keys.append(tuple(np.asarray(jax.random.key_data(jax.random.PRNGKey(s))).tolist()))
+        else:
+            with pytest.raises(ValueError, match=r"--seed .* outside \[0, 4294967295\]"):
+                seeds.check_seed(s)
+    if len(keys) == 2:
+        assert (keys[0] == keys[1]) == (a == b)
+
+
+AXIS_VALUES = {
+    "seed": SEED_INTS,
+    "flip": st.one_of(st.floats(0, 0.5), st.sampled_from([0.6, -0.1, 1.0])),
+    "stuck": st.one_of(st.floats(0, 0.9), st.sampled_from([1.5, -0.2])),
+    "objects": st.integers(0, 8),
+}
+
+
+@SETTINGS
+@given(data=st.data())
+def test_a_sweep_configuration_is_a_clear_error_or_cells_miil_study_would_run(tmp_path_factory, data):
+    """Any grid over seed, flip, stuck and objects (values in and out of range, repeats, a cell
+    limit) is refused with a SweepError naming a cell or the limit, or gives the full grid: one
+    cell per combination, no two alike, each one's argv parsed by `miil study` into its config."""
+    import itertools
+
+    from studies import abstract as study
+    from studies import cli, sweep
+
+    names = data.draw(st.lists(st.sampled_from(sorted(AXIS_VALUES)), min_size=1, max_size=3, unique=True))
+    axes = {n: data.draw(st.lists(AXIS_VALUES[n], min_size=1, max_size=3)) for n in names}
+    max_cells = data.draw(st.sampled_from([None, 1, 4, 27]))
+    lines = ['study = "abstract"', "[base]", "trials = 2", "actions = 2", "segments = 8"]
+    if max_cells is not None:
+        lines += ["[sweep]", f"max_cells = {max_cells}"]
+    lines += ["[axes]", *(f"{n} = [{', '.join(repr(v) for v in vs)}]" for n, vs in axes.items())]
+    path = tmp_path_factory.mktemp("sweep-property") / "c.toml"
+    path.write_text("\n".join(lines) + "\n")
+    size = int(np.prod([len(v) for v in axes.values()]))
+    try:
+        config = sweep.load_config(path, cli._study_parser)
+    except sweep.SweepError as e:
+        message = str(e)
+        event(message.split(":")[1][:30] if ":" in message else message[:30])
+        assert str(path) in message and "\n" not in message
+        too_many = size > (max_cells or sweep.MAX_CELLS)
+        assert too_many == ("more than the limit" in message), message
+        if not too_many:
+            assert "cell " in message or "cells " in message, message
+        return
+    assert size <= (max_cells or sweep.MAX_CELLS)
+    assert len(config.cells) == size == len({c.config for c in config.cells})
+    parser = cli._study_parser("abstract")
+    for cell, combo in zip(config.cells, itertools.product(*axes.values()), strict=True):
+        assert 0 <= cell.config.seed <= 2**32 - 1
+        assert {n: getattr(cell.config, n) for n in axes} == pytest.approx(
+            dict(zip(axes, combo, strict=True))
+        )
+        assert study.config_from_args(parser.parse_args(cell.argv)) == cell.config

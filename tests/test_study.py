@@ -1,6 +1,7 @@
 """The abstract study end to end from the CLI, and its statistics."""
 
 import json
+import re
 import subprocess
 import sys
 
@@ -8,6 +9,7 @@ import numpy as np
 import pytest
 
 from sims import abstract
+from studies import abstract as study
 from studies import cli, report
 
 
@@ -128,3 +130,50 @@ def test_help_explains_itself():
         [sys.executable, "-m", "studies.cli", "study", "--help"], capture_output=True, text=True, check=True
     )
     assert "--trials" in res.stdout and "--flip" in res.stdout and "informative" in res.stdout
+
+
+# ------------------------------------------------------------------------ issue 21: memory
+def _xla_bytes(trials: int, segments: int) -> int:
+    """XLA's own count of the compiled study step's memory (arguments, outputs, temporaries)."""
+    import jax
+
+    from sims import abstract as sim
+
+    cfg = sim.StudyConfig(trials=trials, segments=segments, actions=1, objects=3)
+    labels, stuck, key_actions, state, _ = sim._cell_inputs(cfg)
+    states = jax.tree_util.tree_map(lambda x: np.broadcast_to(np.asarray(x), (trials, *np.shape(x))), state)
+    values = sim.CellValues(
+        flip=np.full(trials, 0.1, np.float32), warmup=np.zeros(trials, np.int32),
+        em_iters=np.full(trials, 100, np.int32),
+    )  # fmt: skip
+    keys = sim._action_keys(jax.numpy.asarray(key_actions[None]), 0, trials, trials)
+    step = sim._batched_step(*sim.batch_key(cfg)[3:])
+    m = step.lower(values, {p: states for p in ("informed", "random")}, labels, stuck, keys).compile()
+    m = m.memory_analysis()
+    return m.temp_size_in_bytes + m.argument_size_in_bytes + m.output_size_in_bytes
+
+
+@pytest.mark.parametrize(("trials", "segments"), [(2, 48), (3, 96)])
+def test_the_memory_estimate_covers_what_xla_allocates(trials, segments):
+    """The estimate that the study checks before compiling is at least XLA's count of the step's
+    memory and not wildly above it."""
+    measured = _xla_bytes(trials, segments)
+    estimate = study.memory_needed(segments, trials)
+    assert measured <= estimate <= 1.5 * measured, (measured, estimate)
+
+
+def test_a_study_too_large_for_memory_is_refused_before_compiling(tmp_path, capsys, monkeypatch):
+    """--segments 100000 ended in a RESOURCE_EXHAUSTED traceback after compiling; now refused at
+    once, saying what fits (and what fits does fit)."""
+    monkeypatch.setattr(abstract, "run_cells", _fail_if_started)
+    with pytest.raises(SystemExit) as e:
+        cli.main(["study", "--segments", "100000", "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "100000 segments x 100 trials need about" in err, err
+    fit = int(re.search(r"segments <= (\d+) at 100 trials", err).group(1))
+    study.check_memory(fit, 100)  # no error
+    assert not (tmp_path / "out").exists()
+
+
+def _fail_if_started(*args, **kwargs):
+    raise AssertionError("the study started")
