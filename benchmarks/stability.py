@@ -13,11 +13,20 @@ Rows (`--rows`, native engine):
              simulator did before (derived fields such as bounding boxes stay nominal);
   mjcf-solver  compiled scenes, but the MJCF's 6 solver iterations (MJX's choice).
 
-    PYTHONPATH=. python benchmarks/stability.py --scenes 200 --pushes 5 --out benchmarks/results/stability-cpu.json
+    PYTHONPATH=. python benchmarks/stability.py --scenes 200 --pushes 5 \
+        --out benchmarks/results/stability-cpu.json
     PYTHONPATH=. python benchmarks/stability.py --engine mjx --scenes 4 --pushes 2
 """
 
 from __future__ import annotations
+
+import os
+
+# Before JAX is imported: XLA's CPU runtime can wedge on large physics batches
+# (sims/physics/__init__.py).
+if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
+    _flags = os.environ.get("XLA_FLAGS", "")
+    os.environ["XLA_FLAGS"] = f"{_flags} --xla_cpu_multi_thread_eigen=false".strip()
 
 import argparse
 import json
@@ -43,7 +52,8 @@ def patched_scene(cfg, params):
                  "geom_rbound", "body_pos", "body_ipos"):  # fmt: skip
         getattr(model, name)[:] = np.asarray(getattr(params, name))
     env.configure_model(model, info, cfg)
-    model.opt.iterations, model.opt.ls_iterations = native.SOLVER["iterations"], native.SOLVER["ls_iterations"]
+    model.opt.iterations = native.SOLVER["iterations"]
+    model.opt.ls_iterations = native.SOLVER["ls_iterations"]
     model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
     return model
 
@@ -104,7 +114,7 @@ def main(argv=None):
     parser.add_argument("--objects", type=int, default=4)
     parser.add_argument("--segments", type=int, default=30)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--workers", type=int, default=None, help="native worker processes (default: every core)")
+    parser.add_argument("--workers", type=int, default=None, help="native processes (default: one per core)")
     parser.add_argument("--batch", type=int, default=0, help="scenes per chunk (0: all)")
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--out", type=Path, default=None, help="JSON file for the rows")

@@ -5,6 +5,9 @@ from __future__ import annotations
 import os
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):  # see sims/physics/__init__.py
+    _flags = os.environ.get("XLA_FLAGS", "")
+    os.environ["XLA_FLAGS"] = f"{_flags} --xla_cpu_multi_thread_eigen=false".strip()
 
 import chex  # noqa: E402
 import jax  # noqa: E402
