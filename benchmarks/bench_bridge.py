@@ -34,8 +34,8 @@ import numpy as np
 from hw import bridge as hb
 from hw import pointcloud2 as pc2
 from hw.config import RosConfig
-from hw.robot import StaleData
 from hw.ros import RosDriver
+from robots.interface import StaleData
 
 HOST = "127.0.0.1"
 

@@ -2,7 +2,7 @@
 
     python benchmarks/bench_live.py [--segments 30] [--repeats 20] [--out results/bench_live.json]
 
-Takes one real observation of the simulated PA-10's table (three viewpoints, ``hw.sim``), then
+Takes one real observation of the simulated PA-10's table (three viewpoints, ``sims.physics.driver``), then
 times, after warm-up (compilation excluded), each stage of what ``miil live`` does between the
 camera and the arm: merge (``episode.observe``), track (``episode.track``), learn (count update
 and EM), score and choose (candidates, expected gain, arg-max), and plan and check (IK of the
@@ -23,9 +23,9 @@ import numpy as np
 
 from hw import safety
 from hw.arm import Arm
-from hw.robot import PushCommand
-from hw.sim import SimDriver
 from miil_jax import episode
+from robots.interface import PushCommand
+from sims.physics.driver import SimDriver
 from studies import live
 
 

@@ -13,14 +13,6 @@ with the timings and simulated steps per second.
 
 from __future__ import annotations
 
-import os
-
-# Before JAX is imported: XLA's CPU runtime can wedge on large physics batches
-# (sims/physics/__init__.py).
-if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
-    _flags = os.environ.get("XLA_FLAGS", "")
-    os.environ["XLA_FLAGS"] = f"{_flags} --xla_cpu_multi_thread_eigen=false".strip()
-
 import argparse
 import json
 import time

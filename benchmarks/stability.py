@@ -20,14 +20,6 @@ Rows (`--rows`, native engine):
 
 from __future__ import annotations
 
-import os
-
-# Before JAX is imported: XLA's CPU runtime can wedge on large physics batches
-# (sims/physics/__init__.py).
-if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
-    _flags = os.environ.get("XLA_FLAGS", "")
-    os.environ["XLA_FLAGS"] = f"{_flags} --xla_cpu_multi_thread_eigen=false".strip()
-
 import argparse
 import json
 import time

@@ -1,14 +1,14 @@
 """The robot boundary: the interface between the planner and an arm, and its implementations.
 
-``hw.robot`` (the ``Robot`` and ``Driver`` interfaces, their messages and errors, re-exported
+``robots.interface`` (the ``Robot`` and ``Driver`` interfaces, their messages and errors, re-exported
 here), ``hw.arm`` (``Arm``: a ``Robot`` from any ``Driver``), ``hw.safety`` (the envelope every
-motion passes), ``hw.motion`` (the PA-10's kinematics), ``hw.sim`` (a simulated PA-10), and the
+motion passes), ``hw.motion`` (the PA-10's kinematics), ``sims.physics.driver`` (a simulated PA-10), and the
 ROS path (``hw.ros``, ``hw.bridge``, ``hw.pointcloud2``, ``hw.config``). Nothing here is traced;
 see docs/hw.md. The implementations need MuJoCo or roslibpy, so import them by module
 (``from hw.arm import Arm``); this face loads only the interface (NumPy).
 """
 
-from hw.robot import (
+from robots.interface import (
     CommandTimeout,
     Driver,
     NotConnected,

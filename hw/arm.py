@@ -27,7 +27,7 @@ import numpy as np
 
 from hw import safety
 from hw.motion import Kinematics
-from hw.robot import (
+from robots.interface import (
     Driver,
     NotConnected,
     Plan,

@@ -1,4 +1,4 @@
-"""A rosbridge v2 websocket server that serves a ``hw.robot.Driver`` (the simulator, or a test double).
+"""A rosbridge v2 websocket server serving a ``robots.interface.Driver`` (the simulator, or a test double).
 
     with serve(driver, host="127.0.0.1", port=9090) as bridge:     # asyncio server, own thread
         ...                                                        # roslibpy / RosDriver talk to it
@@ -13,7 +13,7 @@ What it serves (names and types from ``hw.config.RosConfig``):
   someone subscribes, and only then, the camera thread asks ``driver.cloud(after=<last frame's
   stamp>)`` at most ``cloud_rate`` (5) times a second and publishes each new frame once. A driver
   whose camera takes a frame after each motion settles therefore publishes after each motion; one
-  that renders on demand (``hw.sim.SimDriver``) publishes at ``cloud_rate``. ``hw.ros.RosDriver``
+  that renders on demand (``sims.physics.driver.SimDriver``) publishes at ``cloud_rate``. ``hw.ros.RosDriver``
   subscribes only while it waits for clouds, so the simulator renders only then;
 - subscribes ``/arm_controller/joint_trajectory`` (trajectory_msgs/JointTrajectory) ->
   ``driver.send_trajectory(joints, times)``. ``joint_names`` may be any order of the configured
@@ -84,7 +84,7 @@ import numpy as np
 
 from hw import pointcloud2
 from hw.config import RosConfig
-from hw.robot import Driver, StaleData
+from robots.interface import Driver, StaleData
 
 try:  # CBOR arrives with roslibpy (autobahn depends on cbor2); the bridge works without it
     import cbor2

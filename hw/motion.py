@@ -1,6 +1,6 @@
 """A push or a view as joint motion of the PA-10: inverse kinematics and timing, before anything moves.
 
-The arm's kinematics are the MJX study's (`sims.physics.arm`, from `sims/assets/pa10.xml`),
+The arm's kinematics are the study's (`robots.kinematics`, from `robots/assets/pa10.xml`),
 evaluated on the host; `Kinematics` compiles them once. A push plan goes
 
     current pose --transfer--> above the start --descend--> start --push--> end --lift--> above the end
@@ -19,8 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hw.robot import Plan, PushCommand
-from sims.physics import arm, camera
+from robots import description, kinematics
+from robots.interface import Plan, PushCommand
 
 __all__ = ["Kinematics", "MotionConfig"]
 
@@ -50,12 +50,12 @@ class Kinematics:
 
     def __init__(self, config: MotionConfig | None = None):
         self.config = config or MotionConfig()
-        model = arm.load_arm_model()
-        self.chain = arm.arm_chain(model)
-        self.index = arm.arm_index(model)
+        model = description.load_arm_model()
+        self.chain = description.arm_chain(model)
+        self.index = description.arm_index(model)
         self.lower, self.upper = np.asarray(self.index.lower), np.asarray(self.index.upper)
-        self.speed_limits = np.asarray(arm.SPEED_LIMITS, float)
-        self.rest = np.asarray(arm.REST_POSTURE, float)
+        self.speed_limits = np.asarray(description.SPEED_LIMITS, float)
+        self.rest = np.asarray(description.REST_POSTURE, float)
         self._views = {}
         chain, index = self.chain, self.index
         down = jnp.array([0.0, 0.0, -1.0], jnp.float32)
@@ -63,15 +63,15 @@ class Kinematics:
         @jax.jit
         def solve_path(q0, tips):
             def body(q, tip):
-                result = arm.solve_ik(chain, q, tip, down, index)
+                result = kinematics.solve_ik(chain, q, tip, down, index)
                 return result.q, (result.q, result.reached)
 
             _, (qs, reached) = jax.lax.scan(body, q0, tips)
             return qs, reached
 
-        self._solve_path = arm.full_precision(solve_path)
-        self._tips = jax.jit(jax.vmap(lambda q: arm.forward_kinematics(chain, q)["rod_tip"]))
-        self._camera_pose = jax.jit(lambda q: camera.camera_pose(chain, q))
+        self._solve_path = kinematics.full_precision(solve_path)
+        self._tips = jax.jit(jax.vmap(lambda q: kinematics.forward_kinematics(chain, q)["rod_tip"]))
+        self._camera_pose = jax.jit(lambda q: kinematics.camera_pose(chain, q))
 
     def tips(self, joints: np.ndarray) -> np.ndarray:
         """(T, 3) rod tip positions of joint rows (T, 7)."""
@@ -85,7 +85,7 @@ class Kinematics:
         """Joints that put the camera at ``position`` (3,) looking at ``look_at`` (3,) (cached)."""
         key = (tuple(map(float, position)), tuple(map(float, look_at)))
         if key not in self._views:
-            q, reached = camera.viewpoint_joints(self.chain, self.index, [key[0]], key[1])
+            q, reached = kinematics.viewpoint_joints(self.chain, self.index, [key[0]], key[1])
             self._views[key] = (q[0].astype(float), bool(reached[0]))
         return self._views[key]
 

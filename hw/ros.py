@@ -1,4 +1,4 @@
-"""``RosDriver``: ``hw.robot.Driver`` over a rosbridge v2 websocket, with roslibpy (the real client).
+"""``RosDriver``: ``robots.interface.Driver`` over a rosbridge v2 websocket, with roslibpy (the real client).
 
     driver = RosDriver(RosConfig(port=9090))
     driver.connect()                  # websocket up and a first joint state, else NotConnected
@@ -63,7 +63,7 @@ import numpy as np
 from hw import pointcloud2
 from hw.bridge import HAS_CBOR, decode_cbor
 from hw.config import RosConfig
-from hw.robot import CommandTimeout, NotConnected, RobotError, StaleData
+from robots.interface import CommandTimeout, NotConnected, RobotError, StaleData
 
 __all__ = ["RosDriver", "StampClock"]
 
@@ -180,7 +180,7 @@ def _stop_reconnecting(factory) -> None:
 
 
 class RosDriver:
-    """``hw.robot.Driver`` over rosbridge (see the module docstring for the clock and the link).
+    """``robots.interface.Driver`` over rosbridge (see the module docstring for the clock and the link).
 
     Args:
       url: ``ws://host:port`` of the rosbridge server (default: ``config.host`` and ``config.port``).

@@ -3,7 +3,7 @@
 Pure functions over NumPy (nothing traced, no threads); this module needs only NumPy and the
 standard library, so importing it never pulls in JAX or MuJoCo.
 
-    limits = default_limits()                      # from sims/assets/pa10.xml, or Limits()
+    limits = default_limits()                      # from robots/assets/pa10.xml, or Limits()
     verdict = check(push, plan, limits)            # Verdict(ok, rule, reason)
     verdict.require()                              # raises SafetyViolation when not ok
 
@@ -38,7 +38,7 @@ without a push) and answers the first rule broken:
 
 Every comparison is plain ``value <= limit`` (no hidden tolerance): a planner plans inside the
 limits with its own slack. The push's geometry (start, end) follows
-``sims.physics.arm.push_waypoints``: the horizontal part of ``direction``, normalised.
+``robots.kinematics.push_waypoints``: the horizontal part of ``direction``, normalised.
 """
 
 from __future__ import annotations
@@ -54,7 +54,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hw.robot import Plan, PushCommand, SafetyViolation
+from robots import description
+from robots.interface import Plan, PushCommand, SafetyViolation
 
 __all__ = [
     "DEFAULT_MJCF",
@@ -78,16 +79,11 @@ __all__ = [
     "push_deadline",
 ]
 
-# The PA-10 model (sims/assets/pa10.xml), found beside this package without importing `sims`.
-DEFAULT_MJCF = os.path.join(
-    os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "sims", "assets", "pa10.xml"
-)
-JOINT_NAMES = tuple(f"joint{i}" for i in range(1, 8))
-# The published PA-10 joint speed limits, rad/s (S1, S2, S3, E1, E2, W1, W2). The same numbers
-# as `sims.physics.arm.SPEED_LIMITS` (and the comment of pa10.xml; MJCF has no speed limit
-# attribute); kept here because importing `sims.physics.arm` loads JAX and MuJoCo (about 2 s).
-# tests/test_safety.py checks that the two agree.
-JOINT_SPEED = (1.0, 1.0, 2.0, 2.0, 2.0, 6.28, 6.28)
+# The PA-10's description (`robots.description`: its MJCF, joint names and the published joint
+# speed limits in rad/s, which MJCF has no attribute for).
+DEFAULT_MJCF = description.ASSET
+JOINT_NAMES = description.JOINT_NAMES
+JOINT_SPEED = tuple(float(v) for v in description.SPEED_LIMITS)
 # Joint ranges are the model's minus this much at each end (1 degree): IK clips to the model's
 # exact range, so a plan that rests on a hard limit is refused rather than driven into the stop.
 JOINT_MARGIN = math.radians(1.0)

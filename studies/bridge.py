@@ -1,4 +1,4 @@
-"""``miil bridge``: the simulated PA-10 (``hw.sim.SimDriver``) served over rosbridge v2 (``hw.bridge``).
+"""``miil bridge``: the simulated PA-10 (``sims.physics.driver``) served over rosbridge v2 (``hw.bridge``).
 
     miil bridge [--host 127.0.0.1] [--port 9090] [--seed 0] [--objects 4] [--speed 1]
 
@@ -21,7 +21,7 @@ def add_sim_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _make_driver(args):
-    from hw.sim import SimDriver
+    from sims.physics.driver import SimDriver
 
     if args.speed <= 0 or args.objects < 1:
         raise SystemExit("miil bridge: --speed must be > 0 and --objects >= 1")

@@ -35,11 +35,6 @@ import time
 
 __all__ = ["main"]
 
-# Before JAX is imported (XLA reads its flags then): XLA's CPU runtime can wedge on the physics
-# loop's large vmapped graphs with a multi-threaded Eigen pool (`sims.physics`' docstring).
-if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
-    _flags = os.environ.get("XLA_FLAGS", "")
-    os.environ["XLA_FLAGS"] = f"{_flags} --xla_cpu_multi_thread_eigen=false".strip()
 
 # Only the standard library above: a Ctrl-C while numpy or JAX is being imported is start-up.
 PAUSE_ENV = "MIIL_TEST_PAUSE_AT"  # outputs.PAUSE_ENV: with it set, "miil: phase start" once handled

@@ -149,7 +149,7 @@ def _make_robot(args, config: dict):
             f"{limits.max_cartesian_speed} m/s: every push would be rejected"
         )
     if args.robot == "sim":
-        from hw.sim import SimDriver
+        from sims.physics.driver import SimDriver
 
         driver = SimDriver(args.seed, objects=args.objects, speed=args.speed)
     else:
@@ -203,7 +203,7 @@ def _truth(driver, obs, seg, k):
 def run(args: argparse.Namespace) -> dict:
     """Runs (or resumes) a live session; returns its summary (module docstring)."""
     from hw.config import load_config
-    from hw.robot import RobotError
+    from robots.interface import RobotError
 
     if args.actions < 1 or args.segments < 2 or args.speed <= 0 or args.push_speed <= 0:
         raise ValueError("--actions >= 1, --segments >= 2, --speed > 0 and --push-speed > 0 are required")
@@ -286,7 +286,7 @@ def _checkpoint(cancel):
 
 def _session(args, robot, driver, steps, cfg, key, log, records, recorder, setting):
     """The steps of a session (module docstring); returns every record of the log."""
-    from hw.robot import PushCommand, PushStatus
+    from robots.interface import PushCommand, PushStatus
 
     informed = args.policy == "informed"
     if not records:

@@ -5,9 +5,6 @@ from __future__ import annotations
 import os
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
-if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):  # see sims/physics/__init__.py
-    _flags = os.environ.get("XLA_FLAGS", "")
-    os.environ["XLA_FLAGS"] = f"{_flags} --xla_cpu_multi_thread_eigen=false".strip()
 
 import chex  # noqa: E402
 import jax  # noqa: E402
@@ -22,7 +19,7 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 @pytest.fixture(scope="module")
 def mjx_rank_promotion():
     """Allows rank promotion for the test: MuJoCo MJX's own code broadcasts (3, 3) against (3,)
-    implicitly, so every test that traces MJX (``sims.physics``, ``hw.sim``) runs under 'allow'."""
+    implicitly, so every test that traces MJX (``sims.physics``) runs under 'allow'."""
     with jax.numpy_rank_promotion("allow"):
         yield
 

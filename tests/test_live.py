@@ -1,4 +1,4 @@
-"""The live planner on the simulated PA-10: the arm (``hw.Arm`` over ``hw.sim.SimDriver``), its
+"""The live planner on the simulated PA-10: the arm (``hw.Arm`` over ``sims.physics.driver.SimDriver``), its
 faults, and ``miil live`` as a real subprocess (log, resume, Ctrl-C).
 
 The simulator runs ``SPEED`` times faster than real time; one module-scoped arm serves the fault
@@ -22,8 +22,8 @@ pytest.importorskip("mujoco")
 
 from hw import safety  # noqa: E402
 from hw.arm import Arm  # noqa: E402
-from hw.robot import Driver, PushCommand, PushStatus, Robot, SafetyViolation, StaleData  # noqa: E402
-from hw.sim import SimDriver  # noqa: E402
+from robots.interface import Driver, PushCommand, PushStatus, Robot, SafetyViolation, StaleData  # noqa: E402
+from sims.physics.driver import SimDriver  # noqa: E402
 
 pytestmark = pytest.mark.usefixtures("mjx_rank_promotion")
 SPEED = 8.0

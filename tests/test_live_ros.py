@@ -26,8 +26,8 @@ pytest.importorskip("mujoco")
 pytest.importorskip("roslibpy")
 
 from hw.arm import Arm  # noqa: E402
-from hw.robot import PushCommand, PushStatus  # noqa: E402
 from hw.ros import RosDriver  # noqa: E402
+from robots.interface import PushCommand, PushStatus  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 SPEED = 8.0

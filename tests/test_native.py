@@ -25,16 +25,22 @@ def _params(setup, seed, n):
     return jax.device_get(jax.vmap(lambda k: scene.randomize(k, setup.mj_model, setup.info))(keys))
 
 
-def _side_pushes(setup, world, n):
-    """Per scene, a push at the hinged object's first part from the side facing away from its second
-    part (the push of tests/test_physics.py), planned as the study plans it; and the object."""
+def _hinged_parts(setup, params, n):
+    """(n, 2, 3) centres of the hinged object's two parts in each scene's first state."""
     info = setup.info
     hinged = info.kinds.index("hinged") + 1
-    parts = np.where(info.part_object == hinged)[0]
-    xpos, _ = world.frames()
+    geoms = info.object_geoms[info.part_object == hinged]
+    scenes = native.Scenes(setup.config, native._rows(params, n))
+    return np.stack([d.geom_xpos[geoms] for d in scenes.datas]), hinged
+
+
+def _side_pushes(setup, params, n):
+    """Per scene, a push at the hinged object's first part from the side facing away from its second
+    part (the push of tests/test_physics.py), planned as the study plans it; and the object."""
+    centres, hinged = _hinged_parts(setup, params, n)
     ways = []
     for i in range(n):
-        p0, p1 = xpos[i, info.part_body[parts[0]]], xpos[i, info.part_body[parts[1]]]
+        p0, p1 = centres[i]
         u = (p1 - p0) * np.array([1.0, 1.0, 0.0])
         u /= np.linalg.norm(u)
         contact = p0 - 0.03 * u
@@ -71,7 +77,7 @@ def pushed(setup):
     for workers in (1, 2):
         with native.World(setup.config, params, workers=workers) as world:
             before = world.frames()
-            ways, hinged = _side_pushes(setup, world, 2)
+            ways, hinged = _side_pushes(setup, params, 2)
             metrics = world.push(ways)
             results[workers] = (before, world.frames(), metrics, world.state())
     return results, hinged
@@ -112,7 +118,7 @@ def test_a_restored_state_continues_exactly(setup, pushed):
     outcomes = []
     for fresh in (False, True):
         with native.World(setup.config, params, workers=1) as world:
-            ways, _ = _side_pushes(setup, world, 2)
+            ways, _ = _side_pushes(setup, params, 2)
             if fresh:
                 world.restore(results[1][3], np.zeros(2, bool))
             else:
@@ -132,7 +138,7 @@ def test_a_divergence_is_detected_for_its_scene_only_and_never_reset(setup):
     params = _params(setup, 5, 2)
     with native.World(setup.config, params, workers=1) as world:
         scenes = world._local
-        ways, _ = _side_pushes(setup, world, 2)
+        ways, _ = _side_pushes(setup, params, 2)
         d = scenes.datas[0]
         dof = int(setup.info.object_dof[0])
         d.qvel[dof] = np.nan
@@ -162,9 +168,7 @@ def test_engines_agree_on_the_same_pushes(setup):
     n = 4
     keys = jax.random.split(jax.random.key(11), n)
     params = jax.device_get(jax.vmap(lambda k: scene.randomize(k, setup.mj_model, setup.info))(keys))
-    with native.World(setup.config, params, workers=1) as world:
-        start = world.frames()
-        ways, hinged = _side_pushes(setup, world, n)
+    centres, hinged = _hinged_parts(setup, params, n)
     info = setup.info
     # Three pushes per scene: the hinged object's side push, and the same push shifted 2 cm left
     # and right along the face.
@@ -172,8 +176,7 @@ def test_engines_agree_on_the_same_pushes(setup):
     mjx_env = env.PushEnv(setup.config)
     actions, scene_of, waypoints = [], [], []
     for i in range(n):
-        parts = np.where(info.part_object == hinged)[0]
-        p0, p1 = start[0][i, info.part_body[parts[0]]], start[0][i, info.part_body[parts[1]]]
+        p0, p1 = centres[i]
         u = (p1 - p0) * np.array([1.0, 1.0, 0.0])
         u /= np.linalg.norm(u)
         side = np.array([-u[1], u[0], 0.0])

@@ -16,7 +16,8 @@ mjx = pytest.importorskip("mujoco.mjx")
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-from sims.physics import arm, camera, env, scene  # noqa: E402
+from robots import description, kinematics  # noqa: E402
+from sims.physics import camera, env, scene  # noqa: E402
 
 # MJX broadcasts implicitly (conftest.mjx_rank_promotion): every test here runs under 'allow'.
 pytestmark = pytest.mark.usefixtures("mjx_rank_promotion")
@@ -26,13 +27,13 @@ LINKS = (0.315, 0.45, 0.5, 0.08)
 
 @pytest.fixture(scope="module")
 def arm_model():
-    model = arm.load_arm_model()
-    return model, arm.arm_index(model), arm.arm_chain(model)
+    model = description.load_arm_model()
+    return model, description.arm_index(model), description.arm_chain(model)
 
 
 def test_arm_loads_in_mujoco_and_mjx(arm_model):
     model, index, _ = arm_model
-    assert [model.joint(i).name for i in range(model.njnt)] == list(arm.JOINT_NAMES)
+    assert [model.joint(i).name for i in range(model.njnt)] == list(description.JOINT_NAMES)
     limits = np.rad2deg(index.upper)
     np.testing.assert_allclose(limits, [177, 94, 174, 137, 255, 165, 255], atol=1e-6)
     np.testing.assert_allclose(index.lower, -index.upper)
@@ -57,7 +58,7 @@ def test_arm_loads_in_mujoco_and_mjx(arm_model):
 )
 def test_forward_kinematics_matches_link_lengths(arm_model, q, flange):
     _, _, chain = arm_model
-    fk = arm.forward_kinematics(chain, jnp.asarray(q, jnp.float32))
+    fk = kinematics.forward_kinematics(chain, jnp.asarray(q, jnp.float32))
     np.testing.assert_allclose(fk["flange"], flange, atol=1e-5)
 
 
@@ -69,7 +70,7 @@ def test_chain_matches_mujoco_kinematics(arm_model):
         q = rng.uniform(index.lower, index.upper)
         data.qpos[:] = q
         mujoco.mj_kinematics(model, data)
-        fk = arm.forward_kinematics(chain, jnp.asarray(q, jnp.float32))
+        fk = kinematics.forward_kinematics(chain, jnp.asarray(q, jnp.float32))
         for name, site in (("flange", "flange"), ("rod_tip", "rod_tip"), ("camera", "camera_site")):
             np.testing.assert_allclose(fk[name], data.site(site).xpos, atol=2e-5)
         np.testing.assert_allclose(fk["tool_rot"], data.xmat[model.body("tool").id].reshape(3, 3), atol=2e-5)
@@ -78,7 +79,8 @@ def test_chain_matches_mujoco_kinematics(arm_model):
 @pytest.fixture(scope="module")
 def ik(arm_model):
     _, index, chain = arm_model
-    return jax.jit(lambda p, a: arm.solve_ik(chain, jnp.asarray(arm.REST_POSTURE, jnp.float32), p, a, index))
+    rest = jnp.asarray(description.REST_POSTURE, jnp.float32)
+    return jax.jit(lambda p, a: kinematics.solve_ik(chain, rest, p, a, index))
 
 
 @pytest.mark.parametrize("target", [(0.6, 0.1, 0.03), (0.45, -0.3, 0.05), (0.8, 0.25, 0.2)])
@@ -87,7 +89,7 @@ def test_ik_reaches_reachable_target_to_a_millimetre(arm_model, ik, target):
     down = jnp.array([0.0, 0.0, -1.0])
     result = ik(jnp.asarray(target), down)
     assert bool(result.reached)
-    tip = arm.forward_kinematics(chain, result.q)["rod_tip"]
+    tip = kinematics.forward_kinematics(chain, result.q)["rod_tip"]
     assert float(jnp.linalg.norm(tip - jnp.asarray(target))) < 1e-3
 
 
@@ -263,9 +265,9 @@ def _default_precision_products(fn, *args):
 def test_physics_traces_with_full_float32_products(push_env, pushed):
     """On GPUs float32 products default to TF32 (~1e-3), too coarse for mm IK and MJX's solver."""
     ik = _default_precision_products(
-        lambda t: arm.solve_ik(
-            push_env.chain, jnp.asarray(arm.REST_POSTURE, jnp.float32), t, jnp.array([0.0, 0.0, -1.0]),
-            push_env.index,
+        lambda t: kinematics.solve_ik(
+            push_env.chain, jnp.asarray(description.REST_POSTURE, jnp.float32), t,
+            jnp.array([0.0, 0.0, -1.0]), push_env.index,
         ),
         jnp.array([0.6, 0.0, 0.1]),
     )  # fmt: skip
@@ -284,9 +286,10 @@ def test_camera_sees_table_and_objects_where_they_are(push_env):
     params = scene.randomize(jax.random.key(5), push_env.mj_model, info)
     model = scene.apply_params(push_env.model, params)
     data = jax.jit(mjx.kinematics)(model, mjx.make_data(model).replace(qpos=params.qpos))
-    q, reached = camera.viewpoint_joints(push_env.chain, push_env.index, [(0.3, 0.0, 0.6)], (0.6, 0.0, 0.03))
+    view = [(0.3, 0.0, 0.6)], (0.6, 0.0, 0.03)
+    q, reached = kinematics.viewpoint_joints(push_env.chain, push_env.index, *view)
     assert reached.all()
-    pose = camera.camera_pose(push_env.chain, jnp.asarray(q[0]))
+    pose = kinematics.camera_pose(push_env.chain, jnp.asarray(q[0]))
     image = jax.jit(lambda d, p, k: camera.render(model, d, p, k, info.geom_object, cfg))(
         data, pose, jax.random.key(0)
     )

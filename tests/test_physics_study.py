@@ -15,7 +15,9 @@ mjx = pytest.importorskip("mujoco.mjx")
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-from sims.physics import arm  # noqa: E402
+from robots import description  # noqa: E402
+
+# noqa: E402
 
 # MJX broadcasts implicitly (conftest.mjx_rank_promotion): every test here runs under 'allow'.
 pytestmark = pytest.mark.usefixtures("mjx_rank_promotion")
@@ -23,8 +25,8 @@ pytestmark = pytest.mark.usefixtures("mjx_rank_promotion")
 
 @pytest.fixture(scope="module")
 def arm_model():
-    model = arm.load_arm_model()
-    return model, arm.arm_index(model), arm.arm_chain(model)
+    model = description.load_arm_model()
+    return model, description.arm_index(model), description.arm_chain(model)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -23,8 +23,8 @@ from websockets.sync.client import connect as ws_connect  # noqa: E402
 from hw import bridge as hb  # noqa: E402
 from hw import pointcloud2 as pc2  # noqa: E402
 from hw.config import RosConfig, load_config  # noqa: E402
-from hw.robot import CommandTimeout, Driver, NotConnected, RobotError, SafetyViolation, StaleData  # noqa: E402
 from hw.ros import RosDriver, StampClock  # noqa: E402
+from robots.interface import CommandTimeout, Driver, NotConnected, RobotError, SafetyViolation, StaleData  # noqa: E402
 
 HOST = "127.0.0.1"
 CFG = RosConfig(state_rate=50.0, cloud_rate=20.0, connect_timeout=5.0, service_timeout=1.0, cloud_timeout=3.0)
@@ -34,7 +34,7 @@ CFG = RosConfig(state_rate=50.0, cloud_rate=20.0, connect_timeout=5.0, service_t
 
 
 class FakeArm:
-    """``hw.robot.Driver`` in memory: joints move as ``q_i(t) = 0.1 i + 0.2 sin(t)`` of its own clock
+    """``robots.interface.Driver`` in memory: joints move as ``q_i(t) = 0.1 i + 0.2 sin(t)`` of its own clock
     (which starts at 1000 s, unlike ``time.monotonic``), the wrench and the camera frame are set by
     the test, and every command is recorded."""
 

@@ -18,7 +18,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from hw import safety
-from hw.robot import Plan, PushCommand, SafetyViolation
+from robots.interface import Plan, PushCommand, SafetyViolation
 
 # Reproducible and bounded: the same examples on every run, no example database on disk.
 SETTINGS = settings(
@@ -485,12 +485,13 @@ def test_default_limits_from_another_model(tmp_path):
     np.testing.assert_allclose(limits.joint_upper, np.arange(1, 8) / 2)
 
 
-def test_joint_speed_matches_the_simulator():
+def test_joint_speed_and_ranges_are_the_descriptions():
     pytest.importorskip("mujoco")
-    from sims.physics.arm import SPEED_LIMITS
+    from robots import description
 
-    np.testing.assert_array_equal(safety.JOINT_SPEED, SPEED_LIMITS)
-    np.testing.assert_array_equal(LIMITS.joint_speed, SPEED_LIMITS)
+    np.testing.assert_array_equal(LIMITS.joint_speed, description.SPEED_LIMITS)
+    index = description.arm_index(description.load_arm_model())
+    np.testing.assert_allclose(LIMITS.joint_upper, index.upper - safety.JOINT_MARGIN)
 
 
 def test_limits_from_toml():

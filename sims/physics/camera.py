@@ -1,7 +1,7 @@
 """The end-effector RGB-D camera, by ray casting (`mjx.ray`, vmapped over pixels).
 
 Camera frame: OpenCV convention (x right, y down, z along the optical axis). The camera sits on
-the tool (`camera_site` in `sims/assets/pa10.xml`); its optical axis is the tool axis, its image
+the tool (`camera_site` in `robots/assets/pa10.xml`); its optical axis is the tool axis, its image
 x axis the tool y axis. Only geom group 0 (the table and the objects) is visible: the arm's own
 geoms are in groups 1 and 2, so a viewpoint needs only the camera pose (from the arm's forward
 kinematics at an IK solution), not the arm moved inside the physics state.
@@ -20,25 +20,20 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from sims.physics import arm
+from robots import kinematics
 
 __all__ = [
-    "TOOL_TO_CAMERA",
     "VISIBLE_GROUPS",
     "CameraConfig",
     "Image",
-    "camera_pose",
     "image_from_hits",
     "pixel_rays",
     "render",
     "render_views",
-    "viewpoint_joints",
     "world_rays",
 ]
 
 VISIBLE_GROUPS = (1, 0, 0, 0, 0, 0)  # table and objects only
-# Tool frame -> OpenCV camera frame: x_cam = tool y, y_cam = -tool x, z_cam = tool z.
-TOOL_TO_CAMERA = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 
 
 class CameraConfig(NamedTuple):
@@ -74,16 +69,7 @@ def pixel_rays(config: CameraConfig) -> np.ndarray:
     return rays / np.linalg.norm(rays, axis=1, keepdims=True)
 
 
-@arm.full_precision
-def camera_pose(chain: arm.Chain, q: jax.Array) -> jax.Array:
-    """(4, 4) world-from-camera transform of the end-effector camera at arm joints `q` (7,)."""
-    fk = arm.forward_kinematics(chain, q)
-    rot = fk["tool_rot"] @ jnp.asarray(TOOL_TO_CAMERA, q.dtype)
-    top = jnp.concatenate([rot, fk["camera"][:, None]], axis=1)
-    return jnp.concatenate([top, jnp.array([[0.0, 0.0, 0.0, 1.0]], q.dtype)], axis=0)
-
-
-@arm.full_precision
+@kinematics.full_precision
 def render(
     model: mjx.Model, data: mjx.Data, pose: jax.Array, key: jax.Array, geom_object, config: CameraConfig
 ):
@@ -137,33 +123,8 @@ def image_from_hits(dist, geom, geom_rgba, key, geom_object, config: CameraConfi
     )
 
 
-@arm.full_precision
+@kinematics.full_precision
 def render_views(model, data, poses, key, geom_object, config: CameraConfig) -> Image:
     """`render` for each of V poses (V, 4, 4); every field gets a leading V axis."""
     keys = jax.random.split(key, poses.shape[0])
     return jax.vmap(lambda p, k: render(model, data, p, k, geom_object, config))(poses, keys)
-
-
-@arm.full_precision
-def viewpoint_joints(chain: arm.Chain, index: arm.ArmIndex, cameras, target) -> tuple[np.ndarray, np.ndarray]:
-    """IK for camera viewpoints: the camera at each position of `cameras` (V, 3) looking at `target`.
-
-    Returns:
-      (V, 7) joint angles and (V,) bool reached. Computed once per environment (numpy out).
-    """
-    cameras = jnp.asarray(cameras, jnp.float32)
-    target = jnp.asarray(target, jnp.float32)
-
-    def solve(c):
-        return arm.solve_ik(
-            chain,
-            jnp.asarray(arm.REST_POSTURE, jnp.float32),
-            c,
-            target - c,
-            index,
-            site="camera",
-            iterations=80,
-        )
-
-    result = jax.jit(jax.vmap(solve))(cameras)
-    return np.asarray(result.q), np.asarray(result.reached)

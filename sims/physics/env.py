@@ -5,7 +5,7 @@ One environment = one scene (the arm, a table, `objects` objects). `reset(key)` 
 the arm and lets the scene settle again. An action is a (6,) array: the contact point (3,) and the
 push direction (3,; its horizontal part is used), both in the robot (world) frame.
 
-A push: IK (`arm.plan_push`) for the approach pose above the start, the start, and points along
+A push: IK (`kinematics.plan_push`) for the approach pose above the start, the start, and points along
 the push; the arm is placed at the approach pose kinematically (transfer motions between
 viewpoints and pushes are not simulated: the arm is above all objects there), then descends,
 pushes and retracts under position control, and the scene settles with the arm clear. The force-
@@ -25,10 +25,12 @@ import jax.numpy as jnp
 import mujoco
 from mujoco import mjx
 
-from sims.physics import arm, camera, control, scene
+from robots import description, kinematics
+from sims.physics import camera, control, scene
 
 __all__ = [
     "LEGACY_PUSH", "EnvConfig", "PushEnv", "PushSetup", "State", "configure_model", "default_config",
+    "set_arm",
 ]  # fmt: skip
 
 
@@ -124,7 +126,7 @@ def configure_model(mj_model, info: scene.SceneInfo, cfg: EnvConfig) -> None:
         mj_model.opt.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
     mj_model.opt.impratio = cfg.impratio
     if cfg.stiffness != 1.0:
-        arm_actuators = slice(0, arm.NUM_JOINTS)
+        arm_actuators = slice(0, description.NUM_JOINTS)
         mj_model.actuator_gainprm[arm_actuators, 0] *= cfg.stiffness
         mj_model.actuator_biasprm[arm_actuators, 1] *= cfg.stiffness
         mj_model.actuator_biasprm[arm_actuators, 2] *= math.sqrt(cfg.stiffness)
@@ -140,6 +142,15 @@ class State:
     done: jax.Array
     metrics: dict[str, jax.Array]
     info: dict[str, Any]
+
+
+def set_arm(data: mjx.Data, q: jax.Array, index: description.ArmIndex) -> mjx.Data:
+    """Returns `data` with the arm's joint positions set to `q` (7,) and its velocities zeroed."""
+    return data.replace(
+        qpos=data.qpos.at[index.qpos].set(q),
+        qvel=data.qvel.at[index.dof].set(0.0),
+        ctrl=data.ctrl.at[: description.NUM_JOINTS].set(q),
+    )
 
 
 def _unstable(data: mjx.Data, max_speed: float) -> jax.Array:
@@ -159,7 +170,7 @@ class PushSetup:
         self.config = config or default_config()
         self.mj_model, self.info = scene.make_scene(self.config.objects)
         configure_model(self.mj_model, self.info, self.config)
-        self.chain = arm.arm_chain(self.mj_model)
+        self.chain = description.arm_chain(self.mj_model)
         self.index = self.info.arm
 
     # -- what a loop needs from the scene ---------------------------------------------------
@@ -167,12 +178,12 @@ class PushSetup:
     def num_objects(self) -> int:
         return self.info.num_objects
 
-    def plan(self, contact: jax.Array, direction: jax.Array) -> arm.PushPath:
-        """Joint waypoints of the push at `contact` (3,) along `direction` (3,) (`arm.plan_push`
+    def plan(self, contact: jax.Array, direction: jax.Array) -> kinematics.PushPath:
+        """Joint waypoints of the push at `contact` (3,) along `direction` (3,) (`kinematics.plan_push`
         from the rest posture, with this environment's push lengths and heights)."""
         cfg = self.config
-        return arm.plan_push(
-            self.chain, jnp.asarray(arm.REST_POSTURE, jnp.float32), contact, direction, self.index,
+        return kinematics.plan_push(
+            self.chain, jnp.asarray(description.REST_POSTURE, jnp.float32), contact, direction, self.index,
             pre_distance=cfg.pre_distance, push_distance=cfg.push_distance,
             approach_height=cfg.approach_height, min_height=cfg.min_height, steps=cfg.push_waypoints,
         )  # fmt: skip
@@ -180,11 +191,11 @@ class PushSetup:
     def camera_poses(self, positions, look_at) -> jax.Array:
         """(V, 4, 4) poses of the wrist camera at `positions` (V, 3) looking at `look_at` (3,);
         raises `ValueError` naming the positions the arm cannot reach."""
-        view_q, reached = camera.viewpoint_joints(self.chain, self.index, positions, look_at)
+        view_q, reached = kinematics.viewpoint_joints(self.chain, self.index, positions, look_at)
         if not reached.all():
             missing = [v for v, r in zip(positions, reached, strict=True) if not r]
             raise ValueError(f"camera viewpoints {missing} are not reachable")
-        return jax.vmap(lambda q: camera.camera_pose(self.chain, q))(jnp.asarray(view_q))
+        return jax.vmap(lambda q: kinematics.camera_pose(self.chain, q))(jnp.asarray(view_q))
 
     def point_truth(self, images) -> tuple[jax.Array, jax.Array]:
         """Ground truth of every pixel of `images` (flattened): its object (0 table, -1 none or arm)
@@ -222,13 +233,13 @@ class PushEnv(PushSetup):
         return state.data.xpos, state.data.xmat
 
     # -- playground interface ---------------------------------------------------------------
-    @arm.full_precision
+    @kinematics.full_precision
     def reset(self, key: jax.Array) -> State:
         """Draws a scene from `key`, places it and lets it settle `reset_settle_time` seconds."""
         params = scene.randomize(key, self.mj_model, self.info)
         model = scene.apply_params(self.model, params)
         data = mjx.make_data(model).replace(qpos=params.qpos)
-        data = arm.set_arm(data, params.qpos[self.index.qpos], self.index)
+        data = set_arm(data, params.qpos[self.index.qpos], self.index)
         steps = math.ceil(self.config.reset_settle_time / self.config.timestep)
         if steps > 0:
             data = jax.lax.fori_loop(0, steps, lambda _, d: mjx.step(model, d), data)
@@ -246,7 +257,7 @@ class PushEnv(PushSetup):
         obs = {"part_pos": data.geom_xpos[self.info.object_geoms]}  # (parts,) geom centres
         return State(data, params, obs, zero, metrics["unstable"], metrics, {"steps": jnp.asarray(steps)})
 
-    @arm.full_precision
+    @kinematics.full_precision
     def step(self, state: State, action: jax.Array) -> State:
         """Executes the push `action` = [contact (3,), direction (3,)] and lets the scene settle."""
         cfg = self.config
@@ -260,7 +271,7 @@ class PushEnv(PushSetup):
         return State(data, state.params, obs, state.reward, metrics["unstable"], metrics, info)
 
     # -- push execution ---------------------------------------------------------------------
-    def _execute(self, model: mjx.Model, data: mjx.Data, path: arm.PushPath):
+    def _execute(self, model: mjx.Model, data: mjx.Data, path: kinematics.PushPath):
         """Simulates descend, push, retract and settle along the joint waypoints of `path`, under
         the push controller of `sims.physics.control` (the native engine runs the same law)."""
         cfg = self.config
@@ -269,8 +280,8 @@ class PushEnv(PushSetup):
         idx = self.index
         rod, geom_object = idx.rod_geom, jnp.asarray(self.info.geom_object)
         objects = self.info.num_objects + 1
-        limits = jnp.asarray(arm.SPEED_LIMITS, way.dtype)
-        data = arm.set_arm(data, way[0], idx)
+        limits = jnp.asarray(description.SPEED_LIMITS, way.dtype)
+        data = set_arm(data, way[0], idx)
         data = mjx.forward(model, data)
         tare = data.sensordata[idx.force_adr : idx.force_adr + 3]
 

@@ -31,7 +31,8 @@ import jax.numpy as jnp
 
 from miil_jax import episode, model, planner
 from miil_jax.perception import REJECTIONS, Cloud, Push
-from sims.physics import arm, camera
+from robots import kinematics
+from sims.physics import camera
 from sims.physics.env import PushEnv, PushSetup, State
 
 __all__ = [
@@ -268,5 +269,5 @@ def make_loop(env: PushEnv, cfg: LoopConfig):
         before, after = env.frames(carry.state), env.frames(state)
         return learn(cfg, carry, pushed, action, push, keys, state, before, after, state.metrics, obs)
 
-    full = arm.full_precision
+    full = kinematics.full_precision
     return full(init), full(act), full(error)

@@ -39,11 +39,13 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from sims.physics import arm, camera, control, loop, scene
+from robots import description, kinematics
+from sims.physics import camera, control, loop, scene
 from sims.physics.env import EnvConfig, PushSetup, configure_model
 
 __all__ = [
-    "SOLVER", "NativeEnv", "NativeLoop", "Scenes", "Snapshot", "World", "compile_scene", "default_workers",
+    "SCENE_BLOCK", "SOLVER", "NativeEnv", "NativeLoop", "Scenes", "Snapshot", "World", "compile_scene",
+    "default_workers",
 ]  # fmt: skip
 
 # Solver settings of the native engine (MJX keeps the MJCF's 6 iterations for speed): converged
@@ -111,6 +113,7 @@ def _rows(params: scene.SceneParams, n: int) -> list[scene.SceneParams]:
 
 
 STATE = mujoco.mjtState.mjSTATE_INTEGRATION
+_BAD_QACC = int(mujoco.mjtWarning.mjWARN_BADQACC)
 
 
 class Scenes:
@@ -136,7 +139,7 @@ class Scenes:
     def _place_arm(self, d, q):
         d.qpos[self.index.qpos] = q
         d.qvel[self.index.dof] = 0.0
-        d.ctrl[: arm.NUM_JOINTS] = q
+        d.ctrl[: description.NUM_JOINTS] = q
 
     # -- readings -----------------------------------------------------------------------------
     def frames(self):
@@ -178,6 +181,20 @@ class Scenes:
             mujoco.mj_forward(m, d)
         self.unstable = np.asarray(unstable, bool).copy()
 
+    # -- stepping -----------------------------------------------------------------------------
+    def step(self, i: int, ctrl) -> bool:
+        """One physics step of scene `i` with the arm's joint targets `ctrl` (7,). False once the
+        scene is unstable (module docstring): it then no longer steps."""
+        if self.unstable[i]:
+            return False
+        d = self.datas[i]
+        d.ctrl[: description.NUM_JOINTS] = ctrl
+        mujoco.mj_step(self.models[i], d)
+        if not np.abs(d.qvel).max() <= self.cfg.max_speed or d.warning[_BAD_QACC].number:
+            self.unstable[i] = True
+            return False
+        return True
+
     # -- a push -------------------------------------------------------------------------------
     def push(self, waypoints: np.ndarray) -> dict:
         """Executes one push per scene along its joint waypoints (n, W, 7), as `env.PushEnv.step`:
@@ -198,24 +215,18 @@ class Scenes:
                 mujoco.mj_forward(m, d)
             tare[i] = d.sensordata[fa : fa + 3]
         cs = control.initial_state(way, np)
-        limits = np.asarray(arm.SPEED_LIMITS, float)
+        limits = np.asarray(description.SPEED_LIMITS, float)
         touched = np.zeros((n, objects), bool)
         ratio = np.zeros(n)
         q = np.stack([d.qpos[qadr] for d in self.datas])
         pushing_until = tm.descend + tm.push
-        bad_qacc = int(mujoco.mjtWarning.mjWARN_BADQACC)
         for t in range(tm.total):
             target, wanted, r = control.command(cfg, tm, way, cs, t, q, limits, np)
             ratio = np.maximum(ratio, r)
             force = np.zeros(n)
-            for i, (m, d) in enumerate(zip(self.models, self.datas, strict=True)):
-                if self.unstable[i]:
+            for i, d in enumerate(self.datas):
+                if not self.step(i, target[i]):
                     continue
-                d.ctrl[: arm.NUM_JOINTS] = target[i]
-                mujoco.mj_step(m, d)
-                speed = np.abs(d.qvel).max()
-                if not speed <= cfg.max_speed or d.warning[bad_qacc].number:
-                    self.unstable[i] = True
                 q[i] = d.qpos[qadr]
                 f = d.sensordata[fa : fa + 3] - tare[i]
                 force[i] = np.sqrt(f @ f)
@@ -419,6 +430,20 @@ class NativeEnv(PushSetup):
             raise ValueError(f"workers must be >= 1, got {workers}")
 
 
+# Scenes per vmapped block of the loop's stages. XLA's CPU runtime hangs for good (every thread
+# parked, no CPU used) on a vmap over more than a few thousand of the IK solves that candidate
+# pushes need: 200 scenes x 30 segments = 6,000 push plans hung in every one of six tries (with or
+# without the multi-threaded Eigen pool, with or without async dispatch), 3,000 took 1.4 s, and the
+# same 6,000 mapped in blocks of 1,000 took 3.2 s. So the stages vmap over blocks of scenes, one
+# block after the other (`jax.lax.map`); a block's size does not depend on the workers.
+SCENE_BLOCK = 32
+
+
+def _over_scenes(fn):
+    """`fn` of one scene, jitted over a batch of scenes in blocks of `SCENE_BLOCK` (vmapped)."""
+    return jax.jit(lambda *args: jax.lax.map(lambda a: fn(*a), args, batch_size=SCENE_BLOCK))
+
+
 def _without_physics(carry):
     return carry._replace(state=carry.state._replace(physics=None))
 
@@ -437,7 +462,7 @@ class NativeLoop:
         self.rays = camera.pixel_rays(cfg.camera)
         self._world, self._world_id = None, None
         info, geom_object = env.info, env.info.geom_object
-        full = arm.full_precision
+        full = kinematics.full_precision
 
         def images_of(dist, geom, rgba, key):
             keys = jax.random.split(key, dist.shape[0])  # as camera.render_views
@@ -464,10 +489,10 @@ class NativeLoop:
 
         self._split = jax.jit(jax.vmap(split))
         self._randomize = jax.jit(jax.vmap(lambda k: scene.randomize(k, env.mj_model, info)))
-        self._begin = jax.jit(jax.vmap(full(begin)))
-        self._choose = jax.jit(jax.vmap(full(lambda c, i: loop.choose(env, cfg, c, i))))
-        self._plan = jax.jit(jax.vmap(full(lambda a: env.plan(a[:3], a[3:6]).waypoints)))
-        self._learn = jax.jit(jax.vmap(full(learn)))
+        self._begin = _over_scenes(full(begin))
+        self._choose = _over_scenes(full(lambda c, i: loop.choose(env, cfg, c, i)))
+        self._plan = _over_scenes(full(lambda a: env.plan(a[:3], a[3:6]).waypoints))
+        self._learn = _over_scenes(full(learn))
         self.error = jax.jit(jax.vmap(loop.error))
 
     # -- the world of a batch -------------------------------------------------------------------

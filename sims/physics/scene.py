@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from sims.physics import arm
+from robots import description
 
 __all__ = [
     "KINDS",
@@ -82,7 +82,7 @@ class SceneInfo(NamedTuple):
     hinge_dof: np.ndarray  # (hinges,) their dof addresses
     slots: np.ndarray  # (objects, 2) nominal xy of each placement slot
     table_geom: int
-    arm: arm.ArmIndex
+    arm: description.ArmIndex
 
 
 def slot_positions(num_objects: int) -> np.ndarray:
@@ -127,7 +127,7 @@ def scene_xml(num_objects: int) -> str:
         else:
             inner = "".join(geoms)
         bodies.append(f'<body name="{name}" pos="0 0 0"><freejoint name="{name}_free"/>{inner}</body>')
-    with open(arm.ASSET) as f:
+    with open(description.ASSET) as f:
         xml = f.read()
     defaults = (
         '<default class="object"><geom contype="1" conaffinity="1" group="0" condim="3"'
@@ -192,7 +192,7 @@ def make_scene(num_objects: int = 4) -> tuple[mujoco.MjModel, SceneInfo]:
         hinge_dof=np.array([d for _, d in hinges], dtype=np.int64),
         slots=slot_positions(num_objects),
         table_geom=table,
-        arm=arm.arm_index(model),
+        arm=description.arm_index(model),
     )
     return model, info
 
@@ -264,7 +264,7 @@ def randomize(
     qpos = (
         jnp.asarray(model.qpos0, jnp.float32)
         .at[info.arm.qpos]
-        .set(jnp.asarray(arm.REST_POSTURE, jnp.float32))
+        .set(jnp.asarray(description.REST_POSTURE, jnp.float32))
     )
     for o in range(n):
         a = int(info.object_qpos[o])

@@ -1,58 +1,40 @@
-"""The PA-10 arm: model loading, forward kinematics, differential IK and the push path.
-
-The arm occupies the first seven joints (and degrees of freedom) of every model built by
-`sims.physics.scene`, so the functions here work on the arm-only model and on a full scene.
-All functions are traceable (no jit inside); callers jit and vmap.
+"""The PA-10's kinematics in JAX: forward kinematics, differential IK, the push path and the
+wrist camera's pose. All functions are traceable (no jit inside); callers jit and vmap.
 
 Precision: on GPUs JAX runs float32 matrix products in TF32 unless told otherwise (about three
 decimal digits), which is too coarse for millimetre IK, the kinematic chain and MJX's solver. Every
-entry point of `sims.physics` that traces arithmetic is wrapped in `full_precision`, so whoever
-jits it gets full float32 products (on CPUs this changes nothing).
+entry point that traces arithmetic is wrapped in `full_precision`, so whoever jits it gets full
+float32 products (on CPUs this changes nothing).
 """
 
 from __future__ import annotations
 
 import functools
-import os
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
-from mujoco import mjx
+
+from robots.description import NUM_JOINTS, REST_POSTURE, ArmIndex, Chain
 
 __all__ = [
-    "ASSET",
-    "JOINT_NAMES",
-    "NUM_JOINTS",
-    "REST_POSTURE",
-    "SPEED_LIMITS",
+    "TOOL_TO_CAMERA",
     "WARM_ITERATIONS",
-    "ArmIndex",
-    "Chain",
     "IKResult",
     "PushPath",
-    "arm_chain",
-    "arm_index",
+    "camera_pose",
     "forward_kinematics",
     "full_precision",
-    "load_arm_model",
     "plan_push",
     "push_waypoints",
-    "set_arm",
     "solve_ik",
     "tool_pose",
+    "viewpoint_joints",
 ]
 
-ASSET = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "assets", "pa10.xml")
-NUM_JOINTS = 7
-JOINT_NAMES = tuple(f"joint{i}" for i in range(1, NUM_JOINTS + 1))
-# Published PA-10 joint speed limits (rad/s); the trajectory generator scales motions to respect them.
-SPEED_LIMITS = np.array([1.0, 1.0, 2.0, 2.0, 2.0, 6.28, 6.28])
-# A posture with the rod pointing down in front of the robot (q2 + q4 + q6 = pi); IK starts here
-# and its null-space term pulls towards it, which keeps the elbow up.
-REST_POSTURE = np.array([0.0, 0.45, 0.0, 1.45, 0.0, 1.2416, 0.0])
+# Tool frame -> OpenCV camera frame: x_cam = tool y, y_cam = -tool x, z_cam = tool z.
+TOOL_TO_CAMERA = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 
 
 def full_precision(fn):
@@ -64,101 +46,6 @@ def full_precision(fn):
             return fn(*args, **kwargs)
 
     return wrapper
-
-
-def load_arm_model() -> mujoco.MjModel:
-    """Loads `sims/assets/pa10.xml` (the arm alone) as a MuJoCo model."""
-    return mujoco.MjModel.from_xml_path(ASSET)
-
-
-class ArmIndex(NamedTuple):
-    """Static indices of the arm in a compiled model (plain Python ints / numpy arrays)."""
-
-    qpos: np.ndarray  # (7,) qpos addresses of joint1..joint7
-    dof: np.ndarray  # (7,) dof addresses
-    lower: np.ndarray  # (7,) joint lower limits, rad
-    upper: np.ndarray  # (7,) joint upper limits, rad
-    flange: int  # site ids
-    rod_tip: int
-    camera: int
-    tool_body: int  # body carrying rod, F/T site and camera
-    force_adr: int  # sensordata address of the 3 force components
-    rod_geom: int
-
-
-def arm_index(model: mujoco.MjModel) -> ArmIndex:
-    """Looks up the arm's joints, sites and sensors in a compiled MuJoCo model."""
-    joints = [model.joint(n) for n in JOINT_NAMES]
-    force = model.sensor("ft_force")
-    return ArmIndex(
-        qpos=np.array([int(j.qposadr[0]) for j in joints]),
-        dof=np.array([int(j.dofadr[0]) for j in joints]),
-        lower=np.array([float(j.range[0]) for j in joints]),
-        upper=np.array([float(j.range[1]) for j in joints]),
-        flange=model.site("flange").id,
-        rod_tip=model.site("rod_tip").id,
-        camera=model.site("camera_site").id,
-        tool_body=model.body("tool").id,
-        force_adr=int(force.adr[0]),
-        rod_geom=model.geom("rod_geom").id,
-    )
-
-
-def set_arm(data: mjx.Data, q: jax.Array, index: ArmIndex) -> mjx.Data:
-    """Returns `data` with the arm's joint positions set to `q` (7,) and its velocities zeroed."""
-    return data.replace(
-        qpos=data.qpos.at[index.qpos].set(q),
-        qvel=data.qvel.at[index.dof].set(0.0),
-        ctrl=data.ctrl.at[:NUM_JOINTS].set(q),
-    )
-
-
-def _quat_to_mat(q):
-    w, x, y, z = q
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-class Chain(NamedTuple):
-    """The arm's kinematic chain read from a compiled model (numpy constants).
-
-    Body k (k = 0..7: link1..link7, then the tool) sits at `offsets[k]` with rotation `rotations[k]`
-    in its parent's frame and turns about `axes[k]` by joint k (the tool has no joint).
-    """
-
-    base_pos: np.ndarray  # (3,)
-    base_rot: np.ndarray  # (3, 3)
-    offsets: np.ndarray  # (8, 3)
-    rotations: np.ndarray  # (8, 3, 3)
-    axes: np.ndarray  # (7, 3)
-    sites: dict  # name -> (3,) position in the tool frame
-
-
-def arm_chain(model: mujoco.MjModel) -> Chain:
-    """Reads the arm's chain (link offsets, joint axes, tool sites) from a compiled MuJoCo model."""
-    names = [f"link{i}" for i in range(1, NUM_JOINTS + 1)] + ["tool"]
-    bodies = [model.body(n) for n in names]
-    base = model.body("base")
-    sites = {}
-    for site in ("flange", "rod_tip", "camera_site", "ft_site"):
-        s = model.site(site)
-        pos = np.array(s.pos)
-        if int(s.bodyid[0]) == bodies[6].id:  # on link7: express in the tool frame
-            pos = pos - np.array(bodies[7].pos)
-        sites[site.removesuffix("_site")] = pos
-    return Chain(
-        base_pos=np.array(base.pos),
-        base_rot=_quat_to_mat(np.array(base.quat)),
-        offsets=np.array([b.pos for b in bodies]),
-        rotations=np.array([_quat_to_mat(np.array(b.quat)) for b in bodies]),
-        axes=np.array([model.jnt_axis[model.joint(n).id] for n in JOINT_NAMES]),
-        sites=sites,
-    )
 
 
 def _axis_rotation(axis, angle):
@@ -325,3 +212,37 @@ def plan_push(chain, q0, contact, direction, index, **options) -> PushPath:
     _, (qs, reached) = jax.lax.scan(solve, first.q, tips[1:])
     qs = jnp.concatenate([first.q[None], qs])
     return PushPath(qs, tips, first.reached & jnp.all(reached))
+
+
+@full_precision
+def camera_pose(chain: Chain, q: jax.Array) -> jax.Array:
+    """(4, 4) world-from-camera transform of the end-effector camera at arm joints `q` (7,)."""
+    fk = forward_kinematics(chain, q)
+    rot = fk["tool_rot"] @ jnp.asarray(TOOL_TO_CAMERA, q.dtype)
+    top = jnp.concatenate([rot, fk["camera"][:, None]], axis=1)
+    return jnp.concatenate([top, jnp.array([[0.0, 0.0, 0.0, 1.0]], q.dtype)], axis=0)
+
+
+@full_precision
+def viewpoint_joints(chain: Chain, index: ArmIndex, cameras, target) -> tuple[np.ndarray, np.ndarray]:
+    """IK for camera viewpoints: the camera at each position of `cameras` (V, 3) looking at `target`.
+
+    Returns:
+      (V, 7) joint angles and (V,) bool reached. Computed once per environment (numpy out).
+    """
+    cameras = jnp.asarray(cameras, jnp.float32)
+    target = jnp.asarray(target, jnp.float32)
+
+    def solve(c):
+        return solve_ik(
+            chain,
+            jnp.asarray(REST_POSTURE, jnp.float32),
+            c,
+            target - c,
+            index,
+            site="camera",
+            iterations=80,
+        )
+
+    result = jax.jit(jax.vmap(solve))(cameras)
+    return np.asarray(result.q), np.asarray(result.reached)

@@ -1,13 +1,14 @@
 """A simulated PA-10 that behaves like a real arm's controller: ``SimDriver``.
 
-The MJX study's arm and scene (`sims/assets/pa10.xml`, `sims.physics.scene`: the same object
-kinds, drawn by the same `randomize` from the seed) in CPU MuJoCo, stepped live in a background
-thread and paced to the wall clock (``speed`` times real time). It offers what a ROS arm driver
-offers (`hw.robot.Driver`): joint states and a flange wrench with time stamps, a joint
-trajectory follower, stop and recover, a protective stop of its own (a raw force over
-``protective_force`` or a joint at its limit) and a depth camera on the wrist, ray cast with
-``mujoco.mj_multiRay`` and the study's noise model. Deterministic per seed for a given sequence
-of commands (the camera noise has its own generator).
+The physics study's simulated arm (one scene of the native engine, `sims.physics.native.Scenes`:
+the same compiled scene of `scene.randomize` from the seed, the same contacts, solver and
+divergence detection), stepped live in a background thread and paced to the wall clock (``speed``
+times real time). It offers what a ROS arm driver offers (`robots.interface.Driver`): joint states
+and a flange wrench with time stamps, a joint trajectory follower, stop and recover, a protective
+stop of its own (a raw force over ``protective_force``, a joint at its limit, or a physics state
+that diverged: every divergence is detected, the last good state restored and the stop tripped)
+and a depth camera on the wrist, ray cast by the native engine with the study's noise model
+(`camera.image_from_hits`). Deterministic per seed for a given sequence of commands.
 
 ``Arm(SimDriver(...))`` is the ``sim`` robot of ``miil live``; ``miil bridge`` serves the same
 driver over rosbridge. ``inject`` creates the faults the tests need (stale state, a force spike,
@@ -24,8 +25,9 @@ import jax
 import mujoco
 import numpy as np
 
-from hw.robot import StaleData
-from sims.physics import arm, camera, scene
+from robots import description, kinematics
+from robots.interface import StaleData
+from sims.physics import camera, env, native, scene
 
 __all__ = ["SimDriver"]
 
@@ -43,34 +45,30 @@ class SimDriver:
       camera_config: image size and noise (``sims.physics.camera.CameraConfig``).
       protective_force: N of raw force change that trips the arm's own protective stop.
       state_rate: Hz at which joint states and wrench are stamped (a real driver's publish rate).
-      timestep: physics step. Half the MJX study's 4 ms: at 4 ms CPU MuJoCo let the hinged object
-        of seed 0 go unstable when pushed (the study drops such scenes; a live arm cannot).
+      timestep: physics step (the study's 4 ms by default).
     """
 
     def __init__(
         self, seed: int = 0, *, objects: int = 4, speed: float = 1.0, camera_config=None,
-        protective_force: float = 150.0, state_rate: float = 250.0, timestep: float = 0.002,
+        protective_force: float = 150.0, state_rate: float = 250.0, timestep: float = 0.004,
     ):  # fmt: skip
         if not speed > 0:
             raise ValueError(f"speed must be > 0; got {speed}")
         self.speed = float(speed)
         self.protective_force = float(protective_force)
         self.camera = camera_config or camera.CameraConfig(width=64, height=48)
-        self.model, self.info = scene.make_scene(objects)
-        self.model.opt.timestep = timestep
-        params = jax.device_get(scene.randomize(jax.random.key(seed), self.model, self.info))
-        for name in ("geom_rgba", "geom_friction", "body_mass", "body_inertia", "geom_size", "geom_pos",
-                     "geom_rbound", "body_pos", "body_ipos"):  # fmt: skip
-            getattr(self.model, name)[:] = np.asarray(getattr(params, name))
-        self.data = mujoco.MjData(self.model)
-        self.data.qpos[:] = np.asarray(params.qpos)
+        nominal, self.info = scene.make_scene(objects)
+        params = jax.device_get(scene.randomize(jax.random.key(seed), nominal, self.info))
+        self._world = native.Scenes(env.default_config(objects=objects, timestep=timestep), [params])
+        self.model, self.data = self._world.models[0], self._world.datas[0]
         self.index = self.info.arm
-        self.data.ctrl[: arm.NUM_JOINTS] = self.data.qpos[self.index.qpos]
-        mujoco.mj_forward(self.model, self.data)
         self._rays = camera.pixel_rays(self.camera)
-        chain = arm.arm_chain(self.model)
-        self._pose_fn = jax.jit(lambda q: camera.camera_pose(chain, q))
-        self._rng = np.random.default_rng(seed)
+        chain = description.arm_chain(self.model)
+        self._pose_fn = jax.jit(lambda q: kinematics.camera_pose(chain, q))
+        rgba, objects, config = np.array(self.model.geom_rgba), self.info.geom_object, self.camera
+        self._image = jax.jit(lambda d, g, key: camera.image_from_hits(d, g, rgba, key, objects, config))
+        self._key = jax.random.key(seed)
+        self._frames = 0
         self._lock = threading.Lock()
         self._thread = None
         self._running = threading.Event()
@@ -88,7 +86,6 @@ class SimDriver:
         self._wall0 = None
         self.lag_s = 0.0  # simulated seconds given up because the machine could not keep up
         self.faults_seen: list[str] = []  # what the simulated controller had to handle on its own
-        self._warnings = 0
         self._good = (self.data.qpos.copy(), self.data.qvel.copy(), 0.0)
 
     # -- Driver ------------------------------------------------------------------------------
@@ -163,20 +160,13 @@ class SimDriver:
             time.sleep(0.002)
         with self._lock:
             pose = self._camera_pose()
-            dist, geom = self._cast(pose)
+            dist, geom = self._world.cast(pose[None], self._rays)
             stamp = float(self.data.time)
-            rgba = self.model.geom_rgba[np.maximum(geom, 0), :3]
-        cfg = self.camera
-        depth = dist * self._rays[:, 2]
-        noisy = depth + cfg.depth_noise * depth**2 * self._rng.standard_normal(depth.shape)
-        holes = self._rng.uniform(size=depth.shape) < cfg.hole_fraction
-        valid = (geom >= 0) & ~holes & (depth > 0) & (depth < cfg.max_depth)
-        points = self._rays * (noisy / self._rays[:, 2])[:, None]
-        points[~valid] = np.nan
-        colors = np.clip(rgba + cfg.color_noise * self._rng.standard_normal(rgba.shape), 0.0, 1.0)
-        objects = np.where(valid, np.asarray(self.info.geom_object)[np.maximum(geom, 0)], -1)
-        self.frame_objects = [*self.frame_objects[-15:], objects]
-        return points.astype(np.float32), colors.astype(np.float32), valid, stamp
+        key = jax.random.fold_in(self._key, self._frames)  # the study's sensor model, one key a frame
+        self._frames += 1
+        image = jax.device_get(self._image(dist[0, 0], geom[0, 0], key))
+        self.frame_objects = [*self.frame_objects[-15:], np.asarray(image.object)]
+        return np.asarray(image.points), np.asarray(image.colors), np.asarray(image.valid), stamp
 
     # -- faults and truth --------------------------------------------------------------------
     def inject(self, fault: str, duration: float = 0.0, force: float = 0.0, after: float = 0.0) -> None:
@@ -223,29 +213,6 @@ class SimDriver:
         q = np.asarray(self.data.qpos[self.index.qpos], np.float32)
         return np.asarray(self._pose_fn(q), float)
 
-    def _cast(self, pose):
-        n = self._rays.shape[0]
-        vec = (self._rays @ pose[:3, :3].T).astype(np.float64).reshape(-1)
-        geom = np.zeros(n, np.int32)
-        dist = np.zeros(n, np.float64)
-        groups = np.asarray(camera.VISIBLE_GROUPS, np.uint8)
-        mujoco.mj_multiRay(
-            self.model,
-            self.data,
-            pose[:3, 3].astype(np.float64),
-            vec,
-            groups,
-            1,
-            -1,
-            geom,
-            dist,
-            None,
-            n,
-            10.0,
-        )
-        dist = np.where(geom >= 0, dist, 10.0)  # a miss: beyond max_depth, so invalid
-        return dist, geom
-
     def _target(self, t):
         if self._trajectory is None:
             return self._hold
@@ -261,10 +228,11 @@ class SimDriver:
         """One physics step under the lock (the controller, the protective stop, the readings)."""
         d, idx = self.data, self.index
         target = self._hold if self._protective else self._target(d.time)
-        d.ctrl[: arm.NUM_JOINTS] = target
-        mujoco.mj_step(self.model, d)
-        if self._diverged():
+        if not self._world.step(0, target):
+            self._diverged()
             return
+        if int(round(d.time / self.model.opt.timestep)) % 50 == 0:
+            self._good = (d.qpos.copy(), d.qvel.copy(), float(d.time))
         force = self._raw_force() - self._tare
         spike = self._faults.get("force_spike")
         if spike is not None:
@@ -289,26 +257,20 @@ class SimDriver:
             self._wrench = np.concatenate([force, np.zeros(3)])
             self._history.append((self._wrench, self._stamp))
 
-    def _diverged(self) -> bool:
-        """After MuJoCo found the state unstable (and reset it): restore the last good state, hold
-        the arm, and trip the protective stop, as a real arm's controller would on a fault."""
-        warnings = sum(int(d.number) for d in self.data.warning)
-        if warnings == self._warnings:
-            if int(self.data.time / self.model.opt.timestep) % 50 == 0:
-                self._good = (self.data.qpos.copy(), self.data.qvel.copy(), float(self.data.time))
-            return False
-        self._warnings = warnings
-        qpos, qvel, t = self._good
-        self.data.qpos[:], self.data.qvel[:], self.data.time = (
-            qpos,
-            np.zeros_like(qvel),
-            t + self.model.opt.timestep,
-        )
-        mujoco.mj_forward(self.model, self.data)
+    def _diverged(self) -> None:
+        """The native engine found the state unstable (it never resets one silently): restore the
+        last good state at rest, hold the arm, and trip the protective stop, as a real arm's
+        controller would on a fault. Every divergence is recorded in `faults_seen`."""
+        qpos, _, t = self._good
+        d = self.data
+        d.qpos[:], d.qvel[:], d.time = qpos, 0.0, t + self.model.opt.timestep
+        for w in d.warning:
+            w.number = 0
+        self._world.unstable[0] = False
+        mujoco.mj_forward(self.model, d)
         self._protective, self._trajectory = True, None
-        self._hold = self.data.qpos[self.index.qpos].copy()
+        self._hold = d.qpos[self.index.qpos].copy()
         self.faults_seen.append(f"physics unstable at t = {t:.3f} s: state restored, protective stop")
-        return True
 
     def _loop(self):
         """Steps physics to keep up with ``speed`` x the wall clock; the lock is taken per step,

@@ -6,7 +6,7 @@
   forearm 0.5 m, wrist to flange 0.08 m. Joint order S1 (yaw), S2 (pitch), S3 (roll), E1 (pitch),
   E2 (roll), W1 (pitch), W2 (roll); at zero the arm points straight up.
   Joint limits +-177, 94, 174, 137, 255, 165, 255 degrees; speed limits about
-  1, 1, 2, 2, 2, 6.28, 6.28 rad/s (enforced by the trajectory generator in sims/physics/arm.py);
+  1, 1, 2, 2, 2, 6.28, 6.28 rad/s (robots/description.py: SPEED_LIMITS);
   link masses 9.8, 8.4, 3.5, 4.3, 3.5, 1.5, 0.24 kg.
 
   Collision: only the rod collides (with objects, not the table); the links are visual geoms
