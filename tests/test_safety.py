@@ -30,7 +30,7 @@ SETTINGS = settings(
 )
 
 LIMITS = safety.default_limits()
-MJCF = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "sims", "assets", "pa10.xml")
+MJCF = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "robots", "assets", "pa10.xml")
 EPS = 1e-6  # key frames stay this far inside the limits, so interpolation cannot round past one
 
 
