@@ -33,20 +33,27 @@ def arm_model():
 # Tiny study end to end
 
 
-@pytest.mark.slow  # ~3 CPU-minutes of MJX compile: CI time (run `-m slow` after physics changes)
-def test_tiny_study_end_to_end(tmp_path):
-    """`miil study --sim physics` (perception movement, the default) with 2 trials and 2 actions."""
+ENGINES = [
+    "mujoco",  # the native engine: seconds
+    pytest.param("mjx", marks=pytest.mark.slow),  # ~3 CPU-minutes of MJX compile (run `-m slow`)
+]
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_tiny_study_end_to_end(tmp_path, engine):
+    """`miil study --sim physics` (perception movement, the default) with 2 trials and 2 actions, on
+    either engine."""
     from studies import cli
 
     argv = "study --sim physics --trials 2 --actions 2 --segments 8 --width 16 --height 12 --frames 1"
-    argv = [*argv.split(), "--no-progress", "--out", str(tmp_path)]
+    argv = [*argv.split(), "--engine", engine, "--no-progress", "--out", str(tmp_path)]
     assert cli.main(argv) == 0
     for name in ("curves.csv", "curves.npz", "summary.json", "errors.png", "physics.json", "frame_01.png"):
         assert (tmp_path / name).exists(), name
     with open(tmp_path / "summary.json") as f:
         saved = json.load(f)
     assert "paired_ttest" in saved and "mean_error" in saved
-    assert saved["config"]["movement"] == "perception"
+    assert saved["config"]["movement"] == "perception" and saved["config"]["engine"] == engine
     curves = np.load(tmp_path / "curves.npz")
     assert curves["informed"].shape == (2, 3) and curves["random"].shape == (2, 3)
     assert np.isfinite(curves["informed"]).all() and np.isfinite(curves["random"]).all()
@@ -170,7 +177,7 @@ def test_tiny_study_on_two_devices_in_chunks(tmp_path):
     import sys
 
     argv = "study --sim physics --trials 2 --actions 1 --segments 8 --width 16 --height 12 --frames 0"
-    argv = [*argv.split(), "--batch", "2", "--no-progress", "--out", str(tmp_path)]
+    argv = [*argv.split(), "--engine", "mjx", "--batch", "2", "--no-progress", "--out", str(tmp_path)]
     code = f"from studies import cli; raise SystemExit(cli.main({argv!r}))"
     run = subprocess.run([sys.executable, "-c", code], env=_two_device_env(), capture_output=True, text=True)
     assert run.returncode == 0, run.stderr[-3000:]
@@ -184,21 +191,21 @@ def test_tiny_study_on_two_devices_in_chunks(tmp_path):
 # Checkpoints and --resume (studies.outputs)
 
 
-@pytest.mark.slow
-def test_study_resumes_from_its_checkpoints_with_identical_results(tmp_path, monkeypatch):
+@pytest.mark.parametrize("engine", ENGINES)
+def test_study_resumes_from_its_checkpoints_with_identical_results(tmp_path, monkeypatch, engine):
     """`--resume` from a checkpoint taken mid-chunk (after action 1 of 2) and from one taken at the
     chunk's end writes what the uninterrupted run wrote (equal arrays), and a run interrupted while
     writing keeps its checkpoint (exit code 130). The checkpoints are the uninterrupted run's own,
     copied aside as it saves them, so that the test runs 3 actions in all; the options are those of
     test_tiny_study_end_to_end, whose compiled loop is reused (cached per env and loop config).
-    Slow (3 MJX actions: about 4 minutes on a busy 2-core CPU); the default suite has the stand-in
-    loop's test_run_batches_resumes_from_every_checkpoint."""
+    On the native engine the checkpoint holds MuJoCo's float64 state beside the JAX loop state. MJX:
+    slow (3 MJX actions: about 4 minutes on a busy 2-core CPU)."""
     import shutil
 
     from studies import cli, frames, outputs
 
     argv = "study --sim physics --trials 2 --actions 2 --segments 8 --width 16 --height 12 --frames 1"
-    argv = [*argv.split(), "--no-progress", "--checkpoint-every", "1"]
+    argv = [*argv.split(), "--engine", engine, "--no-progress", "--checkpoint-every", "1"]
     whole = tmp_path / "whole"
     write, write_frames, saved = outputs.write_checkpoint, frames.write_frames, []
 
@@ -307,7 +314,7 @@ def test_run_batches_resumes_from_every_checkpoint(arm_model, tmp_path, monkeypa
 
     def save(arrays, meta):
         saved.append(tmp_path / f"checkpoint{len(saved)}")
-        outputs.write_checkpoint(saved[-1], arrays, {"progress": meta})
+        outputs.write_checkpoint(saved[-1], arrays, {"config": {}, "progress": meta})
 
     run = dict(batch=2, progress=False, checkpoint_every=1)
     whole = batch.run_batches(env_obj, cfg, keys, informed, 3, save=save, **run)

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import tomllib
 import xml.etree.ElementTree as ET
 
@@ -18,6 +17,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from hw import safety
+from robots import description
 from robots.interface import Plan, PushCommand, SafetyViolation
 
 # Reproducible and bounded: the same examples on every run, no example database on disk.
@@ -30,7 +30,7 @@ SETTINGS = settings(
 )
 
 LIMITS = safety.default_limits()
-MJCF = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "robots", "assets", "pa10.xml")
+MJCF = description.ASSET
 EPS = 1e-6  # key frames stay this far inside the limits, so interpolation cannot round past one
 
 
