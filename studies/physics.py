@@ -271,6 +271,7 @@ def _run(args, env_cfg, loop_cfg, ttest, out) -> dict:
         "wall_s": wall,
         "engine": engine,
         "workers": getattr(env_obj, "workers", None),
+        "engine_s": timings.get("engine_s"),
         "devices": [str(d) for d in jax.devices()],
         "frames": pngs,
     }

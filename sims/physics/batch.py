@@ -200,6 +200,9 @@ def run_batches(
         )
         checkpoint(lo + size)
     bar.close()
+    engine = getattr(act_b, "__self__", None)  # the native engine says where its time went
+    if hasattr(engine, "seconds"):
+        timings["engine_s"] = dict(engine.seconds)
     result, done = combine_chunks(chunks)
     timings["actions_done"] = done
     result["frames"] = frames[: done + 1]

@@ -31,6 +31,7 @@ import pickle
 import signal
 import subprocess
 import sys
+import time
 import traceback
 from typing import NamedTuple
 
@@ -461,6 +462,9 @@ class NativeLoop:
         self._poses_np = np.asarray(self.poses, float)
         self.rays = camera.pixel_rays(cfg.camera)
         self._world, self._world_id = None, None
+        # Where the time goes: seconds of each part, summed over the calls (JAX stages include
+        # their compilation on first use).
+        self.seconds = dict.fromkeys(("world", "choose", "plan", "physics", "cast", "learn", "state"), 0.0)
         info, geom_object = env.info, env.info.geom_object
         full = kinematics.full_precision
 
@@ -527,19 +531,28 @@ class NativeLoop:
         carry = self._begin(state, dist, geom, k_obs, k_seg, k_loop)
         return carry._replace(state=carry.state._replace(physics=world.state()))
 
+    def _timed(self, part, fn, *args):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn(*args))
+        self.seconds[part] += time.perf_counter() - t0
+        return out
+
     def act(self, carry: loop.Carry, informed):
-        world = self._world_for(carry.state.params)
-        world.restore(carry.state.physics, np.asarray(carry.state.unstable))
+        world = self._timed("world", self._world_for, carry.state.params)
+        self._timed("state", world.restore, carry.state.physics, np.asarray(carry.state.unstable))
         jc = _without_physics(carry)
-        pushed, action, push, keys = self._choose(jc, informed)
-        metrics = world.push(np.asarray(self._plan(action)))
+        pushed, action, push, keys = self._timed("choose", self._choose, jc, informed)
+        waypoints = np.asarray(self._timed("plan", self._plan, action))
+        metrics = self._timed("physics", world.push, waypoints)
         xpos, xmat = world.frames()
-        dist, geom = self._look(world)
+        dist, geom = self._timed("cast", self._look, world)
         state = Snapshot(jc.state.params, jnp.asarray(xpos, jnp.float32), jnp.asarray(xmat, jnp.float32),
                          jnp.asarray(metrics["unstable"]), None)  # fmt: skip
         report = {k: jnp.asarray(metrics[k]) for k in ("stopped", "unstable", "max_force")}
-        new, record = self._learn(jc, pushed, action, push, keys, state, report, dist, geom)
-        return new._replace(state=new.state._replace(physics=world.state())), record
+        args = (jc, pushed, action, push, keys, state, report, dist, geom)
+        new, record = self._timed("learn", self._learn, *args)
+        physics = self._timed("state", world.state)
+        return new._replace(state=new.state._replace(physics=physics)), record
 
     def template(self, keys):
         """The carry's structure, shapes and dtypes for `keys` (n,) without running anything
