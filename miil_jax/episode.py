@@ -122,7 +122,9 @@ def candidates(
 
     With ``cfg.aim``, each push is also aimed from ``cloud`` (the observation the segments were
     last tracked in): height, friction cone, a free path and no neighbour in the way
-    (:func:`~miil_jax.perception.aim_pushes`). ``Push.feasible`` says only what perception knows;
+    (:func:`~miil_jax.perception.aim_pushes`; with ``cfg.aim.headings > 1`` the best of several
+    candidate pushes per segment, side pushes through the point under its centre included).
+    ``Push.feasible`` says only what perception knows;
     ``Push.reason`` why a push was rejected; the caller adds what the arm can do.
     """
     push = push_geometry(
@@ -140,6 +142,8 @@ def candidates(
         approach=approach,
         aim=cfg.aim,
         table_height=cfg.table_height,
+        lower=cfg.workspace_lower,
+        upper=cfg.workspace_upper,
     )
 
 

@@ -187,7 +187,7 @@ def _with_reasons(push: Push, checks, offset: int) -> Push:
 
 
 class Aim(NamedTuple):
-    """How a careful robot aims a push (:func:`aim_pushes`); lengths in metres."""
+    """How a careful robot aims a push (:func:`aim_pushes`); lengths in metres, angles in degrees."""
 
     friction: float = 0.4  # the lowest friction coefficient expected between pusher and objects
     height: tuple = (1 / 3, 1 / 2)  # push at this fraction of the object's height above the table
@@ -199,6 +199,12 @@ class Aim(NamedTuple):
     start_clearance: float = 0.005  # free space wanted around the pusher where it comes down
     pusher_radius: float = 0.01
     reach: float = 0.25  # how far ahead of the contact the corridor is checked
+    # Candidate pushes per segment: the paper's (1: only it, the aim before issue 22) and
+    # `headings - 1` side pushes through the point under the segment's centre (`aim_pushes`).
+    headings: int = 1
+    face_radius: float = 0.015  # a side push's face: the cloud within this distance of its contact
+    face_points: int = 5  # fewest cloud points that make a face (its normal is their least-variance axis)
+    tie: float = 2.0  # degrees: cone angles this close count as equal (the earlier candidate is kept)
 
 
 DEFAULT_AIM = Aim()
@@ -213,8 +219,15 @@ def aim_pushes(
     approach,
     aim: Aim = DEFAULT_AIM,
     table_height=0.0,
+    lower=None,
+    upper=None,
 ) -> Push:
     """Aims each segment's push the way a careful robot would, from the observed cloud.
+
+    Every segment gets ``aim.headings`` candidate pushes, each checked as below, and keeps one.
+
+    Candidate 0 is the paper's push (section III-F): through the segment's centre against its
+    normal (``push``), checked so:
 
     * Friction cone: the pusher moves horizontally against the face's normal; where the face is
       tilted so that this direction leaves the friction cone (an angle to the inward normal above
@@ -229,37 +242,117 @@ def aim_pushes(
       ``gap``; anything seen within the push's ``length`` (plus ``clearance``) beyond that end
       means the push would drive the object into a neighbour: rejected.
     The workspace check of :func:`push_geometry` still holds (contacts move only vertically).
+    With ``aim.headings == 1`` this is the whole aim (the aim before issue 22).
+
+    Candidates ``1 .. headings - 1`` are side pushes (a careful robot that cannot push a top face
+    straight pushes the object under it from the side): horizontal headings through the point
+    under the segment's centre, the paper's direction turned by 0, +d, -d, +2d, -2d, ... with
+    ``d = 360 / (headings - 1)`` degrees. The pusher comes along the heading and meets the object at
+    its *face*: walking back from the centre's column along the pusher's strip (``pusher_radius``
+    either side of the heading), the object ends at the first empty stretch of ``gap``, and the
+    contact is the outermost cloud point before it. The contact's height is the paper push's rule
+    at that place; the face's normal is the least-variance axis of the cloud within
+    ``face_radius`` of the contact (at least ``face_points`` points, else there is no face). Each
+    is checked like the paper's push, in the same order and with the same reasons: unreliable
+    segment, start or end outside the workspace box ``[lower, upper]`` ("workspace"), the friction
+    cone of that face (also when the heading finds no face within ``reach``), start, neighbour.
+
+    The kept push: among the feasible candidates, the one whose angle to the inward normal of the
+    face it touches is smallest (the largest friction-cone margin), an angle within ``aim.tie``
+    degrees of the smallest counting as a tie won by the earlier candidate (the paper's push first,
+    then the headings nearest the paper's direction). A segment with no feasible candidate keeps
+    the candidate that failed latest in the order of the checks (the earliest such candidate on
+    ties), and its reason: ``Push.reason`` says why the segment has no push at all.
+
+    Shapes: ``K`` segments, ``P`` cloud points. Traceable and vmappable; the work per candidate
+    is ``O(P)`` and the side pushes run one heading at a time (``lax.map``), so memory stays that of
+    one heading.
 
     Args:
-      push: from :func:`push_geometry` of ``segmentation`` (its rejections are kept).
+      push: ``(K, ...)`` from :func:`push_geometry` of ``segmentation`` (its rejections are kept).
       segmentation: the ``K`` tracked segments (for their normals).
-      cloud: the observation they were tracked in (robot frame, table removed, ``z`` up).
+      cloud: the ``P``-point observation they were tracked in (robot frame, table removed, ``z`` up).
       length, approach: as in :func:`push_geometry`.
-      aim: the thresholds (:class:`Aim`).
+      aim: the thresholds (:class:`Aim`); ``aim.headings`` a Python int >= 1.
       table_height: the table plane's ``z``.
+      lower, upper: ``(3,)`` workspace box (metres) of :func:`push_geometry`; needed for side
+        pushes (``aim.headings > 1``).
 
     Returns:
-      The :class:`Push` with contact heights set and new rejections recorded (``REJECTIONS``).
-    """
-    u = push.direction  # (K, 3) horizontal unit vectors
-    side = jnp.stack([-u[:, 1], u[:, 0], jnp.zeros_like(u[:, 0])], -1)
-    rel = cloud.points[None] - push.contact[:, None]  # (K, P, 3)
-    along = jnp.sum(rel * u[:, None], -1)
-    lateral = jnp.abs(jnp.sum(rel * side[:, None], -1))
-    horizontal = jnp.linalg.norm(rel[..., :2], axis=-1)
-    height = cloud.points[:, 2] - table_height  # (P,)
-    valid = cloud.valid[None]
+      The :class:`Push` (``(K, ...)`` fields) of the kept candidates, with contact heights set
+      and rejections recorded (``REJECTIONS``).
 
-    # Height: a third to a half of the object's height near the contact.
-    top = jnp.max(jnp.where(valid & (horizontal <= aim.column_radius), height[None], 0.0), -1)
-    z = jnp.clip(push.contact[:, 2] - table_height, aim.height[0] * top, aim.height[1] * top)
-    contact = push.contact.at[:, 2].set(z + table_height)
+    Raises:
+      ValueError: ``aim.headings`` is not an int >= 1, or side pushes without ``lower``/``upper``.
+    """
+    headings = aim.headings
+    if isinstance(headings, bool) or not isinstance(headings, (int, np.integer)) or headings < 1:
+        raise ValueError(f"aim.headings must be an int >= 1, got {headings!r}")
+    paper = _aim_paper(push, segmentation, cloud, length=length, approach=approach, aim=aim,
+                       table_height=table_height)  # fmt: skip
+    if headings == 1:
+        return paper
+    if lower is None or upper is None:
+        raise ValueError("aim.headings > 1 needs the workspace box: aim_pushes(..., lower=, upper=)")
+    dtype = push.contact.dtype
+    n = segmentation.normals
+    cos0 = -jnp.sum(n * paper.direction, -1)  # the paper push's cosine to the inward normal
+    turns = np.array([(1 if j % 2 else -1) * ((j + 1) // 2) for j in range(headings - 1)])
+    angles = jnp.asarray(np.deg2rad(turns * 360.0 / (headings - 1)), dtype)  # (H - 1,)
+
+    def side(angle):  # one heading for all K segments
+        return _side_push(push, segmentation, cloud, angle, length=length, approach=approach, aim=aim,
+                          table_height=table_height, lower=lower, upper=upper)  # fmt: skip
+
+    sides, cos = jax.lax.map(side, angles)  # Push of (H - 1, K, ...) fields, (H - 1, K)
+    every = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), paper, sides)  # (H, K, ...)
+    cos = jnp.concatenate([cos0[None], cos])  # (H, K)
+    angle = jnp.degrees(jnp.arccos(jnp.clip(cos, -1.0, 1.0)))
+    angle = jnp.where(every.feasible, angle, jnp.inf)
+    best = jnp.min(angle, 0)  # (K,)
+    first_feasible = jnp.argmax(every.feasible & (angle <= best[None] + aim.tie), 0)
+    latest_failure = jnp.argmax(every.reason, 0)  # the first of the candidates that failed latest
+    kept = jnp.where(jnp.any(every.feasible, 0), first_feasible, latest_failure)  # (K,)
+    return jax.tree.map(lambda a: jnp.take_along_axis(a, kept.reshape((1, -1) + (1,) * (a.ndim - 2)), 0)[0],
+                        every)  # fmt: skip
+
+
+def _aim_paper(push: Push, segmentation: Segmentation, cloud: Cloud, *, length, approach, aim, table_height):
+    """The paper's push aimed (candidate 0 of `aim_pushes`; the whole aim with `aim.headings == 1`)."""
+    u = push.direction  # (K, 3) horizontal unit vectors
+    rel = cloud.points[None] - push.contact[:, None]  # (K, P, 3)
+    horizontal = jnp.linalg.norm(rel[..., :2], axis=-1)
+    contact = _at_height(push.contact, horizontal, cloud, aim, table_height)
 
     # Friction cone: |horizontal part of the unit normal| is the cosine of the push's angle to it.
     n = segmentation.normals
     n_horizontal = jnp.linalg.norm(n[:, :2], axis=-1)
     flat = jnp.sum(n[:, :2] * -u[:, :2], -1) >= 0.0  # the push goes into the face, not out of it
     in_cone = flat & (n_horizontal >= 1.0 / np.sqrt(1.0 + aim.friction**2))
+
+    start_free, no_neighbour = _path_free(contact, u, rel, cloud, length=length, approach=approach, aim=aim)
+    aimed = push._replace(contact=contact, start=contact - approach * u, end=contact + length * u)
+    offset = REJECTIONS.index("friction cone")
+    return _with_reasons(aimed, (in_cone, start_free, no_neighbour), offset=offset)
+
+
+def _at_height(contact, horizontal, cloud: Cloud, aim: Aim, table_height):
+    """`contact` (K, 3) at a third to a half of the object's height near it (`horizontal` (K, P):
+    the cloud's horizontal distances to the contacts); the height clipped from the contact's own."""
+    height = cloud.points[:, 2] - table_height  # (P,)
+    near = cloud.valid[None] & (horizontal <= aim.column_radius)
+    top = jnp.max(jnp.where(near, height[None], 0.0), -1)
+    z = jnp.clip(contact[:, 2] - table_height, aim.height[0] * top, aim.height[1] * top)
+    return contact.at[:, 2].set(z + table_height)
+
+
+def _path_free(contact, u, rel, cloud: Cloud, *, length, approach, aim: Aim):
+    """(start free, no neighbour ahead), (K,) bool each, of pushes from `contact` (K, 3) along `u`
+    (K, 3); `rel` (K, P, 3) is the cloud relative to the contacts (only its `x, y` are used)."""
+    valid = cloud.valid[None]
+    side = jnp.stack([-u[:, 1], u[:, 0], jnp.zeros_like(u[:, 0])], -1)
+    along = jnp.sum(rel * u[:, None], -1)
+    lateral = jnp.abs(jnp.sum(rel * side[:, None], -1))
 
     # Start: the pusher comes down from above at the start; nothing may lie within
     # `start_clearance` of its footprint there.
@@ -271,22 +364,88 @@ def aim_pushes(
 
     # Neighbour: the corridor's occupancy ahead of the contact, in cells of `aim.cell`.
     cells = int(np.ceil(aim.reach / aim.cell))
-    index = jnp.floor(along / aim.cell).astype(jnp.int32)
-    ahead = valid & (along >= 0) & (index < cells) & (lateral <= aim.corridor)
-    occupied = jax.vmap(
-        lambda i, m: jnp.zeros(cells, bool).at[jnp.where(m, i, cells)].set(True, mode="drop")
-    )(index, ahead)  # (K, cells)
+    ahead = valid & (along >= 0) & (lateral <= aim.corridor)
+    occupied = _occupancy(along, ahead, aim.cell, cells)
+    gap_start = _first_gap(occupied, aim)  # (K,) the pushed object's end
+    gap_cells = max(int(np.ceil(aim.gap / aim.cell)), 1)
+    c = jnp.arange(cells)
+    sweep = int(np.ceil((length + aim.clearance) / aim.cell))
+    hit = occupied & (c[None] >= gap_start[:, None]) & (c[None] < gap_start[:, None] + gap_cells + sweep)
+    no_neighbour = (gap_start < cells) & ~jnp.any(hit, -1)
+    return start_free, no_neighbour
+
+
+def _occupancy(distance, mask, cell, cells):
+    """(K, cells) bool: cell `floor(distance / cell)` holds a point of `mask` ((K, P) each)."""
+    index = jnp.floor(distance / cell).astype(jnp.int32)
+    inside = mask & (index < cells)
+    return jax.vmap(lambda i, m: jnp.zeros(cells, bool).at[jnp.where(m, i, cells)].set(True, mode="drop"))(
+        index, inside
+    )
+
+
+def _first_gap(occupied, aim: Aim):
+    """(K,) the first cell c >= 1 that starts `aim.gap` of empty cells (`cells` where none does)."""
+    cells = occupied.shape[-1]
     gap_cells = max(int(np.ceil(aim.gap / aim.cell)), 1)
     empty = ~occupied
     run = empty
     for shift in range(1, gap_cells):  # a gap starts at cell c when cells c .. c + gap_cells - 1 are empty
         run = run & jnp.concatenate([empty[:, shift:], jnp.ones((empty.shape[0], shift), bool)], -1)
     c = jnp.arange(cells)
-    gap_start = jnp.min(jnp.where(run & (c[None] >= 1), c[None], cells), -1)  # (K,) object's end
-    sweep = int(np.ceil((length + aim.clearance) / aim.cell))
-    hit = occupied & (c[None] >= gap_start[:, None]) & (c[None] < gap_start[:, None] + gap_cells + sweep)
-    no_neighbour = (gap_start < cells) & ~jnp.any(hit, -1)
+    return jnp.min(jnp.where(run & (c[None] >= 1), c[None], cells), -1)
 
-    aimed = push._replace(contact=contact, start=contact - approach * u, end=contact + length * u)
-    offset = REJECTIONS.index("friction cone")
-    return _with_reasons(aimed, (in_cone, start_free, no_neighbour), offset=offset)
+
+def _side_push(push: Push, segmentation: Segmentation, cloud: Cloud, angle, *, length, approach, aim: Aim,
+               table_height, lower, upper):  # fmt: skip
+    """One side push per segment (`aim_pushes`): heading = the paper's direction turned by `angle`
+    (radians, a scalar), through the point under the segment's centre. Returns the checked
+    (K, ...) `Push` and (K,) the cosine of its angle to the inward normal of the face it meets."""
+    dtype = push.contact.dtype
+    ca, sa = jnp.cos(angle), jnp.sin(angle)
+    d = push.direction
+    u = jnp.stack([ca * d[:, 0] - sa * d[:, 1], sa * d[:, 0] + ca * d[:, 1], jnp.zeros_like(d[:, 0])], -1)
+    u = u / jnp.maximum(jnp.linalg.norm(u, axis=-1, keepdims=True), 1e-9)  # (K, 3) horizontal
+    centre = segmentation.centers
+    side = jnp.stack([-u[:, 1], u[:, 0], jnp.zeros_like(u[:, 0])], -1)
+
+    # The face: back from the centre's column along the pusher's strip, the object ends at the
+    # first gap; the contact is the outermost point before it.
+    rel = cloud.points[None] - centre[:, None]  # (K, P, 3)
+    back = -jnp.sum(rel * u[:, None], -1)  # (K, P) distance behind the column
+    strip = cloud.valid[None] & (back >= 0) & (jnp.abs(jnp.sum(rel * side[:, None], -1)) <= aim.pusher_radius)
+    cells = int(np.ceil(aim.reach / aim.cell))
+    end = _first_gap(_occupancy(back, strip, aim.cell, cells), aim)  # (K,) cells of object behind
+    on_object = strip & (back < end[:, None].astype(dtype) * aim.cell)
+    face_back = jnp.max(jnp.where(on_object, back, -1.0), -1)  # (K,) -1: no point
+    found = (end < cells) & (face_back >= 0.0)
+    contact = centre - jnp.maximum(face_back, 0.0)[:, None] * u
+    rel = cloud.points[None] - contact[:, None]
+    contact = _at_height(contact, jnp.linalg.norm(rel[..., :2], axis=-1), cloud, aim, table_height)
+
+    # The face's normal: the least-variance axis of the cloud near the contact, facing the pusher.
+    rel = cloud.points[None] - contact[:, None]  # (K, P, 3)
+    near = cloud.valid[None] & (jnp.sum(rel * rel, -1) <= aim.face_radius**2)
+    count = jnp.sum(near, -1)
+    w = near.astype(dtype)[..., None]
+    mean = jnp.sum(w * rel, 1) / jnp.maximum(count, 1).astype(dtype)[:, None]  # (K, 3)
+    offset = (rel - mean[:, None]) * w
+    _, vecs = jnp.linalg.eigh(jnp.einsum("kpi,kpj->kij", offset, offset))
+    normal = vecs[..., 0]
+    cos = jnp.abs(jnp.sum(normal * u, -1))  # the normal turned to face the pusher
+    in_cone = found & (count >= aim.face_points) & (cos >= 1.0 / np.sqrt(1.0 + aim.friction**2))
+
+    start, finish = contact - approach * u, contact + length * u
+    lo, hi = jnp.asarray(lower, dtype)[None, :2], jnp.asarray(upper, dtype)[None, :2]
+
+    def inside(p):
+        return jnp.all((p[:, :2] >= lo) & (p[:, :2] <= hi), -1)
+
+    start_free, no_neighbour = _path_free(contact, u, rel, cloud, length=length, approach=approach, aim=aim)
+    checks = (segmentation.reliable, inside(start) & inside(finish), in_cone, start_free, no_neighbour)
+    reasons = [REJECTIONS.index(r) for r in ("unreliable", "workspace", "friction cone", "start blocked",
+                                             "neighbour")]  # fmt: skip
+    reason = jnp.zeros(u.shape[0], jnp.int32)
+    for ok, why in reversed(list(zip(checks, reasons, strict=True))):  # the first failed check wins
+        reason = jnp.where(ok, reason, why)
+    return Push(contact, u, start, finish, reason == 0, reason), cos
