@@ -62,6 +62,16 @@ CHANGES = (
     ("aimed", "compliant", "friction cone, 1/3-1/2 height, free path, no neighbour ahead", {}, Aim()),
     ("aimed-firm", "firm", "the same aim on the firm arm", {}, Aim()),
     ("aim-only", "baseline", "the aim alone, on today's arm and contacts", {}, Aim()),
+    (
+        "aimed-grid", "aimed-firm",
+        "9 candidate pushes a segment: the paper's and 8 side headings through the point under its centre",
+        {}, Aim(headings=9, snap=False),
+    ),
+    ("aimed-multi", "aimed-grid", "side pushes turned against the face they meet", {}, Aim(headings=9)),
+    (
+        "aimed-vertical", "aimed-multi", "side pushes' cone from the face's horizontal normal (tilt ignored)",
+        {}, Aim(headings=9, vertical_faces=True),
+    ),
 )  # fmt: skip
 ROWS = tuple(name for name, *_ in CHANGES)
 

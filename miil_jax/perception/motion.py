@@ -202,8 +202,9 @@ class Aim(NamedTuple):
     # Candidate pushes per segment: the paper's (1: only it, the aim before issue 22) and
     # `headings - 1` side pushes through the point under the segment's centre (`aim_pushes`).
     headings: int = 1
-    face_radius: float = 0.015  # a side push's face: the cloud within this distance of its contact
-    face_points: int = 5  # fewest cloud points that make a face (its normal is their least-variance axis)
+    face_radius: float = 0.015  # a side push meets the face of the nearest cloud point this close
+    snap: bool = True  # a side push turns against the normal of the face its heading meets
+    vertical_faces: bool = False  # a side push's cone: the face's horizontal normal (its tilt ignored)
     tie: float = 2.0  # degrees: cone angles this close count as equal (the earlier candidate is kept)
 
 
@@ -251,8 +252,8 @@ def aim_pushes(
     its *face*: walking back from the centre's column along the pusher's strip (``pusher_radius``
     either side of the heading), the object ends at the first empty stretch of ``gap``, and the
     contact is the outermost cloud point before it. The contact's height is the paper push's rule
-    at that place; the face's normal is the least-variance axis of the cloud within
-    ``face_radius`` of the contact (at least ``face_points`` points, else there is no face). Each
+    at that place; the face met is the segment of the cloud point nearest the contact (within
+    ``face_radius``, and reliable; else there is no face), and its normal is the face's. Each
     is checked like the paper's push, in the same order and with the same reasons: unreliable
     segment, start or end outside the workspace box ``[lower, upper]`` ("workspace"), the friction
     cone of that face (also when the heading finds no face within ``reach``), start, neighbour.
@@ -396,21 +397,15 @@ def _first_gap(occupied, aim: Aim):
     return jnp.min(jnp.where(run & (c[None] >= 1), c[None], cells), -1)
 
 
-def _side_push(push: Push, segmentation: Segmentation, cloud: Cloud, angle, *, length, approach, aim: Aim,
-               table_height, lower, upper):  # fmt: skip
-    """One side push per segment (`aim_pushes`): heading = the paper's direction turned by `angle`
-    (radians, a scalar), through the point under the segment's centre. Returns the checked
-    (K, ...) `Push` and (K,) the cosine of its angle to the inward normal of the face it meets."""
-    dtype = push.contact.dtype
-    ca, sa = jnp.cos(angle), jnp.sin(angle)
-    d = push.direction
-    u = jnp.stack([ca * d[:, 0] - sa * d[:, 1], sa * d[:, 0] + ca * d[:, 1], jnp.zeros_like(d[:, 0])], -1)
-    u = u / jnp.maximum(jnp.linalg.norm(u, axis=-1, keepdims=True), 1e-9)  # (K, 3) horizontal
+def _face(segmentation: Segmentation, cloud: Cloud, u, aim: Aim, table_height):
+    """Where pushes along `u` (K, 3) through the points under the segments' centres meet the object:
+    (contact (K, 3) at the push's height, met (K,) bool: a face was found and seen, face (K,) int:
+    the segment met). `segmentation.labels` (P,) must label `cloud`'s points."""
+    dtype = cloud.points.dtype
     centre = segmentation.centers
     side = jnp.stack([-u[:, 1], u[:, 0], jnp.zeros_like(u[:, 0])], -1)
-
-    # The face: back from the centre's column along the pusher's strip, the object ends at the
-    # first gap; the contact is the outermost point before it.
+    # Back from the centre's column along the pusher's strip, the object ends at the first gap;
+    # the contact is the outermost point before it.
     rel = cloud.points[None] - centre[:, None]  # (K, P, 3)
     back = -jnp.sum(rel * u[:, None], -1)  # (K, P) distance behind the column
     strip = cloud.valid[None] & (back >= 0) & (jnp.abs(jnp.sum(rel * side[:, None], -1)) <= aim.pusher_radius)
@@ -422,18 +417,42 @@ def _side_push(push: Push, segmentation: Segmentation, cloud: Cloud, angle, *, l
     contact = centre - jnp.maximum(face_back, 0.0)[:, None] * u
     rel = cloud.points[None] - contact[:, None]
     contact = _at_height(contact, jnp.linalg.norm(rel[..., :2], axis=-1), cloud, aim, table_height)
-
-    # The face's normal: the least-variance axis of the cloud near the contact, facing the pusher.
+    # The face met: the segment of the cloud point nearest the contact (within `face_radius`).
     rel = cloud.points[None] - contact[:, None]  # (K, P, 3)
-    near = cloud.valid[None] & (jnp.sum(rel * rel, -1) <= aim.face_radius**2)
-    count = jnp.sum(near, -1)
-    w = near.astype(dtype)[..., None]
-    mean = jnp.sum(w * rel, 1) / jnp.maximum(count, 1).astype(dtype)[:, None]  # (K, 3)
-    offset = (rel - mean[:, None]) * w
-    _, vecs = jnp.linalg.eigh(jnp.einsum("kpi,kpj->kij", offset, offset))
-    normal = vecs[..., 0]
-    cos = jnp.abs(jnp.sum(normal * u, -1))  # the normal turned to face the pusher
-    in_cone = found & (count >= aim.face_points) & (cos >= 1.0 / np.sqrt(1.0 + aim.friction**2))
+    distance = jnp.where(cloud.valid[None], jnp.sum(rel * rel, -1), jnp.inf)
+    touched = segmentation.labels[jnp.argmin(distance, -1)]  # (K,) -1 for an invalid point
+    face = jnp.clip(touched, 0, segmentation.centers.shape[0] - 1)
+    seen = (jnp.min(distance, -1) <= aim.face_radius**2) & (touched >= 0) & segmentation.reliable[face]
+    return contact, found & seen, face
+
+
+def _side_push(push: Push, segmentation: Segmentation, cloud: Cloud, angle, *, length, approach, aim: Aim,
+               table_height, lower, upper):  # fmt: skip
+    """One side push per segment (`aim_pushes`): heading = the paper's direction turned by `angle`
+    (radians, a scalar), through the point under the segment's centre; with `aim.snap` turned
+    against the normal of the face it meets. Returns the checked (K, ...) `Push` and (K,) the
+    cosine of its angle to the inward normal of the face it meets.
+    `segmentation.labels` (P,) must label `cloud`'s points."""
+    dtype = push.contact.dtype
+    ca, sa = jnp.cos(angle), jnp.sin(angle)
+    d = push.direction
+    u = jnp.stack([ca * d[:, 0] - sa * d[:, 1], sa * d[:, 0] + ca * d[:, 1], jnp.zeros_like(d[:, 0])], -1)
+    u = u / jnp.maximum(jnp.linalg.norm(u, axis=-1, keepdims=True), 1e-9)  # (K, 3) horizontal
+    contact, met, face = _face(segmentation, cloud, u, aim, table_height)
+    if aim.snap:  # against the face's normal projected on the table, where it has a direction
+        n_xy = segmentation.normals[face, :2]
+        size = jnp.linalg.norm(n_xy, axis=-1)
+        turn = met & (size >= 0.3) & (jnp.sum(n_xy * u[:, :2], -1) < 0)
+        u = jnp.where(turn[:, None], jnp.pad(-n_xy / jnp.maximum(size, 1e-9)[:, None], ((0, 0), (0, 1))), u)
+        contact, met, face = _face(segmentation, cloud, u, aim, table_height)
+    # The face's normal (outward: up, or to the viewer) against the heading: the cone's cosine.
+    normal = segmentation.normals[face]
+    if aim.vertical_faces:  # the face's horizontal direction only, where it has one
+        size = jnp.linalg.norm(normal[:, :2], axis=-1, keepdims=True)
+        flat = jnp.pad(normal[:, :2] / jnp.maximum(size, 1e-9), ((0, 0), (0, 1)))
+        normal = jnp.where(size >= 0.3, flat, normal)
+    cos = -jnp.sum(normal * u, -1)
+    in_cone = met & (cos >= 1.0 / np.sqrt(1.0 + aim.friction**2))
 
     start, finish = contact - approach * u, contact + length * u
     lo, hi = jnp.asarray(lower, dtype)[None, :2], jnp.asarray(upper, dtype)[None, :2]
@@ -441,6 +460,7 @@ def _side_push(push: Push, segmentation: Segmentation, cloud: Cloud, angle, *, l
     def inside(p):
         return jnp.all((p[:, :2] >= lo) & (p[:, :2] <= hi), -1)
 
+    rel = cloud.points[None] - contact[:, None]  # (K, P, 3)
     start_free, no_neighbour = _path_free(contact, u, rel, cloud, length=length, approach=approach, aim=aim)
     checks = (segmentation.reliable, inside(start) & inside(finish), in_cone, start_free, no_neighbour)
     reasons = [REJECTIONS.index(r) for r in ("unreliable", "workspace", "friction cone", "start blocked",
