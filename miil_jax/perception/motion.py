@@ -258,12 +258,13 @@ def aim_pushes(
     segment, start or end outside the workspace box ``[lower, upper]`` ("workspace"), the friction
     cone of that face (also when the heading finds no face within ``reach``), start, neighbour.
 
-    The kept push: among the feasible candidates, the one whose angle to the inward normal of the
-    face it touches is smallest (the largest friction-cone margin), an angle within ``aim.tie``
-    degrees of the smallest counting as a tie won by the earlier candidate (the paper's push first,
-    then the headings nearest the paper's direction). A segment with no feasible candidate keeps
-    the candidate that failed latest in the order of the checks (the earliest such candidate on
-    ties), and its reason: ``Push.reason`` says why the segment has no push at all.
+    The kept push: the paper's where it is feasible (it pushes the segment itself, so every push
+    the aim before kept is kept unchanged); else, among the feasible side pushes, the one whose
+    angle to the inward normal of the face it meets is smallest (the largest friction-cone
+    margin), an angle within ``aim.tie`` degrees of the smallest counting as a tie won by the
+    heading nearest the paper's direction. A segment with no feasible candidate keeps the
+    candidate that failed latest in the order of the checks (the earliest such candidate on ties,
+    the paper's first), and its reason: ``Push.reason`` says why the segment has no push at all.
 
     Shapes: ``K`` segments, ``P`` cloud points. Traceable and vmappable; the work per candidate
     is ``O(P)`` and the side pushes run one heading at a time (``lax.map``), so memory stays that of
@@ -296,8 +297,6 @@ def aim_pushes(
     if lower is None or upper is None:
         raise ValueError("aim.headings > 1 needs the workspace box: aim_pushes(..., lower=, upper=)")
     dtype = push.contact.dtype
-    n = segmentation.normals
-    cos0 = -jnp.sum(n * paper.direction, -1)  # the paper push's cosine to the inward normal
     turns = np.array([(1 if j % 2 else -1) * ((j + 1) // 2) for j in range(headings - 1)])
     angles = jnp.asarray(np.deg2rad(turns * 360.0 / (headings - 1)), dtype)  # (H - 1,)
 
@@ -307,13 +306,12 @@ def aim_pushes(
 
     sides, cos = jax.lax.map(side, angles)  # Push of (H - 1, K, ...) fields, (H - 1, K)
     every = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), paper, sides)  # (H, K, ...)
-    cos = jnp.concatenate([cos0[None], cos])  # (H, K)
     angle = jnp.degrees(jnp.arccos(jnp.clip(cos, -1.0, 1.0)))
-    angle = jnp.where(every.feasible, angle, jnp.inf)
+    angle = jnp.where(sides.feasible, angle, jnp.inf)  # (H - 1, K)
     best = jnp.min(angle, 0)  # (K,)
-    first_feasible = jnp.argmax(every.feasible & (angle <= best[None] + aim.tie), 0)
+    best_side = 1 + jnp.argmax(sides.feasible & (angle <= best[None] + aim.tie), 0)
     latest_failure = jnp.argmax(every.reason, 0)  # the first of the candidates that failed latest
-    kept = jnp.where(jnp.any(every.feasible, 0), first_feasible, latest_failure)  # (K,)
+    kept = jnp.where(paper.feasible, 0, jnp.where(jnp.any(sides.feasible, 0), best_side, latest_failure))
     return jax.tree.map(lambda a: jnp.take_along_axis(a, kept.reshape((1, -1) + (1,) * (a.ndim - 2)), 0)[0],
                         every)  # fmt: skip
 
