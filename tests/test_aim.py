@@ -7,6 +7,8 @@ jitted call serves every test (same shapes).
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -172,8 +174,12 @@ FACES = (  # the four side faces' segments, at mid-height
 )
 
 
-def _labelled(segments, cloud: Cloud, reliable=None) -> Segmentation:
-    """`_segments` of (centre, normal) pairs, each cloud point labelled by its nearest centre."""
+def _labelled(segments, cloud: Cloud) -> Segmentation:
+    """`_segments` of (centre, normal) pairs, each cloud point labelled by its nearest centre; padded
+    to 5 segments (one compilation) with unreliable ones far from every box."""
+    pad = [((0.35, 0.4, 0.3), (0.0, 0.0, 1.0))] * (5 - len(segments))
+    segments = [*segments, *pad]
+    reliable = np.arange(5) < 5 - len(pad)
     seg = _segments([c for c, _ in segments], [n for _, n in segments], reliable)
     d = np.linalg.norm(np.asarray(cloud.points)[:, None] - np.asarray(seg.centers)[None], axis=-1)
     labels = np.where(np.asarray(cloud.valid), np.argmin(d, 1), -1)
@@ -181,11 +187,13 @@ def _labelled(segments, cloud: Cloud, reliable=None) -> Segmentation:
 
 
 def _aim_with(aim, seg, cloud, lower=LOWER, upper=UPPER):
+    return _aim_jit(seg, cloud, aim, lower, upper)
+
+
+@functools.partial(jax.jit, static_argnames=("aim", "lower", "upper"))
+def _aim_jit(seg, cloud, aim, lower, upper):  # one compilation per aim, box and K
     push = push_geometry(seg, lower, upper, length=LENGTH, approach=APPROACH)
-    box = {"lower": lower, "upper": upper}
-    return jax.jit(lambda p, s, c: aim_pushes(p, s, c, length=LENGTH, approach=APPROACH, aim=aim, **box))(
-        push, seg, cloud
-    )
+    return aim_pushes(push, seg, cloud, length=LENGTH, approach=APPROACH, aim=aim, lower=lower, upper=upper)
 
 
 def _stacked(lower_box, upper_box, z0):
@@ -257,7 +265,7 @@ def test_an_object_that_shows_no_side_face_keeps_the_friction_cone_and_the_paper
     cloud = _cloud(BOX)
     seg = _labelled((TOP,), cloud)  # every point is the top face's: no face to push against
     paper, aimed = _aim_with(Aim(), seg, cloud), _aim_with(MULTI, seg, cloud)
-    assert _reasons(aimed) == ["friction cone"]
+    assert _reasons(aimed) == ["friction cone"] + ["unreliable"] * 4
     for a, b in zip(paper, aimed, strict=True):
         np.testing.assert_array_equal(a, b)
 

@@ -253,10 +253,13 @@ def aim_pushes(
     either side of the heading), the object ends at the first empty stretch of ``gap``, and the
     contact is the outermost cloud point before it. The contact's height is the paper push's rule
     at that place; the face met is the segment of the cloud point nearest the contact (within
-    ``face_radius``, and reliable; else there is no face), and its normal is the face's. Each
-    is checked like the paper's push, in the same order and with the same reasons: unreliable
-    segment, start or end outside the workspace box ``[lower, upper]`` ("workspace"), the friction
-    cone of that face (also when the heading finds no face within ``reach``), start, neighbour.
+    ``face_radius``, and reliable; else there is no face), and its normal is the face's. With
+    ``aim.snap`` the heading is then turned against that normal projected on the table and the
+    face found again. Each is checked like the paper's push, in the same order and with the same
+    reasons: unreliable segment, start or end outside the workspace box ``[lower, upper]``
+    ("workspace"), the friction cone of the face met (its angle between the heading and the face's
+    inward normal, or, with ``aim.vertical_faces``, its horizontal normal; also failed when the
+    heading finds no face within ``reach``), start, neighbour.
 
     The kept push: the paper's where it is feasible (it pushes the segment itself, so every push
     the aim before kept is kept unchanged); else, among the feasible side pushes, the one whose
@@ -272,7 +275,8 @@ def aim_pushes(
 
     Args:
       push: ``(K, ...)`` from :func:`push_geometry` of ``segmentation`` (its rejections are kept).
-      segmentation: the ``K`` tracked segments (for their normals).
+      segmentation: the ``K`` tracked segments (their normals; side pushes also use ``labels``,
+        which must label ``cloud``'s points).
       cloud: the ``P``-point observation they were tracked in (robot frame, table removed, ``z`` up).
       length, approach: as in :func:`push_geometry`.
       aim: the thresholds (:class:`Aim`); ``aim.headings`` a Python int >= 1.
@@ -290,12 +294,12 @@ def aim_pushes(
     headings = aim.headings
     if isinstance(headings, bool) or not isinstance(headings, (int, np.integer)) or headings < 1:
         raise ValueError(f"aim.headings must be an int >= 1, got {headings!r}")
+    if headings > 1 and (lower is None or upper is None):
+        raise ValueError("aim.headings > 1 needs the workspace box: aim_pushes(..., lower=, upper=)")
     paper = _aim_paper(push, segmentation, cloud, length=length, approach=approach, aim=aim,
                        table_height=table_height)  # fmt: skip
     if headings == 1:
         return paper
-    if lower is None or upper is None:
-        raise ValueError("aim.headings > 1 needs the workspace box: aim_pushes(..., lower=, upper=)")
     dtype = push.contact.dtype
     turns = np.array([(1 if j % 2 else -1) * ((j + 1) // 2) for j in range(headings - 1)])
     angles = jnp.asarray(np.deg2rad(turns * 360.0 / (headings - 1)), dtype)  # (H - 1,)
