@@ -140,8 +140,15 @@ class Arm:
         return self._follow(plan, watch_force=True)
 
     def move_to(self, joints: np.ndarray) -> PushReport:
-        """A checked joint-space move (camera viewpoints); raises ``SafetyViolation`` if refused."""
-        plan = self.kinematics.move_to(self._fresh_joints(), np.asarray(joints, float))
+        """A checked joint-space move (camera viewpoints); raises ``SafetyViolation`` if refused and
+        ``ValueError`` for a target that is not 7 finite joint angles."""
+        target = np.asarray(joints, float)
+        if target.shape != (7,) or not np.all(np.isfinite(target)):
+            raise ValueError(
+                f"move_to needs 7 finite joint angles (rad); got shape {target.shape}"
+                + ("" if target.shape != (7,) else f" with non-finite values {target.tolist()}")
+            )
+        plan = self.kinematics.move_to(self._fresh_joints(), target)
         verdict = safety.check_motion(plan, self.limits)
         if not verdict.ok:
             raise SafetyViolation(f"move refused: {verdict.rule}: {verdict.reason}")
@@ -183,7 +190,8 @@ class Arm:
         force = safety.ForceFilter(lim.force_filter_s)
         tare, peak, last_stamp, force_stamp = None, 0.0, -np.inf, -np.inf
         clock, clock_wall = start, wall  # the driver's clock must keep moving (a frozen simulator)
-        joints, times, forces = [], [], []
+        joints, times, forces = [], [], []  # forces: the filtered force at each joint reading (0 before tare)
+        force_now = 0.0
 
         def report(status, reason=""):
             return PushReport(
@@ -192,7 +200,10 @@ class Arm:
             )  # fmt: skip
 
         try:
-            drv.send_trajectory(plan.joints, plan.times)
+            try:
+                drv.send_trajectory(plan.joints, plan.times)
+            except SafetyViolation as e:  # the controller's own limits refused it: nothing moved
+                return report(PushStatus.REJECTED, f"controller: {e}")
             while True:
                 time.sleep(self.poll_s)
                 if self.cancel.is_set():
@@ -203,25 +214,26 @@ class Arm:
                 elif time.monotonic() - clock_wall > STALL_S:
                     self.stop()
                     return report(PushStatus.COMMS_LOST, f"the arm's clock has not moved for {STALL_S} s")
-                q, stamp = drv.joint_state()
-                if stamp > last_stamp:
-                    last_stamp = stamp
-                    watchdog.feed(stamp)
-                    joints.append(q)
-                    times.append(stamp - start)
                 if watch_force and now - start >= plan.tare_at:
                     readings, stamps = drv.wrenches(max(force_stamp, start + plan.tare_at))
                     for wrench, t in zip(readings, stamps, strict=True):
                         tare = wrench[:3] if tare is None else tare
                         filtered = force.update(wrench[:3] - tare, t)
                         peak = max(peak, float(filtered))
-                        forces.append(filtered)
                         force_stamp = t
+                        force_now = float(filtered)
                         if force.exceeded(lim.force_limit):
                             self.stop()
                             self._retreat()
                             why = f"filtered force {filtered:.1f} N > {lim.force_limit} N"
                             return report(PushStatus.FORCE_STOP, why)
+                q, stamp = drv.joint_state()
+                if stamp > last_stamp:  # one row per joint reading: joints, its time, the force then
+                    last_stamp = stamp
+                    watchdog.feed(stamp)
+                    joints.append(q)
+                    times.append(stamp - start)
+                    forces.append(force_now)
                 if not self._linked():
                     self.stop()
                     return report(PushStatus.COMMS_LOST, "the link to the arm dropped")

@@ -418,6 +418,7 @@ class _Bridge:
             "/rosapi/get_time": ("rosapi/GetTime", self._srv_get_time),
         }
         self.clients: set[_Client] = set()
+        self.commander: _Client | None = None  # the client whose trajectory the arm last took
         self.streams: dict[str, set[_Stream]] = collections.defaultdict(set)
         self.arm = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="bridge-arm")
         self.camera = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="bridge-camera")
@@ -622,6 +623,17 @@ class _Bridge:
         finally:
             client.close()
             self.clients.discard(client)
+            if client is self.commander:  # the commander went away (or went silent: no pong)
+                self.commander = None
+                await self.stop_for("the commanding client disconnected or went silent")
+
+    async def stop_for(self, why: str) -> None:
+        """Stops the arm because its commander is gone, as a real controller's watchdog does."""
+        try:
+            await self.on_arm(self.driver.stop)
+            LOGGER.warning("bridge: %s: arm stopped", why)
+        except Exception as e:  # noqa: BLE001 (logged; the arm's own protective stop is what is left)
+            self.driver_error("stop", e)
 
     async def receive(self, client: _Client, raw: str | bytes) -> None:
         id_ = None
@@ -690,8 +702,15 @@ class _Bridge:
     async def op_status(self, client: _Client, msg: dict) -> None:
         LOGGER.info("client status: %s", msg.get("msg"))
 
+    def _refuse_output(self, topic: str, what: str) -> None:
+        if topic in self.published:
+            raise _ProtocolError(
+                f"{what} {topic}: the bridge publishes it (the arm's own output); clients may not"
+            )
+
     async def op_advertise(self, client: _Client, msg: dict) -> None:
         topic, type_ = _field(msg, "topic", str), _field(msg, "type", str)
+        self._refuse_output(topic, "advertise")
         known = self.topic_type(topic)
         if known is not None and known != type_:
             raise _ProtocolError(f"topic {topic} has type {known}, not {type_}")
@@ -707,6 +726,7 @@ class _Bridge:
         topic = _field(msg, "topic", str)
         body = _field(msg, "msg", dict)
         id_ = msg.get("id")
+        self._refuse_output(topic, "publish on")
         if topic in self.subscribed:
             if topic == self.config.trajectory_topic:
                 await self.take_trajectory(client, body, id_)
@@ -723,6 +743,7 @@ class _Bridge:
         except Exception as e:
             await client.status("error", f"send_trajectory refused: {type(e).__name__}: {e}", id_)
         else:
+            self.commander = client
             await client.status("info", f"trajectory of {len(times)} points sent", id_)
 
     async def op_subscribe(self, client: _Client, msg: dict) -> None:
@@ -873,6 +894,11 @@ class BridgeHandle:
             compression=None,  # permessage-deflate costs more CPU than it saves bandwidth on 127.0.0.1
             max_size=b.config.max_message_bytes,
             max_queue=64,
+            # Keepalive: a client that answers no ping within the watchdog is dropped (and, if it
+            # commanded the arm, the arm stopped): a frozen or unplugged commander.
+            ping_interval=b.config.command_watchdog / 2,
+            ping_timeout=b.config.command_watchdog / 2,
+            close_timeout=b.config.command_watchdog / 2,  # a frozen client never answers the close either
         )
         tasks = [b.loop.create_task(b.state_loop()), b.loop.create_task(b.cloud_loop())]
         try:

@@ -86,11 +86,14 @@ class RosConfig:
         "wall"  # "wall": time.time() of the reading less its age; "driver": driver.now() seconds
     )
     max_message_bytes: int = 64 * 1024 * 1024  # largest websocket message the bridge accepts
+    command_watchdog: float = 2.0  # s: the commanding client silent (no pong) this long -> arm stopped
 
     def __post_init__(self):
         for name in ("connect_timeout", "service_timeout", "cloud_timeout", "stale_after", "cloud_idle"):
             _positive(name, getattr(self, name))
         for name in ("reconnect_initial_delay", "reconnect_max_delay", "state_rate", "cloud_rate"):
+            _positive(name, getattr(self, name))
+        for name in ("command_watchdog",):
             _positive(name, getattr(self, name))
         if self.reconnect_max_delay < self.reconnect_initial_delay:
             raise ValueError("ros.reconnect_max_delay must be >= ros.reconnect_initial_delay")

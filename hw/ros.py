@@ -295,6 +295,14 @@ class RosDriver:
         self._trajectory = self._topic(c.trajectory_topic, c.trajectory_type, queue_size=1)
         self._trajectory.advertise()
 
+    def reconnect(self) -> None:
+        """Drops the client and builds a new one: the websocket, every subscription and the
+        trajectory's advertisement again, then waits for a first joint state (``NotConnected``
+        if none comes within ``connect_timeout``). roslibpy does not always come back by itself
+        after a server restart; ``miil live`` calls this while it waits for a dropped link."""
+        self.close()
+        self.connect()
+
     def close(self) -> None:
         """Closes the link and stops reconnecting; idempotent."""
         ros, self._ros = self._ros, None

@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import math
 import os
 import signal
 import sys
@@ -35,10 +36,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from miil_jax import episode, model, planner
-from miil_jax.perception import Segmentation
+from miil_jax.perception import REJECTIONS, Aim, Segmentation
 from studies import live_pictures, options, outputs
 
-__all__ = ["VIEWS", "SessionLog", "Steps", "add_arguments", "run", "views_of"]
+__all__ = ["OUTCOMES", "VIEWS", "SessionLog", "Steps", "add_arguments", "check_options", "run", "views_of"]
 
 VIEWS = ((0.3, 0.0, 0.6), (0.35, -0.3, 0.5), (0.35, 0.3, 0.5))  # camera positions, as the study's
 
@@ -63,6 +64,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--push-speed", type=float, default=0.05, help="rod speed along a push, m/s")
     parser.add_argument("--out", type=Path, default=Path("results/live"), help="output folder")
     parser.add_argument("--resume", action="store_true", help="continue the session logged in --out")
+    parser.add_argument(
+        "--reconnect-timeout", type=float, default=30.0,
+        help="seconds to wait for a dropped link to the arm to come back (--robot ros)",
+    )  # fmt: skip
     parser.add_argument("--no-rerun", action="store_true", help="no Rerun recording")
     parser.add_argument("--no-png", action="store_true", help="no PNG per step")
     options.add_success_weighted(parser)
@@ -137,18 +142,78 @@ def _segmentation_from(record: dict, like: Segmentation) -> Segmentation:
     return Segmentation(*(jnp.asarray(np.asarray(record[n]), getattr(like, n).dtype) for n in like._fields))
 
 
-# ------------------------------------------------------------------------------------- the robot
-def _make_robot(args, config: dict):
-    from hw import safety
-    from hw.arm import Arm
+# ------------------------------------------------------------------------------------- the options
+LENGTH, APPROACH = 0.06, 0.05  # m: the push past the contact, and the free travel before it
+# What `miil live` writes into --out: a folder holding only these (and no logged step) is the
+# leftover of a run that failed before its first step, which a plain rerun or --resume may reuse.
+OWN_FILES = ("log.jsonl", "log.jsonl.tmp", "summary.json", "curves.csv", "errors.png", "steps")
 
+
+def _finite(x) -> bool:
+    return isinstance(x, int | float) and math.isfinite(x)
+
+
+def check_options(args, config: dict):
+    """Every option and config table, before anything starts (no robot, no folder, no JAX):
+    returns ``(limits, episode config)`` or raises ``ValueError`` naming the first bad one."""
+    from hw import safety
+    from hw.config import RosConfig
+
+    if args.actions < 1:
+        raise ValueError(f"--actions must be >= 1; got {args.actions}")
+    if args.segments < 2:
+        raise ValueError(f"--segments must be >= 2; got {args.segments}")
+    if args.objects < 1:
+        raise ValueError(f"--objects must be >= 1; got {args.objects}")
+    if not (_finite(args.speed) and args.speed > 0):
+        raise ValueError(f"--speed must be a finite number > 0; got {args.speed}")
+    if not (_finite(args.push_speed) and args.push_speed > 0):
+        raise ValueError(f"--push-speed must be a finite number of m/s > 0; got {args.push_speed}")
+    if not (_finite(args.reconnect_timeout) and args.reconnect_timeout >= 0):
+        raise ValueError(f"--reconnect-timeout must be finite seconds >= 0; got {args.reconnect_timeout}")
+    if args.robot == "ros" and not str(args.url).startswith(("ws://", "wss://")):
+        raise ValueError(f"--url must be a ws:// or wss:// address; got {args.url!r}")
+    unknown = sorted(set(config) - {"ros", "safety", "live"})
+    if unknown:
+        raise ValueError(f"--config: unknown tables {unknown}")
     limits = safety.limits_from_toml(config.get("safety", {}))
     if args.push_speed > limits.max_cartesian_speed:
         raise ValueError(
             f"--push-speed {args.push_speed} m/s is above the safety envelope's max_cartesian_speed "
             f"{limits.max_cartesian_speed} m/s: every push would be rejected"
         )
-    if args.robot == "sim":
+    RosConfig.from_table(config.get("ros", {}))  # a bad [ros] table is named now, not at connect
+    live = dict(config.get("live", {}))
+    unknown = sorted(set(live) - {"episode"})
+    if unknown:
+        raise ValueError(f"[live] has unknown keys {unknown}; known: ['episode']")
+    episode_options = {"success_weighted": args.success_weighted, **live.get("episode", {})}
+    unknown = sorted(set(episode_options) - set(episode.EpisodeConfig._fields))
+    if unknown:
+        raise ValueError(f"[live.episode] has unknown keys {unknown}; known: {episode.EpisodeConfig._fields}")
+    aim = episode_options.pop("aim", True)  # the study's aim (`Aim()`); false: centre and normal only
+    if aim is True:
+        aim = Aim()
+    elif aim is False:
+        aim = None
+    elif isinstance(aim, dict):
+        bad = sorted(set(aim) - set(Aim._fields))
+        if bad:
+            raise ValueError(f"[live.episode.aim] has unknown keys {bad}; known: {Aim._fields}")
+        aim = Aim(**aim)
+    else:
+        raise ValueError(f"[live.episode] aim must be true, false or a table of Aim's fields; got {aim!r}")
+    cfg = episode.EpisodeConfig(segments=args.segments, aim=aim, **episode_options)
+    return limits, cfg
+
+
+# ------------------------------------------------------------------------------------- the robot
+def _make_robot(args, config: dict, limits, make_driver=None):
+    from hw.arm import Arm
+
+    if make_driver is not None:
+        driver = make_driver(args)
+    elif args.robot == "sim":
         from sims.physics.driver import SimDriver
 
         driver = SimDriver(args.seed, objects=args.objects, speed=args.speed)
@@ -178,8 +243,9 @@ class Steps:
         self.track = jax.jit(lambda ep, o: episode.track(cfg, ep, o))
         self.learn = jax.jit(episode.learn)
         self.scores = jax.jit(lambda ep: planner.scores(ep.planner))
+        # Aimed from the cloud the segments were last tracked in, as the physics study aims them.
         self.candidates = jax.jit(
-            lambda ep, length, approach: episode.candidates(cfg, ep, length=length, approach=approach)
+            lambda ep, cloud: episode.candidates(cfg, ep, length=LENGTH, approach=APPROACH, cloud=cloud)
         )
         self.select = jax.jit(lambda ep, k, f, informed: episode.select(cfg, ep, k, f, informed))
 
@@ -200,71 +266,144 @@ def _truth(driver, obs, seg, k):
     return g, evaluated & np.asarray(seg.reliable)
 
 
-def run(args: argparse.Namespace) -> dict:
-    """Runs (or resumes) a live session; returns its summary (module docstring)."""
+def _steps_of(records) -> list[dict]:
+    return [r for r in records if r.get("kind") == "step"]
+
+
+def _ours_only(out: Path) -> bool:
+    """``out`` holds nothing but what `miil live` writes (see `OWN_FILES`)."""
+    return all(p.name in OWN_FILES or (p.name.startswith("session") and p.suffix == ".rrd")
+               for p in out.iterdir())  # fmt: skip
+
+
+def _invocation_seconds(records) -> dict[int, float]:
+    """Seconds of every earlier invocation, up to its last logged record."""
+    seconds: dict[int, float] = {}
+    for r in records:
+        wall = r.get("wall") or {}
+        if "invocation" in wall:
+            seconds[wall["invocation"]] = max(seconds.get(wall["invocation"], 0.0), wall["elapsed_s"])
+    return seconds
+
+
+def run(args: argparse.Namespace, make_driver=None) -> dict:
+    """Runs (or resumes) a live session; returns its summary (module docstring).
+
+    ``make_driver(args)``, if given, builds the arm's driver instead of ``--robot`` (a simulator
+    with faults injected, in the tests); the safety envelope and ``hw.Arm`` are the same."""
     from hw.config import load_config
     from robots.interface import RobotError
 
-    if args.actions < 1 or args.segments < 2 or args.speed <= 0 or args.push_speed <= 0:
-        raise ValueError("--actions >= 1, --segments >= 2, --speed > 0 and --push-speed > 0 are required")
+    if not hasattr(args, "reconnect_timeout"):
+        args.reconnect_timeout = 30.0
     config = load_config(args.config) if args.config else {}
+    limits, cfg = check_options(args, config)
     out = Path(args.out)
     log = SessionLog(out / "log.jsonl")
-    records = log.read() if args.resume else []
-    if args.resume and not records:
-        raise ValueError(f"--resume: {log.path} holds no session to continue")
-    if not args.resume and out.exists() and any(out.iterdir()):
-        raise ValueError(
-            f"--out {out} is not empty: pass --resume to continue its session, or another folder"
-        )
+    records = log.read() if out.is_dir() else []
+    if records and not args.resume:
+        raise ValueError(f"--out {out} holds a session: pass --resume to continue it, or another folder")
+    if not records:
+        if out.exists() and not out.is_dir():
+            raise ValueError(f"--out {out} is not a folder")
+        if out.exists() and any(out.iterdir()):
+            if not _ours_only(out):
+                what = "holds no session to continue" if args.resume else "is not empty"
+                raise ValueError(f"--out {out} {what} (files other than a live session's): "
+                                 "pass another folder")  # fmt: skip
+            print(f"miil live: {out} holds no logged step (an earlier run failed before its first "
+                  "step); starting the session afresh there", file=sys.stderr)  # fmt: skip
+            _clear_leftovers(out)
+        elif args.resume:
+            print(f"miil live: --resume: {out} holds no logged step; starting the session afresh",
+                  file=sys.stderr)  # fmt: skip
     names = ("robot", "segments", "policy", "seed", "objects", "push_speed", "success_weighted")
     setting = {n: getattr(args, n) for n in names}
     if records and records[0].get("setting") != setting:
         raise ValueError(
             f"--resume: the options differ from the logged session's {records[0].get('setting')}"
         )
-    episode_options = {"success_weighted": args.success_weighted, **config.get("live", {}).get("episode", {})}
-    unknown = sorted(set(episode_options) - set(episode.EpisodeConfig._fields))
-    if unknown:
-        raise ValueError(f"[live.episode] has unknown keys {unknown}; known: {episode.EpisodeConfig._fields}")
-    cfg = episode.EpisodeConfig(segments=args.segments, **episode_options)
-    robot, driver = _make_robot(args, config)  # checks the options against the envelope first
+    world = next((r["world"] for r in reversed(records) if r.get("world") is not None), None)
+    robot, driver = _make_robot(args, config, limits, make_driver)
+    if world is not None and hasattr(driver, "restore_world"):
+        driver.restore_world(world)  # the simulated world exactly as the last logged step left it
     out.mkdir(parents=True, exist_ok=True)
-    if args.resume:
+    if records:
         log.truncate_to(records)
+    earlier = _invocation_seconds(records)
+    invocation = max(earlier, default=0) + 1
     steps = Steps(cfg)
     key = jax.random.key(args.seed)
-    recorder = None if args.no_rerun else live_pictures.Recorder(out, resumed=len(records))
-    t_session = time.perf_counter()
+    recorder = None if args.no_rerun else live_pictures.Recorder(out, resumed=len(_steps_of(records)))
+    clock = _Clock(invocation)
     previous = signal.signal(signal.SIGINT, _interrupt(robot.cancel))
     try:
         with robot:
-            records = _session(args, robot, driver, steps, cfg, key, log, records, recorder, setting)
+            records = _session(args, robot, driver, steps, cfg, key, log, records, recorder, setting, clock)
     except RobotError as e:
         if recorder:
             recorder.close()
-        done = len(log.read()) - 1
+        logged = log.read()
+        if not logged:
+            raise SystemExit(
+                f"miil live: the robot failed before the first step was logged: {e}; nothing was "
+                f"logged in {out}: run the same command again (with or without --resume) once the "
+                "robot is ready"
+            ) from None
         raise SystemExit(
-            f"miil live: the robot failed: {e}; {log.path} holds {done} complete steps (--resume continues)"
+            f"miil live: the robot failed: {e}; {log.path} holds {len(_steps_of(logged))} complete steps "
+            "(--resume continues)"
         ) from None
     except KeyboardInterrupt:
         if recorder:
             recorder.close()
-        print(f"\nmiil live: interrupted; the arm was stopped and {log.path} holds {len(log.read()) - 1} "
-              "complete steps (--resume continues)", file=sys.stderr)  # fmt: skip
+        logged = log.read()
+        where = (f"{log.path} holds {len(_steps_of(logged))} complete steps (--resume continues)" if logged
+                 else f"nothing was logged in {out} (run the same command again)")  # fmt: skip
+        print(f"\nmiil live: interrupted; the arm was stopped and {where}", file=sys.stderr)
         raise SystemExit(130) from None
     finally:
         signal.signal(signal.SIGINT, previous)
     truth = records[0].get("truth")
-    summary = {"steps": len(records) - 1, "seconds": time.perf_counter() - t_session, "log": str(log.path)}
+    taken = _steps_of(records)
+    seconds = {**earlier, invocation: clock.elapsed()}
+    summary = {
+        "steps": len(taken), "seconds": sum(seconds.values()),
+        "invocations": [seconds[i] for i in sorted(seconds)], "log": str(log.path),
+        "outcomes": {o: sum(r.get("outcome") == o for r in taken) for o in OUTCOMES},
+    }  # fmt: skip
     if truth is not None:
-        errors = [records[0]["error"], *(r["error"] for r in records[1:])]
+        errors = [records[0]["error"], *(r["error"] for r in taken)]
         summary["error"] = errors
         live_pictures.write_curve(out, errors)
     if recorder:
         recorder.close()
     outputs.write_json(out / "summary.json", _jsonable(summary), indent=1)
     return summary
+
+
+def _clear_leftovers(out: Path) -> None:
+    """Removes what a run that logged nothing left in ``out`` (only `OWN_FILES` and recordings)."""
+    import shutil
+
+    for p in out.iterdir():
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        else:
+            p.unlink()
+
+
+class _Clock:
+    """Seconds since this invocation started, stamped on every record (``wall``)."""
+
+    def __init__(self, invocation: int):
+        self.invocation, self.t0 = invocation, time.perf_counter()
+
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.t0
+
+    def stamp(self) -> dict:
+        return {"invocation": self.invocation, "elapsed_s": self.elapsed()}
 
 
 def _interrupt(cancel):
@@ -284,101 +423,234 @@ def _checkpoint(cancel):
         raise KeyboardInterrupt
 
 
-def _session(args, robot, driver, steps, cfg, key, log, records, recorder, setting):
+# How a step's push ended for the planner: its outcome was seen ("observed"), the envelope refused
+# it and nothing moved ("rejected"), it ran but the look afterwards failed ("unknown": observed
+# again before the next push, learnt from never), or the session was interrupted while it ran or
+# while the camera looked ("interrupted": likewise).
+OUTCOMES = ("observed", "rejected", "unknown", "interrupted")
+
+
+def _world_of(driver):
+    """The simulated world's exact state, or None for a real arm."""
+    return driver.world_state() if hasattr(driver, "world_state") else None
+
+
+def _truth_positions(args, driver):
+    return driver.object_positions() if args.robot == "sim" else None
+
+
+def _session(args, robot, driver, steps, cfg, key, log, records, recorder, setting, clock):
     """The steps of a session (module docstring); returns every record of the log."""
-    from robots.interface import PushCommand, PushStatus
+    from robots.interface import PushCommand, PushStatus, RobotError, SafetyViolation
 
     informed = args.policy == "informed"
-    if not records:
+
+    def look(k):
         t0 = time.perf_counter()
         cloud = robot.observe(VIEWS)
         t_observe = time.perf_counter() - t0
-        obs = steps.observe(views_of(cloud), jax.random.fold_in(key, 0))
+        return steps.observe(views_of(cloud), k), t_observe
+
+    def write(record):
+        record["wall"] = clock.stamp()
+        log.append(record)
+        records.append(json.loads(json.dumps(_jsonable(record), allow_nan=False)))
+
+    if not records:
+        obs, t_observe = look(jax.random.fold_in(key, 0))
         ep = steps.begin(obs, jax.random.fold_in(key, 1))
         truth = _truth(driver, obs, ep.segmentation, cfg.segments) if args.robot == "sim" else None
+        aim = None if cfg.aim is None else cfg.aim._asdict()
         begin = {
-            "kind": "begin", "setting": setting, "episode_config": cfg._asdict(),
+            "kind": "begin", "setting": setting, "episode_config": {**cfg._asdict(), "aim": aim},
             "segmentation": _segmentation_record(ep.segmentation), "timings": {"observe_s": t_observe},
             "truth": None if truth is None else {"objects": truth[0], "evaluated": truth[1]},
             "points": int(np.asarray(obs.cloud.valid).sum()),
+            "world": _world_of(driver), "object_positions": _truth_positions(args, driver),
         }  # fmt: skip
         if truth is not None:
             begin["error"] = _error(ep, truth)
-        log.append(begin)
-        records = [json.loads(json.dumps(_jsonable(begin), allow_nan=False))]
+        write(begin)
         if recorder:
             recorder.step(0, obs, ep, None, None, None)
+        stale = None
     else:
         ep = _rebuild(records, steps, cfg, key)
         obs = None
+        stale = "resume"  # observe afresh: nothing between the sessions is credited to a push
     truth = records[0].get("truth")
     truth = None if truth is None else (np.asarray(truth["objects"]), np.asarray(truth["evaluated"], bool))
-    done = len(records) - 1
+    done = len(_steps_of(records))
     refused = np.zeros(cfg.segments, bool)  # pushes the envelope rejected since the last observation
     for step in range(done + 1, args.actions + 1):
         _checkpoint(robot.cancel)
+        if stale is not None:  # a new baseline: tracked, never learnt from
+            try:
+                obs, t_observe = look(jax.random.fold_in(key, 3000 + step))
+            except RobotError as e:
+                if isinstance(e, SafetyViolation) or args.reconnect_timeout <= 0:
+                    raise
+                _wait_for_link(args, robot, driver, write, step, e)
+                obs, t_observe = look(jax.random.fold_in(key, 3000 + step))
+            seg, _ = steps.track(ep, obs)
+            ep = ep._replace(segmentation=seg)
+            write({
+                "kind": "observe", "before_step": step, "why": stale,
+                "segmentation": _segmentation_record(seg), "points": int(np.asarray(obs.cloud.valid).sum()),
+                "timings": {"observe_s": t_observe},
+                "object_positions": _truth_positions(args, driver),
+            })  # fmt: skip
+            print(f"miil live: observed afresh before step {step} ({stale}); nothing learnt from it",
+                  flush=True)  # fmt: skip
+            stale = None
+            refused[:] = False
         timings = {}
         t0 = time.perf_counter()
-        push = steps.candidates(ep, 0.06, 0.05)
+        push = steps.candidates(ep, obs.cloud)
+        reasons = [REJECTIONS[i] for i in np.asarray(push.reason).tolist()]
         feasible = np.asarray(push.feasible) & ~refused
         if not feasible.any():
-            print(
-                "miil live: no feasible push (no reliable segment inside the workspace); stopping",
-                file=sys.stderr,
-            )
+            print(f"miil live: no feasible push ({_rejections(reasons)}, the others refused by the "
+                  "envelope since the last look); stopping", file=sys.stderr)  # fmt: skip
             break
         k_step = jax.random.fold_in(key, 1000 + step)
         scores = np.asarray(steps.scores(ep))
         v = int(steps.select(ep, k_step, jnp.asarray(feasible), informed))
         command = PushCommand(np.asarray(push.contact[v], float), np.asarray(push.direction[v], float),
-                              length=0.06, approach=0.05, speed=args.push_speed)  # fmt: skip
+                              length=LENGTH, approach=APPROACH, speed=args.push_speed)  # fmt: skip
         timings["choose_s"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        report = robot.execute(command)
-        timings["execute_s"] = time.perf_counter() - t0
-        learnt = report.status is not PushStatus.REJECTED  # a rejected push sent nothing: no action
-        refused = np.zeros_like(refused) if learnt else refused | (np.arange(cfg.segments) == v)
-        moved = np.zeros(cfg.segments, bool)
-        if learnt:
-            _checkpoint(robot.cancel)
+        report, look_error, moved = None, "", np.zeros(cfg.segments, bool)
+        print(f"step {step}/{args.actions}: pushing segment {v}", flush=True)
+        try:
             t0 = time.perf_counter()
-            cloud = robot.observe(VIEWS)
-            timings["observe_s"] = time.perf_counter() - t0
-            _checkpoint(robot.cancel)
-            t0 = time.perf_counter()
-            obs = steps.observe(views_of(cloud), jax.random.fold_in(key, 2000 + step))
-            seg, seen = steps.track(ep, obs)
-            moved = np.asarray(seen.moved)
-            ep = jax.block_until_ready(steps.learn(ep, v, jnp.asarray(moved), seg))
-            timings["learn_s"] = time.perf_counter() - t0
-        record = _step_record(step, v, learnt, moved, feasible, scores, command, report, ep, timings)
-        record["points"] = int(np.asarray(obs.cloud.valid).sum()) if learnt else None
+            report = robot.execute(command)
+            timings["execute_s"] = time.perf_counter() - t0
+            ran = report.status is not PushStatus.REJECTED  # a rejected push sent nothing: no action
+            outcome = "observed" if ran else "rejected"
+            if ran:
+                _checkpoint(robot.cancel)
+                t0 = time.perf_counter()
+                try:
+                    new_obs, timings["observe_s"] = look(jax.random.fold_in(key, 2000 + step))
+                except RobotError as e:  # the push ran; what it did is unknown
+                    outcome, look_error = "unknown", f"{type(e).__name__}: {e}"
+                if outcome == "observed":
+                    _checkpoint(robot.cancel)
+                    t0 = time.perf_counter()
+                    obs = new_obs
+                    seg, seen = steps.track(ep, obs)
+                    moved = np.asarray(seen.moved)
+                    ep = jax.block_until_ready(steps.learn(ep, v, jnp.asarray(moved), seg))
+                    timings["learn_s"] = time.perf_counter() - t0
+        except KeyboardInterrupt:
+            robot.stop()
+            record = _step_record(step, v, "interrupted", moved, feasible, scores, command, report, ep,
+                                  timings)  # fmt: skip
+            record.update(reasons=reasons, world=_world_of(driver),
+                          object_positions=_truth_positions(args, driver))  # fmt: skip
+            if truth is not None:
+                record["error"] = _error(ep, truth)
+            write(record)
+            raise
+        rejected_now = np.arange(cfg.segments) == v
+        refused = refused | rejected_now if outcome == "rejected" else np.zeros_like(refused)
+        record = _step_record(step, v, outcome, moved, feasible, scores, command, report, ep, timings)
+        record["reasons"] = reasons
+        record["look_error"] = look_error or None
+        record["points"] = int(np.asarray(obs.cloud.valid).sum()) if outcome == "observed" else None
         if truth is not None:
             record["error"] = _error(ep, truth)
-        log.append(record)
-        records.append(record)
-        if recorder and obs is not None:
-            recorder.step(step, obs, ep, command, report, v)
-        if not args.no_png and obs is not None:
-            live_pictures.write_step_png(
-                Path(args.out) / "steps" / f"step_{step:02d}.png", obs, ep, command, report, v
-            )
+        record["world"] = _world_of(driver)
+        record["object_positions"] = _truth_positions(args, driver)
+        write(record)
+        if outcome == "observed":
+            if recorder:
+                recorder.step(step, obs, ep, command, report, v)
+            if not args.no_png:
+                live_pictures.write_step_png(
+                    Path(args.out) / "steps" / f"step_{step:02d}.png", obs, ep, command, report, v
+                )
         err = f", error {record['error']:.4f}" if "error" in record else ""
-        print(f"step {step}/{args.actions}: pushed {v} ({report.status.value}), {int(moved.sum())} segments "
-              f"moved{err}, {sum(timings.values()):.1f} s", flush=True)  # fmt: skip
+        status = report.status.value + (f": {report.reason}" if report.reason else "")
+        if outcome == "unknown":
+            stale = "unknown outcome"
+            status += f"; the look afterwards failed ({look_error}): outcome unknown, observed again first"
+        print(f"step {step}/{args.actions}: pushed {v} ({status}), {int(moved.sum())} segments "
+              f"moved{err}, {sum(timings.values()):.1f} s; {_rejections(reasons)}", flush=True)  # fmt: skip
         if report.status is PushStatus.PROTECTIVE_STOP:
             print("miil live: the arm is in a protective stop; recover it, then --resume", file=sys.stderr)
             break
     return records
 
 
-def _step_record(step, v, learnt, moved, feasible, scores, command, report, ep, timings) -> dict:
+def _rejections(reasons) -> str:
+    """The candidates in words: how many were feasible, and why the others were rejected."""
+    counts = {n: reasons.count(n) for n in REJECTIONS}
+    why = ", ".join(f"{c} {n}" for n, c in counts.items() if c and n != "ok")
+    return f"{counts['ok']} of {len(reasons)} pushes feasible" + (f" (rejected: {why})" if why else "")
+
+
+def _report_record(report) -> dict | None:
+    if report is None:  # interrupted before the arm answered
+        return None
+    return {
+        "status": report.status.value,
+        "reason": report.reason,
+        "peak_force": report.peak_force,
+        "duration_s": report.duration,
+        "trajectory": report.trajectory[::10],
+        "forces": report.forces[::10],
+    }
+
+
+def _wait_for_link(args, robot, driver, write, step, error) -> None:
+    """Waits at most ``--reconnect-timeout`` s for the arm to answer again: every attempt rebuilds
+    the client (``driver.reconnect()``, where the driver has one: a new roslibpy client, topics
+    and services registered again) and checks the arm's state (connected, a fresh joint state, no
+    protective stop); attempts back off from 0.5 s to 8 s. Logs a ``link`` record either way and
+    raises ``NotConnected`` if the arm did not come back."""
+    from robots.interface import NotConnected, RobotError
+
+    print(f"miil live: the arm does not answer ({type(error).__name__}: {error}); waiting up to "
+          f"{args.reconnect_timeout:g} s for the link", file=sys.stderr, flush=True)  # fmt: skip
+    t0, delay, attempts, last = time.monotonic(), 0.5, 0, str(error)
+    lost = f"{type(error).__name__}: {error}"
+    while True:
+        _checkpoint(robot.cancel)
+        attempts += 1
+        try:
+            if hasattr(driver, "reconnect"):
+                driver.reconnect()
+            state = robot.state()
+            if state.ok:
+                waited = time.monotonic() - t0
+                write({"kind": "link", "before_step": step, "lost": lost, "ok": True, "attempts": attempts,
+                       "waited_s": waited})  # fmt: skip
+                print(f"miil live: the link is back after {waited:.1f} s ({attempts} attempts)",
+                      file=sys.stderr)  # fmt: skip
+                return
+            last = "protective stop" if state.protective_stop else "no fresh joint state"
+        except RobotError as e:
+            last = f"{type(e).__name__}: {e}"
+        if time.monotonic() - t0 + delay > args.reconnect_timeout:
+            write({"kind": "link", "before_step": step, "lost": lost, "ok": False, "attempts": attempts,
+                   "waited_s": time.monotonic() - t0, "last": last})  # fmt: skip
+            raise NotConnected(
+                f"the arm did not come back within --reconnect-timeout {args.reconnect_timeout:g} s "
+                f"({attempts} attempts; last: {last})"
+            )
+        time.sleep(delay)
+        delay = min(2 * delay, 8.0)
+
+
+def _step_record(step, v, outcome, moved, feasible, scores, command, report, ep, timings) -> dict:
     """One line of ``log.jsonl`` after a push (the joints and forces of the push at every 10th reading)."""
     return {
         "kind": "step",
         "step": step,
         "pushed": v,
-        "learnt": learnt,
+        "outcome": outcome,
+        "learnt": outcome == "observed",
         "moved": moved,
         "feasible": feasible,
         "scores": scores,
@@ -389,14 +661,7 @@ def _step_record(step, v, learnt, moved, feasible, scores, command, report, ep, 
             "approach": command.approach,
             "speed": command.speed,
         },
-        "report": {
-            "status": report.status.value,
-            "reason": report.reason,
-            "peak_force": report.peak_force,
-            "duration_s": report.duration,
-            "trajectory": report.trajectory[::10],
-            "forces": report.forces[::10],
-        },
+        "report": _report_record(report),
         "segmentation": _segmentation_record(ep.segmentation),
         "params": {"theta": ep.planner.params.theta, "pi": ep.planner.params.pi},
         "counts_digest": _counts_digest(ep.planner.counts),
@@ -411,13 +676,17 @@ def _error(ep, truth) -> float:
 
 
 def _rebuild(records, steps, cfg, key):
-    """The episode after the last logged step: its segmentation, and counts replayed from the pushes."""
+    """The episode after the last logged record: counts replayed from the pushes learnt from (and
+    checked against the logged digests), the segmentation of the last step or fresh observation."""
     like = planner.init(cfg.segments)
     seg0 = records[0]["segmentation"]
     template = Segmentation(*(jnp.asarray(np.asarray(seg0[n])) for n in Segmentation._fields))
     ep = episode.Episode(template, like)
     for r in records[1:]:
-        if not r["learnt"]:
+        if r["kind"] == "observe":
+            ep = ep._replace(segmentation=_segmentation_from(r["segmentation"], template))
+            continue
+        if r["kind"] != "step" or not r["learnt"]:  # a link record, or a push not learnt from
             continue
         seg = _segmentation_from(r["segmentation"], template)
         ep = steps.learn(ep, r["pushed"], jnp.asarray(np.asarray(r["moved"], bool)), seg)

@@ -7,11 +7,14 @@ tests (the kinematics compile once).
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -24,10 +27,120 @@ from hw import safety  # noqa: E402
 from hw.arm import Arm  # noqa: E402
 from robots.interface import Driver, PushCommand, PushStatus, Robot, SafetyViolation, StaleData  # noqa: E402
 from sims.physics.driver import SimDriver  # noqa: E402
+from studies import live  # noqa: E402
 
 pytestmark = pytest.mark.usefixtures("mjx_rank_promotion")
 SPEED = 8.0
 ROOT = Path(__file__).resolve().parent.parent
+
+
+def _live(out, *extra, timeout=600, rerun=False):
+    cmd = [sys.executable, "-m", "studies.cli", "live", "--robot", "sim", "--speed", str(SPEED),
+           "--out", str(out), *([] if rerun else ["--no-rerun"]), *extra]  # fmt: skip
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env, cwd=ROOT)
+
+
+def _records(out):
+    return [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+
+
+def _args(out, *extra):
+    """``miil live``'s options as its parser reads them."""
+    parser = argparse.ArgumentParser()
+    live.add_arguments(parser)
+    return parser.parse_args(
+        ["--robot", "sim", "--speed", str(SPEED), "--out", str(out), "--no-rerun", *extra]
+    )
+
+
+AIMED = {"friction cone", "start blocked", "neighbour"}  # the reasons only an aimed push has
+
+
+def test_resume_continues_in_the_world_the_last_step_left_with_aimed_pushes(tmp_path):
+    """Item 1 and 9 of issue 20: ``--resume`` restores the simulated world's exact state of the last
+    logged step (the objects do not jump back to the seed's start), observes afresh without
+    learning, and every push is aimed from the cloud like the study's, the reasons on the console
+    and in the log; summary.json's seconds add up all invocations."""
+    out = tmp_path / "live"
+    first = _live(out, "--actions", "1", "--no-png")
+    assert first.returncode == 0, first.stderr[-3000:]
+    assert "Failed to import" not in first.stdout  # MJX's note about mujoco_warp (issue 20 item 8)
+    feasible = r"step 1/1: .* \d+ of 30 pushes feasible \(rejected: .*(friction cone|neighbour)"
+    assert re.search(feasible, first.stdout), first.stdout
+    records = _records(out)
+    assert records[0]["episode_config"]["aim"] == json.loads(json.dumps(live.Aim()._asdict()))  # the study's
+    step1 = records[1]
+    assert len(step1["reasons"]) == 30 and step1["reasons"][step1["pushed"]] == "ok"
+    assert AIMED & set(step1["reasons"])  # rejections that only aimed pushes make
+    start, after1 = np.array(records[0]["object_positions"]), np.array(step1["object_positions"])
+    assert np.linalg.norm(after1 - start, axis=1).max() > 0.01  # step 1 moved an object
+    resumed = _live(out, "--actions", "2", "--resume", "--no-png")
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert "observed afresh before step 2 (resume)" in resumed.stdout and "step 2/2" in resumed.stdout
+    records = _records(out)
+    assert [r["kind"] for r in records] == ["begin", "step", "observe", "step"]
+    seen = np.array(records[2]["object_positions"])
+    np.testing.assert_allclose(seen, after1, atol=1e-3)  # the world as step 1 left it, not the start
+    assert not records[2].get("learnt")  # a baseline: nothing credited to a push
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["steps"] == 2 and len(summary["invocations"]) == 2
+    assert summary["seconds"] == pytest.approx(sum(summary["invocations"]))
+    assert summary["invocations"][0] == pytest.approx(records[1]["wall"]["elapsed_s"])
+
+
+def test_a_push_whose_look_fails_is_logged_unknown_and_observed_again(tmp_path, capsys):
+    """Item 2 of issue 20: the camera drops the first frame after push 1; the push is logged (it
+    ran), its outcome unknown and not learnt from; the scene is observed afresh before push 2."""
+    drivers = []
+
+    def make_driver(args):
+        driver = SimDriver(args.seed, objects=args.objects, speed=args.speed)
+        driver.inject("drop_frames", skip=len(live.VIEWS), frames=1)  # the look after push 1 fails
+        drivers.append(driver)
+        return driver
+
+    out = tmp_path / "live"
+    summary = live.run(_args(out, "--actions", "2", "--no-png"), make_driver=make_driver)
+    records = _records(out)
+    assert [r["kind"] for r in records] == ["begin", "step", "observe", "step"]
+    step1, look, step2 = records[1:]
+    assert step1["outcome"] == "unknown" and not step1["learnt"] and step1["report"]["status"] == "done"
+    assert "StaleData" in step1["look_error"] and not any(step1["moved"])
+    assert look["why"] == "unknown outcome" and look["before_step"] == 2
+    assert step2["outcome"] == "observed" and step2["learnt"]
+    assert summary["outcomes"] == {"observed": 1, "rejected": 0, "unknown": 1, "interrupted": 0}
+    assert step2["counts_digest"] != step1["counts_digest"]  # learnt from step 2 only
+    printed = capsys.readouterr().out
+    assert "outcome unknown, observed again first" in printed
+
+
+@pytest.mark.parametrize(
+    ("option", "value", "words"),
+    [
+        ("--push-speed", "nan", "--push-speed must be a finite"),
+        ("--push-speed", "0.5", "max_cartesian_speed"),
+        ("--speed", "inf", "--speed must be a finite"),
+        ("--actions", "0", "--actions must be >= 1"),
+        ("--objects", "0", "--objects must be >= 1"),
+        ("--reconnect-timeout", "nan", "--reconnect-timeout"),
+    ],
+)
+def test_every_live_option_is_checked_before_anything_starts(tmp_path, option, value, words):
+    with pytest.raises(ValueError, match=re.escape(words)):
+        live.check_options(_args(tmp_path / "x", option, value), {})
+    with pytest.raises(ValueError, match="ws://"):
+        live.check_options(_args(tmp_path, "--robot", "ros", "--url", "http://127.0.0.1:9090"), {})
+    with pytest.raises(ValueError, match="unknown keys"):
+        live.check_options(_args(tmp_path), {"live": {"episode": {"aim": {"reach2": 1.0}}}})
+
+
+def test_miil_live_refuses_a_nan_push_speed_before_anything_starts(tmp_path):
+    out = tmp_path / "live"
+    run = _live(out, "--push-speed", "nan", timeout=120)
+    assert run.returncode == 2 and "--push-speed must be a finite number" in run.stderr, run.stderr[-2000:]
+    assert not out.exists()  # nothing was made
+    assert "Failed to import" not in run.stdout
 
 
 @pytest.fixture(scope="module")
@@ -161,15 +274,45 @@ def test_observe_returns_base_frame_clouds_of_the_table(arm):
         arm.observe([(3.0, 0.0, 0.5)])  # out of reach
 
 
-def _live(out, *extra, timeout=600, rerun=False):
-    cmd = [sys.executable, "-m", "studies.cli", "live", "--robot", "sim", "--speed", str(SPEED),
-           "--segments", "12", "--out", str(out), *([] if rerun else ["--no-rerun"]), *extra]  # fmt: skip
-    env = dict(os.environ, JAX_PLATFORMS="cpu")
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env, cwd=ROOT)
+def test_the_force_trace_is_on_the_joint_states_clock(arm):
+    """Issue 20 item 8: ``PushReport.forces`` has one filtered force per joint reading (``times``),
+    zero until the force is tared above the push start, so a plot of forces against ``times`` (the
+    Rerun trace) is not early."""
+    push = _object_push(arm, 3)
+    tare_at = float(arm.kinematics.plan_push(push, arm.driver.joint_state()[0]).tare_at)
+    report = arm.execute(push)
+    assert report.status in (PushStatus.DONE, PushStatus.FORCE_STOP), report.reason
+    assert report.forces.shape == report.times.shape == (report.trajectory.shape[0],)
+    loaded = report.times[report.forces > 0]
+    assert loaded.size and loaded.min() >= tare_at - 0.05  # nothing before the tare
+    assert report.forces.max() == pytest.approx(report.peak_force, rel=0.2)
 
 
-def _records(out):
-    return [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+def test_move_to_needs_seven_finite_joint_angles(arm):
+    with pytest.raises(ValueError, match="7 finite joint angles"):
+        arm.move_to(np.zeros(6))
+    with pytest.raises(ValueError, match="non-finite"):
+        arm.move_to(np.array([0.0, np.nan, 0, 0, 0, 0, 0]))
+
+
+def test_the_simulated_world_is_saved_and_restored_exactly(arm):
+    """``SimDriver.world_state`` / ``restore_world``: a new driver of the seed, restored, is the
+    world the first one left (objects moved by a push, the arm where it held)."""
+    report = arm.execute(_object_push(arm, 3))
+    assert report.status in (PushStatus.DONE, PushStatus.FORCE_STOP), report.reason
+    saved = json.loads(json.dumps(arm.driver.world_state()))  # as the log keeps it
+    positions, joints = arm.driver.object_positions(), arm.driver.joint_state()[0]
+    fresh = SimDriver(seed=0, speed=SPEED)
+    assert np.abs(fresh.object_positions() - positions).max() > 0.01  # the seed's start differs
+    fresh.restore_world(saved)
+    np.testing.assert_allclose(fresh.object_positions(), positions, atol=1e-5)  # read while it ran on
+    again = SimDriver(seed=0, speed=SPEED)
+    again.restore_world(saved)
+    np.testing.assert_array_equal(again.object_positions(), fresh.object_positions())  # exactly
+    np.testing.assert_allclose(fresh.joint_state()[0], joints, atol=1e-3)
+    assert fresh.joint_state()[1] == pytest.approx(saved["mujoco"][0])  # the clock goes on
+    with pytest.raises(ValueError, match="not of this scene"):
+        SimDriver(seed=0, objects=3, speed=SPEED).restore_world(saved)
 
 
 def test_miil_live_ctrl_c_during_a_push_then_resume(tmp_path):
@@ -177,36 +320,44 @@ def test_miil_live_ctrl_c_during_a_push_then_resume(tmp_path):
     leaves a complete log; the same command again is refused (never overwrites a session);
     ``--resume`` continues and finishes with the curve, the PNGs and a Rerun recording."""
     out = tmp_path / "live"
-    cmd = [sys.executable, "-m", "studies.cli", "live", "--robot", "sim", "--speed", "1", "--segments", "12",
+    cmd = [sys.executable, "-m", "studies.cli", "live", "--robot", "sim", "--speed", "1",
            "--actions", "2", "--out", str(out), "--no-png"]  # fmt: skip
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
                             env=dict(os.environ, JAX_PLATFORMS="cpu"))  # fmt: skip
+    lines = []
+    reader = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)
+    reader.start()
     try:
         deadline = time.monotonic() + 300
-        while not (out / "log.jsonl").exists() or not (out / "log.jsonl").read_text().strip():
+        while not any("step 1/2: pushing segment" in line for line in lines):
             assert proc.poll() is None, proc.stderr.read()[-3000:]
             assert time.monotonic() < deadline
-            time.sleep(0.2)
-        time.sleep(3.0)  # the first push is under way (real time)
+            time.sleep(0.1)
+        time.sleep(1.0)  # the first push is under way (real time: the transfer alone takes seconds)
         proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=60)
+        proc.wait(timeout=60)
+        err = proc.stderr.read()
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+        reader.join(timeout=10)
+        proc.stdout.close()
+        proc.stderr.close()
     assert proc.returncode == 130, err[-3000:]
     assert "arm was stopped" in err
     records = _records(out)  # every line is complete JSON
-    assert [r["kind"] for r in records] == ["begin"]
+    assert [r["kind"] for r in records] == ["begin", "step"]  # the push that ran is logged
+    assert records[1]["outcome"] == "interrupted" and not records[1]["learnt"]
     assert (out / "session.rrd").read_bytes()[:4] == b"RRF2"  # a Rerun recording
     again = _live(out, "--actions", "2")
-    assert again.returncode == 2 and "not empty" in again.stderr  # never overwrites a session
+    assert again.returncode == 2 and "holds a session" in again.stderr  # never overwrites a session
     resumed = _live(out, "--actions", "2", "--resume")
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert "step 2/2" in resumed.stdout
     records = _records(out)
-    assert [r["kind"] for r in records] == ["begin", "step", "step"]
-    assert [r["step"] for r in records[1:]] == [1, 2]
+    assert [r["kind"] for r in records] == ["begin", "step", "observe", "step"]
+    assert [r["step"] for r in records if r["kind"] == "step"] == [1, 2]  # every push exactly once
     summary = json.loads((out / "summary.json").read_text())
     assert len(summary["error"]) == 3 and all(0 <= e <= 1 for e in summary["error"])
     assert (out / "curves.csv").exists() and (out / "steps" / "step_02.png").exists()

@@ -618,3 +618,140 @@ def test_out_of_schema_messages_from_the_server_are_dropped_and_counted(bridge, 
     assert not ros.connected  # a stale joint stream reads as no link (the Arm then ends a push comms_lost)
     arm.garbled = False
     wait_until(lambda: ros.connected and ros.now() - ros.joint_state()[1] < 0.2, 3.0, "fresh states again")
+
+
+# --------------------------------------------------------------------------- issue 20: the robot's side
+
+
+def test_clients_cannot_publish_on_the_bridges_own_topics(bridge, client, raw):
+    """Issue 20 item 7: advertising or publishing on an output topic (/joint_states,
+    /robot/protective_stop, ...) gets an error status, and no subscriber sees the spoofed message."""
+    arm = FakeArm()
+    h = bridge(arm)
+    ros = client(h.port)
+    ws = raw(h.port)
+    for topic, type_ in ((CFG.joint_states_topic, CFG.joint_states_type),
+                         (CFG.protective_stop_topic, CFG.protective_stop_type)):  # fmt: skip
+        ws.send(json.dumps({"op": "advertise", "id": "a", "topic": topic, "type": type_}))
+        msg = recv_until(ws, lambda m: m.get("op") == "status" and m.get("id") == "a")
+        assert msg["level"] == "error" and "the bridge publishes it" in msg["msg"]
+    spoof = {"header": {"stamp": {"secs": 0, "nsecs": 0}, "frame_id": ""}, "name": list(CFG.joint_names),
+             "position": [9.0] * 7, "velocity": [], "effort": []}  # fmt: skip
+    ws.send(json.dumps({"op": "publish", "id": "p", "topic": CFG.joint_states_topic, "msg": spoof}))
+    msg = recv_until(ws, lambda m: m.get("op") == "status" and m.get("id") == "p")
+    assert msg["level"] == "error" and "clients may not" in msg["msg"]
+    stop = {"op": "publish", "id": "s", "topic": CFG.protective_stop_topic, "msg": {"data": True}}
+    ws.send(json.dumps(stop))
+    recv_until(ws, lambda m: m.get("op") == "status" and m.get("id") == "s")
+    for _ in range(20):  # what the real client reads is the arm's, never the spoof
+        q, _ = ros.joint_state()
+        assert np.all(np.abs(q) < 2.0) and not ros.protective_stop()
+        time.sleep(0.02)
+
+
+@pytest.fixture(scope="module")
+def sim_bridge(mjx_rank_promotion):
+    """The simulated PA-10 (its controller stepping in a thread) behind a real bridge, 8x real time."""
+    pytest.importorskip("mujoco")
+    from sims.physics.driver import SimDriver
+
+    driver = SimDriver(seed=0, speed=8.0)
+    driver.connect()
+    config = RosConfig(connect_timeout=5.0, service_timeout=2.0, command_watchdog=1.0)
+    handle = hb.serve(driver, HOST, 0, config)
+    try:
+        yield driver, handle, config
+    finally:
+        handle.stop()
+        driver.close()
+
+
+COMMANDER = """
+import sys, time
+import numpy as np
+from hw.ros import RosDriver
+ros = RosDriver(sys.argv[1], config={"command_watchdog": 1.0})
+ros.connect()
+q, _ = ros.joint_state()
+target = q.copy()
+target[0] += 0.5
+ros.send_trajectory(np.stack([q, target]), np.array([0.0, 60.0]))  # 60 simulated s: slow
+print("sent", flush=True)
+time.sleep(600)
+"""
+
+
+def _moving(ros, seconds=0.5) -> float:
+    q0, _ = ros.joint_state()
+    time.sleep(seconds)
+    q1, _ = ros.joint_state()
+    return float(np.abs(q1 - q0).max())
+
+
+@pytest.mark.parametrize("how", ["SIGSTOP", "SIGKILL"])
+def test_the_arm_stops_when_its_commander_goes_silent_or_away(sim_bridge, client, how):
+    """Issue 20 item 6: a client that sent a trajectory and then freezes (SIGSTOP: no pong within
+    ``command_watchdog``) or dies (SIGKILL: the connection closes) stops the arm mid-trajectory."""
+    import signal
+    import subprocess
+    import sys
+
+    driver, h, config = sim_bridge
+    ros = client(h.port, config)
+    proc = subprocess.Popen([sys.executable, "-c", COMMANDER, h.url], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        assert proc.stdout.readline().strip() == "sent", proc.stderr.read()
+        wait_until(lambda: _moving(ros, 0.2) > 1e-3, 5.0, "the arm to follow the trajectory")
+        proc.send_signal(getattr(signal, how))
+        time.sleep(config.command_watchdog + 1.0)
+        assert _moving(ros, 1.0) < 1e-3  # held, 6 s before the trajectory's end
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait(timeout=30)
+        proc.stdout.close()
+        proc.stderr.close()
+
+
+def test_the_controller_refuses_out_of_limit_trajectories_with_the_reason(sim_bridge, client):
+    """Issue 20 item 6: a 1.5 rad step of joint1 in 1 s (limit 1 rad/s) and a target beyond joint2's
+    range are refused by the simulated controller; the reason comes back as an error status."""
+    driver, h, config = sim_bridge
+    ros = client(h.port, config)
+    q, _ = ros.joint_state()
+    fast, far = q.copy(), q.copy()
+    fast[0] += 1.5
+    far[1] = 3.0
+    for target, words in ((fast, "over its speed limit 1.0 rad/s"), (far, "joint2 at waypoint 1")):
+        ros.statuses.clear()
+        ros.send_trajectory(np.stack([q, target]), np.array([0.0, 1.0] if target is fast else [0.0, 30.0]))
+        wait_until(lambda: any(s.get("level") == "error" for s in ros.statuses), 3.0, "the refusal")
+        status = next(s for s in ros.statuses if s.get("level") == "error")
+        assert "the controller refused the trajectory" in status["msg"] and words in status["msg"]
+        assert _moving(ros, 0.3) < 1e-3 and not ros.protective_stop()  # nothing moved
+
+
+def test_recover_clears_a_joint_limit_stop_or_refuses_saying_why(sim_bridge, client):
+    """Issue 20 item 5: a joint-limit protective stop is cleared by /robot/recover, which moves the
+    joint back inside its range (the stop does not come back); with a force still over the
+    protective limit, recover refuses and says why."""
+    driver, h, config = sim_bridge
+    ros = client(h.port, config)
+    driver.inject("at_limit")  # joint1 turned against its upper hard stop
+    wait_until(ros.protective_stop, 3.0, "the joint-limit stop")
+    ros.recover()
+    time.sleep(1.5)  # the back-off (0.5 simulated s or more) is over
+    assert not ros.protective_stop() and not driver.protective_stop()
+    q, _ = ros.joint_state()
+    assert q[0] <= driver.index.upper[0] - 0.01  # back inside
+    driver.inject("force_spike", duration=1000.0, force=400.0)  # something presses on the arm
+    wait_until(ros.protective_stop, 3.0, "the force stop")
+    with pytest.raises(RobotError, match="cannot recover: the force is"):
+        ros.recover()
+    assert ros.protective_stop()
+    driver.inject("force_spike", duration=0.0)  # freed
+    time.sleep(0.3)
+    ros.recover()
+    time.sleep(0.5)
+    assert not ros.protective_stop()

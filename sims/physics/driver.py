@@ -18,6 +18,8 @@ a protective stop): a simulator's fault injection, not a mock of anything.
 from __future__ import annotations
 
 import collections
+import contextlib
+import io
 import threading
 import time
 
@@ -25,13 +27,23 @@ import jax
 import mujoco
 import numpy as np
 
-from robots import description, kinematics
-from robots.interface import StaleData
-from sims.physics import camera, env, native, scene
+with contextlib.redirect_stdout(io.StringIO()):  # MJX prints "Failed to import mujoco_warp" (an optional
+    from mujoco import mjx  # noqa: F401  GPU backend this CPU simulator never uses) on stdout at import
+
+from robots import description, kinematics  # noqa: E402
+from robots.interface import SafetyViolation, StaleData  # noqa: E402
+from sims.physics import camera, env, native, scene  # noqa: E402
 
 __all__ = ["SimDriver"]
 
-FAULTS = ("stale_state", "stale_camera", "force_spike", "protective_stop", "ignore_commands")
+FAULTS = (
+    "stale_state", "stale_camera", "force_spike", "protective_stop", "ignore_commands", "drop_frames",
+    "at_limit",
+)  # fmt: skip
+LIMIT_TRIP = 1e-3  # rad: a joint this close to its hard stop trips the protective stop
+LIMIT_MARGIN = 5e-3  # rad: a trajectory's waypoints must stay this far inside the joint ranges
+START_TOLERANCE = 0.05  # rad: a trajectory starting now must start this close to where the arm is
+RECOVER_INSIDE = 0.02  # rad: recover() moves a joint at its limit this far back inside
 
 
 class SimDriver:
@@ -75,6 +87,8 @@ class SimDriver:
         self._trajectory = None  # (joints (T, 7), times (T,) in sim time)
         self._hold = self.data.qpos[self.index.qpos].copy()
         self._protective = False
+        self._backing_off = None  # (7,) where recover() moves joints at a limit back to
+        self._force_now = np.zeros(3)
         self._faults: dict[str, tuple] = {}
         self._state_period = 1.0 / state_rate
         self._stamp = 0.0
@@ -127,12 +141,58 @@ class SimDriver:
         with self._lock:
             return self._protective
 
+    def check_trajectory(self, joints, times, start=None) -> str:
+        """Why the controller refuses a trajectory ("" if it accepts it), as a real one does:
+        shapes and finite values, times >= 0 and non-decreasing, every waypoint at least
+        ``LIMIT_MARGIN`` inside the joint ranges, every joint within its speed limit between
+        waypoints (``description.SPEED_LIMITS``) and from ``start`` (the joints now) to the first
+        one (a first waypoint at time 0 must be within ``START_TOLERANCE`` of ``start``)."""
+        joints, times = np.asarray(joints, float), np.asarray(times, float)
+        n = description.NUM_JOINTS
+        if joints.ndim != 2 or joints.shape[1] != n or times.shape != (joints.shape[0],) or not len(times):
+            return f"a trajectory needs joints (T, {n}) and times (T,); got {joints.shape} and {times.shape}"
+        if not (np.all(np.isfinite(joints)) and np.all(np.isfinite(times))):
+            return "non-finite joints or times"
+        if times[0] < 0 or np.any(np.diff(times) < 0):
+            return "times must be >= 0 and non-decreasing"
+        lower, upper = self.index.lower + LIMIT_MARGIN, self.index.upper - LIMIT_MARGIN
+        out = (joints < lower) | (joints > upper)
+        if out.any():
+            t, j = np.argwhere(out)[0]
+            return (f"joint{j + 1} at waypoint {t}: {joints[t, j]:.4f} rad outside its range "
+                    f"[{lower[j]:.4f}, {upper[j]:.4f}]")  # fmt: skip
+        path, stamps = joints, times
+        if start is not None:
+            gap = np.abs(joints[0] - start)
+            if times[0] <= 0 and gap.max() > START_TOLERANCE:
+                j = int(gap.argmax())
+                return (f"the first waypoint is {gap[j]:.4f} rad from joint{j + 1}'s position at time 0 "
+                        f"(tolerance {START_TOLERANCE} rad)")  # fmt: skip
+            if times[0] > 0:
+                path, stamps = np.concatenate([start[None], joints]), np.concatenate([[0.0], times])
+        step, dt = np.abs(np.diff(path, axis=0)), np.diff(stamps)[:, None]
+        moving = step > 1e-9
+        speed = np.where(moving, step / np.where(dt > 0, dt, 1.0), 0.0)
+        speed = np.where(moving & (dt <= 0), np.inf, speed)
+        over = speed > description.SPEED_LIMITS * (1 + 1e-6)
+        if over.any():
+            t, j = np.argwhere(over)[0]
+            return (f"joint{j + 1} at {speed[t, j]:.3f} rad/s between waypoints {t} and {t + 1}: over its "
+                    f"speed limit {description.SPEED_LIMITS[j]} rad/s")  # fmt: skip
+        return ""
+
     def send_trajectory(self, joints, times) -> None:
+        """Follows the trajectory from now on; raises ``SafetyViolation`` with the reason when the
+        controller refuses it (:meth:`check_trajectory`), and ignores it in a protective stop."""
         joints, times = np.asarray(joints, float), np.asarray(times, float)
         with self._lock:
             ignore = self._faults.get("ignore_commands")
             if self._protective or (ignore is not None and ignore[0] <= self.data.time <= ignore[1]):
                 return  # a real arm ignores motion commands in a protective stop
+            why = self.check_trajectory(joints, times, start=self.data.qpos[self.index.qpos])
+            if why:
+                self.faults_seen.append(f"trajectory refused: {why}")
+                raise SafetyViolation(f"the controller refused the trajectory: {why}")
             self._trajectory = (joints, times + self.data.time)
 
     def stop(self) -> None:
@@ -141,15 +201,47 @@ class SimDriver:
             self._hold = self.data.qpos[self.index.qpos].copy()
 
     def recover(self) -> None:
+        """Clears a protective stop. A joint at (or past) its limit is first moved back
+        ``RECOVER_INSIDE`` inside its range, slowly, with the limit stop suspended for that joint
+        while it moves inwards; a force still over ``protective_force`` refuses the recovery
+        (``SafetyViolation``, saying why) and the stop stays."""
         with self._lock:
+            force = float(np.linalg.norm(self._force_now))
+            if force > self.protective_force:
+                raise SafetyViolation(
+                    f"cannot recover: the force is {force:.1f} N, over the protective limit "
+                    f"{self.protective_force} N; free the arm first"
+                )
+            q = self.data.qpos[self.index.qpos].copy()
+            lower, upper = self.index.lower + RECOVER_INSIDE, self.index.upper - RECOVER_INSIDE
+            inside = np.clip(q, lower, upper)
             self._protective = False
-            self._trajectory = None
-            self._hold = self.data.qpos[self.index.qpos].copy()
             self._faults.pop("protective_stop", None)
+            self._faults.pop("at_limit", None)
+            if np.array_equal(inside, q):
+                self._trajectory, self._hold, self._backing_off = None, q, None
+                return
+            seconds = max(0.5, float(np.max(np.abs(inside - q) / (0.2 * description.SPEED_LIMITS))))
+            t = float(self.data.time)
+            self._trajectory = (np.stack([q, inside]), np.array([t, t + seconds]))
+            self._hold = inside
+            self._backing_off = inside  # the limit check spares joints moving back inside
+            self.faults_seen.append(f"recover: joints moved back inside their ranges over {seconds:.2f} s")
 
     def cloud(self, after: float, timeout: float = 2.0):
         """Ray casts one frame from the wrist camera once the simulated clock has passed ``after``."""
         deadline = time.monotonic() + timeout
+        drop = self._faults.get("drop_frames")
+        if drop is not None:
+            skip, frames = drop
+            if skip > 0:
+                self._faults["drop_frames"] = (skip - 1, frames)
+            else:
+                if frames <= 1:
+                    self._faults.pop("drop_frames")
+                else:
+                    self._faults["drop_frames"] = (0, frames - 1)
+                raise StaleData(f"no camera frame after t = {after:.3f} s (the camera dropped it)")
         camera_fault = self._faults.get("stale_camera")
         if camera_fault is not None and camera_fault[0] <= self.now() <= camera_fault[1]:
             time.sleep(timeout)  # the camera delivers nothing new
@@ -168,15 +260,81 @@ class SimDriver:
         self.frame_objects = [*self.frame_objects[-15:], np.asarray(image.object)]
         return np.asarray(image.points), np.asarray(image.colors), np.asarray(image.valid), stamp
 
+    # -- the world's state (resume) -----------------------------------------------------------
+    def world_state(self) -> dict:
+        """The simulated world now, exactly: MuJoCo's full float64 integration state
+        (``mj_getState``: time, positions, velocities, controls, warm start) and the controller's
+        own state (where it holds the arm, its protective stop, the force tare, the camera's frame
+        count). Plain JSON values; :meth:`restore_world` sets a driver of the same seed and
+        objects back to it, so a resumed session continues in the world it left."""
+        with self._lock:
+            return {
+                "mujoco": self._world.state()[0].tolist(),
+                "hold": self._hold.tolist(),
+                "protective": bool(self._protective),
+                "tare": self._tare.tolist(),
+                "frames": int(self._frames),
+                "objects": int(self.info.num_objects),
+            }
+
+    def restore_world(self, saved: dict) -> None:
+        """Sets the world to ``saved`` (from :meth:`world_state`); any trajectory is dropped and the
+        arm holds where the saved controller held it. Raises ``ValueError`` for a state of another
+        scene (its size or object count differ)."""
+        states = np.asarray(saved["mujoco"], float)
+        size = mujoco.mj_stateSize(self.model, native.STATE)
+        if states.shape != (size,) or saved.get("objects") != self.info.num_objects:
+            raise ValueError(
+                f"saved world state is not of this scene ({states.shape[0]} values, "
+                f"{saved.get('objects')} objects; this one has {size} values, {self.info.num_objects})"
+            )
+        if not np.all(np.isfinite(states)):
+            raise ValueError("saved world state has non-finite values")
+        with self._lock:
+            self._world.restore(states[None], np.zeros(1, bool))
+            d = self.data
+            self._hold = np.asarray(saved["hold"], float).copy()
+            self._protective = bool(saved["protective"])
+            self._tare = np.asarray(saved["tare"], float).copy()
+            self._frames = int(saved["frames"])
+            self._trajectory = None
+            self._good = (d.qpos.copy(), d.qvel.copy(), float(d.time))
+            self._stamp = float(d.time)
+            self._joints = d.qpos[self.index.qpos].copy()
+            self._wrench = np.zeros(6)
+            self._history.clear()
+            self.frame_objects = []
+            if self._wall0 is not None:  # running: pace from the restored clock on
+                self._wall0 = time.monotonic() - d.time / self.speed
+
     # -- faults and truth --------------------------------------------------------------------
-    def inject(self, fault: str, duration: float = 0.0, force: float = 0.0, after: float = 0.0) -> None:
+    def inject(
+        self, fault: str, duration: float = 0.0, force: float = 0.0, after: float = 0.0, *,
+        frames: int = 1, skip: int = 0,
+    ) -> None:  # fmt: skip
         """From ``after`` simulated seconds from now: ``stale_state`` (no new stamps for
         ``duration`` s), ``stale_camera`` (no new camera frame for ``duration`` s), ``force_spike``
         (``force`` N added along -z for ``duration`` s), ``ignore_commands`` (trajectories sent in
         the next ``duration`` s are dropped: a controller that does not move) or
-        ``protective_stop`` (at once)."""
+        ``protective_stop`` (at once); ``at_limit`` (at once: joint1 turned against its upper
+        hard stop, which trips the protective stop); ``drop_frames``: of the next camera requests, after
+        ``skip`` that are served, ``frames`` fail at once with ``StaleData``."""
         if fault not in FAULTS:
             raise ValueError(f"fault must be one of {FAULTS}; got {fault!r}")
+        if fault == "drop_frames":
+            with self._lock:
+                self._faults[fault] = (int(skip), int(frames))
+            return
+        if fault == "at_limit":  # joint1 turned against its upper hard stop (as by a collision)
+            with self._lock:
+                d, idx = self.data, self.index
+                q = d.qpos[idx.qpos].copy()
+                q[0] = idx.upper[0] - LIMIT_TRIP / 2
+                d.qpos[idx.qpos], d.qvel[idx.dof] = q, 0.0
+                mujoco.mj_forward(self.model, d)
+                self._trajectory, self._hold = None, q
+                self._faults[fault] = (d.time, d.time, 0.0)
+            return
         with self._lock:
             begin = self.data.time + after
             if fault == "protective_stop":
@@ -240,8 +398,16 @@ class SimDriver:
                 force = force + np.array([0.0, 0.0, -spike[2]])
             elif d.time > spike[1]:
                 self._faults.pop("force_spike")
+        self._force_now = force
         q = d.qpos[idx.qpos]
-        at_limit = np.any((q <= idx.lower + 1e-3) | (q >= idx.upper - 1e-3))
+        at_limit = (q <= idx.lower + LIMIT_TRIP) | (q >= idx.upper - LIMIT_TRIP)
+        if self._backing_off is not None:  # recovering: a joint on its way back inside is spared
+            inside = (q >= idx.lower + LIMIT_TRIP) & (q <= idx.upper - LIMIT_TRIP)
+            if inside.all() and self._trajectory is None:
+                self._backing_off = None
+            else:
+                at_limit = at_limit & (np.abs(q - self._backing_off) > RECOVER_INSIDE + 0.05)
+        at_limit = bool(np.any(at_limit))
         if np.linalg.norm(force) > self.protective_force or at_limit:
             if not self._protective:
                 self._protective, self._trajectory = True, None
