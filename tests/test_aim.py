@@ -161,8 +161,8 @@ def test_episode_candidates_aim_only_with_a_cloud():
 
 # --- More than one way to push a segment (Aim.headings > 1, issue 22) -------------------------------
 # The box's faces: x = 0.57 and 0.63, y = -0.04 and 0.04, top at z = 0.08. The paper's direction of
-# its top face is +x (away from the robot base at the origin). Side pushes need `labels`: every
-# point belongs to the segment with the nearest centre, as k-means would put it.
+# its top face is +x (away from the robot base at the origin). A side push's face is the segment
+# whose centre is nearest its contact.
 
 MULTI = Aim(headings=9)
 TOP = ((0.6, 0.0, 0.08), (0.0, 0.0, 1.0))
@@ -174,16 +174,13 @@ FACES = (  # the four side faces' segments, at mid-height
 )
 
 
-def _labelled(segments, cloud: Cloud) -> Segmentation:
-    """`_segments` of (centre, normal) pairs, each cloud point labelled by its nearest centre; padded
-    to 5 segments (one compilation) with unreliable ones far from every box."""
+def _padded(segments) -> Segmentation:
+    """`_segments` of (centre, normal) pairs, padded to 5 segments (one compilation) with
+    unreliable ones far from every box."""
     pad = [((0.35, 0.4, 0.3), (0.0, 0.0, 1.0))] * (5 - len(segments))
     segments = [*segments, *pad]
     reliable = np.arange(5) < 5 - len(pad)
-    seg = _segments([c for c, _ in segments], [n for _, n in segments], reliable)
-    d = np.linalg.norm(np.asarray(cloud.points)[:, None] - np.asarray(seg.centers)[None], axis=-1)
-    labels = np.where(np.asarray(cloud.valid), np.argmin(d, 1), -1)
-    return seg._replace(labels=jnp.asarray(labels, jnp.int32))
+    return _segments([c for c, _ in segments], [n for _, n in segments], reliable)
 
 
 def _aim_with(aim, seg, cloud, lower=LOWER, upper=UPPER):
@@ -210,7 +207,7 @@ def _stacked(lower_box, upper_box, z0):
 
 def test_a_top_face_the_old_aim_rejects_gets_a_side_push_at_a_third_to_half_its_height():
     cloud = _cloud(BOX)
-    seg = _labelled((TOP, *FACES), cloud)
+    seg = _padded((TOP, *FACES))
     assert _reasons(_aim_with(Aim(), seg, cloud))[0] == "friction cone"  # the paper's push of a top face
     aimed = _aim_with(MULTI, seg, cloud)
     assert _reasons(aimed)[0] == "ok"
@@ -225,7 +222,7 @@ def test_a_top_face_the_old_aim_rejects_gets_a_side_push_at_a_third_to_half_its_
 def test_the_top_of_a_stack_is_pushed_through_the_part_under_it():
     lower_box, upper_box = ((0.6, 0.0), (0.1, 0.1, 0.04)), ((0.6, 0.0), (0.04, 0.04, 0.04))
     cloud = _stacked(lower_box, upper_box, 0.04)
-    seg = _labelled([((0.6, 0.0, 0.08), (0.0, 0.0, 1.0)), ((0.55, 0.0, 0.02), (-1.0, 0.0, 0.0))], cloud)
+    seg = _padded([((0.6, 0.0, 0.08), (0.0, 0.0, 1.0)), ((0.55, 0.0, 0.02), (-1.0, 0.0, 0.0))])
     aimed = _aim_with(MULTI, seg, cloud)
     assert _reasons(aimed)[0] == "ok"
     np.testing.assert_allclose(aimed.direction[0], [1.0, 0.0, 0.0], atol=1e-6)
@@ -240,7 +237,7 @@ def test_a_segment_whose_side_is_blocked_is_pushed_from_another_side(blocked_by)
         cloud, lower = _cloud(BOX), (0.55, -0.45, -0.05)
     else:
         cloud, lower = _cloud(BOX, ((0.54, 0.0), (0.02, 0.02, 0.03))), LOWER
-    seg = _labelled((TOP, *FACES), cloud)
+    seg = _padded((TOP, *FACES))
     aimed = _aim_with(MULTI, seg, cloud, lower=lower)
     assert _reasons(aimed)[0] == "ok"
     # +-45 degrees meet the -x face (and turn against it: the blocked push again); +90 is next.
@@ -252,7 +249,7 @@ def test_a_segment_with_no_feasible_candidate_keeps_the_reason_of_the_one_that_f
     starts = ((0.54, 0.0), (0.66, 0.0), (0.6, -0.07), (0.6, 0.07))
     blockers = [(xy, (0.02, 0.02, 0.03)) for xy in starts]
     cloud = _cloud(BOX, *blockers)
-    seg = _labelled((TOP, *FACES), cloud)
+    seg = _padded((TOP, *FACES))
     aimed = _aim_with(MULTI, seg, cloud)
     # The paper's push fails the cone; every side push is square to its face, and starts on a
     # blocker: the first of them is kept.
@@ -263,7 +260,7 @@ def test_a_segment_with_no_feasible_candidate_keeps_the_reason_of_the_one_that_f
 
 def test_an_object_that_shows_no_side_face_keeps_the_friction_cone_and_the_papers_push():
     cloud = _cloud(BOX)
-    seg = _labelled((TOP,), cloud)  # every point is the top face's: no face to push against
+    seg = _padded((TOP,))  # the only segment is the top face: no face to push against
     paper, aimed = _aim_with(Aim(), seg, cloud), _aim_with(MULTI, seg, cloud)
     assert _reasons(aimed) == ["friction cone"] + ["unreliable"] * 4
     for a, b in zip(paper, aimed, strict=True):
@@ -274,7 +271,7 @@ def test_an_object_that_shows_no_side_face_keeps_the_friction_cone_and_the_paper
 def test_vertical_faces_take_a_face_across_an_edge_by_its_direction(vertical_faces, reason):
     cloud = _cloud(BOX)
     across = ((0.575, 0.0, 0.07), (-1.0, 0.0, 1.0))  # 45 degrees: half on the top, half on the -x face
-    seg = _labelled((TOP, across), cloud)
+    seg = _padded((TOP, across))
     aimed = _aim_with(MULTI._replace(vertical_faces=vertical_faces), seg, cloud)
     assert _reasons(aimed)[0] == reason
     if reason == "ok":
@@ -284,7 +281,7 @@ def test_vertical_faces_take_a_face_across_an_edge_by_its_direction(vertical_fac
 def test_snap_turns_a_side_push_against_the_face_it_meets():
     cloud = _cloud(BOX)
     turned = ((0.57, 0.0, 0.04), (-np.cos(0.3), -np.sin(0.3), 0.0))  # a face seen 17 degrees off
-    seg = _labelled((TOP, turned), cloud)
+    seg = _padded((TOP, turned))
     snapped = _aim_with(MULTI, seg, cloud)
     assert _reasons(snapped)[0] == "ok"
     np.testing.assert_allclose(snapped.direction[0], [np.cos(0.3), np.sin(0.3), 0.0], atol=1e-6)
@@ -295,7 +292,7 @@ def test_snap_turns_a_side_push_against_the_face_it_meets():
 
 def test_a_feasible_papers_push_is_kept_exactly_and_headings_1_is_the_aim_before():
     cloud = _cloud(BOX)
-    seg = _labelled(((FACES[0][0], (-1.0, 0.0, 0.3)), *FACES[1:], TOP), cloud)  # 17 degree tilt: feasible
+    seg = _padded(((FACES[0][0], (-1.0, 0.0, 0.3)), *FACES[1:], TOP))  # 17 degree tilt: feasible
     before = _aim_with(Aim(), seg, cloud)
     assert _reasons(before)[:4] == ["ok"] * 4 and _reasons(before)[4] == "friction cone"
     multi = _aim_with(MULTI, seg, cloud)
@@ -311,7 +308,7 @@ def test_a_feasible_papers_push_is_kept_exactly_and_headings_1_is_the_aim_before
 
 def test_side_pushes_shapes_dtypes_and_vmap():
     clouds = [_cloud(BOX), _cloud(BOX, ((0.54, 0.0), (0.02, 0.02, 0.03)))]
-    segs = [_labelled((TOP, *FACES), c) for c in clouds]
+    segs = [_padded((TOP, *FACES))] * 2
     one = [_aim_with(MULTI, s, c) for s, c in zip(segs, clouds, strict=True)]
     for field, dtype, shape in zip(
         Push._fields, ["float32"] * 4 + ["bool", "int32"], [(5, 3)] * 4 + [(5,), (5,)], strict=True
@@ -333,7 +330,7 @@ def test_side_pushes_shapes_dtypes_and_vmap():
 
 def test_side_pushes_need_the_workspace_and_a_positive_int_of_headings():
     cloud = _cloud(BOX)
-    seg = _labelled((TOP,), cloud)
+    seg = _padded((TOP,))
     push = push_geometry(seg, LOWER, UPPER, length=LENGTH, approach=APPROACH)
     with pytest.raises(ValueError, match="workspace"):
         aim_pushes(push, seg, cloud, length=LENGTH, approach=APPROACH, aim=MULTI)
@@ -344,7 +341,7 @@ def test_side_pushes_need_the_workspace_and_a_positive_int_of_headings():
 
 def test_episode_candidates_pass_the_workspace_to_side_pushes():
     cloud = _cloud(BOX)
-    seg = _labelled((TOP, *FACES), cloud)
+    seg = _padded((TOP, *FACES))
     cfg = episode.EpisodeConfig(segments=5, aim=MULTI)
     aimed = jax.jit(lambda s, c: episode.candidates(cfg, episode.Episode(s, None), length=LENGTH,
                                                     approach=APPROACH, cloud=c))(seg, cloud)  # fmt: skip

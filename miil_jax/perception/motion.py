@@ -202,7 +202,7 @@ class Aim(NamedTuple):
     # Candidate pushes per segment: the paper's (1: only it, the aim before issue 22) and
     # `headings - 1` side pushes through the point under the segment's centre (`aim_pushes`).
     headings: int = 1
-    face_radius: float = 0.015  # a side push meets the face of the nearest cloud point this close
+    face_radius: float = 0.015  # a side push's face: a cloud point this close to its contact
     snap: bool = True  # a side push turns against the normal of the face its heading meets
     vertical_faces: bool = False  # a side push's cone: the face's horizontal normal (its tilt ignored)
     tie: float = 2.0  # degrees: cone angles this close count as equal (the earlier candidate is kept)
@@ -252,8 +252,8 @@ def aim_pushes(
     its *face*: walking back from the centre's column along the pusher's strip (``pusher_radius``
     either side of the heading), the object ends at the first empty stretch of ``gap``, and the
     contact is the outermost cloud point before it. The contact's height is the paper push's rule
-    at that place; the face met is the segment of the cloud point nearest the contact (within
-    ``face_radius``, and reliable; else there is no face), and its normal is the face's. With
+    at that place; the face met is the reliable segment whose centre is nearest the contact, and
+    its normal is the face's (no face: no cloud point within ``face_radius`` of the contact). With
     ``aim.snap`` the heading is then turned against that normal projected on the table and the
     face found again. Each is checked like the paper's push, in the same order and with the same
     reasons: unreliable segment, start or end outside the workspace box ``[lower, upper]``
@@ -275,8 +275,7 @@ def aim_pushes(
 
     Args:
       push: ``(K, ...)`` from :func:`push_geometry` of ``segmentation`` (its rejections are kept).
-      segmentation: the ``K`` tracked segments (their normals; side pushes also use ``labels``,
-        which must label ``cloud``'s points).
+      segmentation: the ``K`` tracked segments (centres, normals, reliability).
       cloud: the ``P``-point observation they were tracked in (robot frame, table removed, ``z`` up).
       length, approach: as in :func:`push_geometry`.
       aim: the thresholds (:class:`Aim`); ``aim.headings`` a Python int >= 1.
@@ -402,7 +401,7 @@ def _first_gap(occupied, aim: Aim):
 def _face(segmentation: Segmentation, cloud: Cloud, u, aim: Aim, table_height):
     """Where pushes along `u` (K, 3) through the points under the segments' centres meet the object:
     (contact (K, 3) at the push's height, met (K,) bool: a face was found and seen, face (K,) int:
-    the segment met). `segmentation.labels` (P,) must label `cloud`'s points."""
+    the segment met)."""
     dtype = cloud.points.dtype
     centre = segmentation.centers
     side = jnp.stack([-u[:, 1], u[:, 0], jnp.zeros_like(u[:, 0])], -1)
@@ -419,13 +418,14 @@ def _face(segmentation: Segmentation, cloud: Cloud, u, aim: Aim, table_height):
     contact = centre - jnp.maximum(face_back, 0.0)[:, None] * u
     rel = cloud.points[None] - contact[:, None]
     contact = _at_height(contact, jnp.linalg.norm(rel[..., :2], axis=-1), cloud, aim, table_height)
-    # The face met: the segment of the cloud point nearest the contact (within `face_radius`).
+    # The face met: the reliable segment whose centre is nearest the contact, where the cloud has a
+    # point within `face_radius` of it (labels are not used: in the simulator's truth mode the
+    # segments move with the objects and the cloud is a new view).
     rel = cloud.points[None] - contact[:, None]  # (K, P, 3)
-    distance = jnp.where(cloud.valid[None], jnp.sum(rel * rel, -1), jnp.inf)
-    touched = segmentation.labels[jnp.argmin(distance, -1)]  # (K,) -1 for an invalid point
-    face = jnp.clip(touched, 0, segmentation.centers.shape[0] - 1)
-    seen = (jnp.min(distance, -1) <= aim.face_radius**2) & (touched >= 0) & segmentation.reliable[face]
-    return contact, found & seen, face
+    seen = jnp.any(cloud.valid[None] & (jnp.sum(rel * rel, -1) <= aim.face_radius**2), -1)
+    to_centres = jnp.sum((contact[:, None] - segmentation.centers[None]) ** 2, -1)  # (K, K)
+    face = jnp.argmin(jnp.where(segmentation.reliable[None], to_centres, jnp.inf), -1)
+    return contact, found & seen & jnp.any(segmentation.reliable), face
 
 
 def _side_push(push: Push, segmentation: Segmentation, cloud: Cloud, angle, *, length, approach, aim: Aim,
@@ -433,8 +433,7 @@ def _side_push(push: Push, segmentation: Segmentation, cloud: Cloud, angle, *, l
     """One side push per segment (`aim_pushes`): heading = the paper's direction turned by `angle`
     (radians, a scalar), through the point under the segment's centre; with `aim.snap` turned
     against the normal of the face it meets. Returns the checked (K, ...) `Push` and (K,) the
-    cosine of its angle to the inward normal of the face it meets.
-    `segmentation.labels` (P,) must label `cloud`'s points."""
+    cosine of its angle to the inward normal of the face it meets."""
     dtype = push.contact.dtype
     ca, sa = jnp.cos(angle), jnp.sin(angle)
     d = push.direction
