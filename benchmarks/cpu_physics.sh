@@ -8,7 +8,8 @@
 # firm, aimed-firm at 60 scenes x 6 pushes), studies (the default 100-trial study plain,
 # --success-weighted and --movement truth --flip 0, each with miil diagnose), compare (the same
 # pushes on both engines, MJX on this CPU: 3 scenes x 4), stability-rows (the stability rows
-# `mjcf-solver` and `patched`, in one process).
+# `mjcf-solver` and `patched`, in one process), live (`miil live --robot sim --actions 3` for
+# seeds 0 to 9, as a new user runs it: each must finish, exit 0).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-results/cpu}
@@ -49,6 +50,11 @@ for part in $parts; do
     compare)
       run compare "$py" benchmarks/push_success.py --scenes 3 --pushes 4 --rows aimed-firm --compare \
         --out "$out/push_compare.json" ;;
+    live)
+      for seed in 0 1 2 3 4 5 6 7 8 9; do
+        run "live-seed$seed" "$py" -m studies.cli live --robot sim --actions 3 --seed "$seed" --no-rerun \
+          --no-png --out "$out/live-seed$seed"
+      done ;;
     studies)
       study physics
       study physics-weighted --success-weighted

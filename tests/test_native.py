@@ -30,7 +30,7 @@ def _hinged_parts(setup, params, n):
     info = setup.info
     hinged = info.kinds.index("hinged") + 1
     geoms = info.object_geoms[info.part_object == hinged]
-    scenes = native.Scenes(setup.config, native._rows(params, n))
+    scenes = native.Scenes(setup.config, native.split_scenes(params))
     return np.stack([d.geom_xpos[geoms] for d in scenes.datas]), hinged
 
 
@@ -58,7 +58,7 @@ def test_a_compiled_scene_has_the_masses_and_weights_randomize_computed(setup):
     params = _params(setup, 3, 4)
     names = ("body_mass", "body_inertia", "body_ipos", "body_invweight0", "dof_invweight0", "dof_M0",
              "body_subtreemass", "geom_aabb", "geom_size", "geom_pos", "geom_rbound")  # fmt: skip
-    for row in native._rows(params, 4):
+    for row in native.split_scenes(params):
         model = native.compile_scene(setup.config, row)
         assert model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_AUTORESET
         for name in names:

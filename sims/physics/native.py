@@ -46,7 +46,7 @@ from sims.physics.env import EnvConfig, PushSetup, configure_model
 
 __all__ = [
     "SCENE_BLOCK", "SOLVER", "NativeEnv", "NativeLoop", "Scenes", "Snapshot", "World", "compile_scene",
-    "default_workers",
+    "default_workers", "split_scenes",
 ]  # fmt: skip
 
 # Solver settings of the native engine (MJX keeps the MJCF's 6 iterations for speed): converged
@@ -67,10 +67,10 @@ def compile_scene(cfg: EnvConfig, params: scene.SceneParams) -> mujoco.MjModel:
 
     Sizes, densities, friction and colours are written into the scene's MJCF (through
     `mujoco.MjSpec`) and compiled, so that MuJoCo derives masses, inertias, bounding volumes and
-    the solver's reference weights from them, as for any model. (Writing randomised sizes into an
-    already compiled model, as MJX batches them, leaves those derived fields at their nominal
-    values: native MuJoCo's collision uses them.) The masses and inertias come out as
-    `scene.randomize` computed them (a test checks it).
+    the solver's reference weights from them, as for any model (writing randomised sizes into an
+    already compiled model leaves those at their nominal values, and scenes diverged:
+    docs/physics.md, "A world that does not blow up"). The masses, inertias and derived weights
+    come out as `scene.randomize` computes them for MJX (a test checks every field).
     """
     nominal, info = _nominal(cfg.objects)
     spec = mujoco.MjSpec.from_string(scene.scene_xml(cfg.objects))
@@ -109,7 +109,9 @@ def _nominal(objects: int):
     return scene.make_scene(objects)
 
 
-def _rows(params: scene.SceneParams, n: int) -> list[scene.SceneParams]:
+def split_scenes(params: scene.SceneParams) -> list[scene.SceneParams]:
+    """A batch of `SceneParams` (leading scene axis) as one NumPy `SceneParams` per scene."""
+    n = int(np.asarray(params.qpos).shape[0])
     return [scene.SceneParams(*(np.asarray(x)[i] for x in params)) for i in range(n)]
 
 
@@ -286,8 +288,8 @@ class World:
     children, so that a user's script needs no `if __name__ == "__main__"` guard."""
 
     def __init__(self, cfg: EnvConfig, params: scene.SceneParams, workers: int | None = None):
-        n = int(np.asarray(params.qpos).shape[0])
-        rows = _rows(params, n)
+        rows = split_scenes(params)
+        n = len(rows)
         workers = default_workers() if workers is None else int(workers)
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
