@@ -457,7 +457,13 @@ def _session(args, robot, driver, steps, cfg, key, log, records, recorder, setti
         records.append(json.loads(json.dumps(_jsonable(record), allow_nan=False)))
 
     if not records:
-        obs, t_observe = look(jax.random.fold_in(key, 0))
+        try:
+            obs, t_observe = look(jax.random.fold_in(key, 0))
+        except RobotError as e:  # a stale stream or a link that dropped: wait for it, unlogged
+            if isinstance(e, SafetyViolation) or args.reconnect_timeout <= 0:
+                raise
+            _wait_for_link(args, robot, driver, None, 0, e)
+            obs, t_observe = look(jax.random.fold_in(key, 0))
         ep = steps.begin(obs, jax.random.fold_in(key, 1))
         truth = _truth(driver, obs, ep.segmentation, cfg.segments) if args.robot == "sim" else None
         aim = None if cfg.aim is None else cfg.aim._asdict()
@@ -607,14 +613,16 @@ def _wait_for_link(args, robot, driver, write, step, error) -> None:
     """Waits at most ``--reconnect-timeout`` s for the arm to answer again: every attempt rebuilds
     the client (``driver.reconnect()``, where the driver has one: a new roslibpy client, topics
     and services registered again) and checks the arm's state (connected, a fresh joint state, no
-    protective stop); attempts back off from 0.5 s to 8 s. Logs a ``link`` record either way and
-    raises ``NotConnected`` if the arm did not come back."""
+    protective stop); attempts back off from 0.5 s to 8 s. Logs a ``link`` record either way
+    (with ``write``; None before the log has begun) and raises ``NotConnected`` if the arm did not
+    come back."""
     from robots.interface import NotConnected, RobotError
 
     print(f"miil live: the arm does not answer ({type(error).__name__}: {error}); waiting up to "
           f"{args.reconnect_timeout:g} s for the link", file=sys.stderr, flush=True)  # fmt: skip
     t0, delay, attempts, last = time.monotonic(), 0.5, 0, str(error)
     lost = f"{type(error).__name__}: {error}"
+    log = write or (lambda record: None)
     while True:
         _checkpoint(robot.cancel)
         attempts += 1
@@ -624,8 +632,8 @@ def _wait_for_link(args, robot, driver, write, step, error) -> None:
             state = robot.state()
             if state.ok:
                 waited = time.monotonic() - t0
-                write({"kind": "link", "before_step": step, "lost": lost, "ok": True, "attempts": attempts,
-                       "waited_s": waited})  # fmt: skip
+                log({"kind": "link", "before_step": step, "lost": lost, "ok": True, "attempts": attempts,
+                     "waited_s": waited})  # fmt: skip
                 print(f"miil live: the link is back after {waited:.1f} s ({attempts} attempts)",
                       file=sys.stderr)  # fmt: skip
                 return
@@ -633,8 +641,8 @@ def _wait_for_link(args, robot, driver, write, step, error) -> None:
         except RobotError as e:
             last = f"{type(e).__name__}: {e}"
         if time.monotonic() - t0 + delay > args.reconnect_timeout:
-            write({"kind": "link", "before_step": step, "lost": lost, "ok": False, "attempts": attempts,
-                   "waited_s": time.monotonic() - t0, "last": last})  # fmt: skip
+            log({"kind": "link", "before_step": step, "lost": lost, "ok": False, "attempts": attempts,
+                 "waited_s": time.monotonic() - t0, "last": last})  # fmt: skip
             raise NotConnected(
                 f"the arm did not come back within --reconnect-timeout {args.reconnect_timeout:g} s "
                 f"({attempts} attempts; last: {last})"

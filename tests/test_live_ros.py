@@ -111,11 +111,22 @@ def bridge():
 
 
 def test_miil_bridge_and_miil_live_run_a_session_over_ros(bridge, tmp_path):
+    """Also issue 20 item 4: a session that fails before its first step (no rosbridge there yet)
+    leaves no trap: the same command again fails the same clear way (not "--out is not empty"),
+    and once the bridge is up, ``--resume`` starts the session (not "no session to continue")."""
     out = tmp_path / "live"
-    cmd = [sys.executable, "-m", "studies.cli", "live", "--robot", "ros", "--url", bridge.url,
-           "--actions", "1", "--segments", "12", "--out", str(out), "--no-rerun"]  # fmt: skip
+    base = [sys.executable, "-m", "studies.cli", "live", "--robot", "ros", "--actions", "1",
+            "--out", str(out)]  # fmt: skip
+    dead = [*base, "--url", f"ws://127.0.0.1:{_free_port()}"]  # nothing listens there
+    for _ in range(2):  # with a Rerun recording: the folder is not empty after the first
+        failed = subprocess.run(dead, capture_output=True, text=True, timeout=300, cwd=ROOT, env=ENV)
+        assert failed.returncode == 1, failed.stderr[-3000:]
+        assert "failed before the first step was logged" in failed.stderr and "no rosbridge" in failed.stderr
+        assert "-1 complete steps" not in failed.stderr and "not empty" not in failed.stderr
+    cmd = [*base, "--url", bridge.url, "--no-rerun", "--resume"]
     run = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT, env=ENV)
     assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-3000:]
+    assert "holds no logged step" in run.stderr and not (out / "session.rrd").exists()  # leftovers gone
     records = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
     assert [r["kind"] for r in records] == ["begin", "step"]
     assert records[1]["report"]["status"] in ("done", "force_stop")
@@ -147,3 +158,48 @@ def test_link_dropped_mid_push_then_the_bridge_restarts_and_the_client_reconnect
         assert report.status is PushStatus.DONE, report.reason
     finally:
         arm.close()
+
+
+def test_miil_live_waits_for_a_restarted_bridge_and_goes_on(bridge, tmp_path):
+    """Issue 20 item 3: the bridge killed after step 1 and restarted on the same port: ``miil live``
+    logs the push it could not look after (outcome unknown, ``comms_lost``), waits for the link
+    (``--reconnect-timeout``, back-off, a new roslibpy client), logs the ``link`` record, observes
+    afresh and finishes; every push is logged exactly once."""
+    out = tmp_path / "live"
+    cmd = [sys.executable, "-m", "studies.cli", "live", "--robot", "ros", "--url", bridge.url,
+           "--actions", "3", "--out", str(out), "--no-rerun", "--no-png",
+           "--reconnect-timeout", "180"]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=ENV)
+    lines, errors = [], []
+    readers = [threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True),
+               threading.Thread(target=lambda: errors.extend(proc.stderr), daemon=True)]  # fmt: skip
+    for r in readers:
+        r.start()
+    try:
+        deadline = time.monotonic() + 400
+        while not any(line.startswith("step 1/3: pushed") for line in lines):
+            assert proc.poll() is None and time.monotonic() < deadline, "".join(errors)[-3000:]
+            time.sleep(0.1)
+        bridge.kill()
+        time.sleep(1.0)
+        bridge.start()
+        proc.wait(timeout=400)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        for r in readers:
+            r.join(timeout=10)
+        proc.stdout.close()
+        proc.stderr.close()
+    err = "".join(errors)
+    assert proc.returncode == 0, "".join(lines)[-2000:] + err[-3000:]
+    records = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    steps = [r for r in records if r["kind"] == "step"]
+    assert [r["step"] for r in steps] == [1, 2, 3]  # each push exactly once
+    links = [r for r in records if r["kind"] == "link"]
+    assert len(links) == 1 and links[0]["ok"], links
+    assert any(r["kind"] == "observe" and r["why"] == "unknown outcome" for r in records)
+    lost = [r for r in steps if r["outcome"] == "unknown"]
+    assert lost and lost[0]["report"]["status"] == "comms_lost"
+    assert "the link is back" in err
