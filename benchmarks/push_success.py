@@ -72,6 +72,7 @@ CHANGES = (
         "aimed-vertical", "aimed-multi", "side pushes' cone from the face's horizontal normal (tilt ignored)",
         {}, Aim(headings=9, vertical_faces=True),
     ),
+    ("aimed-17", "aimed-vertical", "16 side headings, not 8", {}, Aim(headings=17, vertical_faces=True)),
 )  # fmt: skip
 ROWS = tuple(name for name, *_ in CHANGES)
 
