@@ -38,7 +38,10 @@ from miil_jax.perception import Aim
 from sims.physics import batch, camera, env, loop, native
 from studies import curves, frames, options, outputs, physics_metrics, report
 
-__all__ = ["add_arguments", "configs", "push_env", "run", "ttest_pair"]
+__all__ = ["AIMS", "add_arguments", "configs", "push_env", "run", "ttest_pair"]
+
+# How `--push` aims (None: at the segment centre against its normal, the paper's push).
+AIMS = {"careful": Aim(), "side": Aim(headings=9, vertical_faces=True), "legacy": None}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -68,9 +71,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     options.add_success_weighted(parser)
     options.add_engine(parser)
     parser.add_argument(
-        "--push", choices=("careful", "legacy"), default="careful",
+        "--push", choices=tuple(AIMS), default="careful",
         help="careful: the compliant, slow push aimed from the cloud (docs/physics.md, 'Pushes'); "
-        "legacy: the stiff 0.15 m/s push at the segment centre of the studies before it",
+        "side: the same with side pushes for segments whose own face cannot be pushed (9 headings, "
+        "benchmarks/push_success.py row aimed-vertical); legacy: the stiff 0.15 m/s push at the "
+        "segment centre of the studies before it",
     )  # fmt: skip
     defaults = env.EnvConfig()
     parser.add_argument(
@@ -115,7 +120,8 @@ def configs(args):
     flip = args.flip if args.movement == "truth" else 0.0
     loop_cfg = loop.LoopConfig(
         episode=episode.EpisodeConfig(
-            segments=args.segments, success_weighted=args.success_weighted, aim=None if legacy else Aim()
+            segments=args.segments, success_weighted=args.success_weighted,
+            aim=AIMS[getattr(args, "push", "careful")],
         ),
         movement=args.movement, flip=flip, camera=camera.CameraConfig(width=args.width, height=args.height),
     )  # fmt: skip

@@ -50,7 +50,8 @@ __all__ = [
 ]  # fmt: skip
 
 # Solver settings of the native engine (MJX keeps the MJCF's 6 iterations for speed): converged
-# contact forces (docs/physics.md, "A world that does not blow up").
+# contact forces. Not needed for stability: with exactly compiled scenes 6 iterations diverged in
+# none of 200 scenes x 5 pushes either (docs/physics.md, "A world that does not blow up").
 SOLVER = {"iterations": 50, "ls_iterations": 20}
 
 
