@@ -24,6 +24,7 @@ import numpy as np
 from hw import safety
 from hw.arm import Arm
 from miil_jax import episode
+from miil_jax.perception import Aim
 from robots.interface import PushCommand
 from sims.physics.driver import SimDriver
 from studies import live
@@ -49,7 +50,7 @@ def main(argv=None):
     with jax.numpy_rank_promotion("allow"), Arm(SimDriver(args.seed, speed=8.0)) as robot:
         cloud = robot.observe(live.VIEWS)
         q0, _ = robot.driver.joint_state()
-    cfg = episode.EpisodeConfig(segments=args.segments)
+    cfg = episode.EpisodeConfig(segments=args.segments, aim=Aim())  # aimed, as miil live's
     steps = live.Steps(cfg)
     views = live.views_of(cloud)
     key = jax.random.key(0)
@@ -62,7 +63,7 @@ def main(argv=None):
     stages["learn"], ep = _median(lambda: steps.learn(ep, 0, seen.moved, seg), args.repeats)
 
     def choose():
-        push = steps.candidates(ep, 0.06, 0.05)
+        push = steps.candidates(ep, obs.cloud)
         return push, steps.select(ep, key, push.feasible, True)
 
     stages["score_and_choose"], (push, v) = _median(choose, args.repeats)

@@ -28,6 +28,7 @@ import math
 import os
 import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -319,6 +320,7 @@ def run(args: argparse.Namespace, make_driver=None) -> dict:
                   file=sys.stderr)  # fmt: skip
     names = ("robot", "segments", "policy", "seed", "objects", "push_speed", "success_weighted")
     setting = {n: getattr(args, n) for n in names}
+    records = _settle_dangling_push(records)
     if records and records[0].get("setting") != setting:
         raise ValueError(
             f"--resume: the options differ from the logged session's {records[0].get('setting')}"
@@ -345,23 +347,18 @@ def run(args: argparse.Namespace, make_driver=None) -> dict:
             recorder.close()
         logged = log.read()
         if not logged:
-            raise SystemExit(
-                f"miil live: the robot failed before the first step was logged: {e}; nothing was "
-                f"logged in {out}: run the same command again (with or without --resume) once the "
-                "robot is ready"
-            ) from None
-        raise SystemExit(
-            f"miil live: the robot failed: {e}; {log.path} holds {len(_steps_of(logged))} complete steps "
-            "(--resume continues)"
-        ) from None
+            _leave(1, f"miil live: the robot failed before the first step was logged: {e}; nothing was "
+                      f"logged in {out}: run the same command again (with or without --resume) once the "
+                      "robot is ready")  # fmt: skip
+        _leave(1, f"miil live: the robot failed: {e}; {log.path} holds {len(_steps_of(logged))} complete "
+                  "steps (--resume continues)")  # fmt: skip
     except KeyboardInterrupt:
         if recorder:
             recorder.close()
         logged = log.read()
         where = (f"{log.path} holds {len(_steps_of(logged))} complete steps (--resume continues)" if logged
                  else f"nothing was logged in {out} (run the same command again)")  # fmt: skip
-        print(f"\nmiil live: interrupted; the arm was stopped and {where}", file=sys.stderr)
-        raise SystemExit(130) from None
+        _leave(130, f"\nmiil live: interrupted; the arm was stopped and {where}")
     finally:
         signal.signal(signal.SIGINT, previous)
     truth = records[0].get("truth")
@@ -380,6 +377,20 @@ def run(args: argparse.Namespace, make_driver=None) -> dict:
         recorder.close()
     outputs.write_json(out / "summary.json", _jsonable(summary), indent=1)
     return summary
+
+
+def _leave(code: int, message: str):
+    """Ends the session with ``message`` on stderr and exit ``code``. The log is safe by now; as the
+    cli does for its other commands, the ``miil`` process leaves with ``os._exit``: XLA's and the
+    simulator's threads can crash the interpreter's shutdown under them (a segmentation fault,
+    exit -11, seen after a Ctrl-C). Called from other code (a test, a notebook) it raises
+    ``SystemExit``."""
+    print(message, file=sys.stderr, flush=True)
+    command = os.path.basename(sys.argv[0]) in ("miil", "cli.py") if sys.argv else False
+    if command and threading.current_thread() is threading.main_thread():
+        sys.stdout.flush()
+        os._exit(code)
+    raise SystemExit(code)
 
 
 def _clear_leftovers(out: Path) -> None:
@@ -444,6 +455,7 @@ def _session(args, robot, driver, steps, cfg, key, log, records, recorder, setti
     from robots.interface import PushCommand, PushStatus, RobotError, SafetyViolation
 
     informed = args.policy == "informed"
+    workspace = (cfg.workspace_lower, cfg.workspace_upper)  # the step pictures' fixed axes
 
     def look(k):
         t0 = time.perf_counter()
@@ -479,6 +491,9 @@ def _session(args, robot, driver, steps, cfg, key, log, records, recorder, setti
         write(begin)
         if recorder:
             recorder.step(0, obs, ep, None, None, None)
+        if not args.no_png:
+            live_pictures.write_step_png(Path(args.out) / "steps" / "step_00.png", obs, ep, None, None, None,
+                                         step=0, error=begin.get("error"), workspace=workspace)  # fmt: skip
         stale = None
     else:
         ep = _rebuild(records, steps, cfg, key)
@@ -527,6 +542,7 @@ def _session(args, robot, driver, steps, cfg, key, log, records, recorder, setti
         timings["choose_s"] = time.perf_counter() - t0
         report, look_error, moved = None, "", np.zeros(cfg.segments, bool)
         print(f"step {step}/{args.actions}: pushing segment {v}", flush=True)
+        write({"kind": "push", "step": step, "pushed": v, "push": _push_record(command)})  # before it runs
         try:
             t0 = time.perf_counter()
             report = robot.execute(command)
@@ -574,7 +590,8 @@ def _session(args, robot, driver, steps, cfg, key, log, records, recorder, setti
                 recorder.step(step, obs, ep, command, report, v)
             if not args.no_png:
                 live_pictures.write_step_png(
-                    Path(args.out) / "steps" / f"step_{step:02d}.png", obs, ep, command, report, v
+                    Path(args.out) / "steps" / f"step_{step:02d}.png", obs, ep, command, report, v,
+                    step=step, error=record.get("error"), workspace=workspace,
                 )
         err = f", error {record['error']:.4f}" if "error" in record else ""
         status = report.status.value + (f": {report.reason}" if report.reason else "")
@@ -594,6 +611,38 @@ def _rejections(reasons) -> str:
     counts = {n: reasons.count(n) for n in REJECTIONS}
     why = ", ".join(f"{c} {n}" for n, c in counts.items() if c and n != "ok")
     return f"{counts['ok']} of {len(reasons)} pushes feasible" + (f" (rejected: {why})" if why else "")
+
+
+def _push_record(command) -> dict:
+    return {
+        "contact": command.contact,
+        "direction": command.direction,
+        "length": command.length,
+        "approach": command.approach,
+        "speed": command.speed,
+    }
+
+
+def _settle_dangling_push(records: list[dict]) -> list[dict]:
+    """A log that ends with a ``push`` record (written before a push ran) lost its process during
+    that push (killed, power gone): the push is turned into its step, outcome unknown (no report,
+    nothing learnt), so that it is logged exactly once and the next session observes afresh."""
+    if not records or records[-1].get("kind") != "push":
+        return records
+    intent = records[-1]
+    last = next(r for r in reversed(records) if "segmentation" in r)
+    previous = next(r for r in reversed(records) if r.get("kind") in ("begin", "step"))
+    step = {
+        "kind": "step", "step": intent["step"], "pushed": intent["pushed"], "outcome": "unknown",
+        "learnt": False, "moved": [False] * len(np.asarray(last["segmentation"]["reliable"])),
+        "push": intent["push"],
+        "report": None, "look_error": "the session ended during the push (no report); found on --resume",
+        "segmentation": last["segmentation"], "counts_digest": previous.get("counts_digest"),
+        "wall": intent.get("wall"),
+    }  # fmt: skip
+    if "error" in previous:
+        step["error"] = previous["error"]
+    return [*records, step]
 
 
 def _report_record(report) -> dict | None:
@@ -662,13 +711,7 @@ def _step_record(step, v, outcome, moved, feasible, scores, command, report, ep,
         "moved": moved,
         "feasible": feasible,
         "scores": scores,
-        "push": {
-            "contact": command.contact,
-            "direction": command.direction,
-            "length": command.length,
-            "approach": command.approach,
-            "speed": command.speed,
-        },
+        "push": _push_record(command),
         "report": _report_record(report),
         "segmentation": _segmentation_record(ep.segmentation),
         "params": {"theta": ep.planner.params.theta, "pi": ep.planner.params.pi},

@@ -8,7 +8,7 @@ import numpy as np
 
 from miil_jax import planner
 
-__all__ = ["PALETTE", "Recorder", "most_likely_objects", "write_curve", "write_step_png"]
+__all__ = ["PALETTE", "Recorder", "most_likely_objects", "segment_colors", "write_curve", "write_step_png"]
 
 PALETTE = np.array(  # matplotlib's tab10, for the recording
     [[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189],
@@ -50,7 +50,22 @@ def write_curve(out: Path, errors) -> None:
     plt.close(fig)
 
 
-def write_step_png(path: Path, obs, ep, command, report, v) -> None:
+def segment_colors(k: int) -> np.ndarray:
+    """(k, 3) RGB in [0, 1], all different for k <= 60 (tab20, tab20b, tab20c), else evenly spaced hues."""
+    import matplotlib
+
+    if k <= 60:
+        names = ("tab20", "tab20b", "tab20c")
+        table = np.concatenate([matplotlib.colormaps[n](np.arange(20))[:, :3] for n in names])
+        return table[:k]
+    return matplotlib.colormaps["hsv"](np.arange(k) / k)[:, :3]
+
+
+def write_step_png(path: Path, obs, ep, command, report, v, *, step=None, error=None, workspace=None) -> None:
+    """The cloud by segment (each its own colour; the pushed one highlighted, the others faded),
+    the push as an arrow, and the posterior; the title says the step, the push's outcome and the
+    error. ``workspace`` ((x, y, z) lower, upper) fixes the axes, so steps compare at a glance.
+    Without a ``command`` it is the first observation (step 0)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -61,15 +76,33 @@ def write_step_png(path: Path, obs, ep, command, report, v) -> None:
     ok = np.asarray(obs.cloud.valid)
     labels = np.asarray(ep.segmentation.labels)
     q = np.asarray(planner.posterior(ep.planner))
+    colors = segment_colors(q.shape[0])
     fig, (a, b) = plt.subplots(1, 2, figsize=(9, 4))
-    a.scatter(pts[ok, 1], pts[ok, 0], c=labels[ok] % 20, cmap="tab20", s=4)
-    c, u = command.contact, command.direction
-    head, tail = c + 0.06 * u, c - 0.05 * u
-    a.annotate("", xy=(head[1], head[0]), xytext=(tail[1], tail[0]), arrowprops={"arrowstyle": "->", "lw": 2})
-    a.set_title(f"pushed segment {v}: {report.status.value}", fontsize=9)
+    seen = ok & (labels >= 0)
+    rgb = colors[np.maximum(labels, 0)]
+    pushed = seen & (labels == v) if command is not None else np.zeros_like(seen)
+    rest = seen & ~pushed
+    a.scatter(pts[rest, 1], pts[rest, 0], c=rgb[rest], s=4, alpha=0.35 if pushed.any() else 1.0, linewidths=0)
+    if pushed.any():
+        a.scatter(pts[pushed, 1], pts[pushed, 0], c=rgb[pushed], s=10, edgecolors="black", linewidths=0.3)
+    title = "step 0: first look" if step in (None, 0) and command is None else f"step {step}"
+    if command is not None:
+        c, u = np.asarray(command.contact), np.asarray(command.direction)
+        head, tail = c + command.length * u, c - command.approach * u
+        a.annotate("", xy=(head[1], head[0]), xytext=(tail[1], tail[0]),
+                   arrowprops={"arrowstyle": "->", "lw": 2})  # fmt: skip
+        title += f": pushed segment {v}, {report.status.value}" if report is not None else f": segment {v}"
+    if error is not None:
+        title += f"; error {error:.3f}"
+    a.set_title(title, fontsize=9)
     a.set_xlabel("y (m)")
     a.set_ylabel("x (m)")
-    a.invert_xaxis()
+    if workspace is not None:
+        lower, upper = workspace
+        a.set_xlim(upper[1], lower[1])  # y to the left, as seen from the robot
+        a.set_ylim(lower[0], upper[0])
+    else:
+        a.invert_xaxis()
     a.set_aspect("equal")
     im = b.imshow(q, vmin=0, vmax=1, cmap="viridis")
     b.set_title("p(same object)", fontsize=9)

@@ -70,7 +70,8 @@ def test_resume_continues_in_the_world_the_last_step_left_with_aimed_pushes(tmp_
     assert re.search(feasible, first.stdout), first.stdout
     records = _records(out)
     assert records[0]["episode_config"]["aim"] == json.loads(json.dumps(live.Aim()._asdict()))  # the study's
-    step1 = records[1]
+    step1 = records[2]
+    assert records[1] == {**records[1], "kind": "push", "step": 1, "pushed": step1["pushed"]}  # before it ran
     assert len(step1["reasons"]) == 30 and step1["reasons"][step1["pushed"]] == "ok"
     assert AIMED & set(step1["reasons"])  # rejections that only aimed pushes make
     start, after1 = np.array(records[0]["object_positions"]), np.array(step1["object_positions"])
@@ -79,14 +80,14 @@ def test_resume_continues_in_the_world_the_last_step_left_with_aimed_pushes(tmp_
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert "observed afresh before step 2 (resume)" in resumed.stdout and "step 2/2" in resumed.stdout
     records = _records(out)
-    assert [r["kind"] for r in records] == ["begin", "step", "observe", "step"]
-    seen = np.array(records[2]["object_positions"])
+    assert [r["kind"] for r in records] == ["begin", "push", "step", "observe", "push", "step"]
+    seen = np.array(records[3]["object_positions"])
     np.testing.assert_allclose(seen, after1, atol=1e-3)  # the world as step 1 left it, not the start
-    assert not records[2].get("learnt")  # a baseline: nothing credited to a push
+    assert not records[3].get("learnt")  # a baseline: nothing credited to a push
     summary = json.loads((out / "summary.json").read_text())
     assert summary["steps"] == 2 and len(summary["invocations"]) == 2
     assert summary["seconds"] == pytest.approx(sum(summary["invocations"]))
-    assert summary["invocations"][0] == pytest.approx(records[1]["wall"]["elapsed_s"])
+    assert summary["invocations"][0] == pytest.approx(records[2]["wall"]["elapsed_s"])
 
 
 def test_a_push_whose_look_fails_is_logged_unknown_and_observed_again(tmp_path, capsys):
@@ -101,16 +102,18 @@ def test_a_push_whose_look_fails_is_logged_unknown_and_observed_again(tmp_path, 
         return driver
 
     out = tmp_path / "live"
-    summary = live.run(_args(out, "--actions", "2", "--no-png"), make_driver=make_driver)
+    summary = live.run(_args(out, "--actions", "2"), make_driver=make_driver)
     records = _records(out)
-    assert [r["kind"] for r in records] == ["begin", "step", "observe", "step"]
-    step1, look, step2 = records[1:]
+    assert [r["kind"] for r in records] == ["begin", "push", "step", "observe", "push", "step"]
+    step1, look, step2 = (r for r in records[1:] if r["kind"] != "push")
     assert step1["outcome"] == "unknown" and not step1["learnt"] and step1["report"]["status"] == "done"
     assert "StaleData" in step1["look_error"] and not any(step1["moved"])
     assert look["why"] == "unknown outcome" and look["before_step"] == 2
     assert step2["outcome"] == "observed" and step2["learnt"]
     assert summary["outcomes"] == {"observed": 1, "rejected": 0, "unknown": 1, "interrupted": 0}
     assert step2["counts_digest"] != step1["counts_digest"]  # learnt from step 2 only
+    pictures = sorted(p.name for p in (out / "steps").iterdir())
+    assert pictures == ["step_00.png", "step_02.png"]  # the first look, and each push seen (not the unknown)
     printed = capsys.readouterr().out
     assert "outcome unknown, observed again first" in printed
 
@@ -344,11 +347,11 @@ def test_miil_live_ctrl_c_during_a_push_then_resume(tmp_path):
         reader.join(timeout=10)
         proc.stdout.close()
         proc.stderr.close()
-    assert proc.returncode == 130, err[-3000:]
+    assert proc.returncode == 130, "".join(lines)[-2000:] + err[-3000:]
     assert "arm was stopped" in err
     records = _records(out)  # every line is complete JSON
-    assert [r["kind"] for r in records] == ["begin", "step"]  # the push that ran is logged
-    assert records[1]["outcome"] == "interrupted" and not records[1]["learnt"]
+    assert [r["kind"] for r in records] == ["begin", "push", "step"]  # the push that ran is logged
+    assert records[2]["outcome"] == "interrupted" and not records[2]["learnt"]
     assert (out / "session.rrd").read_bytes()[:4] == b"RRF2"  # a Rerun recording
     again = _live(out, "--actions", "2")
     assert again.returncode == 2 and "holds a session" in again.stderr  # never overwrites a session
@@ -356,7 +359,7 @@ def test_miil_live_ctrl_c_during_a_push_then_resume(tmp_path):
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert "step 2/2" in resumed.stdout
     records = _records(out)
-    assert [r["kind"] for r in records] == ["begin", "step", "observe", "step"]
+    assert [r["kind"] for r in records] == ["begin", "push", "step", "observe", "push", "step"]
     assert [r["step"] for r in records if r["kind"] == "step"] == [1, 2]  # every push exactly once
     summary = json.loads((out / "summary.json").read_text())
     assert len(summary["error"]) == 3 and all(0 <= e <= 1 for e in summary["error"])

@@ -128,9 +128,9 @@ def test_miil_bridge_and_miil_live_run_a_session_over_ros(bridge, tmp_path):
     assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-3000:]
     assert "holds no logged step" in run.stderr and not (out / "session.rrd").exists()  # leftovers gone
     records = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
-    assert [r["kind"] for r in records] == ["begin", "step"]
-    assert records[1]["report"]["status"] in ("done", "force_stop")
-    assert records[0]["points"] > 100 and records[1]["points"] > 100  # the clouds came through the bridge
+    assert [r["kind"] for r in records] == ["begin", "push", "step"]
+    assert records[2]["report"]["status"] in ("done", "force_stop")
+    assert records[0]["points"] > 100 and records[2]["points"] > 100  # the clouds came through the bridge
     assert "step 1/1" in run.stdout
 
 
@@ -203,3 +203,83 @@ def test_miil_live_waits_for_a_restarted_bridge_and_goes_on(bridge, tmp_path):
     lost = [r for r in steps if r["outcome"] == "unknown"]
     assert lost and lost[0]["report"]["status"] == "comms_lost"
     assert "the link is back" in err
+
+
+class Live:
+    """``miil live --robot ros`` as a subprocess whose output is read as it comes."""
+
+    def __init__(self, url, out, *extra):
+        cmd = [sys.executable, "-m", "studies.cli", "live", "--robot", "ros", "--url", url, "--actions", "10",
+               "--out", str(out), "--no-rerun", "--no-png", "--reconnect-timeout", "180", *extra]  # fmt: skip
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+                                     env=ENV)  # fmt: skip
+        self.lines, self.errors = [], []
+        self.readers = [
+            threading.Thread(target=lambda: self.lines.extend(self.proc.stdout), daemon=True),
+            threading.Thread(target=lambda: self.errors.extend(self.proc.stderr), daemon=True),
+        ]
+        for r in self.readers:
+            r.start()
+
+    def wait_for(self, prefix, timeout=400):
+        deadline = time.monotonic() + timeout
+        while not any(line.startswith(prefix) for line in self.lines):
+            assert self.proc.poll() is None and time.monotonic() < deadline, "".join(self.errors)[-3000:]
+            time.sleep(0.05)
+
+    def finish(self, timeout=600) -> int:
+        try:
+            return self.proc.wait(timeout=timeout)
+        finally:
+            self.close()
+
+    def close(self):
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+        for r in self.readers:
+            r.join(timeout=10)
+        self.proc.stdout.close()
+        self.proc.stderr.close()
+
+
+@pytest.mark.slow
+def test_a_scripted_session_survives_a_bridge_restart_a_client_kill_and_ctrl_c(bridge, tmp_path):
+    """Issue 20's 'done when': 10 actions over the bridge; the bridge is killed and restarted after
+    step 2, the client killed (SIGKILL) during step 5, the resumed client interrupted (Ctrl-C)
+    during step 7, resumed again: the log shows every push exactly once (the killed one, found
+    without its report on resume, as outcome unknown)."""
+    out = tmp_path / "live"
+    live = Live(bridge.url, out)
+    try:
+        live.wait_for("step 2/10: pushed")
+        bridge.kill()
+        time.sleep(1.0)
+        bridge.start()
+        live.wait_for("step 5/10: pushing segment")
+        time.sleep(0.5)
+        live.proc.kill()  # the client dies mid-push; the bridge stops the arm
+    finally:
+        live.close()
+    live = Live(bridge.url, out, "--resume")
+    try:
+        live.wait_for("step 7/10: pushing segment")
+        time.sleep(0.5)
+        live.proc.send_signal(signal.SIGINT)
+        assert live.proc.wait(timeout=60) == 130
+    finally:
+        live.close()
+    live = Live(bridge.url, out, "--resume")
+    assert live.finish() == 0, "".join(live.errors)[-3000:]
+    records = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines() if line.strip()]
+    steps = [r["step"] for r in records if r["kind"] == "step"]
+    assert steps == list(range(1, 11)), steps  # every push exactly once, in order
+    pushes = [r["step"] for r in records if r["kind"] == "push"]  # each written before it ran
+    assert pushes == steps
+    killed = next(r for r in records if r["kind"] == "step" and r["step"] == 5)
+    assert killed["outcome"] == "unknown" and "ended during the push" in killed["look_error"]
+    assert next(r for r in records if r["kind"] == "step" and r["step"] == 7)["outcome"] == "interrupted"
+    assert any(r["kind"] == "link" and r["ok"] for r in records)
+    assert [r["why"] for r in records if r["kind"] == "observe"].count("resume") == 2
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["steps"] == 10 and len(summary["invocations"]) == 3
