@@ -234,6 +234,11 @@ class Arm:
                     joints.append(q)
                     times.append(stamp - start)
                     forces.append(force_now)
+                refused = getattr(drv, "trajectory_refused", None)
+                why = refused() if refused is not None else ""
+                if why:  # refused on the controller's side after it was sent (over ROS: a status)
+                    self.stop()
+                    return report(PushStatus.REJECTED, f"controller: {why}")
                 if not self._linked():
                     self.stop()
                     return report(PushStatus.COMMS_LOST, "the link to the arm dropped")

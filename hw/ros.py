@@ -225,6 +225,7 @@ class RosDriver:
         self._pending: dict[str, tuple[threading.Event, dict]] = {}  # service calls waiting for an answer
         self._ids = itertools.count(1)
         self.statuses: collections.deque = collections.deque(maxlen=100)  # the bridge's status messages
+        self._last_trajectory, self._refused = None, ""  # the last trajectory's publish id; its refusal
         self.bad_messages = 0  # messages that did not fit their type (logged once)
         self._readies = 0
         self._sub_lock = threading.Lock()
@@ -387,14 +388,14 @@ class RosDriver:
             "joint_names": list(c.joint_names),
             "points": points,
         }
-        self._send(
-            {
-                "op": "publish",
-                "id": f"publish:{c.trajectory_topic}:{next(self._ids)}",
-                "topic": c.trajectory_topic,
-                "msg": msg,
-            }
-        )
+        pid = f"publish:{c.trajectory_topic}:{next(self._ids)}"
+        self._last_trajectory, self._refused = pid, ""
+        self._send({"op": "publish", "id": pid, "topic": c.trajectory_topic, "msg": msg})
+
+    def trajectory_refused(self) -> str:
+        """Why the controller refused the last trajectory sent ("" unless the bridge answered its
+        publish with an error ``status``; a plain rosbridge server acknowledges nothing)."""
+        return self._refused
 
     def stop(self) -> None:
         """``/robot/stop``; ``CommandTimeout`` without an answer in ``service_timeout``."""
@@ -558,6 +559,8 @@ class RosDriver:
 
     def _on_status(self, message: dict) -> None:
         self.statuses.append(message)
+        if message.get("level") == "error" and message.get("id") == self._last_trajectory:
+            self._refused = str(message.get("msg", "refused"))
         log = LOGGER.warning if message.get("level") in ("error", "warning") else LOGGER.debug
         log("rosbridge status (%s): %s", message.get("level"), message.get("msg"))
 

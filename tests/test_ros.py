@@ -755,3 +755,30 @@ def test_recover_clears_a_joint_limit_stop_or_refuses_saying_why(sim_bridge, cli
     ros.recover()
     time.sleep(0.5)
     assert not ros.protective_stop()
+
+
+def test_arm_over_ros_reports_a_trajectory_the_controller_refused_as_rejected(sim_bridge, client):
+    """Issue 20 item 6 through ``hw.Arm``: an envelope widened to the hard joint range lets a move
+    within 5 mrad of joint7's stop through; the simulated controller refuses it, the bridge says
+    why, and the move ends ``rejected`` with the controller's reason at once (not at its deadline)."""
+    from hw import safety
+    from hw.arm import Arm
+    from robots.interface import PushStatus
+
+    driver, h, config = sim_bridge
+    lower, upper = safety.joint_ranges()
+    hard = safety.override(  # the earlier tests may have left the arm anywhere (joint1 near its stop)
+        safety.default_limits(), joint_lower=lower - 0.1, joint_upper=upper + 0.1,
+        motion_lower=(-2.0, -2.0, -1.0), motion_upper=(2.0, 2.0, 2.0),
+    )  # fmt: skip
+    arm = Arm(client(h.port, config, connect=False), limits=hard)
+    arm.connect()
+    q, _ = arm.driver.joint_state()
+    target = q.copy()
+    target[6] = driver.index.upper[6] - 0.002  # wrist roll: in the hard range, not the controller's margin
+    t0 = time.monotonic()
+    report = arm.move_to(target)
+    assert report.status is PushStatus.REJECTED, report.reason
+    assert report.reason.startswith("controller:") and "outside its range" in report.reason, report.reason
+    assert "joint7" in report.reason
+    assert time.monotonic() - t0 < 3.0
