@@ -58,11 +58,11 @@ case $part in
       --out "$work/bench/bench_physics.json" ;;
   push)
     mkdir -p "$work/push"
-    step push python benchmarks/push_success.py --scenes ${SCENES:-50} --pushes 6 \
+    step push python benchmarks/push_success.py --engine mjx --scenes ${SCENES:-50} --pushes 6 \
       --rows "${ROWS:-all}" --out "$work/push/push_success.json" ;;
   careful)  # issue 12 in one call: the push benchmark's main rows, then the default study
     mkdir -p "$work/push"
-    step push python benchmarks/push_success.py --scenes ${SCENES:-50} --pushes 6 \
+    step push python benchmarks/push_success.py --engine mjx --scenes ${SCENES:-50} --pushes 6 \
       --rows "${ROWS:-baseline,slow,firm,aimed-firm,aim-only}" --out "$work/push/push_success.json"
     study physics --time-limit 200 ;;
   large)
