@@ -48,19 +48,19 @@ def _timed(fn, repeats):
 
 
 def bench(kind, k, repeats, chunk_size, actions, seed):
-    from miil_jax import exact, exact_enum, model
+    from miil_jax import exact, model
 
     params = model.Params(jnp.asarray([[0.1, 0.3], [0.9, 0.7]]), jnp.asarray(0.3))
     counts = _counts(k, actions, seed)
-    out = {"kind": kind, "k": k, "partitions": exact_enum.bell_number(k)}
-    exact_enum.clear_caches()
+    out = {"kind": kind, "k": k, "partitions": exact.bell_number(k)}
+    exact.clear_caches()
     t = time.perf_counter()
-    exact_enum.set_partitions(k)
+    exact.set_partitions(k)
     out["enumerate_host_s"] = time.perf_counter() - t
     chunk = int(chunk_size or (exact.marginal_chunk(k) if kind == "marginals" else exact.gain_chunk(k)))
     out["chunk_size"] = chunk
     t = time.perf_counter()
-    jax.block_until_ready(exact_enum.partition_chunks(k, chunk))
+    jax.block_until_ready(exact.partition_chunks(k, chunk))
     out["labels_to_device_s"] = time.perf_counter() - t
     fn = {"marginals": exact.edge_marginals, "gain": exact.expected_info_gain}[kind]
 
@@ -76,7 +76,7 @@ def bench(kind, k, repeats, chunk_size, actions, seed):
     e = k * (k - 1) // 2
     if kind == "gain":
         # The gain pass starts with a posterior/MAP pass over the same chunks; time it alone.
-        chunks, valid = exact_enum.partition_chunks(k, chunk)
+        chunks, valid = exact.partition_chunks(k, chunk)
         p = model.as_params(params)
         alpha = jnp.asarray(1.0)
         summary_jit = jax.jit(exact.posterior_summary_traced, static_argnames=("prior",))

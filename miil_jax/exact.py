@@ -2,7 +2,7 @@
 
 The edge-independent model (``model.edge_posterior``) lets every ``g_ij`` vary freely;
 the true scene graph is a partition (transitivity holds). For ``k <= 12`` every
-partition is enumerated (``exact_enum.set_partitions``) and the posterior is exact:
+partition is enumerated (``set_partitions``) and the posterior is exact:
 
     log p(G | D) = log p(G) + sum_{i<j} log p(D_ij | g_ij(G)) - log Z.
 
@@ -11,13 +11,15 @@ Priors (``prior=``): ``"edge"`` the edge prior restricted to partitions,
 Chinese-restaurant prior ``p(G) = alpha^B prod_b (n_b - 1)! / alpha^(k rising)`` with
 concentration ``alpha``.
 
-This is the module users import: the checked entry points (inputs validated eagerly,
-``ValueError`` naming the argument), built on one pass over all partitions
-(``posterior_summary``), and re-exports of the traceable cores (``posterior_summary_traced``,
-``expected_info_gain_traced``, ``edge_weights``: ``exact_core``, where the weight shift
-and the gain computation are described), of the enumeration (``exact_enum``) and of
-exact EM (``fit``: ``exact_em``). Import order: ``exact_enum <- exact_core <- exact_em <-
-exact``.
+This is the one face of exact inference, the only module other modules import: the checked
+entry points (inputs validated eagerly, ``ValueError`` naming the argument), built on one pass
+over all partitions (``posterior_summary``), and re-exports from the private package
+``miil_jax._exact``: the traceable cores (``posterior_summary_traced``,
+``expected_info_gain_traced``, ``edge_weights``: ``_exact/core.py``, where the weight shift and
+the gain computation are described), the enumeration (``set_partitions``, ``partition_chunks``,
+``edge_index``, ...: ``_exact/enum.py``) and exact EM (``fit``, ``em_step``,
+``fit_restricted_pi``: ``_exact/em.py``). Import order: ``_exact.enum <- _exact.core <-
+_exact.em <- exact``.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from miil_jax import _checks, model
-from miil_jax.exact_core import (
+from miil_jax._exact.core import (
     PRIORS,
     PosteriorSummary,
     canonical_labels,
@@ -45,8 +47,17 @@ from miil_jax.exact_core import (
     posterior_summary_traced,
     prepare_inputs,
 )
-from miil_jax.exact_em import fit
-from miil_jax.exact_enum import MAX_K, bell_number, partition_chunks, set_partitions
+from miil_jax._exact.em import em_step, fit, fit_restricted_pi
+from miil_jax._exact.enum import (
+    MAX_K,
+    bell_number,
+    clear_caches,
+    edge_index,
+    log_same_edge_histogram,
+    partition_chunks,
+    same_edge_histogram,
+    set_partitions,
+)
 from miil_jax.model import Params
 
 __all__ = [
@@ -71,6 +82,14 @@ __all__ = [
     "marginal_chunk",
     "gain_chunk",
     "log_edge_prior_normaliser",
+    "edges_to_matrix",
+    "em_step",
+    "fit_restricted_pi",
+    "edge_index",
+    "partition_chunks",
+    "same_edge_histogram",
+    "log_same_edge_histogram",
+    "clear_caches",
 ]
 
 

@@ -43,7 +43,6 @@ from scipy import stats
 from tqdm import tqdm
 
 from miil_jax import em, exact, infogain, model, planner
-from miil_jax.exact_enum import MAX_K, edge_index, partition_chunks
 from sims.abstract import sample_scene, simulate_push
 from studies import options, outputs, seeds
 
@@ -56,7 +55,7 @@ PLANNERS = ("approx", "exact")  # planner 0 pushes by the approximate score, pla
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Adds the study's options to ``parser`` (``miil validate``)."""
     parser.add_argument("--min-k", type=int, default=4, help="smallest number of segments")
-    parser.add_argument("--max-k", type=int, default=8, help=f"largest number of segments (<= {MAX_K})")
+    parser.add_argument("--max-k", type=int, default=8, help=f"largest number of segments (<= {exact.MAX_K})")
     parser.add_argument("--trials", type=int, default=20, help="scenes per k (paired across planners)")
     parser.add_argument("--actions", type=int, default=12, help="pushes per trial")
     parser.add_argument("--objects", type=int, default=0, help="objects per scene (0: max(2, k // 2))")
@@ -73,7 +72,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _check_args(args) -> None:
     if not 2 <= args.min_k <= args.max_k:
         raise ValueError(f"need 2 <= --min-k <= --max-k; got {args.min_k}, {args.max_k}")
-    if args.max_k > MAX_K:
+    if args.max_k > exact.MAX_K:
         exact.set_partitions(args.max_k)  # raises, naming the memory
     for name in ("trials", "actions"):
         if getattr(args, name) < 1:
@@ -105,7 +104,7 @@ def cheap_scores(counts, params):
 
 def _measure_one(chunks, valid, counts, params, labels):
     k = counts.shape[0]
-    i, j = edge_index(k)
+    i, j = exact.edge_index(k)
     alpha = jnp.ones((), counts.dtype)
     q_exact, log_norm, best, map_labels = exact.posterior_summary_traced(
         chunks, valid, counts, params, alpha, "edge"
@@ -167,7 +166,7 @@ def _run_k(k, args, bar):
     labels_b = jnp.repeat(labels, 2, axis=0)
     counts = jnp.zeros((batch, k, k, 4), jnp.float32)
     params = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), p0)
-    chunks, valid = partition_chunks(k, exact.gain_chunk(k))
+    chunks, valid = exact.partition_chunks(k, exact.gain_chunk(k))
     rows = []
     for step in range(args.actions + 1):
         m = jax.device_get(_measure(chunks, valid, counts, params, labels_b))

@@ -4,7 +4,7 @@ Oracles are plain float64 loops over partitions (generated recursively, independ
 of the restricted-growth-string enumeration) and over outcomes, with their own count
 update. The library runs in float32: marginals are compared with ``atol = 2e-5`` and
 gains with ``rtol = 1e-4``. Justification: each partition's log weight is a sum of
-non-positive terms (the shifted form in ``exact_core.py``), so its float32 relative error is
+non-positive terms (the shifted form in ``_exact/core.py``), so its float32 relative error is
 about ``E * 6e-8``; for log weights of magnitude <= 20 the weights are off by
 < 1e-4 relative in the worst case and far less for the partitions that dominate. The gain
 is computed relative to the MAP partition, so its error is absolute, ~3e-7 (measured:
@@ -15,6 +15,7 @@ marginals <= 3e-7 absolute, gains <= 3e-7 absolute, i.e. <= 6e-5 relative on gai
 from __future__ import annotations
 
 import ast
+import importlib
 import itertools
 import math
 import pathlib
@@ -24,8 +25,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from miil_jax import exact, exact_core, exact_em, exact_enum, model
-from miil_jax.exact_enum import bell_number, log_same_edge_histogram, same_edge_histogram, set_partitions
+from miil_jax import exact, model
+from miil_jax.exact import bell_number, log_same_edge_histogram, same_edge_histogram, set_partitions
 
 BELL = [1, 2, 5, 15, 52, 203, 877, 4140, 21147, 115975, 678570, 4213597]
 PARAMS = model.Params(jnp.asarray([[0.2, 0.35], [0.85, 0.6]], jnp.float32), jnp.asarray(0.35, jnp.float32))
@@ -211,7 +212,7 @@ def test_posterior_summary_rejects_bad_prior_and_matches_traced_core():
     assert isinstance(summary, exact.PosteriorSummary)
     assert summary.q.shape == (6,) and summary.log_norm.shape == summary.best_score.shape == ()
     assert summary.best_labels.shape == (4,) and summary.best_labels.dtype == jnp.int32
-    chunks, valid = exact_enum.partition_chunks(4, 4)
+    chunks, valid = exact.partition_chunks(4, 4)
     alpha = jnp.asarray(1.0, jnp.float32)
     traced = jax.jit(exact.posterior_summary_traced, static_argnames=("prior",))(
         chunks, valid, jnp.asarray(arr), PARAMS, alpha, "edge"
@@ -219,7 +220,7 @@ def test_posterior_summary_rejects_bad_prior_and_matches_traced_core():
     for got, want in zip(summary, traced, strict=True):
         np.testing.assert_array_equal(got, want)
     np.testing.assert_array_equal(
-        exact.edge_marginals(arr, PARAMS, chunk_size=4), exact_core.edges_to_matrix(summary.q, 4)
+        exact.edge_marginals(arr, PARAMS, chunk_size=4), exact.edges_to_matrix(summary.q, 4)
     )
 
 
@@ -326,7 +327,7 @@ def test_restricted_pi_matches_moments():
     hist = same_edge_histogram(k)
     s = np.arange(hist.shape[0])
     for target in (1.5, 4.0, 8.0):
-        pi = float(exact_em.fit_restricted_pi(target, k, 0.5, num_steps=500))
+        pi = float(exact.fit_restricted_pi(target, k, 0.5, num_steps=500))
         w = hist * pi**s * (1 - pi) ** (s[-1] - s)
         assert abs((w * s).sum() / w.sum() - target) < 1e-3
 
@@ -336,7 +337,7 @@ def test_exact_em_does_not_decrease_marginal_likelihood():
     params = model.default_params()
     values = [float(exact.log_marginal_likelihood(arr, params))]
     for _ in range(6):
-        params = exact_em.em_step(arr, params)
+        params = exact.em_step(arr, params)
         values.append(float(exact.log_marginal_likelihood(arr, params)))
     assert np.all(np.diff(values) > -1e-4 * (1 + np.abs(values[:-1]))), values
     assert values[-1] > values[0] + 0.1
@@ -346,13 +347,15 @@ def test_exact_em_does_not_decrease_marginal_likelihood():
 
 # ----------------------------------------------------------------------------- module structure
 
-EXACT_MODULES = ("exact_enum", "exact_core", "exact_em", "exact")
+EXACT_MODULES = ("_exact.enum", "_exact.core", "_exact.em", "exact")  # bottom to top
+PRIVATE_MODULES = EXACT_MODULES[:-1]
 PACKAGE_DIR = pathlib.Path(exact.__file__).parent
+EXACT_PREFIXES = ("miil_jax.exact", "miil_jax._exact")
 
 
 def _imports(name):
     """Modules ``miil_jax.<name>`` imports: ``{module: imported names}`` (``from miil_jax import x`` -> x)."""
-    tree = ast.parse((PACKAGE_DIR / f"{name}.py").read_text())
+    tree = ast.parse((PACKAGE_DIR / f"{name.replace('.', '/')}.py").read_text())
     found = {}
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
@@ -373,18 +376,20 @@ def test_exact_modules_import_in_one_direction_and_no_private_names():
         later = {f"miil_jax.{m}" for m in EXACT_MODULES[pos:]}  # itself and every module above it
         assert not later & set(found), (name, sorted(later & set(found)))
         for module, names in found.items():
-            if module.startswith("miil_jax.exact"):
+            if module.startswith(EXACT_PREFIXES):
                 assert not any(n.startswith("_") for n in names), (name, module, names)
-        bound = {m.rsplit(".", 1)[1] for m in found if m.startswith("miil_jax.exact")}
+        bound = {m.rsplit(".", 1)[1] for m in found if m.startswith(EXACT_PREFIXES)}
         for node in ast.walk(tree):
             if isinstance(node, ast.Attribute) and getattr(node.value, "id", None) in bound:
                 assert not node.attr.startswith("_"), (name, f"{node.value.id}.{node.attr}")
-    for name in ("exact_core", "exact_em", "exact_enum"):
+    for name in PRIVATE_MODULES:
         assert "miil_jax.exact" not in _imports(name)[0], name
 
 
 def test_every_module_has_all_and_exact_keeps_its_names():
-    for module in (exact_enum, exact_core, exact_em, exact):
+    # the private modules are reached here only to check their structure; callers import miil_jax.exact
+    modules = {name: importlib.import_module(f"miil_jax.{name}") for name in EXACT_MODULES}
+    for module in modules.values():
         name = module.__name__
         assert all(hasattr(module, n) for n in module.__all__), name
         assert not any(n.startswith("_") for n in module.__all__), name
@@ -395,7 +400,8 @@ def test_every_module_has_all_and_exact_keeps_its_names():
         "posterior_summary_traced", "expected_info_gain_traced", "edge_weights", "PosteriorSummary",
     ]  # fmt: skip
     assert set(kept) <= set(exact.__all__)
-    assert exact.fit is exact_em.fit and exact.posterior_summary_traced is exact_core.posterior_summary_traced
+    core, em = modules["_exact.core"], modules["_exact.em"]
+    assert exact.fit is em.fit and exact.posterior_summary_traced is core.posterior_summary_traced
 
 
 @pytest.mark.parametrize("chunk_size", [-3, 0, 2.5, True, "4"])

@@ -1,9 +1,9 @@
 """Traceable cores of exact inference over set partitions (docs/model.md, section 6).
 
-The modules import in one direction only: ``exact_enum`` (the partitions, NumPy) <-
-``exact_core`` (this module: the traceable passes, input preparation and the checked
-``posterior_summary`` every other entry point builds on) <- ``exact_em`` (exact EM) <-
-``exact`` (the public face users import). Names ending in ``_traced`` take prepared
+The modules import in one direction only: ``_exact.enum`` (the partitions, NumPy) <-
+``_exact.core`` (this module: the traceable passes, input preparation and the checked
+``posterior_summary`` every other entry point builds on) <- ``_exact.em`` (exact EM) <-
+``exact`` (the public face, the only one other modules import). Names ending in ``_traced`` take prepared
 arrays, do no value checks and run inside a caller's ``jit``/``vmap``/``lax.map``.
 
 Per partition the shifted log joint is a product of its ``(E,)`` 0/1 edge vector with
@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from miil_jax import _checks, model
-from miil_jax.exact_enum import (
+from miil_jax._exact.enum import (
     MAX_K,
     bell_number,
     default_chunk,
@@ -67,7 +67,7 @@ class PosteriorSummary(NamedTuple):
     """One pass over all partitions (``posterior_summary``).
 
     Fields:
-      q: ``(E,)`` edge marginals ``p(g_ij = 1 | D)``, edges in ``exact_enum.edge_index`` order.
+      q: ``(E,)`` edge marginals ``p(g_ij = 1 | D)``, edges in ``_exact.enum.edge_index`` order.
       log_norm: ``()`` ``log sum_G exp(score_G)`` of the unnormalised log joint (edge prior
         without its normaliser, CRP prior normalised, uniform prior as 1 per partition).
       best_score: ``()`` the largest ``score_G`` (``best_score - log_norm`` is ``log p(G_MAP | D)``).
@@ -194,7 +194,7 @@ def posterior_summary_traced(chunks, valid, counts, params, alpha, prior) -> Pos
     """One pass over all partitions: edge marginals, log normaliser and the MAP partition.
 
     Args:
-      chunks: ``(n, C, k)`` int8 labels (``exact_enum.partition_chunks``); valid ``(n, C)``.
+      chunks: ``(n, C, k)`` int8 labels (``_exact.enum.partition_chunks``); valid ``(n, C)``.
       counts, params, alpha: prepared arrays (``prepare_inputs``); prior is a static string.
 
     Returns:
@@ -344,7 +344,7 @@ def expected_info_gain_traced(chunks, valid, counts, params, alpha, prior):
 
 
 def edges_to_matrix(q_edges, k):
-    """``(E,)`` edge values (``exact_enum.edge_index`` order) as a ``(k, k)`` symmetric matrix, diagonal 1."""
+    """``(E,)`` edges in ``_exact.enum.edge_index`` order as a ``(k, k)`` symmetric matrix, diagonal 1."""
     i, j = edge_index(k)
     q = jnp.ones((k, k), q_edges.dtype).at[i, j].set(q_edges)
     return q.at[j, i].set(q_edges)
@@ -359,7 +359,7 @@ def canonical_labels(labels: jax.Array) -> jax.Array:
 
 
 def log_edge_prior_normaliser(pi, k: int):
-    """``log sum_G pi^s(G) (1 - pi)^(E - s(G))`` over partitions (``exact_enum.same_edge_histogram``)."""
+    """``log sum_G pi^s(G) (1 - pi)^(E - s(G))`` over partitions (``_exact.enum.same_edge_histogram``)."""
     log_hist = log_same_edge_histogram(k)
     s = np.arange(log_hist.shape[0])
     log_pi, log_1mpi = model.log_prob(pi)

@@ -1,6 +1,6 @@
 """Exact EM over set partitions (docs/model.md, sections 4 and 6).
 
-E-step: exact edge marginals ``p(g_ij = 1 | D)`` (``exact_core.posterior_summary``). M-step for
+E-step: exact edge marginals ``p(g_ij = 1 | D)`` (``_exact.core.posterior_summary``). M-step for
 ``theta``: eq. 5 needs only edge marginals, so ``em.m_step`` is reused unchanged. M-step
 for the prior's ``pi`` under the restricted edge prior
 ``p(G | pi) = pi^s (1 - pi)^(E - s) / Z(pi)``, ``s = s(G)`` the number of same-object edges:
@@ -9,11 +9,11 @@ for the prior's ``pi`` under the restricted edge prior
 
 whose optimum matches moments, ``E_{p(G | pi)}[s] = S``; ``Z`` has no closed form but
 depends on a partition only through ``s``, so ``log Z`` is a log-sum-exp over ``E + 1``
-values (``exact_enum.log_same_edge_histogram``). ``Q`` is concave in ``logit(pi)``; it is
+values (``_exact.enum.log_same_edge_histogram``). ``Q`` is concave in ``logit(pi)``; it is
 maximised by Adam (optax) on the logit. Under ``"uniform"`` and ``"crp"`` priors ``pi``
 is unused and kept.
 
-Imports ``exact_core`` and ``exact_enum`` only; ``exact`` re-exports ``fit``.
+Imports ``_exact.core`` and ``_exact.enum`` only; ``exact`` re-exports ``fit``.
 """
 
 from __future__ import annotations
@@ -25,8 +25,8 @@ import jax.numpy as jnp
 import optax
 
 from miil_jax import _checks, em, model
-from miil_jax.exact_core import edges_to_matrix, posterior_summary, prepare_inputs
-from miil_jax.exact_enum import log_same_edge_histogram
+from miil_jax._exact.core import edges_to_matrix, posterior_summary, prepare_inputs
+from miil_jax._exact.enum import log_same_edge_histogram
 from miil_jax.model import Params
 
 __all__ = ["fit_restricted_pi", "em_step", "fit"]
