@@ -127,7 +127,7 @@ def study_states(K: int, trials: int, actions: int, seed: int = 0):
         k_select, k_noise = jax.random.split(key)
         v = planner.select_traced(state, k_select, None)
         moved = abstract.simulate_push(k_noise, labels, v, 0.1)
-        return planner.observe_traced(state, v, moved), v, moved
+        return planner.update_traced(state, v, moved), v, moved
 
     act = jax.jit(jax.vmap(act))
     state = jax.vmap(lambda _: planner.init(K))(jnp.arange(trials))
@@ -141,7 +141,7 @@ def study_states(K: int, trials: int, actions: int, seed: int = 0):
 
 def _planner_step(em_method: str, gain: str):
     def step(state, pushed, moved, key):
-        state = planner.observe_traced(state, pushed, moved, em_method=em_method)
+        state = planner.update_traced(state, pushed, moved, em_method=em_method)
         score = getattr(infogain, gain)(state.counts, state.params, "highest")
         return state, planner.choose(score, key)
 

@@ -96,7 +96,7 @@ def main(argv=None):
     def plan(ep, cloud, key, moved):
         feasible = loop.candidate_pushes(env_obj, cfg, ep, cloud).feasible
         v = planner.select_traced(ep.planner, key, feasible, "informed")
-        return planner.observe_traced(ep.planner, v, moved)
+        return planner.update_traced(ep.planner, v, moved)
 
     plan_keys = jax.random.split(jax.random.key(2), size)
     t_planning, _ = _time(jax.jit(jax.vmap(plan)), ep, carry.cloud, plan_keys, moved, repeats=args.repeats)

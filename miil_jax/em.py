@@ -327,7 +327,7 @@ def fit(
     Args:
       counts: ``(K, K, 4)`` counts ``(n, N, m, M)``.
       params: starting point; ``model.default_params()`` when None. The planner restarts EM from
-        its initial parameters after every action (``planner.observe``).
+        its initial parameters after every action (``planner.update``).
       prior: None for maximum likelihood (the paper), or a ``BetaPrior`` for MAP-EM
         (``default_prior()`` gives the documented weak pseudo-counts).
       num_iters: maximum number of EM steps, an integer >= 0.

@@ -170,7 +170,7 @@ def track(cfg: EpisodeConfig, ep: Episode, obs: Observation) -> tuple[Segmentati
 
 def learn(ep: Episode, pushed, moved: jax.Array, segmentation: Segmentation) -> Episode:
     """Adds the push's outcome to the counts and refits (Algorithm 1, lines 3 and 7)."""
-    return Episode(segmentation, planner.observe_traced(ep.planner, pushed, moved))
+    return Episode(segmentation, planner.update_traced(ep.planner, pushed, moved))
 
 
 def update(cfg: EpisodeConfig, ep: Episode, pushed, obs: Observation) -> tuple[Episode, Movement]:

@@ -4,9 +4,9 @@
     loop:
         v = planner.select(state, key, feasible)      # line 4: arg-max expected gain
         moved = robot.push(v)                         # lines 5-7: act and observe
-        state = planner.observe(state, v, moved)      # update counts, re-estimate (line 3)
+        state = planner.update(state, v, moved)       # update counts, re-estimate (line 3)
 
-``select`` and ``observe`` are traceable: a batch of trials is ``jax.vmap`` over a
+``select`` and ``update`` are traceable: a batch of trials is ``jax.vmap`` over a
 leading axis, and the drivers (``sims``, ``hw``) jit them. Nothing here knows whether
 ``moved`` came from a simulator or a camera.
 """
@@ -29,13 +29,13 @@ __all__ = [
     "choose",
     "choose_random",
     "init",
-    "observe",
-    "observe_traced",
     "posterior",
     "scores",
     "select",
     "select_traced",
     "success_probability",
+    "update",
+    "update_traced",
 ]
 
 POLICIES = ("informed", "random")
@@ -48,7 +48,7 @@ class PlannerState(NamedTuple):
       counts: ``(K, K, 4)`` counts ``(n, N, m, M)``.
       params: current ``Params`` estimate.
       num_actions: ``()`` int32, pushes observed so far.
-      em_start: where EM starts after every action unless ``observe(warm_start=True)``.
+      em_start: where EM starts after every action unless ``update(warm_start=True)``.
       pushes: ``(K, 2)`` per segment: times pushed, and times the pushed segment moved
         (read by ``select(success_weighted=True)``).
     """
@@ -215,7 +215,7 @@ def select(
     return _select_jit(state, key, feasible, policy, warmup, bool(success_weighted))
 
 
-def observe_traced(
+def update_traced(
     state,
     pushed,
     moved,
@@ -225,7 +225,7 @@ def observe_traced(
     warm_start: bool = False,
     em_method: str = "plain",
 ):
-    """``observe`` without input checks, for use inside a caller's ``jit``."""
+    """``update`` without input checks, for use inside a caller's ``jit``."""
     counts = model.update_counts_traced(state.counts, pushed, moved)
     start = state.params if warm_start else state.em_start
     tol = jnp.asarray(tol, state.params.pi.dtype)
@@ -236,11 +236,11 @@ def observe_traced(
 
 
 @partial(jax.jit, static_argnames=("num_iters", "warm_start", "em_method"))
-def _observe_jit(state, pushed, moved, prior, num_iters, tol, warm_start, em_method):
-    return observe_traced(state, pushed, moved, prior, num_iters, tol, warm_start, em_method)
+def _update_jit(state, pushed, moved, prior, num_iters, tol, warm_start, em_method):
+    return update_traced(state, pushed, moved, prior, num_iters, tol, warm_start, em_method)
 
 
-def observe(
+def update(
     state: PlannerState,
     pushed,
     moved: jax.Array,
@@ -275,7 +275,7 @@ def observe(
         raise ValueError(f"em_{error}") from None
     if prior is not None:
         em.check_prior(prior, state.params.pi.dtype)
-    return _observe_jit(
+    return _update_jit(
         state,
         jnp.asarray(pushed, jnp.int32),
         jnp.asarray(moved, bool),

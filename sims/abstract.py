@@ -212,7 +212,7 @@ def _batched_step(prior_strength: float | None, success_weighted: bool, warm_sta
         key_select, key_noise = jax.random.split(key)
         v = planner.select_traced(state, key_select, None, policy, values.warmup, success_weighted)
         moved = simulate_push(key_noise, labels, v, values.flip, stuck)
-        state = planner.observe_traced(state, v, moved, prior, values.em_iters, 1e-6, warm_start)
+        state = planner.update_traced(state, v, moved, prior, values.em_iters, 1e-6, warm_start)
         return state, v
 
     def step(values, states, labels, stuck, key):

@@ -114,7 +114,7 @@ def replay(pushed, moved):
 
     def one(p, m):
         def step(state, pm):
-            return planner.observe_traced(state, pm[0], pm[1]), None
+            return planner.update_traced(state, pm[0], pm[1]), None
 
         state, _ = jax.lax.scan(step, planner.init(K), (p, m))
         return planner.posterior(state), state.params.theta

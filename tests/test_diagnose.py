@@ -86,7 +86,7 @@ def test_replay_matches_the_planner_and_final_error_splits():
     q, theta = diagnose.replay(data["pushed"], data["moved"])
     state = planner.init(K)
     for a in range(A):
-        state = planner.observe(state, data["pushed"][0, a], data["moved"][0, a])
+        state = planner.update(state, data["pushed"][0, a], data["moved"][0, a])
     np.testing.assert_allclose(q[0], planner.posterior(state), atol=1e-5)
     np.testing.assert_allclose(theta[0], state.params.theta, atol=1e-5)
     report = diagnose.diagnose(data)

@@ -199,7 +199,7 @@ def study_states(K=16, objects=3, trials=6, actions=10, seed=0):
         def step(state, labels, key, policy=policy):
             k_select, k_noise = jax.random.split(key)
             v = planner.select_traced(state, k_select, None, policy)
-            return planner.observe_traced(state, v, abstract.simulate_push(k_noise, labels, v, 0.1))
+            return planner.update_traced(state, v, abstract.simulate_push(k_noise, labels, v, 0.1))
 
         step = jax.jit(jax.vmap(step))
         states = jax.vmap(lambda _: planner.init(K))(jnp.arange(trials))

@@ -73,9 +73,9 @@ def test_select_rejects_bad_input(kwargs, message):
         planner.select(planner.init(4), jax.random.PRNGKey(0), **kwargs)
 
 
-def test_observe_rejects_bad_input():
+def test_update_rejects_bad_input():
     with pytest.raises(ValueError, match="out of range"):
-        planner.observe(planner.init(4), 9, np.zeros(4, bool))
+        planner.update(planner.init(4), 9, np.zeros(4, bool))
 
 
 def _trial(labels, key, steps):
@@ -86,7 +86,7 @@ def _trial(labels, key, steps):
         k_sel, k_noise = jax.random.split(jax.random.fold_in(key, t))
         v = planner.select(state, k_sel)
         moved = abstract.simulate_push(k_noise, labels, v, 0.1)
-        state = planner.observe(state, v, moved)
+        state = planner.update(state, v, moved)
         out.append(int(v))
     return out, state
 
@@ -102,7 +102,7 @@ def test_vmap_over_trials_equals_loop():
         k_sel, k_noise = jax.random.split(jax.random.fold_in(key, t))
         v = planner.select_traced(state, k_sel, None)
         moved = abstract.simulate_push(k_noise, labels, v, 0.1)
-        return planner.observe_traced(state, v, moved), v
+        return planner.update_traced(state, v, moved), v
 
     batched = jax.jit(jax.vmap(step, in_axes=(0, 0, 0, None)))
     states = jax.vmap(lambda _: planner.init(K))(jnp.arange(trials))
@@ -124,7 +124,7 @@ def test_jitted_step_does_not_recompile():
     def step(state, key):
         traces.append(1)
         v = planner.select_traced(state, key, None)
-        return planner.observe_traced(state, v, jnp.arange(6) < 3)
+        return planner.update_traced(state, v, jnp.arange(6) < 3)
 
     step = jax.jit(step)
     state = planner.init(6)
@@ -136,21 +136,21 @@ def test_jitted_step_does_not_recompile():
 
 
 def test_public_entry_points_compile_once(traced_at_most):
-    """``observe`` and ``select`` reuse their compiled cores whatever the values (and the Python
+    """``update`` and ``select`` reuse their compiled cores whatever the values (and the Python
     types) of their arguments."""
-    traced_at_most(planner, "observe_traced", 1)
+    traced_at_most(planner, "update_traced", 1)
     traced_at_most(planner, "select_traced", 1)
     state = planner.init(7)  # K = 7: no other test's shape
     for step, (pushed, moved) in enumerate([(0, np.ones(7, bool)), (np.int64(3), [0, 1, 1, 0, 0, 0, 1])]):
-        state = planner.observe(state, pushed, jnp.asarray(moved, bool))
+        state = planner.update(state, pushed, jnp.asarray(moved, bool))
         planner.select(state, jax.random.PRNGKey(step), feasible=np.arange(7) != step)
 
 
-def test_observe_records_push_outcomes_and_success_probability():
+def test_update_records_push_outcomes_and_success_probability():
     state = planner.init(4)
-    state = planner.observe(state, 1, np.array([False, True, True, False]))  # moved
-    state = planner.observe(state, 2, np.zeros(4, bool))  # the push failed
-    state = planner.observe(state, 2, np.zeros(4, bool))
+    state = planner.update(state, 1, np.array([False, True, True, False]))  # moved
+    state = planner.update(state, 2, np.zeros(4, bool))  # the push failed
+    state = planner.update(state, 2, np.zeros(4, bool))
     np.testing.assert_array_equal(np.asarray(state.pushes), [[0, 0], [1, 1], [2, 0], [0, 0]])
     rate = (1 + 1) / (3 + 2)  # all pushes so far, Laplace
     expected = [(0 + 2 * rate) / 2, (1 + 2 * rate) / 3, (0 + 2 * rate) / 4, rate]
@@ -160,7 +160,7 @@ def test_observe_records_push_outcomes_and_success_probability():
 def test_success_weighted_select_avoids_a_segment_whose_pushes_failed():
     """A push that moves nothing changes no counts, so every gain stays tied; unweighted, the
     failed segment is picked as often as any other (about 1/6 of 600 fixed keys), weighted never."""
-    state = planner.observe(planner.init(6), 0, np.zeros(6, bool))
+    state = planner.update(planner.init(6), 0, np.zeros(6, bool))
     keys = jax.random.split(jax.random.PRNGKey(4), 600)
     for weighted, check in ((False, lambda n: 60 < n < 140), (True, lambda n: n == 0)):
         picks = np.asarray(
@@ -180,10 +180,10 @@ def test_success_weighted_select_avoids_a_segment_whose_pushes_failed():
         ({"em_method": "newton"}, "em_method must be one of"),
     ],
 )
-def test_observe_rejects_bad_em_options(kwargs, message):
+def test_update_rejects_bad_em_options(kwargs, message):
     """These used to skip EM silently (num_iters -1, tol NaN) or truncate (2.5)."""
     with pytest.raises(ValueError, match=message):
-        planner.observe(planner.init(4), 1, np.ones(4, bool), **kwargs)
+        planner.update(planner.init(4), 1, np.ones(4, bool), **kwargs)
 
 
 @pytest.mark.parametrize("key", [None, 0, np.zeros(2, np.int32)])
@@ -212,14 +212,14 @@ def test_select_accepts_typed_and_legacy_keys():
 def test_entry_points_check_the_state(state, message):
     for fn in (
         lambda: planner.select(state, jax.random.key(0)),
-        lambda: planner.observe(state, 0, np.ones(4, bool)),
+        lambda: planner.update(state, 0, np.ones(4, bool)),
         lambda: planner.posterior(state),
     ):
         with pytest.raises(ValueError, match=message):
             fn()
 
 
-def test_observe_passes_em_method_to_the_fit(rng):
+def test_update_passes_em_method_to_the_fit(rng):
     """``em_method`` selects em.fit's method; either refit equals em.fit of the updated counts."""
     from oracles import random_counts
 
@@ -228,6 +228,6 @@ def test_observe_passes_em_method_to_the_fit(rng):
     moved = np.arange(9) % 3 == 0
     counts = model.update_counts(state.counts, 0, moved)
     for method in em.METHODS:
-        new = planner.observe(state, 0, moved, em_method=method)
+        new = planner.update(state, 0, moved, em_method=method)
         want = em.fit(counts, state.em_start, method=method)
         np.testing.assert_array_equal(np.asarray(new.params.theta), np.asarray(want.theta))

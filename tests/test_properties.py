@@ -472,7 +472,7 @@ def test_planner_loop(data):
         a = Drawn(data, 5)
         a("pushed", INDEX), a("moved", MOVED), a("prior", PRIOR), a("num_iters", ITERS), a("tol", TOL)
         new = check(
-            lambda now=state, a=a.values: planner.observe(
+            lambda now=state, a=a.values: planner.update(
                 now, a["pushed"], a["moved"], prior=a["prior"], num_iters=a["num_iters"], tol=a["tol"]
             ),
             a.bad,
