@@ -1,13 +1,20 @@
-"""Input validation at the API boundary.
+"""Input validation at the API boundary, and the jitted wrapper a checked entry point calls.
 
 Every public function of the engine calls these before it traces anything. Shape
 checks always run (shapes are static, even under ``jit`` and ``vmap``). Value checks
 (NaN, negative or non-integer counts, probabilities outside [0, 1]) run only when
 the argument is a concrete array; inside a caller's ``jit`` the values are tracers
 and cannot be inspected, so drivers validate their inputs once, before tracing.
+
+``jitted(f_traced, static_argnames=...)`` makes the private ``_f_jit`` that a checked ``f``
+calls once its inputs are checked (docs/architecture.md, "The naming rule").
 """
 
 from __future__ import annotations
+
+import functools
+import sys
+from collections.abc import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -317,3 +324,22 @@ def check_int(x, name: str, minimum: int = 0, *, traced: bool = False):
     if int(v) < minimum:
         raise ValueError(f"{name} must be an integer >= {minimum}; got {int(v)}")
     return int(v)
+
+
+def jitted(traced: Callable, *, static_argnames: Sequence[str] = ()) -> Callable:
+    """``jax.jit`` of a traceable core ``f_traced``: the ``_f_jit`` that the checked ``f`` calls.
+
+    The jitted function has ``traced``'s signature (``static_argnames`` are resolved against it,
+    passed by position or by keyword) and is named ``_f_jit``. When it traces, it calls the
+    function that ``traced``'s module binds to ``traced``'s name at that moment, as a hand-written
+    ``def _f_jit(...): return f_traced(...)`` would: a test that replaces ``module.f_traced`` (with
+    ``chex.assert_max_traces``, tests/conftest.py) counts every compilation of ``f``.
+    """
+    module, name = traced.__module__, traced.__name__
+
+    @functools.wraps(traced)
+    def call(*args, **kwargs):
+        return getattr(sys.modules[module], name)(*args, **kwargs)
+
+    call.__name__ = call.__qualname__ = f"_{name.removesuffix('_traced')}_jit"
+    return jax.jit(call, static_argnames=tuple(static_argnames))

@@ -307,9 +307,7 @@ def fit_traced(counts, params, prior, num_iters, tol, method: str = "plain"):
     return fit_info_traced(counts, params, prior, num_iters, tol, method)[0]
 
 
-@partial(jax.jit, static_argnames=("num_iters", "method"))
-def _fit_jit(counts, params, prior, num_iters, tol, method):
-    return fit_info_traced(counts, params, prior, num_iters, tol, method)
+_fit_jit = _checks.jitted(fit_info_traced, static_argnames=("num_iters", "method"))
 
 
 def fit(

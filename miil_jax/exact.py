@@ -24,8 +24,6 @@ _exact.em <- exact``.
 
 from __future__ import annotations
 
-from functools import partial
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -184,9 +182,7 @@ def log_marginal_likelihood(counts, params: Params, prior: str = "edge", *, alph
     return log_norm - log_edge_prior_normaliser(jnp.asarray(params.pi, log_norm.dtype), k)
 
 
-@partial(jax.jit, static_argnames=("prior",))
-def _expected_info_gain_jit(chunks, valid, counts, params, alpha, prior):
-    return expected_info_gain_traced(chunks, valid, counts, params, alpha, prior)
+_expected_info_gain_jit = _checks.jitted(expected_info_gain_traced, static_argnames=("prior",))
 
 
 def expected_info_gain(

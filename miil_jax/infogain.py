@@ -21,8 +21,6 @@ form must agree with.
 
 from __future__ import annotations
 
-from functools import partial
-
 import jax
 import jax.numpy as jnp
 
@@ -163,11 +161,10 @@ def expected_info_gain_traced(counts, params, precision="highest"):
 METHODS = ("fused", "reference")
 
 
-@partial(jax.jit, static_argnames=("precision", "method"))
-def _expected_info_gain_jit(counts, params, precision, method):
-    if method == "reference":
-        return expected_info_gain_reference_traced(counts, params, precision)
-    return expected_info_gain_traced(counts, params, precision)
+_expected_info_gain_jit = {  # one per method
+    "fused": _checks.jitted(expected_info_gain_traced, static_argnames=("precision",)),
+    "reference": _checks.jitted(expected_info_gain_reference_traced, static_argnames=("precision",)),
+}
 
 
 def expected_info_gain(
@@ -192,7 +189,7 @@ def expected_info_gain(
         raise ValueError(f"precision must be 'highest', 'high' or 'default'; got {precision!r}")
     if not isinstance(method, str) or method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}; got {method!r}")
-    return _expected_info_gain_jit(jnp.asarray(counts, params.pi.dtype), params, precision, method)
+    return _expected_info_gain_jit[method](jnp.asarray(counts, params.pi.dtype), params, precision)
 
 
 def expected_info_gain_mc_traced(counts: jax.Array, params: Params, key: jax.Array, num_samples: int):
@@ -223,9 +220,7 @@ def expected_info_gain_mc_traced(counts: jax.Array, params: Params, key: jax.Arr
     return jax.lax.map(lambda a: one_candidate(*a), (jnp.arange(K), keys))
 
 
-@partial(jax.jit, static_argnames=("num_samples",))
-def _expected_info_gain_mc_jit(counts, params, key, num_samples):
-    return expected_info_gain_mc_traced(counts, params, key, num_samples)
+_expected_info_gain_mc_jit = _checks.jitted(expected_info_gain_mc_traced, static_argnames=("num_samples",))
 
 
 def expected_info_gain_mc(counts: jax.Array, params: Params, key: jax.Array, num_samples: int) -> jax.Array:

@@ -114,9 +114,7 @@ def update_counts_traced(counts: jax.Array, pushed, moved: jax.Array) -> jax.Arr
     return counts + count_increments(pushed, moved, counts.shape[0]).astype(counts.dtype)
 
 
-@jax.jit
-def _update_counts_jit(counts, pushed, moved):
-    return update_counts_traced(counts, pushed, moved)
+_update_counts_jit = _checks.jitted(update_counts_traced)
 
 
 def update_counts(counts: jax.Array, pushed, moved: jax.Array) -> jax.Array:
@@ -200,9 +198,7 @@ def edge_posterior_traced(counts: jax.Array, params: Params) -> jax.Array:
     return jnp.where(jnp.eye(counts.shape[0], dtype=bool), 1.0, q).astype(q.dtype)
 
 
-@jax.jit
-def _edge_posterior_jit(counts, params):
-    return edge_posterior_traced(counts, params)
+_edge_posterior_jit = _checks.jitted(edge_posterior_traced)
 
 
 def edge_posterior(counts: jax.Array, params: Params) -> jax.Array:

@@ -13,7 +13,6 @@ leading axis, and the drivers (``sims``, ``hw``) jit them. Nothing here knows wh
 
 from __future__ import annotations
 
-from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -164,9 +163,7 @@ def select_traced(
     return jnp.where(state.num_actions < warmup, random_pick, informed_pick)
 
 
-@partial(jax.jit, static_argnames=("policy", "warmup", "success_weighted"))
-def _select_jit(state, key, feasible, policy, warmup, success_weighted):
-    return select_traced(state, key, feasible, policy, warmup, success_weighted)
+_select_jit = _checks.jitted(select_traced, static_argnames=("policy", "warmup", "success_weighted"))
 
 
 def select(
@@ -235,9 +232,7 @@ def update_traced(
     return state._replace(counts=counts, params=params, num_actions=state.num_actions + 1, pushes=pushes)
 
 
-@partial(jax.jit, static_argnames=("num_iters", "warm_start", "em_method"))
-def _update_jit(state, pushed, moved, prior, num_iters, tol, warm_start, em_method):
-    return update_traced(state, pushed, moved, prior, num_iters, tol, warm_start, em_method)
+_update_jit = _checks.jitted(update_traced, static_argnames=("num_iters", "warm_start", "em_method"))
 
 
 def update(
@@ -287,9 +282,7 @@ def update(
     )
 
 
-@jax.jit
-def _posterior_jit(counts, params):
-    return model.edge_posterior_traced(counts, params)
+_posterior_jit = _checks.jitted(model.edge_posterior_traced)
 
 
 def posterior(state: PlannerState) -> jax.Array:

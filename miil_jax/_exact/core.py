@@ -24,7 +24,6 @@ p(o | G, v)`` (eq. 4, pushed edges only) and ``KL(p(G | D, o) || p(G | D)) = E_{
 
 from __future__ import annotations
 
-from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -228,9 +227,7 @@ def posterior_summary_traced(chunks, valid, counts, params, alpha, prior) -> Pos
     return PosteriorSummary(s / z, m + jnp.log(z) + shift, best + shift, best_labels)
 
 
-@partial(jax.jit, static_argnames=("prior",))
-def _posterior_summary_jit(chunks, valid, counts, params, alpha, prior):
-    return posterior_summary_traced(chunks, valid, counts, params, alpha, prior)
+_posterior_summary_jit = _checks.jitted(posterior_summary_traced, static_argnames=("prior",))
 
 
 def posterior_summary(counts, params, prior: str = "edge", *, alpha=1.0, chunk_size=None) -> PosteriorSummary:

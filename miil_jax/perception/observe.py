@@ -7,7 +7,6 @@ the table plane, voxel-grid downsample to ``max_points`` rows.
 
 from __future__ import annotations
 
-import functools
 import warnings
 from typing import NamedTuple
 
@@ -23,6 +22,7 @@ from miil_jax._checks import (
     check_scalar,
     check_vector,
     concrete,
+    jitted,
     shape_of,
 )
 from miil_jax.perception.cloud import (
@@ -72,12 +72,9 @@ def observe_scene_traced(
     return Observation(down.cloud, plane, down.index, down.num_voxels, jnp.mean(poses[:, :3, 3], 0))
 
 
-@functools.partial(jax.jit, static_argnames=("max_points", "num_hypotheses", "sample_size", "known_table"))
-def _observe_scene_jit(*args, max_points, num_hypotheses, sample_size, known_table):
-    return observe_scene_traced(
-        *args, max_points=max_points, num_hypotheses=num_hypotheses, sample_size=sample_size,
-        known_table=known_table,
-    )  # fmt: skip
+_observe_scene_jit = jitted(
+    observe_scene_traced, static_argnames=("max_points", "num_hypotheses", "sample_size", "known_table")
+)
 
 
 def observe_scene(

@@ -16,7 +16,6 @@ per metre) and running plain k-means on ``(L*, a*, b*, w x, w y, w z)``.
 
 from __future__ import annotations
 
-import functools
 from typing import NamedTuple
 
 import jax
@@ -24,7 +23,15 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from miil_jax._checks import check_cloud, check_extent, check_int, check_key, check_positive, check_vector
+from miil_jax._checks import (
+    check_cloud,
+    check_extent,
+    check_int,
+    check_key,
+    check_positive,
+    check_vector,
+    jitted,
+)
 from miil_jax.perception.cloud import Cloud, make_cloud
 from miil_jax.perception.color import rgb_to_lab_traced
 
@@ -274,18 +281,8 @@ def track_traced(
     return segment_statistics(cloud, lab, labels, centers, previous.active, weight, min_points, up, viewpoint)
 
 
-@functools.partial(jax.jit, static_argnames=("num_segments", "iterations"))
-def _oversegment_jit(cloud, key, weight, min_points, up, viewpoint, *, num_segments, iterations):
-    return oversegment_traced(
-        cloud, key, weight, min_points, up, viewpoint, num_segments=num_segments, iterations=iterations
-    )
-
-
-@functools.partial(jax.jit, static_argnames=("iterations", "propagate"))
-def _track_jit(cloud, previous, min_points, up, viewpoint, bandwidth, *, iterations, propagate):
-    return track_traced(
-        cloud, previous, min_points, up, viewpoint, bandwidth, iterations=iterations, propagate=propagate
-    )
+_oversegment_jit = jitted(oversegment_traced, static_argnames=("num_segments", "iterations"))
+_track_jit = jitted(track_traced, static_argnames=("iterations", "propagate"))
 
 
 def oversegment(
