@@ -102,7 +102,8 @@ class Arm:
             self.driver.close()
             raise RobotError(
                 f"the driver's joint state has shape {joints.shape}, but the arm {self.arm.name!r} has "
-                f"{self.arm.num_joints} joints ({', '.join(self.arm.joint_names)}): wrong --arm?"
+                f"{self.arm.num_joints} joints ({', '.join(self.arm.joint_names)}): is `arm` the arm the "
+                "driver drives?"
             )
         self._connected = True
 

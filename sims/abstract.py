@@ -51,6 +51,14 @@ __all__ = [
 
 
 class StudyConfig(NamedTuple):
+    """One abstract study (section IV-B): paired trials of ``actions`` pushes of both policies on
+    scenes of ``segments`` segments over ``objects`` objects, every observed bit flipped with
+    probability ``flip``, from ``seed``; then the planner's options (``warmup`` random actions,
+    MAP-EM with ``map_prior``, at most ``em_iters`` EM iterations, ``warm_start``), pushes that
+    fail (``stuck``, ``stuck_by``, ``success_weighted``) and the model's starting point. Checked by
+    ``validate_config``; the defaults are those of ``miil study``.
+    """
+
     trials: int = 100
     actions: int = 30
     objects: int = 8
@@ -240,7 +248,17 @@ def _initial_error(state, labels):
     return model.average_edge_error(planner.posterior(state), model.same_object(labels))
 
 
-def _cell_inputs(cfg: StudyConfig):
+class _CellInputs(NamedTuple):
+    """What a cell brings to a batch (NumPy, ``(trials, K)`` rows but ``key_actions`` and ``state``)."""
+
+    labels: np.ndarray  # (trials, K) int32 object of every segment
+    stuck: np.ndarray  # (trials, K) bool segments whose pushes fail
+    key_actions: np.ndarray  # the key of the cell's actions (folded with the action's index)
+    state: planner.PlannerState  # the starting state, one for every trial
+    initial_error: np.ndarray  # (trials,) average error per edge before any action
+
+
+def _cell_inputs(cfg: StudyConfig) -> _CellInputs:
     """A cell's scenes, stuck segments, action key, starting state and error before any action."""
     key = jax.random.PRNGKey(cfg.seed)
     key_scenes, key_actions = jax.random.split(key)
@@ -254,7 +272,7 @@ def _cell_inputs(cfg: StudyConfig):
     )
     state = planner.init(cfg.segments, initial_params(cfg))
     e0 = np.asarray(jax.vmap(lambda lab: _initial_error(state, lab))(labels))
-    return np.asarray(labels), np.asarray(stuck), np.asarray(key_actions), state, e0
+    return _CellInputs(np.asarray(labels), np.asarray(stuck), np.asarray(key_actions), state, e0)
 
 
 def _rows(x, size: int):
@@ -304,12 +322,12 @@ def run_cells(
     batch = trials * len(cfgs)
     devices = jax.local_devices() if shard else jax.local_devices()[:1]
     size = -(-batch // len(devices)) * len(devices)
-    labels = _rows(np.concatenate([x[0] for x in inputs]), size)
-    stuck = _rows(np.concatenate([x[1] for x in inputs]), size)
-    key_actions = jnp.asarray(np.stack([x[2] for x in inputs]))
+    labels = _rows(np.concatenate([x.labels for x in inputs]), size)
+    stuck = _rows(np.concatenate([x.stuck for x in inputs]), size)
+    key_actions = jnp.asarray(np.stack([x.key_actions for x in inputs]))
     state = jax.tree_util.tree_map(
         lambda *leaves: _rows(np.concatenate([_per_trial(x, trials) for x in leaves]), size),
-        *[x[3] for x in inputs],
+        *[x.state for x in inputs],
     )
     values = CellValues(
         flip=np.repeat(np.asarray([cfg.flip for cfg in cfgs], np.float32), trials),
@@ -360,10 +378,11 @@ def run_cells(
     for c, (cfg, x) in enumerate(zip(cfgs, inputs, strict=True)):
         rows = slice(c * trials, (c + 1) * trials)
         result = {
-            p: np.stack([x[4], *(np.asarray(e)[rows] for e in errors[p])], axis=1) for p in planner.POLICIES
+            p: np.stack([x.initial_error, *(np.asarray(e)[rows] for e in errors[p])], axis=1)
+            for p in planner.POLICIES
         }
-        result["labels"] = x[0]
-        result["stuck"] = x[1]
+        result["labels"] = x.labels
+        result["stuck"] = x.stuck
         for p in planner.POLICIES:
             result[f"pushed_{p}"] = (
                 np.stack([np.asarray(v)[rows] for v in pushed[p]], axis=1)

@@ -54,7 +54,7 @@ def pad_batch(x, size: int):
 def chunk_size(batch: int, requested: int, devices: int) -> int:
     """Scenes per chunk: `requested` (0: the whole batch) rounded up to a multiple of `devices`."""
     if requested < 0:
-        raise ValueError(f"--batch must be >= 0, got {requested}")
+        raise ValueError(f"batch (scenes per chunk; 0: the whole batch) must be >= 0, got {requested}")
     size = batch if requested == 0 else min(requested, batch)
     return math.ceil(size / devices) * devices
 
@@ -167,7 +167,7 @@ def run_batches(
             last = timings["action_s"][-1] if timings["action_s"] else 0.0
             if deadline is not None and time.perf_counter() + last > deadline:
                 actions = len(records)  # later chunks run only as many
-                print(f"physics study: --time-limit reached after {actions} actions", file=sys.stderr)
+                print(f"physics study: time_limit reached after {actions} actions", file=sys.stderr)
                 break
             t0 = time.perf_counter()
             carry, rec = act_b(carry, inf)

@@ -37,6 +37,8 @@ VISIBLE_GROUPS = (1, 0, 0, 0, 0, 0)  # table and objects only
 
 
 class CameraConfig(NamedTuple):
+    """The simulated RGB-D camera: image size, field of view and sensor noise (static numbers)."""
+
     width: int = 64
     height: int = 48
     fovy: float = 58.0  # degrees (vertical field of view, as the MJCF camera)

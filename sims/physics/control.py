@@ -38,10 +38,12 @@ class Timing(NamedTuple):
 
     @property
     def push(self) -> int:
+        """Steps of the whole push (free travel and contact travel)."""
         return self.pre + self.contact
 
     @property
     def total(self) -> int:
+        """Steps of the whole action: descend, push, retract and settle."""
         return self.descend + self.push + self.retract + self.settle
 
 

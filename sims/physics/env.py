@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -36,6 +36,14 @@ __all__ = [
 
 @dataclasses.dataclass(frozen=True)
 class EnvConfig:
+    """The push environment's settings: the scene's size, the physics step, the push's geometry,
+    speeds and force stop, and the contact model (frozen and hashable: a static argument).
+
+    Build it with `default_config(**overrides)`, which checks the values; every field is a plain
+    Python number, string or bool (its unit in its comment). `phase_steps` and `push_steps` turn
+    the lengths and speeds into static numbers of physics steps.
+    """
+
     objects: int = 4
     timestep: float = 0.004  # s
     approach_height: float = 0.12  # m above the push start
@@ -135,6 +143,22 @@ def configure_model(mj_model, info: scene.SceneInfo, cfg: EnvConfig) -> None:
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass
 class State:
+    """One scene of the MJX environment after `reset` or `step` (a pytree; batch with `jax.vmap`).
+
+    Attributes:
+      data: the MJX physics state (`mjx.Data`) of the scene.
+      params: the scene's randomised fields (`scene.SceneParams`), applied to the shared model
+        at every step.
+      obs: `{"part_pos": (parts, 3)}` world positions of the object geoms' centres.
+      reward: `()` float32, always 0 (the playground interface has one; the study reads none).
+      done: `()` bool, the scene is unstable (as `metrics["unstable"]`).
+      metrics: the last push's `reached` `()` bool (IK reached every waypoint), `stopped` `()`
+        bool (the force limit stopped it), `max_force` `()` N, `unstable` `()` bool (in this
+        scene so far), `speed_ratio` `()` (commanded step over the joint speed limits) and
+        `touched` `(objects + 1,)` bool (the rod touched the table, 0, or each object).
+      info: `{"steps": ()}` int, physics steps simulated so far.
+    """
+
     data: mjx.Data
     params: scene.SceneParams
     obs: dict[str, jax.Array]
@@ -151,6 +175,21 @@ def set_arm(data: mjx.Data, q: jax.Array, index: description.ArmIndex) -> mjx.Da
         qvel=data.qvel.at[index.dof].set(0.0),
         ctrl=data.ctrl.at[: index.num_joints].set(q),
     )
+
+
+def _contacts(data: mjx.Data):
+    """The contacts of `data` (`geom` (ncon, 2), `dist` (ncon,), ...). MJX keeps them in the
+    private field `_impl` of its JAX implementation, whose layout it does not promise to keep; this
+    is the one place that reads it, so a change of MJX is fixed here."""
+    return data._impl.contact
+
+
+class _PushCarry(NamedTuple):
+    """What `PushEnv._execute`'s scan carries from one physics step to the next."""
+
+    data: mjx.Data  # the scene
+    controller: control.ControlState  # the push controller's memory
+    touched: jax.Array  # (objects + 1,) bool: the rod touched the table (0) or each object so far
 
 
 def _unstable(data: mjx.Data, max_speed: float) -> jax.Array:
@@ -176,6 +215,7 @@ class PushSetup:
     # -- what a loop needs from the scene ---------------------------------------------------
     @property
     def num_objects(self) -> int:
+        """Objects on the table (the table itself is object 0 and not counted)."""
         return self.info.num_objects
 
     def plan(self, contact: jax.Array, direction: jax.Array) -> kinematics.PushPath:
@@ -209,8 +249,8 @@ class PushSetup:
 
     @property
     def num_parts(self) -> int:
+        """Parts (rigid bodies) of all the objects together."""
         return len(self.info.part_body)
-
 
 
 class PushEnv(PushSetup):
@@ -287,29 +327,29 @@ class PushEnv(PushSetup):
 
         def touching(d):
             """(objects,) bool: the rod is in contact with each object (0: the table) now."""
-            con = d._impl.contact  # MJX keeps the contacts in its JAX implementation's fields
+            con = _contacts(d)
             g0, g1 = con.geom[:, 0], con.geom[:, 1]
             on_rod = ((g0 == rod) | (g1 == rod)) & (con.dist < 0)
             other = geom_object[jnp.where(g0 == rod, g1, g0)]
             hit = jax.nn.one_hot(jnp.where(on_rod & (other >= 0), other, objects), objects + 1)
             return jnp.any(hit[:, :objects] > 0, axis=0)
 
-        def body(carry, t):
-            d, cs, touched = carry
+        def body(carry: _PushCarry, t):
+            d, cs = carry.data, carry.controller
             target, wanted, ratio = control.command(cfg, tm, way, cs, t, d.qpos[idx.qpos], limits, jnp)
             d = mjx.step(model, d.replace(ctrl=d.ctrl.at[: idx.num_joints].set(target)))
             force = jnp.linalg.norm(d.sensordata[idx.force_adr : idx.force_adr + 3] - tare)
             cs = control.sense(cfg, tm, way, cs, t, target, wanted, force, jnp)
-            touched = touched | (touching(d) & (t < tm.descend + tm.push))
-            return (d, cs, touched), (ratio, _unstable(d, cfg.max_speed))
+            touched = carry.touched | (touching(d) & (t < tm.descend + tm.push))
+            return _PushCarry(d, cs, touched), (ratio, _unstable(d, cfg.max_speed))
 
-        carry = (data, control.initial_state(way, jnp), jnp.zeros(objects, bool))
-        (data, cs, touched), (ratio, unstable) = jax.lax.scan(body, carry, jnp.arange(tm.total))
+        carry = _PushCarry(data, control.initial_state(way, jnp), jnp.zeros(objects, bool))
+        carry, (ratio, unstable) = jax.lax.scan(body, carry, jnp.arange(tm.total))
         metrics = {
-            "stopped": cs.stopped,
-            "max_force": cs.max_force,
+            "stopped": carry.controller.stopped,
+            "max_force": carry.controller.max_force,
             "unstable": jnp.any(unstable),
             "speed_ratio": jnp.max(ratio),
-            "touched": touched,
+            "touched": carry.touched,
         }
-        return data, metrics
+        return carry.data, metrics

@@ -45,6 +45,9 @@ REJECTIONS = (*REJECTIONS, "unreachable")
 
 
 class LoopConfig(NamedTuple):
+    """How a trial perceives, plans and judges movement (static; the environment's own settings
+    are `env.EnvConfig`)."""
+
     episode: episode.EpisodeConfig = episode.EpisodeConfig()  # perception and planning
     movement: str = "perception"  # or "truth"
     flip: float = 0.0  # truth mode only: probability of flipping each observed bit
@@ -55,6 +58,12 @@ class LoopConfig(NamedTuple):
 
 
 class Carry(NamedTuple):
+    """The loop state of one trial between actions (a pytree; the study vmaps it over trials).
+
+    K is `LoopConfig.episode.segments`. `state` is the engine's state of the scene: `env.State`
+    on MJX, `native.Snapshot` on the native engine.
+    """
+
     state: State
     episode: episode.Episode  # the tracked segments and the planner
     g: jax.Array  # (K,) int32 ground-truth object of each segment
@@ -67,6 +76,8 @@ class Carry(NamedTuple):
 
 
 class Record(NamedTuple):
+    """What one action of one trial did and saw (`learn`'s second result; K segments)."""
+
     error: jax.Array  # () average error per edge after the action
     pushed: jax.Array  # () int32
     moved: jax.Array  # (K,) bool, as observed (the planner's input)

@@ -356,12 +356,14 @@ class World:
         return [x[a:b] for a, b in self._blocks]
 
     def frames(self):
+        """`Scenes.frames` of every scene: body positions (n, nbody, 3) and rotations (n, nbody, 3, 3)."""
         if self._local is not None:
             return self._local.frames()
         parts = self._call("frames")
         return tuple(np.concatenate([p[k] for p in parts]) for k in range(2))
 
     def cast(self, poses, rays):
+        """`Scenes.cast` of every scene: hit distances and geoms (n, V, P) of `rays` from `poses`."""
         if self._local is not None:
             return self._local.cast(poses, rays)
         every = [poses] * len(self._pipes), [rays] * len(self._pipes)
@@ -369,22 +371,26 @@ class World:
         return tuple(np.concatenate([p[k] for p in parts]) for k in range(2))
 
     def push(self, waypoints) -> dict:
+        """`Scenes.push` of every scene along its waypoints (n, W, J); the metrics as (n, ...) arrays."""
         if self._local is not None:
             return self._local.push(waypoints)
         parts = self._call("push", self._split(np.asarray(waypoints)))
         return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
     def state(self) -> np.ndarray:
+        """`Scenes.state` of every scene: (n, S) float64 integration states."""
         if self._local is not None:
             return self._local.state()
         return np.concatenate(self._call("state"))
 
     def restore(self, states, unstable) -> None:
+        """`Scenes.restore`: every scene set to its row of `states` (n, S) and `unstable` (n,)."""
         if self._local is not None:
             return self._local.restore(states, unstable)
         self._call("restore", self._split(np.asarray(states)), self._split(np.asarray(unstable)))
 
     def close(self) -> None:
+        """Stops the worker processes (killed after 5 s); the world is unusable after it."""
         for b in range(len(self._pipes)):
             try:
                 self._send(b, ("close", ()))
@@ -515,6 +521,7 @@ class NativeLoop:
         return self._world
 
     def close(self) -> None:
+        """Closes the world of the last batch (its worker processes); the next call builds a new one."""
         if self._world is not None:
             self._world.close()
         self._world, self._world_id = None, None
@@ -526,10 +533,12 @@ class NativeLoop:
 
     # -- the loop -------------------------------------------------------------------------------
     def init(self, keys) -> loop.Carry:
+        """The first loop state of one trial per key `keys` (n,): scenes drawn, settled, seen and
+        segmented; the world's float64 state in `carry.state.physics`."""
         k_scene, k_obs, k_seg, k_loop = self._split(keys)
         params = self._randomize(k_scene)
         # A new world, never the cached one: a chunk of the same scenes as the last (the random half
-        # of `--batch TRIALS`) would otherwise start where the last chunk's pushes left them.
+        # of a chunk of `batch` trials) would otherwise start where the last chunk's pushes left them.
         self.close()
         world = self._world_for(params)
         xpos, xmat = world.frames()
@@ -547,6 +556,8 @@ class NativeLoop:
         return out
 
     def act(self, carry: loop.Carry, informed):
+        """One action of every trial of `carry` (`informed` (n,) bool: the policy of each):
+        `(carry, loop.Record)` after the push, the world restored from and written back to the carry."""
         world = self._timed("world", self._world_for, carry.state.params)
         self._timed("state", world.restore, carry.state.physics, np.asarray(carry.state.unstable))
         jc = _without_physics(carry)
