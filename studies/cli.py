@@ -11,7 +11,7 @@
 Each command writes its results (CSV, NPZ, JSON, PNG) to ``--out`` and prints the
 summary's headline to standard output. ``--out`` appears complete or not at all: the results are
 written to a hidden folder beside it and renamed into place at the end; an existing non-empty
-``--out`` needs ``--overwrite`` (``studies.outputs``). A file that cannot be written is one line
+``--out`` needs ``--overwrite`` (``studies.results.outputs``). A file that cannot be written is one line
 naming it and the cause, exit code 1.
 
 Signals (``main()`` as the process's entry point, ``miil`` or ``python -m studies.cli``): from the
@@ -51,9 +51,9 @@ OWN_SIGNALS = ("live", "bridge")  # commands that handle SIGINT themselves
 def _module(name: str):
     """The `studies` module that runs `name` (a study or a command)."""
     if name == "abstract":
-        from studies import abstract as module
+        from studies import abstract_study as module
     elif name == "physics":
-        from studies import physics as module
+        from studies import physics_study as module
     elif name == "validate":
         from studies import validate as module
     elif name == "view":
@@ -183,7 +183,8 @@ def _main(argv: list[str], process: bool) -> int:
     if command not in commands:
         print(f"miil: unknown command {command!r}; choose one of {', '.join(commands)}", file=sys.stderr)
         return 2
-    from studies import outputs, seeds
+    from studies import seeds
+    from studies.results import outputs
 
     if command in OWN_SIGNALS:
         _check_seed_option(f"miil {command}", rest)
@@ -258,7 +259,7 @@ def _check_seed_option(prog: str, rest: list[str]) -> None:
 
 def _os_error(e: OSError) -> str:
     """One line: the file (when the error names one) and the cause."""
-    from studies import outputs
+    from studies.results import outputs
 
     if isinstance(e, outputs.WriteError):
         return str(e)
@@ -268,7 +269,7 @@ def _os_error(e: OSError) -> str:
 
 def _left_in(out: str) -> str:
     """What an interrupted command left: nothing half-written, maybe a checkpoint to resume."""
-    from studies import outputs
+    from studies.results import outputs
 
     partial = outputs.partial_dir(out)
     try:

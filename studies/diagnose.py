@@ -4,7 +4,7 @@
     miil diagnose run-seed0 run-seed1 --out both.json      # pooled over studies
     (or python -m studies.diagnose ...)
 
-Reads the study's ``curves.npz`` (``studies.curves``: ``pushed``, ``moved``, ``moved_truth``,
+Reads the study's ``curves.npz`` (``studies.results.curves``: ``pushed``, ``moved``, ``moved_truth``,
 ``reliable``, ``objects``, ``evaluated``, ``unstable`` and the two error curves) and reports, per policy over
 the pairs the study kept (no unstable scene):
 
@@ -33,7 +33,7 @@ reported for a study written before ``reliable``, ``objects`` and ``evaluated`` 
 Nothing here is specific to a simulator except the ground truth it is compared with.
 
 Nothing read is trusted: ``curves.load`` checks every array against the one layout
-(``studies.curves``) and a study with no trial, no action or no stable pair is refused, each with
+(``studies.results.curves``) and a study with no trial, no action or no stable pair is refused, each with
 a ``ValueError`` that names the file and the field (``miil diagnose: error: ...``, exit code 2).
 ``diagnosis.json`` is strict JSON: a rate or mean with nothing to average is ``null``, with a
 ``<name>_why`` field next to it saying why. It is written atomically (a temporary file in the
@@ -57,7 +57,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from miil_jax import model, planner
-from studies import curves, outputs
+from studies.results import curves, outputs
 
 __all__ = ["add_arguments", "combine", "diagnose", "error_after_successes", "load", "main", "replay", "run"]
 

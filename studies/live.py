@@ -23,7 +23,6 @@ per step), and ``DIR/steps/step_NN.png`` for those without the viewer.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import math
 import os
@@ -40,10 +39,23 @@ import numpy as np
 from miil_jax import episode, model, planner
 from miil_jax.perception import REJECTIONS, SIDE_AIM, Aim, Segmentation
 from robots import description
-from studies import live_pictures, options, outputs
+from studies import options
+from studies.results import live_pictures, outputs
+from studies.results.live_log import (
+    SessionLog,
+    counts_digest,
+    invocation_seconds,
+    jsonable,
+    push_record,
+    segmentation_from,
+    segmentation_record,
+    settle_dangling_push,
+    step_record,
+    steps_of,
+)
 
 __all__ = [
-    "OUTCOMES", "VIEWS", "SessionLog", "Steps", "add_arguments", "check_options", "ros_table", "run",
+    "OUTCOMES", "VIEWS", "Steps", "add_arguments", "check_options", "ros_table", "run",
     "views_of",
 ]  # fmt: skip
 
@@ -83,75 +95,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-rerun", action="store_true", help="no Rerun recording")
     parser.add_argument("--no-png", action="store_true", help="no PNG per step")
     options.add_success_weighted(parser)
-
-
-# ------------------------------------------------------------------------------------- the log
-def _jsonable(x):
-    """Plain JSON values (arrays to lists; NaN and infinities, which strict JSON lacks, to null)."""
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
-    if hasattr(x, "tolist"):  # arrays and numpy scalars (a numpy NaN too)
-        return _jsonable(x.tolist())
-    if isinstance(x, float) and not np.isfinite(x):
-        return None
-    return x
-
-
-class SessionLog:
-    """``log.jsonl``: one JSON object per line, each written, flushed and fsynced on its own.
-
-    A crash can leave at most a partial last line; ``read`` drops it (and says so).
-    """
-
-    def __init__(self, path: Path):
-        self.path = Path(path)
-
-    def read(self) -> list[dict]:
-        if not self.path.exists():
-            return []
-        records, lines = [], self.path.read_bytes().split(b"\n")
-        for n, line in enumerate(lines):
-            if not line.strip():
-                continue
-            try:
-                records.append(json.loads(line))
-            except json.JSONDecodeError:
-                if n < len(lines) - 1 and any(rest.strip() for rest in lines[n + 1 :]):
-                    raise ValueError(
-                        f"{self.path}: line {n + 1} is not JSON (not a crash's partial line)"
-                    ) from None
-                print(f"miil live: dropped a partial last line of {self.path}", file=sys.stderr)
-        return records
-
-    def truncate_to(self, records: list[dict]) -> None:
-        """Rewrites the log with ``records`` only (drops a partial last line), atomically."""
-        tmp = self.path.with_suffix(".jsonl.tmp")
-        with open(tmp, "w") as f:
-            for r in records:
-                f.write(json.dumps(_jsonable(r), allow_nan=False) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, self.path)
-
-    def append(self, record: dict) -> None:
-        with open(self.path, "a") as f:
-            f.write(json.dumps(_jsonable(record), allow_nan=False) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-
-
-def _counts_digest(counts) -> str:
-    return hashlib.sha256(np.ascontiguousarray(np.asarray(counts, np.float32)).tobytes()).hexdigest()[:16]
-
-
-def _segmentation_record(seg: Segmentation) -> dict:
-    return {name: np.asarray(getattr(seg, name)) for name in seg._fields}
-
-
-def _segmentation_from(record: dict, like: Segmentation) -> Segmentation:
-    return Segmentation(*(jnp.asarray(np.asarray(record[n]), getattr(like, n).dtype) for n in like._fields))
 
 
 # ------------------------------------------------------------------------------------- the options
@@ -270,40 +213,17 @@ class Steps:
         self.select = jax.jit(lambda ep, k, f, informed: episode.select(cfg, ep, k, f, informed))
 
 
-def _truth(driver, obs, seg, k):
-    """Majority object of every segment's points (sim only): ``(g (K,), evaluated (K,))``."""
-    objects = np.concatenate(driver.frame_objects[-len(VIEWS) :])  # (V * P,) the views just taken
-    row = np.asarray(obs.index).reshape(-1)
-    labels = np.asarray(seg.labels)
-    segment = np.where(row >= 0, labels[np.maximum(row, 0)], -1)
-    g, evaluated = np.zeros(k, int), np.zeros(k, bool)
-    for s in range(k):
-        obj = objects[(segment == s) & (objects >= 0)]
-        if obj.size:
-            values, counts = np.unique(obj, return_counts=True)
-            g[s] = values[counts.argmax()]
-            evaluated[s] = obj.size >= 5 and counts.max() >= 0.8 * obj.size and g[s] > 0
+def _truth(driver, obs, seg, cfg):
+    """The simulator's ground truth of every segment (sim only: ``SimDriver.segment_truth``), a
+    segment counted only where it is reliable: ``(g (K,), evaluated (K,))``."""
+    g, evaluated = driver.segment_truth(obs, seg.labels, cfg)
     return g, evaluated & np.asarray(seg.reliable)
-
-
-def _steps_of(records) -> list[dict]:
-    return [r for r in records if r.get("kind") == "step"]
 
 
 def _ours_only(out: Path) -> bool:
     """``out`` holds nothing but what `miil live` writes (see `OWN_FILES`)."""
     return all(p.name in OWN_FILES or (p.name.startswith("session") and p.suffix == ".rrd")
                for p in out.iterdir())  # fmt: skip
-
-
-def _invocation_seconds(records) -> dict[int, float]:
-    """Seconds of every earlier invocation, up to its last logged record."""
-    seconds: dict[int, float] = {}
-    for r in records:
-        wall = r.get("wall") or {}
-        if "invocation" in wall:
-            seconds[wall["invocation"]] = max(seconds.get(wall["invocation"], 0.0), wall["elapsed_s"])
-    return seconds
 
 
 def run(args: argparse.Namespace, make_driver=None) -> dict:
@@ -341,7 +261,7 @@ def run(args: argparse.Namespace, make_driver=None) -> dict:
                   file=sys.stderr)  # fmt: skip
     names = ("robot", "arm", "segments", "policy", "seed", "objects", "push_speed", "success_weighted")
     setting = {n: getattr(args, n) for n in names}
-    records = _settle_dangling_push(records)
+    records = settle_dangling_push(records)
     logged = records[0].get("setting") if records else None
     if isinstance(logged, dict) and "arm" not in logged:  # logged before --arm existed: the PA-10
         logged = {**logged, "arm": "pa10"}
@@ -356,11 +276,11 @@ def run(args: argparse.Namespace, make_driver=None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     if records:
         log.truncate_to(records)
-    earlier = _invocation_seconds(records)
+    earlier = invocation_seconds(records)
     invocation = max(earlier, default=0) + 1
     steps = Steps(cfg)
     key = jax.random.key(args.seed)
-    recorder = None if args.no_rerun else live_pictures.Recorder(out, resumed=len(_steps_of(records)))
+    recorder = None if args.no_rerun else live_pictures.Recorder(out, resumed=len(steps_of(records)))
     clock = _Clock(invocation)
     previous = signal.signal(signal.SIGINT, _interrupt(robot.cancel))
     try:
@@ -374,19 +294,19 @@ def run(args: argparse.Namespace, make_driver=None) -> dict:
             _leave(1, f"miil live: the robot failed before the first step was logged: {e}; nothing was "
                       f"logged in {out}: run the same command again (with or without --resume) once the "
                       "robot is ready")  # fmt: skip
-        _leave(1, f"miil live: the robot failed: {e}; {log.path} holds {len(_steps_of(logged))} complete "
+        _leave(1, f"miil live: the robot failed: {e}; {log.path} holds {len(steps_of(logged))} complete "
                   "steps (--resume continues)")  # fmt: skip
     except KeyboardInterrupt:
         if recorder:
             recorder.close()
         logged = log.read()
-        where = (f"{log.path} holds {len(_steps_of(logged))} complete steps (--resume continues)" if logged
+        where = (f"{log.path} holds {len(steps_of(logged))} complete steps (--resume continues)" if logged
                  else f"nothing was logged in {out} (run the same command again)")  # fmt: skip
         _leave(130, f"\nmiil live: interrupted; the arm was stopped and {where}")
     finally:
         signal.signal(signal.SIGINT, previous)
     truth = records[0].get("truth")
-    taken = _steps_of(records)
+    taken = steps_of(records)
     seconds = {**earlier, invocation: clock.elapsed()}
     summary = {
         "steps": len(taken), "seconds": sum(seconds.values()),
@@ -399,7 +319,7 @@ def run(args: argparse.Namespace, make_driver=None) -> dict:
         live_pictures.write_curve(out, errors)
     if recorder:
         recorder.close()
-    outputs.write_json(out / "summary.json", _jsonable(summary), indent=1)
+    outputs.write_json(out / "summary.json", jsonable(summary), indent=1)
     return summary
 
 
@@ -490,7 +410,7 @@ def _session(args, robot, driver, steps, cfg, key, log, records, recorder, setti
     def write(record):
         record["wall"] = clock.stamp()
         log.append(record)
-        records.append(json.loads(json.dumps(_jsonable(record), allow_nan=False)))
+        records.append(json.loads(json.dumps(jsonable(record), allow_nan=False)))
 
     if not records:
         try:
@@ -501,12 +421,12 @@ def _session(args, robot, driver, steps, cfg, key, log, records, recorder, setti
             _wait_for_link(args, robot, driver, None, 0, e)
             obs, t_observe = look(jax.random.fold_in(key, 0))
         ep = steps.begin(obs, jax.random.fold_in(key, 1))
-        truth = _truth(driver, obs, ep.segmentation, cfg.segments) if args.robot == "sim" else None
+        truth = _truth(driver, obs, ep.segmentation, cfg) if args.robot == "sim" else None
         aim = None if cfg.aim is None else cfg.aim._asdict()
         begin = {
             "kind": "begin", "setting": setting, "episode_config": {**cfg._asdict(), "aim": aim},
             "arm": {"name": robot.arm.name, "joint_names": list(robot.arm.joint_names)},
-            "segmentation": _segmentation_record(ep.segmentation), "timings": {"observe_s": t_observe},
+            "segmentation": segmentation_record(ep.segmentation), "timings": {"observe_s": t_observe},
             "truth": None if truth is None else {"objects": truth[0], "evaluated": truth[1]},
             "points": int(np.asarray(obs.cloud.valid).sum()),
             "world": _world_of(driver), "object_positions": _truth_positions(args, driver),
@@ -526,7 +446,7 @@ def _session(args, robot, driver, steps, cfg, key, log, records, recorder, setti
         stale = "resume"  # observe afresh: nothing between the sessions is credited to a push
     truth = records[0].get("truth")
     truth = None if truth is None else (np.asarray(truth["objects"]), np.asarray(truth["evaluated"], bool))
-    done = len(_steps_of(records))
+    done = len(steps_of(records))
     refused = np.zeros(cfg.segments, bool)  # pushes the envelope rejected since the last observation
     for step in range(done + 1, args.actions + 1):
         _checkpoint(robot.cancel)
@@ -542,7 +462,7 @@ def _session(args, robot, driver, steps, cfg, key, log, records, recorder, setti
             ep = ep._replace(segmentation=seg)
             write({
                 "kind": "observe", "before_step": step, "why": stale,
-                "segmentation": _segmentation_record(seg), "points": int(np.asarray(obs.cloud.valid).sum()),
+                "segmentation": segmentation_record(seg), "points": int(np.asarray(obs.cloud.valid).sum()),
                 "timings": {"observe_s": t_observe},
                 "object_positions": _truth_positions(args, driver),
             })  # fmt: skip
@@ -567,7 +487,7 @@ def _session(args, robot, driver, steps, cfg, key, log, records, recorder, setti
         timings["choose_s"] = time.perf_counter() - t0
         report, look_error, moved = None, "", np.zeros(cfg.segments, bool)
         print(f"step {step}/{args.actions}: pushing segment {v}", flush=True)
-        write({"kind": "push", "step": step, "pushed": v, "push": _push_record(command)})  # before it runs
+        write({"kind": "push", "step": step, "pushed": v, "push": push_record(command)})  # before it runs
         try:
             t0 = time.perf_counter()
             report = robot.execute(command)
@@ -591,7 +511,7 @@ def _session(args, robot, driver, steps, cfg, key, log, records, recorder, setti
                     timings["learn_s"] = time.perf_counter() - t0
         except KeyboardInterrupt:
             robot.stop()
-            record = _step_record(step, v, "interrupted", moved, feasible, scores, command, report, ep,
+            record = step_record(step, v, "interrupted", moved, feasible, scores, command, report, ep,
                                   timings)  # fmt: skip
             record.update(reasons=reasons, world=_world_of(driver),
                           object_positions=_truth_positions(args, driver))  # fmt: skip
@@ -601,7 +521,7 @@ def _session(args, robot, driver, steps, cfg, key, log, records, recorder, setti
             raise
         rejected_now = np.arange(cfg.segments) == v
         refused = refused | rejected_now if outcome == "rejected" else np.zeros_like(refused)
-        record = _step_record(step, v, outcome, moved, feasible, scores, command, report, ep, timings)
+        record = step_record(step, v, outcome, moved, feasible, scores, command, report, ep, timings)
         record["reasons"] = reasons
         record["look_error"] = look_error or None
         record["points"] = int(np.asarray(obs.cloud.valid).sum()) if outcome == "observed" else None
@@ -636,51 +556,6 @@ def _rejections(reasons) -> str:
     counts = {n: reasons.count(n) for n in REJECTIONS}
     why = ", ".join(f"{c} {n}" for n, c in counts.items() if c and n != "ok")
     return f"{counts['ok']} of {len(reasons)} pushes feasible" + (f" (rejected: {why})" if why else "")
-
-
-def _push_record(command) -> dict:
-    return {
-        "contact": command.contact,
-        "direction": command.direction,
-        "length": command.length,
-        "approach": command.approach,
-        "speed": command.speed,
-    }
-
-
-def _settle_dangling_push(records: list[dict]) -> list[dict]:
-    """A log that ends with a ``push`` record (written before a push ran) lost its process during
-    that push (killed, power gone): the push is turned into its step, outcome unknown (no report,
-    nothing learnt), so that it is logged exactly once and the next session observes afresh."""
-    if not records or records[-1].get("kind") != "push":
-        return records
-    intent = records[-1]
-    last = next(r for r in reversed(records) if "segmentation" in r)
-    previous = next(r for r in reversed(records) if r.get("kind") in ("begin", "step"))
-    step = {
-        "kind": "step", "step": intent["step"], "pushed": intent["pushed"], "outcome": "unknown",
-        "learnt": False, "moved": [False] * len(np.asarray(last["segmentation"]["reliable"])),
-        "push": intent["push"],
-        "report": None, "look_error": "the session ended during the push (no report); found on --resume",
-        "segmentation": last["segmentation"], "counts_digest": previous.get("counts_digest"),
-        "wall": intent.get("wall"),
-    }  # fmt: skip
-    if "error" in previous:
-        step["error"] = previous["error"]
-    return [*records, step]
-
-
-def _report_record(report) -> dict | None:
-    if report is None:  # interrupted before the arm answered
-        return None
-    return {
-        "status": report.status.value,
-        "reason": report.reason,
-        "peak_force": report.peak_force,
-        "duration_s": report.duration,
-        "trajectory": report.trajectory[::10],
-        "forces": report.forces[::10],
-    }
 
 
 def _wait_for_link(args, robot, driver, write, step, error) -> None:
@@ -725,26 +600,6 @@ def _wait_for_link(args, robot, driver, write, step, error) -> None:
         delay = min(2 * delay, 8.0)
 
 
-def _step_record(step, v, outcome, moved, feasible, scores, command, report, ep, timings) -> dict:
-    """One line of ``log.jsonl`` after a push (the joints and forces of the push at every 10th reading)."""
-    return {
-        "kind": "step",
-        "step": step,
-        "pushed": v,
-        "outcome": outcome,
-        "learnt": outcome == "observed",
-        "moved": moved,
-        "feasible": feasible,
-        "scores": scores,
-        "push": _push_record(command),
-        "report": _report_record(report),
-        "segmentation": _segmentation_record(ep.segmentation),
-        "params": {"theta": ep.planner.params.theta, "pi": ep.planner.params.pi},
-        "counts_digest": _counts_digest(ep.planner.counts),
-        "timings": timings,
-    }
-
-
 def _error(ep, truth) -> float:
     g, evaluated = truth
     q = planner.posterior(ep.planner)
@@ -760,12 +615,12 @@ def _rebuild(records, steps, cfg, key):
     ep = episode.Episode(template, like)
     for r in records[1:]:
         if r["kind"] == "observe":
-            ep = ep._replace(segmentation=_segmentation_from(r["segmentation"], template))
+            ep = ep._replace(segmentation=segmentation_from(r["segmentation"], template))
             continue
         if r["kind"] != "step" or not r["learnt"]:  # a link record, or a push not learnt from
             continue
-        seg = _segmentation_from(r["segmentation"], template)
+        seg = segmentation_from(r["segmentation"], template)
         ep = steps.learn(ep, r["pushed"], jnp.asarray(np.asarray(r["moved"], bool)), seg)
-        if _counts_digest(ep.planner.counts) != r["counts_digest"]:
+        if counts_digest(ep.planner.counts) != r["counts_digest"]:
             raise ValueError(f"--resume: replayed counts differ from the logged ones at step {r['step']}")
     return ep

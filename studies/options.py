@@ -41,7 +41,7 @@ def add_flip(parser: argparse.ArgumentParser, default: float = 0.1, extra: str =
 
 
 def add_out(parser: argparse.ArgumentParser, default: str) -> None:
-    """``--out`` and ``--overwrite`` of a command that writes results (``studies.outputs``)."""
+    """``--out`` and ``--overwrite`` of a command that writes results (``studies.results.outputs``)."""
     parser.add_argument(
         "--out",
         default=default,

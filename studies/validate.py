@@ -20,7 +20,7 @@ with the exact ones, and the regret ``max IG* - IG*[choice]``; the average error
 against the ground truth of the approximate and of the exact marginals; the exact
 probability of the true partition and whether it is the MAP.
 
-Outputs in ``--out`` (all or nothing, ``studies.outputs``): ``validate.csv`` (one row per k,
+Outputs in ``--out`` (all or nothing, ``studies.results.outputs``): ``validate.csv`` (one row per k,
 trial, planner, step), ``summary.json`` (also returned; strict JSON: a mean that is undefined in
 every state, such as the Spearman correlation of the random score, is null with a ``NAME_why``
 beside it), ``marginal_error.png``, ``regret.png``, ``error_curves.png``.
@@ -44,7 +44,8 @@ from tqdm import tqdm
 
 from miil_jax import em, exact, infogain, model, planner
 from sims.abstract import sample_scene, simulate_push
-from studies import options, outputs, seeds
+from studies import options, seeds
+from studies.results import outputs
 
 __all__ = ["SCORES", "add_arguments", "cheap_scores", "run", "summarise"]
 
@@ -220,7 +221,7 @@ _WHY = {  # why a mean over states can be undefined (null in summary.json)
 
 def _put(entry: dict, name: str, value, why: str = _UNDEFINED) -> None:
     """``entry[name] = value``, or null with the reason in ``entry[name + "_why"]`` when it is not
-    finite (strict JSON, ``studies.outputs``)."""
+    finite (strict JSON, ``studies.results.outputs``)."""
     entry[name] = outputs.finite_or_null(value)
     if entry[name] is None:
         entry[f"{name}_why"] = why

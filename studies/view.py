@@ -15,7 +15,8 @@ import numpy as np
 
 from miil_jax import episode
 from sims.physics import camera, env, loop
-from studies import options, outputs
+from studies import options
+from studies.results import outputs
 
 __all__ = ["add_arguments", "run"]
 

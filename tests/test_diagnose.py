@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from miil_jax import model, planner
-from studies import curves, diagnose
+from studies import diagnose
+from studies.results import curves
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -1,4 +1,4 @@
-"""Results on disk (``studies.outputs``): all-or-nothing output folders, no silent overwrite,
+"""Results on disk (``studies.results.outputs``): all-or-nothing output folders, no silent overwrite,
 ``--out`` checked before the work, strict JSON, and Ctrl-C during each phase of ``miil study``."""
 
 from __future__ import annotations
@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 from sims import abstract
-from studies import abstract as study
-from studies import cli, options, outputs, report, seeds
+from studies import abstract_study, cli, options, seeds
+from studies.results import outputs, report
 
 ROOT = Path(__file__).resolve().parent.parent
 KEYS = {"config": {}, "progress": {}}  # what a checkpoint manifest holds (outputs.CHECKPOINT_KEYS)
@@ -165,10 +165,10 @@ def test_write_json_refuses_nan_and_summaries_say_why_a_value_is_null(tmp_path):
 
 
 def test_live_json_is_strict():
-    from studies import live
+    from studies.results import live_log
 
     record = {"e": np.float32("nan"), "v": np.array([1.0, np.inf])}
-    assert live._jsonable(record) == {"e": None, "v": [1.0, None]}
+    assert live_log.jsonable(record) == {"e": None, "v": [1.0, None]}
 
 
 # --------------------------------------------------------------------- item 10: small ones
@@ -343,7 +343,7 @@ def test_seeds_in_the_range_give_distinct_keys_and_the_summary_records_the_seed(
     args = cli._study_parser("abstract").parse_args(
         [*STUDY[1:], "--seed", str(seeds.SEED_MAX), "--out", str(tmp_path / "o")]
     )
-    assert study.config_from_args(args).seed == seeds.SEED_MAX
+    assert abstract_study.config_from_args(args).seed == seeds.SEED_MAX
 
 
 def _popen_miil(argv, cache: Path | None = None, pause: str | None = None, **kwargs) -> subprocess.Popen:

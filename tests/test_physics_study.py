@@ -149,7 +149,7 @@ def test_chunks_cut_to_the_fewest_actions():
 
 
 def test_push_outcomes_per_policy():
-    from studies import physics_metrics
+    from studies.results import physics_metrics
 
     pushed = np.array([[0, 0, 1], [2, 1, 0]])  # trial 0 informed, trial 1 random
     moved = np.zeros((2, 3, 3), bool)
@@ -188,7 +188,7 @@ def test_tiny_study_on_two_devices_in_chunks(tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------
-# Checkpoints and --resume (studies.outputs)
+# Checkpoints and --resume (studies.results.outputs)
 
 
 @pytest.mark.parametrize("engine", ENGINES)
@@ -202,7 +202,8 @@ def test_study_resumes_from_its_checkpoints_with_identical_results(tmp_path, mon
     slow (3 MJX actions: about 4 minutes on a busy 2-core CPU)."""
     import shutil
 
-    from studies import cli, frames, outputs
+    from studies import cli
+    from studies.results import frames, outputs
 
     argv = "study --sim physics --trials 2 --actions 2 --segments 8 --width 16 --height 12 --frames 1"
     argv = [*argv.split(), "--engine", engine, "--no-progress", "--checkpoint-every", "1"]
@@ -255,14 +256,14 @@ def test_study_resumes_from_its_checkpoints_with_identical_results(tmp_path, mon
 def test_run_batches_resumes_from_every_checkpoint(arm_model, tmp_path, monkeypatch):
     """`batch.run_batches` with a stand-in loop (no physics: seconds), 5 scenes in chunks of 2 and
     3 actions, resumed from each of its 9 checkpoints (after every action and every chunk, each
-    through the files `studies.outputs` writes), returns exactly what the uninterrupted run
+    through the files `studies.results.outputs` writes), returns exactly what the uninterrupted run
     returned. The stand-in's state holds what makes the real one hard to save: MJX data (whose
     tree structure shows objects' addresses), a PRNG key and a weakly typed counter (which must not
     make the step compile again for a restored state)."""
     from typing import NamedTuple
 
     from sims.physics import batch, loop
-    from studies import outputs
+    from studies.results import outputs
 
     k = 5
     model = mjx.put_model(arm_model[0])

@@ -703,8 +703,7 @@ def test_a_sweep_configuration_is_a_clear_error_or_cells_miil_study_would_run(tm
     cell per combination, no two alike, each one's argv parsed by `miil study` into its config."""
     import itertools
 
-    from studies import abstract as study
-    from studies import cli, sweep
+    from studies import abstract_study, cli, sweep
 
     names = data.draw(st.lists(st.sampled_from(sorted(AXIS_VALUES)), min_size=1, max_size=3, unique=True))
     axes = {n: data.draw(st.lists(AXIS_VALUES[n], min_size=1, max_size=3)) for n in names}
@@ -735,4 +734,4 @@ def test_a_sweep_configuration_is_a_clear_error_or_cells_miil_study_would_run(tm
         assert {n: getattr(cell.config, n) for n in axes} == pytest.approx(
             dict(zip(axes, combo, strict=True))
         )
-        assert study.config_from_args(parser.parse_args(cell.argv)) == cell.config
+        assert abstract_study.config_from_args(parser.parse_args(cell.argv)) == cell.config

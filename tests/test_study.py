@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from sims import abstract
-from studies import abstract as study
-from studies import cli, report
+from studies import abstract_study, cli
+from studies.results import report
 
 
 def test_sample_scene_gives_every_object_a_segment():
@@ -158,7 +158,7 @@ def test_the_memory_estimate_covers_what_xla_allocates(trials, segments):
     """The estimate that the study checks before compiling is at least XLA's count of the step's
     memory and not wildly above it."""
     measured = _xla_bytes(trials, segments)
-    estimate = study.memory_needed(segments, trials)
+    estimate = abstract_study.memory_needed(segments, trials)
     assert measured <= estimate <= 1.5 * measured, (measured, estimate)
 
 
@@ -171,7 +171,7 @@ def test_a_study_too_large_for_memory_is_refused_before_compiling(tmp_path, caps
     err = capsys.readouterr().err
     assert e.value.code == 2 and "100000 segments x 100 trials need about" in err, err
     fit = int(re.search(r"segments <= (\d+) at 100 trials", err).group(1))
-    study.check_memory(fit, 100)  # no error
+    abstract_study.check_memory(fit, 100)  # no error
     assert not (tmp_path / "out").exists()
 
 
@@ -182,7 +182,7 @@ def _fail_if_started(*args, **kwargs):
 def test_paper_observations_read_from_the_summary():
     """Observation 1 holds only with random lower on average over actions 1-3 and significantly at
     one of them; observation 2 only with t < 0 and p < 0.05 for 6 informed against 8 random."""
-    from studies import report
+    from studies.results import report
 
     rng = np.random.default_rng(3)
     n, actions = 40, 10

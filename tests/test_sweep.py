@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 
 from sims import abstract
-from studies import cli, sweep, sweep_figures, sweep_summary
+from studies import cli, sweep
+from studies.results import sweep_figures, sweep_summary
 
 # Six tiny cells. The grid's four ML cells and the explicit ML cell run in two batches of three
 # (batch_trials = 12, four trials a cell), so the explicit cell (other seed, stuck objects,

@@ -20,7 +20,9 @@ import pytest
 
 pytest.importorskip("mujoco")
 
-from studies import cli, sweep, sweep_figures, sweep_physics, sweep_summary  # noqa: E402
+from studies import cli, sweep  # noqa: E402
+from studies.results import sweep_figures, sweep_summary  # noqa: E402
+from studies.sweep import physics_cells  # noqa: E402
 
 # The physics loop broadcasts implicitly (conftest.mjx_rank_promotion): every test here runs under
 # 'allow', and so does the module's sweep (its fixture asks for it too, to be set up after it).
@@ -136,7 +138,7 @@ def test_physics_cells_fill_the_sweep_tables_and_the_push_outcomes(swept):
 
 
 def sweep_db_tables():
-    from studies import sweep_db
+    from studies.results import sweep_db
 
     return sweep_db.tables_of("physics")
 
@@ -219,7 +221,7 @@ def test_cell_tables_drop_unstable_pairs_as_the_study_does():
     tests, as `miil study --sim physics` does; the kept trial keeps its number; `physics` says so."""
     parser = cli._study_parser("physics")
     args = parser.parse_args("--sim=physics --engine=mujoco --trials=2 --actions=2 --segments=8".split())
-    cell = sweep_physics.make_cell(args)
+    cell = physics_cells.make_cell(args)
     rng = np.random.default_rng(0)
     scenes, k = 4, 8
     result = {
@@ -236,7 +238,7 @@ def test_cell_tables_drop_unstable_pairs_as_the_study_does():
         "evaluated": np.ones((scenes, k), bool),
         "segments_evaluated": np.full(scenes, k),
     }
-    rows, extra = sweep_physics.cell_tables(cell, result, {"init_s": [1.0], "action_s": [2.0, 3.0]})
+    rows, extra = physics_cells.cell_tables(cell, result, {"init_s": [1.0], "action_s": [2.0, 3.0]})
     trials = rows["trials"]
     assert set(trials["trial"]) == {0}  # trial 1's pair is dropped
     informed = trials["error"][trials["policy"] == "informed"]
@@ -250,7 +252,7 @@ def test_cell_tables_drop_unstable_pairs_as_the_study_does():
     ]
     result["unstable"][:] = True
     with pytest.raises(sweep.SweepError, match="every trial produced an unstable physics state"):
-        sweep_physics.cell_tables(cell, result, {})
+        physics_cells.cell_tables(cell, result, {})
 
 
 BAD = {

@@ -22,13 +22,14 @@ import threading
 import time
 
 import jax
+import jax.numpy as jnp
 import mujoco
 import numpy as np
 
 from robots import description, kinematics
 from robots.interface import SafetyViolation, StaleData
 from robots.wrench import WrenchHistory
-from sims.physics import camera, env, native, scene
+from sims.physics import camera, env, loop, native, scene
 
 __all__ = ["SimDriver"]
 
@@ -96,7 +97,7 @@ class SimDriver:
         self._wrench = np.zeros(6)
         self._history = WrenchHistory()  # every wrench reading, for wrenches(after)
         self._tare = self._raw_force().copy()
-        self.frame_objects: list[np.ndarray] = []  # (P,) true object of every pixel of recent frames
+        self._recent: list[tuple] = []  # (object (P,), geom (P,)) of every pixel of the recent frames
         self._wall0 = None
         self.lag_s = 0.0  # simulated seconds given up because the machine could not keep up
         self.faults_seen: list[str] = []  # what the simulated controller had to handle on its own
@@ -258,7 +259,7 @@ class SimDriver:
         key = jax.random.fold_in(self._key, self._frames)  # the study's sensor model, one key a frame
         self._frames += 1
         image = jax.device_get(self._image(dist[0, 0], geom[0, 0], key))
-        self.frame_objects = [*self.frame_objects[-15:], np.asarray(image.object)]
+        self._recent = [*self._recent[-15:], (np.asarray(image.object), np.asarray(image.geom))]
         return np.asarray(image.points), np.asarray(image.colors), np.asarray(image.valid), stamp
 
     # -- the world's state (resume) -----------------------------------------------------------
@@ -307,7 +308,7 @@ class SimDriver:
             self._joints = d.qpos[self.index.qpos].copy()
             self._wrench = np.zeros(6)
             self._history.clear()
-            self.frame_objects = []
+            self._recent = []
             if self._wall0 is not None:  # running: pace from the restored clock on
                 self._wall0 = time.monotonic() - d.time / self.speed
 
@@ -345,6 +346,33 @@ class SimDriver:
                 self._protective, self._trajectory = True, None
                 self._hold = self.data.qpos[self.index.qpos].copy()
             self._faults[fault] = (begin, begin + duration, force)
+
+    def segment_truth(self, obs, labels, cfg) -> tuple[np.ndarray, np.ndarray]:
+        """Ground truth of every segment of the latest look, as the physics study fixes it
+        (`sims.physics.loop.segment_truth`: the majority object of a segment's points, from the geoms
+        their rays hit; a segment with too few points, mostly table or of mixed objects is not
+        evaluated).
+
+        Args:
+          obs: the ``episode.Observation`` of the last ``V`` frames this camera took, in the order
+            taken (``V`` is ``obs.index``'s length over the pixels of a frame).
+          labels: (N,) the segment of every point of ``obs.cloud`` (``Segmentation.labels``).
+          cfg: the session's ``episode.EpisodeConfig`` (its ``segments`` and ``min_points``).
+
+        Returns:
+          g (K,) int, the object of each segment (0: the table), and evaluated (K,) bool.
+        """
+        pixels = self.camera.width * self.camera.height
+        views = np.asarray(obs.index).size // pixels
+        recent = self._recent[-views:]
+        if views < 1 or len(recent) < views:
+            raise ValueError(f"the observation needs {views} frames of this camera; {len(recent)} were taken")
+        objects, geoms = (np.stack(a) for a in zip(*recent, strict=True))
+        images = camera.Image(None, None, None, None, jnp.asarray(geoms), jnp.asarray(objects))
+        g, evaluated, _ = loop.segment_truth(
+            _SceneTruth(self.info), loop.LoopConfig(episode=cfg), images, obs, jnp.asarray(labels)
+        )
+        return np.asarray(g), np.asarray(evaluated)
 
     def object_positions(self) -> np.ndarray:
         """(objects, 3) position of every object's first part (ground truth)."""
@@ -459,3 +487,15 @@ class SimDriver:
                 self._wall0 += behind / self.speed
                 self.lag_s += behind
             time.sleep(0.0 if done else dt / self.speed / 2)
+
+
+class _SceneTruth:
+    """What `loop.segment_truth` asks of a scene, for a driver's scene: `env.PushSetup`'s own ground
+    truth (its object count, its parts, the object and part of every pixel), read from ``info``."""
+
+    def __init__(self, info):
+        self.info = info
+
+    num_objects = env.PushSetup.num_objects
+    num_parts = env.PushSetup.num_parts
+    point_truth = env.PushSetup.point_truth

@@ -35,7 +35,7 @@ from pathlib import Path
 import duckdb
 import numpy as np
 
-from studies import report
+from studies.results import report
 
 __all__ = [
     "DB_NAME",
@@ -55,7 +55,7 @@ __all__ = [
 DB_NAME = "sweep.duckdb"
 SCHEMA_VERSION = 2
 # Versions this miil knows but no longer writes, and what changed since: their DBs are refused on
-# --resume with this reason (they stay readable with SQL; studies.sweep_summary reads them too).
+# --resume with this reason (they stay readable with SQL; studies.results.sweep_summary reads them too).
 OLD_VERSIONS = {1: "before replicates: its cells have no setting_id and replicate columns"}
 TABLES = ("sweep", "cells", "curves", "tests", "trials", "batches")
 PHYSICS_TABLES = ("push_outcomes", "physics")  # a physics sweep's tables beyond TABLES
@@ -514,7 +514,7 @@ class SweepDB:
 
 def cell_rows(result: dict, ttest: tuple[int, int] = (8, 6), trial_ids=None) -> dict:
     """The ``curves``, ``tests`` and ``trials`` columns of one cell from its per-trial arrays, with
-    the statistics of ``miil study``'s summary (``studies.report.summarise``; ``ttest``: the
+    the statistics of ``miil study``'s summary (``studies.results.report.summarise``; ``ttest``: the
     headline test's (random, informed) actions). ``trial_ids``: each row's trial number (default
     0, 1, ...; a physics cell's kept pairs keep their numbers in the study)."""
     errors = {p: np.asarray(result[p]) for p in ("informed", "random")}

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from studies import outputs
+from studies.results import outputs
 
 __all__ = ["write_frames"]
 

@@ -8,7 +8,8 @@ import os
 import resource
 
 from sims import abstract
-from studies import curves, options, outputs, report
+from studies import options
+from studies.results import curves, outputs, report
 
 __all__ = [
     "BYTES_PER_TRIAL_EDGE", "add_arguments", "check_memory", "config_from_args", "memory_available",
@@ -194,7 +195,7 @@ def check_memory(segments: int, trials: int, *, batch: str = "trials") -> int:
 
 
 def run(args: argparse.Namespace) -> dict:
-    """Runs the study and writes its outputs to ``args.out`` (all or nothing, ``studies.outputs``);
+    """Runs the study and writes its outputs to ``args.out`` (all or nothing, ``studies.results.outputs``);
     returns the summary. Checks the memory the study needs (``check_memory``) before compiling."""
     cfg = config_from_args(args)
     abstract.validate_config(cfg)

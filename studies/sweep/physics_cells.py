@@ -1,19 +1,19 @@
 """Physics cells of ``miil sweep`` (``study = "physics"``, docs/sweeps.md, "Physics sweeps").
 
 A cell is one ``miil study --sim physics``: its options are parsed by that command's parser and
-checked by ``studies.physics.configs`` (and ``ttest_pair``), exactly as the study checks them, so
+checked by ``studies.physics_study.configs`` (and ``ttest_pair``), exactly as the study checks them, so
 a cell's numbers are those of the study run alone with the command stored in ``cells.argv``.
 
 Cells run one after another in the driver, grouped by what their compiled loop depends on
 (engine, environment, loop configuration, trials, ``--batch``, workers), so that each group compiles
-once: ``studies.physics.push_env`` keeps one environment per configuration and
+once: ``studies.physics_study.push_env`` keeps one environment per configuration and
 ``sims.physics.batch.run_batches`` one compiled loop per environment and loop configuration. With
 ``--ray`` each cell's trial pairs go out as chunks, one per task slot, through
 ``studies.physics_ray.run`` (the native engine only: the chunks are CPU processes).
 
 Besides the abstract cell's rows (``cells``, ``curves``, ``tests``, ``trials``, ``batches``), a
 physics cell writes, in the same transaction, ``push_outcomes`` (per policy: how the pushes turned
-out, ``studies.physics_metrics.push_outcomes``) and ``physics`` (per cell: pairs dropped as
+out, ``studies.results.physics_metrics.push_outcomes``) and ``physics`` (per cell: pairs dropped as
 unstable, feasible pushes per action, movement detection against the simulator's truth, time).
 """
 
@@ -35,8 +35,9 @@ import numpy as np
 
 from sims.physics import batch
 from sims.physics import env as physics_env
-from studies import cluster, options, outputs, physics, physics_metrics, physics_ray
-from studies.sweep_db import SweepError, cell_rows
+from studies import cluster, options, physics_ray, physics_study
+from studies.results import outputs, physics_metrics
+from studies.results.sweep_db import SweepError, cell_rows
 
 __all__ = ["NOT_SETTABLE", "PhysicsCell", "cell_tables", "make_cell", "run_cell", "run_cells"]
 
@@ -115,8 +116,8 @@ def settable(defaults: dict) -> list[str]:
 def make_cell(args: argparse.Namespace, ray: str | None = None) -> PhysicsCell:
     """A cell from its parsed arguments, checked as ``miil study --sim physics`` checks them;
     ``ray``: the sweep's ``--ray`` (refuses the MJX engine and ``batch``). Raises ``ValueError``."""
-    env_cfg, loop_cfg = physics.configs(args)
-    ttest = physics.ttest_pair(args.ttest, args.actions)
+    env_cfg, loop_cfg = physics_study.configs(args)
+    ttest = physics_study.ttest_pair(args.ttest, args.actions)
     engine = options.engine_of(args)
     if ray is not None:
         if engine != "mujoco":
@@ -131,7 +132,7 @@ def make_cell(args: argparse.Namespace, ray: str | None = None) -> PhysicsCell:
                 "batch is the in-process chunk of scenes; with miil sweep --ray a cell's pairs go out one "
                 "chunk per task slot: drop batch"
             )
-    config = physics.checkpoint_config(args, env_cfg, loop_cfg)  # what a resume of the study checks
+    config = physics_study.checkpoint_config(args, env_cfg, loop_cfg)  # what a resume of the study checks
     config.update(
         sim="physics", push=args.push, flip=float(loop_cfg.flip),
         success_weighted=bool(args.success_weighted), settle_time=env_cfg.settle_time,
@@ -141,14 +142,14 @@ def make_cell(args: argparse.Namespace, ray: str | None = None) -> PhysicsCell:
 
 
 def run_cell(cell: PhysicsCell, ray: str | None = None) -> tuple[dict, dict]:
-    """Runs the cell's trial pairs as ``miil study --sim physics`` runs them (``studies.physics``:
+    """Runs the cell's trial pairs as ``miil study --sim physics`` runs them (``studies.physics_study``:
     the same keys, the same scenes for both policies); returns ``run_batches``' records and the
     timings. ``ray``: through ``physics_ray.run`` (one chunk per task slot of the cluster)."""
     args = cell.args
     keys = jax.random.split(jax.random.key(args.seed), args.trials)
     if ray is not None:
         return physics_ray.run(cell.env, cell.loop, keys, args.actions, address=ray, pairs=0, progress=False)
-    env_obj = physics.push_env(cell.env, cell.engine, args.workers)
+    env_obj = physics_study.push_env(cell.env, cell.engine, args.workers)
     keys = jnp.concatenate([keys, keys])  # paired: the same scenes for both policies
     informed = jnp.arange(2 * args.trials) < args.trials
     timings: dict = {}

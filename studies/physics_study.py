@@ -6,14 +6,14 @@ along the batch axis with `jax.sharding`, so the same command uses one GPU or se
 whose physics produced NaN or exploding states are reported (`physics.json`) and dropped with their
 pair before the statistics, never averaged in.
 
-Outputs (`--out`): curves.csv, curves.npz, summary.json, errors.png from `studies.report` (the
-same files and keys as the abstract study; curves.npz laid out as `studies.curves` says),
-physics.json (timings, failures, stopped pushes, `studies.physics_metrics`), and frame_*.png of
-the first informed trial (`studies.frames`).
+Outputs (`--out`): curves.csv, curves.npz, summary.json, errors.png from `studies.results.report` (the
+same files and keys as the abstract study; curves.npz laid out as `studies.results.curves` says),
+physics.json (timings, failures, stopped pushes, `studies.results.physics_metrics`), and frame_*.png of
+the first informed trial (`studies.results.frames`).
 
 `--flip` is used only with `--movement truth`, as the probability of flipping each observed bit.
 
-The outputs appear in `--out` complete or not at all (`studies.outputs`): the study works in
+The outputs appear in `--out` complete or not at all (`studies.results.outputs`): the study works in
 `.OUT.partial` beside it and saves a checkpoint there (`checkpoint/`: the loop state and the
 records so far) every `--checkpoint-every` actions and after every chunk of scenes; an interrupted
 run keeps that folder, and `--resume` continues from its last checkpoint with the same results as
@@ -36,7 +36,8 @@ import numpy as np
 from miil_jax import episode
 from miil_jax.perception import SIDE_AIM, Aim
 from sims.physics import batch, camera, env, loop, native
-from studies import curves, frames, options, outputs, physics_metrics, physics_ray, report
+from studies import options, physics_ray
+from studies.results import curves, frames, outputs, physics_metrics, report
 
 __all__ = ["AIMS", "add_arguments", "configs", "push_env", "run", "ttest_pair"]
 

@@ -11,14 +11,14 @@ Cells of one ``sims.abstract.batch_key`` (trials, segments, actions, ML or MAP a
 strength, success weighting, warm start) run together, their trials side by side in one batch
 (``sims.abstract.run_cells``): flip, stuck segments, objects, seed, warm-up, EM iterations and the
 model's starting point may differ inside a batch. Each shape compiles once (a batch's last chunk
-is padded with copies of its cells). Results go to ``DIR/sweep.duckdb`` (``studies.sweep_db``),
+is padded with copies of its cells). Results go to ``DIR/sweep.duckdb`` (``studies.results.sweep_db``),
 one transaction per cell; ``--resume`` skips the committed cells. With ``--ray`` the batches are
 Ray tasks (one per CPU, or per GPU where the cluster has them); the driver is the only writer.
 
 Replicates: ``[sweep] seeds = [...]`` (or ``replicates = N``, seeds 0 .. N-1) runs every setting
 (a grid cell or a ``[[cells]]`` entry) once per seed, each seed its own cell with ``--seed`` in its
 arguments and ``setting_id`` / ``replicate`` in the DB; a setting's seeds share its batch key, so
-they batch together and a shape still compiles once. ``studies.sweep_summary`` pools them.
+they batch together and a shape still compiles once. ``studies.results.sweep_summary`` pools them.
 
 ``--out`` follows the rule of every command: a new or empty folder is filled; a folder that holds
 this sweep's DB is continued with ``--resume`` (``sweep_db.SweepDB.open`` checks that it is a
@@ -50,9 +50,9 @@ import jax
 import numpy as np
 
 from sims import abstract as sim
-from studies import abstract as study
-from studies import cluster, outputs, sweep_db
-from studies.sweep_db import SweepError, cell_rows
+from studies import abstract_study, cluster
+from studies.results import outputs, sweep_db
+from studies.results.sweep_db import SweepError, cell_rows
 
 __all__ = [
     "FAULT_ENV",
@@ -97,7 +97,7 @@ class Cell:
     cell_id: int
     options: dict
     argv: list[str]
-    config: sim.StudyConfig  # a physics cell's: studies.sweep_physics.PhysicsCell
+    config: sim.StudyConfig  # a physics cell's: studies.sweep.physics_cells.PhysicsCell
     setting: int | None = None
     replicate: int = 0
 
@@ -243,7 +243,7 @@ def load_config(path, study_parser, *, ray: str | None = None) -> SweepConfig:
 
     ``study_parser(sim)`` builds ``miil study``'s parser (``studies.cli`` passes its own): each
     cell's arguments are parsed by it and checked by ``sims.abstract.validate_config`` (abstract)
-    or by ``studies.physics.configs`` (physics, ``studies.sweep_physics.make_cell``; ``ray``, the
+    or by ``studies.physics_study.configs`` (physics, ``studies.sweep.physics_cells.make_cell``; ``ray``, the
     sweep's ``--ray``, refuses what the Ray path cannot run)."""
     path = Path(path)
     try:
@@ -271,12 +271,12 @@ def load_config(path, study_parser, *, ray: str | None = None) -> SweepConfig:
     physical = study_name == "physics"
     if physical:  # imported only here: the physics study needs MuJoCo
         try:
-            from studies import sweep_physics
+            from studies.sweep import physics_cells
         except ImportError as e:
             _fail(where, f"study = \"physics\" needs MuJoCo: pip install 'miil-jax[physics]' ({e})")
 
-        settable = sweep_physics.settable(defaults)
-        why_not = sweep_physics.NOT_SETTABLE
+        settable = physics_cells.settable(defaults)
+        why_not = physics_cells.NOT_SETTABLE
     else:
         settable = [name for name in defaults if name in sim.StudyConfig._fields]
         why_not = {}
@@ -365,8 +365,8 @@ def load_config(path, study_parser, *, ray: str | None = None) -> SweepConfig:
         try:
             args = parser.parse_args(argv)
             if physical:
-                return sweep_physics.make_cell(args, ray)
-            cfg = study.config_from_args(args)
+                return physics_cells.make_cell(args, ray)
+            cfg = abstract_study.config_from_args(args)
             sim.validate_config(cfg)
             return cfg
         except (_ParseError, ValueError) as e:
@@ -581,7 +581,7 @@ def _check_memory(config: SweepConfig, ray: bool) -> None:
     for batch in batches:
         cfg = batch[0].config
         try:
-            study.check_memory(cfg.segments, cfg.trials * len(batch), batch="[sweep] batch_trials")
+            abstract_study.check_memory(cfg.segments, cfg.trials * len(batch), batch="[sweep] batch_trials")
         except ValueError as e:
             raise SweepError(f"{config.raw.get('study')} cells of shape {batch[0].shape_key}: {e}") from None
 
@@ -734,7 +734,7 @@ def run_sweep(
         db.close(checkpoint=finished)
     made = []
     if figures:
-        from studies import sweep_figures
+        from studies.results import sweep_figures
 
         made = sweep_figures.make_figures(db_path, out, config.figures)
     return {
@@ -750,13 +750,13 @@ def run_sweep(
 
 
 def _run_physics(todo: list[Cell], db, config: SweepConfig, ray, fault, progress: bool, timings: dict) -> int:
-    """Runs the physics cells one after another (``studies.sweep_physics.run_cells``), each committed
+    """Runs the physics cells one after another (``studies.sweep.physics_cells.run_cells``), each committed
     in one transaction with its push outcomes and physics facts as it finishes; returns how many."""
     from contextlib import closing
 
     from tqdm.auto import tqdm
 
-    from studies import sweep_physics
+    from studies.sweep import physics_cells
 
     computed = 0
     bar = tqdm(total=len(todo), desc="sweep", unit="cell", disable=not progress)
@@ -764,7 +764,7 @@ def _run_physics(todo: list[Cell], db, config: SweepConfig, ray, fault, progress
     def starting(cell):
         bar.set_postfix(shape=cell.shape_key, cell=cell.cell_id)
 
-    with bar, closing(sweep_physics.run_cells(todo, ray, on_start=starting)) as runs:
+    with bar, closing(physics_cells.run_cells(todo, ray, on_start=starting)) as runs:
         for cell, done in runs:
             for k in ("setup", "run"):
                 timings[k] += done["timings"][k]

@@ -15,7 +15,7 @@ import numpy as np
 from scipy import stats
 
 from miil_jax.planner import POLICIES
-from studies import outputs
+from studies.results import outputs
 
 __all__ = [
     "EARLY_ACTIONS", "actions_to_match", "paired_ttest", "paper_observations", "plot_curves", "summarise",
@@ -176,7 +176,7 @@ def write_study_outputs(
     extra_arrays: dict | None = None,
 ) -> dict:
     """Writes ``curves.csv``, ``curves.npz``, ``summary.json`` and ``errors.png`` to ``out_dir``
-    (each atomically; ``out_dir`` is a command's work folder, ``studies.outputs``).
+    (each atomically; ``out_dir`` is a command's work folder, ``studies.results.outputs``).
 
     Returns the summary dict.
     """
