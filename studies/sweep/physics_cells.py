@@ -33,8 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sims.physics import batch
-from sims.physics import env as physics_env
+from sims.physics import batch, env
 from studies import cluster, options, physics_ray, physics_study
 from studies.results import outputs, physics_metrics
 from studies.results.sweep_db import SweepError, cell_rows
@@ -59,7 +58,7 @@ NOT_SETTABLE = {
 @dataclasses.dataclass(frozen=True, eq=False)
 class PhysicsCell:
     """A parsed physics cell: its ``miil study`` arguments as parsed, the environment and loop
-    configurations (``physics.configs``), the engine (``auto`` resolved), the headline t-test's
+    configurations (``physics_study.configs``), the engine (``auto`` resolved), the headline t-test's
     action counts (random, informed), and ``config``: everything its numbers depend on, as JSON
     (``cells.config``; compared on ``--resume`` and between cells: equal means the same study)."""
 
@@ -93,7 +92,7 @@ class PhysicsCell:
 
     @property
     def shape_key(self) -> str:
-        a, defaults = self.args, physics_env.EnvConfig()
+        a, defaults = self.args, env.EnvConfig()
         parts = [f"T{a.trials}", f"K{a.segments}", f"A{a.actions}", self.engine, a.push, a.movement]
         if a.movement == "truth":
             parts.append(f"flip{self.loop.flip:g}")
