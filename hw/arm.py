@@ -139,7 +139,13 @@ class Arm:
         wrench, _ = self.driver.wrench()
         protective = self.driver.protective_stop()
         fresh = self.driver.now() - stamp <= self.limits.watchdog_s
-        return RobotState(joints, wrench, self._linked() and fresh and not protective, stamp, protective)
+        return RobotState(
+            joints=joints,
+            wrench=wrench,
+            ok=self._linked() and fresh and not protective,
+            stamp=stamp,
+            protective_stop=protective,
+        )
 
     def stop(self) -> None:
         """Holds the arm where it is; safe to call at any time, any number of times."""
@@ -218,7 +224,11 @@ class Arm:
             out.append((np.asarray(points, float) @ pose[:3, :3].T + pose[:3, 3], colors, valid, pose, stamp))
         points, colors, valid, poses, stamps = zip(*out, strict=True)
         return PointCloud(
-            np.stack(points), np.stack(colors), np.stack(valid), np.stack(poses), float(max(stamps))
+            points=np.stack(points),
+            colors=np.stack(colors),
+            valid=np.stack(valid),
+            camera_poses=np.stack(poses),
+            stamp=float(max(stamps)),
         )
 
     def _follow(self, plan: Plan, *, watch_force: bool) -> PushReport:
@@ -238,9 +248,14 @@ class Arm:
 
         def report(status, reason=""):
             return PushReport(
-                status, reason, peak, time.monotonic() - wall,
-                np.asarray(joints).reshape(-1, self.arm.num_joints), np.asarray(times), np.asarray(forces),
-            )  # fmt: skip
+                status=status,
+                reason=reason,
+                peak_force=peak,
+                duration=time.monotonic() - wall,
+                trajectory=np.asarray(joints).reshape(-1, self.arm.num_joints),
+                times=np.asarray(times),
+                forces=np.asarray(forces),
+            )
 
         try:
             try:

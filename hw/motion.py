@@ -70,7 +70,7 @@ class Kinematics:
         @jax.jit
         def solve_path(q0, tips):
             def body(q, tip):
-                result = kinematics.solve_ik(chain, q, tip, down, index)
+                result = kinematics.solve_ik(chain=chain, q0=q, target_pos=tip, target_axis=down, index=index)
                 return result.q, (result.q, result.reached)
 
             _, (qs, reached) = jax.lax.scan(body, q0, tips)
@@ -121,7 +121,13 @@ class Kinematics:
             joints = np.concatenate([lift.joints, joints[1:]])
             times = np.concatenate([lift.times, lift.times[-1] + times[1:]])
             reached = lift.reached
-        return Plan(joints, times, self.tips(joints), reached, np.zeros(len(times), bool))
+        return Plan(
+            joints=joints,
+            times=times,
+            tips=self.tips(joints),
+            reached=reached,
+            pushing=np.zeros(len(times), bool),
+        )
 
     def _line(self, a, b, count):
         fractions = np.linspace(0.0, 1.0, count + 1)[1:]
@@ -154,7 +160,9 @@ class Kinematics:
         if not np.all(np.isfinite(tips)):
             n = len(tips)
             joints = np.full((n, self.num_joints), np.nan)
-            return Plan(joints, np.asarray(times), tips, False, np.asarray(pushing))
+            return Plan(
+                joints=joints, times=np.asarray(times), tips=tips, reached=False, pushing=np.asarray(pushing)
+            )
         qs, reached = self._solve_path(jnp.asarray(self.rest, jnp.float32), jnp.asarray(tips, jnp.float32))
         qs = np.asarray(qs, float)
         transfer = self.move_to(q0, qs[0])
@@ -162,7 +170,14 @@ class Kinematics:
         t0 = transfer.times[-1]
         times = np.concatenate([transfer.times, t0 + np.asarray(times[1:]), [t0 + times[-1] + cfg.settle]])
         flags = np.concatenate([transfer.pushing, np.asarray(pushing[1:]), [False]])
-        return Plan(joints, times, self.tips(joints), bool(np.all(reached)), flags, tare_at=float(t0))
+        return Plan(
+            joints=joints,
+            times=times,
+            tips=self.tips(joints),
+            reached=bool(np.all(reached)),
+            pushing=flags,
+            tare_at=float(t0),
+        )
 
     def lift(self, q0: np.ndarray) -> Plan:
         """Straight up by ``approach_height`` from the rod tip at ``q0`` (the retreat after a force stop)."""
@@ -173,4 +188,10 @@ class Kinematics:
         joints = np.concatenate([np.asarray(q0)[None], np.asarray(qs, float)])
         step = cfg.approach_height / cfg.vertical_steps / cfg.vertical_speed
         times = np.arange(len(joints)) * step
-        return Plan(joints, times, self.tips(joints), bool(np.all(reached)), np.zeros(len(times), bool))
+        return Plan(
+            joints=joints,
+            times=times,
+            tips=self.tips(joints),
+            reached=bool(np.all(reached)),
+            pushing=np.zeros(len(times), bool),
+        )

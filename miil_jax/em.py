@@ -296,15 +296,17 @@ def fit_info_traced(counts, params, prior, num_iters, tol, method: str = "plain"
     """``fit(..., return_info=True)`` without input checks: ``(Params, FitInfo)``. ``num_iters`` may
     be traced (an int32 scalar)."""
     if method == "plain":
-        return _plain_traced(counts, params, prior, num_iters, tol)
+        return _plain_traced(counts=counts, params=params, prior=prior, num_iters=num_iters, tol=tol)
     if method == "squarem":
-        return _squarem_traced(counts, params, prior, num_iters, tol)
+        return _squarem_traced(counts=counts, params=params, prior=prior, num_iters=num_iters, tol=tol)
     raise ValueError(f"method must be one of {METHODS}; got {method!r}")
 
 
 def fit_traced(counts, params, prior, num_iters, tol, method: str = "plain"):
     """``fit`` without input checks, for use inside a caller's ``jit``/``vmap``."""
-    return fit_info_traced(counts, params, prior, num_iters, tol, method)[0]
+    return fit_info_traced(
+        counts=counts, params=params, prior=prior, num_iters=num_iters, tol=tol, method=method
+    )[0]
 
 
 _fit_jit = _checks.jitted(fit_info_traced, static_argnames=("num_iters", "method"))
@@ -352,7 +354,14 @@ def fit(
         check_prior(prior, params.pi.dtype)
         prior = BetaPrior(*(jnp.asarray(x, params.pi.dtype) for x in prior))
     counts = jnp.asarray(counts, params.pi.dtype)
-    fitted, info = _fit_jit(counts, params, prior, num_iters, jnp.asarray(tol, params.pi.dtype), method)
+    fitted, info = _fit_jit(
+        counts=counts,
+        params=params,
+        prior=prior,
+        num_iters=num_iters,
+        tol=jnp.asarray(tol, params.pi.dtype),
+        method=method,
+    )
     return (fitted, info) if return_info else fitted
 
 

@@ -98,20 +98,35 @@ def observe(cfg: EpisodeConfig, views: Views, key: jax.Array) -> Observation:
     """Merges the views into one table-free, downsampled cloud in the base frame (section III-A)."""
     dtype = views.points.dtype
     return observe_scene_traced(
-        views.points, views.colors, views.valid, views.poses,
-        jnp.asarray(cfg.workspace_lower), jnp.asarray(cfg.workspace_upper),
-        jnp.asarray(cfg.voxel_size, dtype), jnp.asarray(cfg.table_height, dtype),
-        jnp.asarray(cfg.table_margin, dtype), key,
-        max_points=cfg.max_points, num_hypotheses=1, sample_size=1, known_table=True,
-    )  # fmt: skip
+        points=views.points,
+        colors=views.colors,
+        valid=views.valid,
+        poses=views.poses,
+        lower=jnp.asarray(cfg.workspace_lower),
+        upper=jnp.asarray(cfg.workspace_upper),
+        voxel_size=jnp.asarray(cfg.voxel_size, dtype),
+        table_height=jnp.asarray(cfg.table_height, dtype),
+        table_margin=jnp.asarray(cfg.table_margin, dtype),
+        key=key,
+        max_points=cfg.max_points,
+        num_hypotheses=1,
+        sample_size=1,
+        known_table=True,
+    )
 
 
 def begin(cfg: EpisodeConfig, obs: Observation, key: jax.Array) -> Episode:
     """Over-segments the first observation into ``cfg.segments`` segments; no pushes yet."""
     seg = oversegment_traced(
-        obs.cloud, key, cfg.compactness / cfg.spacing, cfg.min_points, jnp.asarray(UP), obs.viewpoint,
-        num_segments=cfg.segments, iterations=cfg.kmeans_iterations,
-    )  # fmt: skip
+        cloud=obs.cloud,
+        key=key,
+        weight=cfg.compactness / cfg.spacing,
+        min_points=cfg.min_points,
+        up=jnp.asarray(UP),
+        viewpoint=obs.viewpoint,
+        num_segments=cfg.segments,
+        iterations=cfg.kmeans_iterations,
+    )
     return Episode(seg, planner.init(cfg.segments))
 
 
@@ -162,9 +177,13 @@ def select(cfg: EpisodeConfig, ep: Episode, key: jax.Array, feasible: jax.Array,
 def track(cfg: EpisodeConfig, ep: Episode, obs: Observation) -> tuple[Segmentation, Movement]:
     """Tracks the segments into a new observation and says which moved (section III-G)."""
     seg = track_traced(
-        obs.cloud, ep.segmentation, cfg.min_points, jnp.asarray(UP), obs.viewpoint,
+        cloud=obs.cloud,
+        previous=ep.segmentation,
+        min_points=cfg.min_points,
+        up=jnp.asarray(UP),
+        viewpoint=obs.viewpoint,
         iterations=cfg.kmeans_iterations,
-    )  # fmt: skip
+    )
     return seg, movement_traced(ep.segmentation, seg, cfg.move_threshold)
 
 

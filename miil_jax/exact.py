@@ -164,7 +164,9 @@ def partition_log_prob(labels, counts, params: Params, prior: str = "edge", *, a
     rgs = canonical_labels(jnp.asarray(labels))[None].astype(jnp.int8)
     a, b, shift = edge_weights(counts, params, prior)
     alpha = jnp.asarray(alpha, params.pi.dtype)
-    _, score = chunk_scores(rgs, jnp.ones(1, bool), jnp.concatenate([a, b]), alpha, prior)
+    _, score = chunk_scores(
+        labels=rgs, valid=jnp.ones(1, bool), weights=jnp.concatenate([a, b]), alpha=alpha, prior=prior
+    )
     return score[0] + shift - summary.log_norm
 
 
@@ -212,4 +214,6 @@ def expected_info_gain(
     k, counts, params, alpha = prepare_inputs(counts, params, prior, alpha)
     _check_work(k, max_work)
     chunks, valid = partition_chunks(k, check_chunk_size(chunk_size, k, gain_chunk(k)))
-    return _expected_info_gain_jit(chunks, valid, counts, params, alpha, prior)
+    return _expected_info_gain_jit(
+        chunks=chunks, valid=valid, counts=counts, params=params, alpha=alpha, prior=prior
+    )

@@ -68,7 +68,13 @@ def init(K: int, params: Params | None = None) -> PlannerState:
     K = _checks.check_int(K, "K", 2)
     params = model.default_params() if params is None else model.as_params(params)
     counts = model.empty_counts(K, params.pi.dtype)
-    return PlannerState(counts, params, jnp.zeros((), jnp.int32), params, jnp.zeros((K, 2), params.pi.dtype))
+    return PlannerState(
+        counts=counts,
+        params=params,
+        num_actions=jnp.zeros((), jnp.int32),
+        em_start=params,
+        pushes=jnp.zeros((K, 2), params.pi.dtype),
+    )
 
 
 def _check_state(state) -> int:
@@ -209,7 +215,14 @@ def select(
         if f is not None and not f.any():
             raise ValueError("feasible allows no push: at least one segment must be feasible")
         feasible = jnp.asarray(feasible, bool)
-    return _select_jit(state, key, feasible, policy, warmup, bool(success_weighted))
+    return _select_jit(
+        state=state,
+        key=key,
+        feasible=feasible,
+        policy=policy,
+        warmup=warmup,
+        success_weighted=bool(success_weighted),
+    )
 
 
 def update_traced(
@@ -226,7 +239,9 @@ def update_traced(
     counts = model.update_counts_traced(state.counts, pushed, moved)
     start = state.params if warm_start else state.em_start
     tol = jnp.asarray(tol, state.params.pi.dtype)
-    params = em.fit_traced(counts, start, prior, num_iters, tol, em_method)
+    params = em.fit_traced(
+        counts=counts, params=start, prior=prior, num_iters=num_iters, tol=tol, method=em_method
+    )
     outcome = jnp.stack([jnp.ones((), bool), jnp.asarray(moved, bool)[pushed]]).astype(state.pushes.dtype)
     pushes = state.pushes.at[pushed].add(outcome)
     return state._replace(counts=counts, params=params, num_actions=state.num_actions + 1, pushes=pushes)
@@ -271,14 +286,14 @@ def update(
     if prior is not None:
         em.check_prior(prior, state.params.pi.dtype)
     return _update_jit(
-        state,
-        jnp.asarray(pushed, jnp.int32),
-        jnp.asarray(moved, bool),
-        prior,
-        num_iters,
-        tol,
-        bool(warm_start),
-        em_method,
+        state=state,
+        pushed=jnp.asarray(pushed, jnp.int32),
+        moved=jnp.asarray(moved, bool),
+        prior=prior,
+        num_iters=num_iters,
+        tol=tol,
+        warm_start=bool(warm_start),
+        em_method=em_method,
     )
 
 

@@ -182,7 +182,15 @@ def _read(path: str) -> Arm:
     for a in (lower, upper, speed, rest):
         a.setflags(write=False)
     name = os.path.splitext(os.path.basename(path))[0]
-    return Arm(name, path, tuple(names), lower, upper, speed, rest)
+    return Arm(
+        name=name,
+        asset=path,
+        joint_names=tuple(names),
+        lower=lower,
+        upper=upper,
+        speed_limits=speed,
+        rest_posture=rest,
+    )
 
 
 _CACHE: dict[str, Arm] = {}

@@ -218,9 +218,24 @@ def _batched_step(prior_strength: float | None, success_weighted: bool, warm_sta
 
     def one_policy(values, state, labels, stuck, key, policy):
         key_select, key_noise = jax.random.split(key)
-        v = planner.select_traced(state, key_select, None, policy, values.warmup, success_weighted)
-        moved = simulate_push(key_noise, labels, v, values.flip, stuck)
-        state = planner.update_traced(state, v, moved, prior, values.em_iters, 1e-6, warm_start)
+        v = planner.select_traced(
+            state=state,
+            key=key_select,
+            feasible=None,
+            policy=policy,
+            warmup=values.warmup,
+            success_weighted=success_weighted,
+        )
+        moved = simulate_push(key=key_noise, labels=labels, pushed=v, flip=values.flip, stuck=stuck)
+        state = planner.update_traced(
+            state=state,
+            pushed=v,
+            moved=moved,
+            prior=prior,
+            num_iters=values.em_iters,
+            tol=1e-6,
+            warm_start=warm_start,
+        )
         return state, v
 
     def step(values, states, labels, stuck, key):
@@ -228,7 +243,9 @@ def _batched_step(prior_strength: float | None, success_weighted: bool, warm_sta
         new, pushed, errors = {}, {}, {}
         g = model.same_object(labels)
         for policy in planner.POLICIES:
-            new[policy], pushed[policy] = one_policy(values, states[policy], labels, stuck, key, policy)
+            new[policy], pushed[policy] = one_policy(
+                values=values, state=states[policy], labels=labels, stuck=stuck, key=key, policy=policy
+            )
             errors[policy] = model.average_edge_error(planner.posterior(new[policy]), g)
         return new, pushed, errors
 
@@ -272,7 +289,13 @@ def _cell_inputs(cfg: StudyConfig) -> _CellInputs:
     )
     state = planner.init(cfg.segments, initial_params(cfg))
     e0 = np.asarray(jax.vmap(lambda lab: _initial_error(state, lab))(labels))
-    return _CellInputs(np.asarray(labels), np.asarray(stuck), np.asarray(key_actions), state, e0)
+    return _CellInputs(
+        labels=np.asarray(labels),
+        stuck=np.asarray(stuck),
+        key_actions=np.asarray(key_actions),
+        state=state,
+        initial_error=e0,
+    )
 
 
 def _rows(x, size: int):

@@ -543,7 +543,11 @@ class RosDriver:
         gid = self._goal_id(c.trajectory_action)
         track = TrajectoryResult(gid)
         self._send_action(
-            c.trajectory_action, c.trajectory_action_type, goal, track, self._on_feedback_values
+            action=c.trajectory_action,
+            type_=c.trajectory_action_type,
+            goal=goal,
+            track=track,
+            feedback=self._on_feedback_values,
         )
         self._goal, self._refused, self._last_trajectory = track, "", None
 
@@ -958,7 +962,8 @@ class RosDriver:
                 parent = t["header"]["frame_id"].lstrip("/")
                 child = t["child_frame_id"].lstrip("/")
                 stamp = self._stamp(t, arrival, observe=False)
-                self.tf.add(parent, child, transform_to_matrix(t["transform"]), stamp, static)
+                matrix = transform_to_matrix(t["transform"])
+                self.tf.add(parent=parent, child=child, matrix=matrix, stamp=stamp, static=static)
         except (KeyError, TypeError, ValueError, AttributeError) as e:
             self._bad("tf", e)
 

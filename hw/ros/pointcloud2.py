@@ -253,4 +253,12 @@ def decode(msg: dict) -> Cloud:
         raise ValueError("PointCloud2 header must be an object")
     stamp = stamp_to_seconds(header["stamp"]) if "stamp" in header else 0.0
     frame_id = header.get("frame_id", "")
-    return Cloud(pts, colors, valid, int(height), int(width), str(frame_id), stamp)
+    return Cloud(
+        points=pts,
+        colors=colors,
+        valid=valid,
+        height=int(height),
+        width=int(width),
+        frame_id=str(frame_id),
+        stamp=stamp,
+    )

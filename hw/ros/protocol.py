@@ -605,7 +605,7 @@ class Bridge:
                         feedback: bool = True) -> None:  # fmt: skip
         """A goal for ``action``: parsed, checked and sent to the driver (module ``hw.ros.actions``)."""
         kind = self.actions[action]
-        goal = Goal(action, kind, goal_id, client, stamp, feedback=feedback)
+        goal = Goal(action=action, kind=kind, goal_id=goal_id, client=client, stamp=stamp, feedback=feedback)
         self.goals[(action, goal_id)] = goal
         if kind == "recover":
             goal.status = "ACTIVE"
@@ -708,7 +708,7 @@ class Bridge:
                 elif now_loop - goal.last_feedback >= every:
                     goal.last_feedback = now_loop
                     values = actions.feedback_values(
-                        goal, q, now, c, self.header("fb", c.base_frame, now, clocks)
+                        goal=goal, q=q, now=now, config=c, header=self.header("fb", c.base_frame, now, clocks)
                     )
                     self.send_feedback(goal, values, clocks)
             if now_loop - last_status >= every:
@@ -746,7 +746,7 @@ class Bridge:
         if not isinstance(gid, str):
             raise ProtocolError(f"{topic}: goal_id.id must be a string")
         stamp = goal_id.get("stamp") or pointcloud2.stamp_from_seconds(0.0, 1)
-        await self.take_goal(client, action, gid, body.get("goal"), stamp)
+        await self.take_goal(client=client, action=action, goal_id=gid, body=body.get("goal"), stamp=stamp)
 
     async def op_send_action_goal(self, client: _Client, msg: dict) -> None:
         """``send_action_goal`` (ROS 2): a goal for one of the bridge's actions, answered by
@@ -781,7 +781,14 @@ class Bridge:
             out = {"op": "action_result", "id": id_, "action": action, "values": values, "status": 6}
             await client.send(encode_json({**out, "result": False}))
             raise ProtocolError(why)
-        await self.take_goal(client, action, id_, args, {}, feedback=bool(msg.get("feedback", False)))
+        await self.take_goal(
+            client=client,
+            action=action,
+            goal_id=id_,
+            body=args,
+            stamp={},
+            feedback=bool(msg.get("feedback", False)),
+        )
 
     async def op_cancel_action_goal(self, client: _Client, msg: dict) -> None:
         """``cancel_action_goal`` (ROS 2): cancels goal ``id`` of ``action`` (a warning if none runs)."""
@@ -1125,13 +1132,19 @@ class Bridge:
         args = _field(msg, "args", (dict, list), required=False, default={})
         id_ = msg.get("id")
         if service not in self.services:
-            await self.respond(client, service, id_, False, f"unknown service {service}")
+            await self.respond(
+                client=client, service=service, id_=id_, ok=False, values=f"unknown service {service}"
+            )
             raise ProtocolError(f"unknown service {service}")
         type_, fn = self.services[service]
         given = msg.get("type")
         if isinstance(given, str) and given and given.split("/")[-1] != type_.split("/")[-1]:
             await self.respond(
-                client, service, id_, False, f"service {service} has type {type_}, not {given}"
+                client=client,
+                service=service,
+                id_=id_,
+                ok=False,
+                values=f"service {service} has type {type_}, not {given}",
             )
             raise ProtocolError(f"service {service} has type {type_}, not {given}")
 
@@ -1140,7 +1153,7 @@ class Bridge:
                 ok, values = await fn(args)
             except Exception as e:
                 ok, values = False, f"{type(e).__name__}: {e}"
-            await self.respond(client, service, id_, ok, values)
+            await self.respond(client=client, service=service, id_=id_, ok=ok, values=values)
 
         client.spawn(run())  # a slow service must not hold up the client's next messages
 

@@ -206,7 +206,7 @@ def posterior_summary_traced(chunks, valid, counts, params, alpha, prior) -> Pos
     def body(carry, xs):
         m, z, s, best, best_labels = carry
         labels, ok = xs
-        g2, score = chunk_scores(labels, ok, weights, alpha, prior)
+        g2, score = chunk_scores(labels=labels, valid=ok, weights=weights, alpha=alpha, prior=prior)
         mc = jnp.max(score)
         w = jnp.exp(score - mc)
         m, (z, s) = _combine(m, (z, s), mc, (jnp.sum(w), w @ g2[:, :e]))
@@ -247,7 +247,9 @@ def posterior_summary(counts, params, prior: str = "edge", *, alpha=1.0, chunk_s
     """
     k, counts, params, alpha = prepare_inputs(counts, params, prior, alpha)
     chunks, valid = partition_chunks(k, check_chunk_size(chunk_size, k, marginal_chunk(k)))
-    return _posterior_summary_jit(chunks, valid, counts, params, alpha, prior)
+    return _posterior_summary_jit(
+        chunks=chunks, valid=valid, counts=counts, params=params, alpha=alpha, prior=prior
+    )
 
 
 # ----------------------------------------------------------------------------- gain pass
@@ -296,7 +298,9 @@ def expected_info_gain_traced(chunks, valid, counts, params, alpha, prior):
     """
     k = counts.shape[0]
     i, j = edge_index(k)
-    ref = posterior_summary_traced(chunks, valid, counts, params, alpha, prior).best_labels
+    ref = posterior_summary_traced(
+        chunks=chunks, valid=valid, counts=counts, params=params, alpha=alpha, prior=prior
+    ).best_labels
     ref = ref.astype(chunks.dtype)
     a, b, _ = edge_weights(counts, params, prior)
     weights = jnp.concatenate([a, b])

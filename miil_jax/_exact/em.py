@@ -74,7 +74,13 @@ def fit_restricted_pi(expected_same, k: int, pi_init=0.5, *, num_steps: int = 30
     num_steps = _checks.check_int(num_steps, "num_steps", 0)
     _checks.check_positive(learning_rate, "learning_rate")
     pi_init = jnp.clip(jnp.asarray(pi_init, jnp.float32), 1e-6, 1 - 1e-6)
-    return _fit_pi(jnp.asarray(expected_same, jnp.float32), log_hist, pi_init, learning_rate, num_steps)
+    return _fit_pi(
+        expected_same=jnp.asarray(expected_same, jnp.float32),
+        log_hist=log_hist,
+        pi_init=pi_init,
+        learning_rate=learning_rate,
+        num_steps=num_steps,
+    )
 
 
 def em_step(counts, params: Params, prior: str = "edge", *, alpha=1.0, theta_prior=None, pi_steps: int = 300):

@@ -173,7 +173,11 @@ def push_geometry(
         return jnp.all((p[:, :2] >= lo) & (p[:, :2] <= hi), -1)
 
     checks = (segmentation.reliable, ok, inside(start) & inside(end))
-    return _with_reasons(Push(contact, direction, start, end, None, None), checks, offset=1)
+    return _with_reasons(
+        Push(contact=contact, direction=direction, start=start, end=end, feasible=None, reason=None),
+        checks,
+        offset=1,
+    )
 
 
 def _with_reasons(push: Push, checks, offset: int) -> Push:
@@ -327,7 +331,9 @@ def _aim_paper(push: Push, segmentation: Segmentation, cloud: Cloud, *, length, 
     """The paper's push aimed (candidate 0 of `aim_pushes`; the whole aim with `aim.headings == 1`)."""
     u = push.direction  # (K, 3) horizontal unit vectors
     rel = _offsets(cloud, push.contact)
-    contact = _at_height(push.contact, _horizontal(rel), cloud, aim, table_height)
+    contact = _at_height(
+        contact=push.contact, horizontal=_horizontal(rel), cloud=cloud, aim=aim, table_height=table_height
+    )
 
     # Friction cone: |horizontal part of the unit normal| is the cosine of the push's angle to it.
     n = segmentation.normals
@@ -437,7 +443,9 @@ def _face(segmentation: Segmentation, cloud: Cloud, u, aim: Aim, table_height):
     found = (end < cells) & (face_back >= 0.0)
     contact = centre - jnp.maximum(face_back, 0.0)[:, None] * u
     rel = _offsets(cloud, contact)
-    contact = _at_height(contact, _horizontal(rel), cloud, aim, table_height)
+    contact = _at_height(
+        contact=contact, horizontal=_horizontal(rel), cloud=cloud, aim=aim, table_height=table_height
+    )
     # The face met: the reliable segment whose centre is nearest the contact, where the cloud has a
     # point within `face_radius` of it (labels are not used: in the simulator's truth mode the
     # segments move with the objects and the cloud is a new view).
@@ -460,13 +468,17 @@ def _side_push(push: Push, segmentation: Segmentation, cloud: Cloud, angle, *, l
     d = push.direction
     u = jnp.stack([ca * d[:, 0] - sa * d[:, 1], sa * d[:, 0] + ca * d[:, 1], jnp.zeros_like(d[:, 0])], -1)
     u = u / jnp.maximum(jnp.linalg.norm(u, axis=-1, keepdims=True), 1e-9)  # (K, 3) horizontal
-    contact, met, face = _face(segmentation, cloud, u, aim, table_height)
+    contact, met, face = _face(
+        segmentation=segmentation, cloud=cloud, u=u, aim=aim, table_height=table_height
+    )
     if aim.snap:  # against the face's normal projected on the table, where it has a direction
         n_xy = segmentation.normals[face, :2]
         size = jnp.linalg.norm(n_xy, axis=-1)
         turn = met & (size >= 0.3) & (jnp.sum(n_xy * u[:, :2], -1) < 0)
         u = jnp.where(turn[:, None], jnp.pad(-n_xy / jnp.maximum(size, 1e-9)[:, None], ((0, 0), (0, 1))), u)
-        contact, met, face = _face(segmentation, cloud, u, aim, table_height)
+        contact, met, face = _face(
+            segmentation=segmentation, cloud=cloud, u=u, aim=aim, table_height=table_height
+        )
     # The face's normal (outward: up, or to the viewer) against the heading: the cone's cosine.
     normal = segmentation.normals[face]
     if aim.vertical_faces:  # the face's horizontal direction only, where it has one
@@ -490,4 +502,6 @@ def _side_push(push: Push, segmentation: Segmentation, cloud: Cloud, angle, *, l
     reason = jnp.zeros(u.shape[0], jnp.int32)
     for ok, why in reversed(list(zip(checks, reasons, strict=True))):  # the first failed check wins
         reason = jnp.where(ok, reason, why)
-    return Push(contact, u, start, finish, reason == 0, reason), cos
+    return Push(
+        contact=contact, direction=u, start=start, end=finish, feasible=reason == 0, reason=reason
+    ), cos

@@ -69,7 +69,13 @@ def observe_scene_traced(
         plane = fit_table_plane(cloud, key, num_hypotheses=num_hypotheses, sample_size=sample_size)
     cloud = remove_table(cloud, plane, table_margin)
     down = voxel_downsample(cloud, voxel_size, max_points)
-    return Observation(down.cloud, plane, down.index, down.num_voxels, jnp.mean(poses[:, :3, 3], 0))
+    return Observation(
+        cloud=down.cloud,
+        plane=plane,
+        index=down.index,
+        num_voxels=down.num_voxels,
+        viewpoint=jnp.mean(poses[:, :3, 3], 0),
+    )
 
 
 _observe_scene_jit = jitted(
@@ -150,12 +156,21 @@ def observe_scene(
         jnp.asarray(points).dtype if jnp.issubdtype(jnp.asarray(points).dtype, jnp.floating) else jnp.float32
     )
     result = _observe_scene_jit(
-        points, colors, valid, poses, jnp.asarray(lower, dtype), jnp.asarray(upper, dtype),
-        jnp.asarray(voxel_size, dtype), jnp.asarray(0.0 if table_height is None else table_height, dtype),
-        jnp.asarray(table_margin, dtype), jax.random.key(0) if key is None else key,
-        max_points=int(max_points), num_hypotheses=int(num_hypotheses), sample_size=int(sample_size),
+        points=points,
+        colors=colors,
+        valid=valid,
+        poses=poses,
+        lower=jnp.asarray(lower, dtype),
+        upper=jnp.asarray(upper, dtype),
+        voxel_size=jnp.asarray(voxel_size, dtype),
+        table_height=jnp.asarray(0.0 if table_height is None else table_height, dtype),
+        table_margin=jnp.asarray(table_margin, dtype),
+        key=jax.random.key(0) if key is None else key,
+        max_points=int(max_points),
+        num_hypotheses=int(num_hypotheses),
+        sample_size=int(sample_size),
         known_table=known,
-    )  # fmt: skip
+    )
     n = concrete(result.num_voxels)
     if n is not None and int(n) > max_points:
         warnings.warn(

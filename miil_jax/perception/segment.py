@@ -231,8 +231,20 @@ def oversegment_traced(cloud, key, weight, min_points, up, viewpoint, *, num_seg
     lab, feats = _features(cloud, weight)
     hashes = _point_hashes(cloud.points, cloud.colors, key)
     seeds, active = kmeans_plus_plus(feats, cloud.valid, hashes, num_segments)
-    centers, labels = lloyd(feats, cloud.valid, seeds, active, iterations)
-    return segment_statistics(cloud, lab, labels, centers, active, weight, min_points, up, viewpoint)
+    centers, labels = lloyd(
+        features=feats, valid=cloud.valid, centers=seeds, active=active, iterations=iterations
+    )
+    return segment_statistics(
+        cloud=cloud,
+        lab=lab,
+        labels=labels,
+        centers_feat=centers,
+        active=active,
+        weight=weight,
+        min_points=min_points,
+        up=up,
+        viewpoint=viewpoint,
+    )
 
 
 def _propagated_motion(start, centers, counts, weight, bandwidth):
@@ -272,13 +284,37 @@ def track_traced(
     weight = previous.spatial_weight.astype(dtype)
     lab, feats = _features(cloud, weight)
     start = jnp.concatenate([previous.lab.astype(dtype), previous.centers.astype(dtype) * weight], -1)
-    centers, labels = lloyd(feats, cloud.valid, start, previous.active, iterations)
+    centers, labels = lloyd(
+        features=feats, valid=cloud.valid, centers=start, active=previous.active, iterations=iterations
+    )
     if propagate:
         counts = jax.ops.segment_sum(jnp.ones_like(labels), labels, start.shape[0] + 1)[:-1]
-        shift = _propagated_motion(start, centers, counts, weight, jnp.asarray(bandwidth, dtype))
+        shift = _propagated_motion(
+            start=start,
+            centers=centers,
+            counts=counts,
+            weight=weight,
+            bandwidth=jnp.asarray(bandwidth, dtype),
+        )
         moved_start = start.at[:, 3:].add(shift * weight)
-        centers, labels = lloyd(feats, cloud.valid, moved_start, previous.active, iterations)
-    return segment_statistics(cloud, lab, labels, centers, previous.active, weight, min_points, up, viewpoint)
+        centers, labels = lloyd(
+            features=feats,
+            valid=cloud.valid,
+            centers=moved_start,
+            active=previous.active,
+            iterations=iterations,
+        )
+    return segment_statistics(
+        cloud=cloud,
+        lab=lab,
+        labels=labels,
+        centers_feat=centers,
+        active=previous.active,
+        weight=weight,
+        min_points=min_points,
+        up=up,
+        viewpoint=viewpoint,
+    )
 
 
 _oversegment_jit = jitted(oversegment_traced, static_argnames=("num_segments", "iterations"))
@@ -343,12 +379,12 @@ def oversegment(
     cloud = make_cloud(points, colors, valid)
     weight = jnp.asarray(compactness, cloud.points.dtype) / jnp.asarray(spacing, cloud.points.dtype)
     return _oversegment_jit(
-        cloud,
-        key,
-        weight,
-        min_points,
-        up,
-        viewpoint,
+        cloud=cloud,
+        key=key,
+        weight=weight,
+        min_points=min_points,
+        up=up,
+        viewpoint=viewpoint,
         num_segments=num_segments,
         iterations=iterations,
     )
@@ -401,12 +437,12 @@ def track(
     cloud = make_cloud(points, colors, valid)
     check_positive(bandwidth, "bandwidth")
     return _track_jit(
-        cloud,
-        previous,
-        min_points,
-        up,
-        viewpoint,
-        bandwidth,
+        cloud=cloud,
+        previous=previous,
+        min_points=min_points,
+        up=up,
+        viewpoint=viewpoint,
+        bandwidth=bandwidth,
         iterations=iterations,
         propagate=bool(propagate),
     )

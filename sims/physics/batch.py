@@ -133,7 +133,9 @@ def run_batches(
     if resume is not None:
         if keep_carry:
             raise ValueError("keep_carry cannot be combined with resume")
-        start, actions, chunks, frames, restored = _restore(resume, size, total, sharding, init_b, keys)
+        start, actions, chunks, frames, restored = _restore(
+            resume=resume, size=size, total=total, sharding=sharding, init_b=init_b, keys=keys
+        )
         for name in ("init_s", "action_s"):
             timings[name][:0] = resume[1]["timings"][name]
     deadline = None if time_limit is None else time.perf_counter() + time_limit
@@ -144,7 +146,20 @@ def run_batches(
 
     def checkpoint(lo, carry=None, errors=None, records=None):
         if save is not None:
-            save(*_progress(chunks, frames, lo, actions, size, total, timings, carry, errors, records))
+            save(
+                *_progress(
+                    chunks=chunks,
+                    frames=frames,
+                    lo=lo,
+                    actions=actions,
+                    size=size,
+                    total=total,
+                    timings=timings,
+                    carry=carry,
+                    errors=errors,
+                    records=records,
+                )
+            )
 
     for lo in range(start, total, size):
         n = min(size, total - lo)

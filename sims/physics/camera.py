@@ -90,7 +90,9 @@ def render(
     rays_world = world_rays(pose, config)
     origin = pose[:3, 3]
     dist, geom = jax.vmap(lambda v: mjx.ray(model, data, origin, v, geomgroup=VISIBLE_GROUPS))(rays_world)
-    return image_from_hits(dist, geom, model.geom_rgba, key, geom_object, config)
+    return image_from_hits(
+        dist=dist, geom=geom, geom_rgba=model.geom_rgba, key=key, geom_object=geom_object, config=config
+    )
 
 
 def world_rays(pose: jax.Array, config: CameraConfig):
@@ -129,4 +131,6 @@ def image_from_hits(dist, geom, geom_rgba, key, geom_object, config: CameraConfi
 def render_views(model, data, poses, key, geom_object, config: CameraConfig) -> Image:
     """`render` for each of V poses (V, 4, 4); every field gets a leading V axis."""
     keys = jax.random.split(key, poses.shape[0])
-    return jax.vmap(lambda p, k: render(model, data, p, k, geom_object, config))(poses, keys)
+    return jax.vmap(
+        lambda p, k: render(model=model, data=data, pose=p, key=k, geom_object=geom_object, config=config)
+    )(poses, keys)

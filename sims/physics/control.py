@@ -51,7 +51,16 @@ def timing(cfg) -> Timing:
     """The `Timing` of an `env.EnvConfig` (its `phase_steps` and `push_steps`)."""
     descend, _, retract, settle = cfg.phase_steps()
     pre, contact = cfg.push_steps()
-    return Timing(descend, pre, contact, retract, settle, cfg.pre_distance, cfg.push_distance, cfg.timestep)
+    return Timing(
+        descend=descend,
+        pre=pre,
+        contact=contact,
+        retract=retract,
+        settle=settle,
+        pre_distance=cfg.pre_distance,
+        push_distance=cfg.push_distance,
+        dt=cfg.timestep,
+    )
 
 
 class ControlState(NamedTuple):
@@ -69,7 +78,9 @@ def initial_state(way, xp) -> ControlState:
     """The state before the first step of the push along `way` (..., W, J)."""
     start = way[..., 0, :]
     zero = xp.zeros(start.shape[:-1], start.dtype)
-    return ControlState(zero > 1, start, start, zero, start, zero)
+    return ControlState(
+        stopped=zero > 1, held=start, retract_from=start, max_force=zero, previous=start, filtered=zero
+    )
 
 
 def _progress(tm: Timing, t, xp):
@@ -132,4 +143,11 @@ def sense(cfg, tm: Timing, way, cs: ControlState, t, target, wanted, force, xp) 
     stopped = cs.stopped | over
     retract_from = xp.where(in_motion, xp.where(stopped[..., None], held, wanted), cs.retract_from)
     max_force = xp.maximum(cs.max_force, xp.where(in_motion, force, 0.0))
-    return ControlState(stopped, held, retract_from, max_force, target, filtered)
+    return ControlState(
+        stopped=stopped,
+        held=held,
+        retract_from=retract_from,
+        max_force=max_force,
+        previous=target,
+        filtered=filtered,
+    )

@@ -223,10 +223,17 @@ class PushSetup:
         from the rest posture, with this environment's push lengths and heights)."""
         cfg = self.config
         return kinematics.plan_push(
-            self.chain, jnp.asarray(self.index.rest, jnp.float32), contact, direction, self.index,
-            pre_distance=cfg.pre_distance, push_distance=cfg.push_distance,
-            approach_height=cfg.approach_height, min_height=cfg.min_height, steps=cfg.push_waypoints,
-        )  # fmt: skip
+            chain=self.chain,
+            q0=jnp.asarray(self.index.rest, jnp.float32),
+            contact=contact,
+            direction=direction,
+            index=self.index,
+            pre_distance=cfg.pre_distance,
+            push_distance=cfg.push_distance,
+            approach_height=cfg.approach_height,
+            min_height=cfg.min_height,
+            steps=cfg.push_waypoints,
+        )
 
     def camera_poses(self, positions, look_at) -> jax.Array:
         """(V, 4, 4) poses of the wrist camera at `positions` (V, 3) looking at `look_at` (3,);
@@ -265,7 +272,14 @@ class PushEnv(PushSetup):
     def render(self, state: State, poses: jax.Array, key: jax.Array, config: camera.CameraConfig):
         """`camera.Image` of every pose (V, 4, 4) of the scene in `state` (ray casting)."""
         model = scene.apply_params(self.model, state.params)
-        return camera.render_views(model, state.data, poses, key, self.info.geom_object, config)
+        return camera.render_views(
+            model=model,
+            data=state.data,
+            poses=poses,
+            key=key,
+            geom_object=self.info.geom_object,
+            config=config,
+        )
 
     @staticmethod
     def frames(state: State):
@@ -295,7 +309,15 @@ class PushEnv(PushSetup):
             "touched": jnp.zeros(self.info.num_objects + 1, bool),
         }
         obs = {"part_pos": data.geom_xpos[self.info.object_geoms]}  # (parts,) geom centres
-        return State(data, params, obs, zero, metrics["unstable"], metrics, {"steps": jnp.asarray(steps)})
+        return State(
+            data=data,
+            params=params,
+            obs=obs,
+            reward=zero,
+            done=metrics["unstable"],
+            metrics=metrics,
+            info={"steps": jnp.asarray(steps)},
+        )
 
     @kinematics.full_precision
     def step(self, state: State, action: jax.Array) -> State:
@@ -308,7 +330,15 @@ class PushEnv(PushSetup):
         metrics["unstable"] = metrics["unstable"] | state.metrics["unstable"]
         obs = {"part_pos": data.geom_xpos[self.info.object_geoms]}  # (parts,) geom centres
         info = dict(state.info, steps=state.info["steps"] + sum(cfg.phase_steps()))
-        return State(data, state.params, obs, state.reward, metrics["unstable"], metrics, info)
+        return State(
+            data=data,
+            params=state.params,
+            obs=obs,
+            reward=state.reward,
+            done=metrics["unstable"],
+            metrics=metrics,
+            info=info,
+        )
 
     # -- push execution ---------------------------------------------------------------------
     def _execute(self, model: mjx.Model, data: mjx.Data, path: kinematics.PushPath):
@@ -336,10 +366,14 @@ class PushEnv(PushSetup):
 
         def body(carry: _PushCarry, t):
             d, cs = carry.data, carry.controller
-            target, wanted, ratio = control.command(cfg, tm, way, cs, t, d.qpos[idx.qpos], limits, jnp)
+            target, wanted, ratio = control.command(
+                cfg=cfg, tm=tm, way=way, cs=cs, t=t, q=d.qpos[idx.qpos], speed_limits=limits, xp=jnp
+            )
             d = mjx.step(model, d.replace(ctrl=d.ctrl.at[: idx.num_joints].set(target)))
             force = jnp.linalg.norm(d.sensordata[idx.force_adr : idx.force_adr + 3] - tare)
-            cs = control.sense(cfg, tm, way, cs, t, target, wanted, force, jnp)
+            cs = control.sense(
+                cfg=cfg, tm=tm, way=way, cs=cs, t=t, target=target, wanted=wanted, force=force, xp=jnp
+            )
             touched = carry.touched | (touching(d) & (t < tm.descend + tm.push))
             return _PushCarry(d, cs, touched), (ratio, _unstable(d, cfg.max_speed))
 

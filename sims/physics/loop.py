@@ -177,12 +177,22 @@ def start(env: PushSetup, cfg: LoopConfig, state, frames, images, obs, k_seg, k_
     """
     ep = episode.begin(cfg.episode, obs, k_seg)
     seg = ep.segmentation
-    g, evaluated, part = segment_truth(env, cfg, images, obs, seg.labels)
+    g, evaluated, part = segment_truth(env=env, cfg=cfg, images=images, obs=obs, labels=seg.labels)
     body = env.part_body(part)
     xpos, xmat = frames
     local = jnp.einsum("kji,kj->ki", xmat[body], seg.centers - xpos[body])
     normal_local = jnp.einsum("kji,kj->ki", xmat[body], seg.normals)
-    return Carry(state, ep, g, evaluated & seg.reliable, body, local, normal_local, obs.cloud, k_loop)
+    return Carry(
+        state=state,
+        episode=ep,
+        g=g,
+        evaluated=evaluated & seg.reliable,
+        anchor_body=body,
+        anchor_local=local,
+        normal_local=normal_local,
+        cloud=obs.cloud,
+        key=k_loop,
+    )
 
 
 def choose(env: PushSetup, cfg: LoopConfig, carry: Carry, informed):
@@ -196,7 +206,9 @@ def choose(env: PushSetup, cfg: LoopConfig, carry: Carry, informed):
     # the push as not reached and nothing moves; the trial goes on with an uninformative action.
     feasible = jnp.where(jnp.any(feasible), feasible, jnp.ones_like(feasible))
     push = push._replace(feasible=feasible)
-    pushed = episode.select(cfg.episode, carry.episode, k_choose, feasible, informed)
+    pushed = episode.select(
+        cfg=cfg.episode, ep=carry.episode, key=k_choose, feasible=feasible, informed=informed
+    )
     action = jnp.concatenate([push.contact[pushed], push.direction[pushed]])
     return pushed, action, push, Keys(key, k_obs, k_flip)
 
@@ -269,16 +281,41 @@ def make_loop(env: PushEnv, cfg: LoopConfig):
         merged cloud it was segmented from, `(carry, images, obs)`."""
         k_scene, k_obs, k_seg, k_loop = jax.random.split(key, 4)
         state = env.reset(k_scene)
-        images, obs = _observe(env, cfg, state, poses, k_obs)
-        carry = start(env, cfg, state, env.frames(state), images, obs, k_seg, k_loop)
+        images, obs = _observe(env=env, cfg=cfg, state=state, poses=poses, key=k_obs)
+        carry = start(
+            env=env,
+            cfg=cfg,
+            state=state,
+            frames=env.frames(state),
+            images=images,
+            obs=obs,
+            k_seg=k_seg,
+            k_loop=k_loop,
+        )
         return (carry, images, obs) if with_observation else carry
 
     def act(carry: Carry, informed):
         pushed, action, push, keys = choose(env, cfg, carry, informed)
         state = env.step(carry.state, action)
-        obs = _observe(env, cfg, state, poses, keys.look)[1] if needs_look_after(cfg) else None
+        obs = (
+            _observe(env=env, cfg=cfg, state=state, poses=poses, key=keys.look)[1]
+            if needs_look_after(cfg)
+            else None
+        )
         before, after = env.frames(carry.state), env.frames(state)
-        return learn(cfg, carry, pushed, action, push, keys, state, before, after, state.metrics, obs)
+        return learn(
+            cfg=cfg,
+            carry=carry,
+            pushed=pushed,
+            action=action,
+            push=push,
+            keys=keys,
+            state=state,
+            before=before,
+            after=after,
+            metrics=state.metrics,
+            obs=obs,
+        )
 
     full = kinematics.full_precision
     return full(init), full(act), full(error)

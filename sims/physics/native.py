@@ -228,7 +228,9 @@ class Scenes:
         q = np.stack([d.qpos[qadr] for d in self.datas])
         pushing_until = tm.descend + tm.push
         for t in range(tm.total):
-            target, wanted, r = control.command(cfg, tm, way, cs, t, q, limits, np)
+            target, wanted, r = control.command(
+                cfg=cfg, tm=tm, way=way, cs=cs, t=t, q=q, speed_limits=limits, xp=np
+            )
             ratio = np.maximum(ratio, r)
             force = np.zeros(n)
             for i, d in enumerate(self.datas):
@@ -244,7 +246,9 @@ class Scenes:
                         hit = np.where(geoms[:, 0] == rod, geoms[:, 1], geoms[:, 0])[on_rod]
                         other = self.geom_object[hit]
                         touched[i, other[other >= 0]] = True
-            cs = control.sense(cfg, tm, way, cs, t, target, wanted, force, np)
+            cs = control.sense(
+                cfg=cfg, tm=tm, way=way, cs=cs, t=t, target=target, wanted=wanted, force=force, xp=np
+            )
         return {
             "stopped": cs.stopped.copy(),
             "max_force": cs.max_force.astype(np.float32),
@@ -482,7 +486,11 @@ class NativeLoop:
 
         def images_of(dist, geom, rgba, key):
             keys = jax.random.split(key, dist.shape[0])  # as camera.render_views
-            hits = jax.vmap(lambda d, g, k: camera.image_from_hits(d, g, rgba, k, geom_object, cfg.camera))
+            hits = jax.vmap(
+                lambda d, g, k: camera.image_from_hits(
+                    dist=d, geom=g, geom_rgba=rgba, key=k, geom_object=geom_object, config=cfg.camera
+                )
+            )
             return hits(dist, geom, keys)
 
         def observe(dist, geom, rgba, key):  # as loop._observe
@@ -496,12 +504,33 @@ class NativeLoop:
         def begin(state, dist, geom, k_obs, k_seg, k_loop):
             images, obs = observe(dist, geom, state.params.geom_rgba, k_obs)
             frames = (state.xpos, state.xmat)
-            return loop.start(env, cfg, state, frames, images, obs, k_seg, k_loop)
+            return loop.start(
+                env=env,
+                cfg=cfg,
+                state=state,
+                frames=frames,
+                images=images,
+                obs=obs,
+                k_seg=k_seg,
+                k_loop=k_loop,
+            )
 
         def learn(carry, pushed, action, push, keys, state, metrics, dist, geom):
             obs = None if dist is None else observe(dist, geom, state.params.geom_rgba, keys.look)[1]
             before, after = (carry.state.xpos, carry.state.xmat), (state.xpos, state.xmat)
-            return loop.learn(cfg, carry, pushed, action, push, keys, state, before, after, metrics, obs)
+            return loop.learn(
+                cfg=cfg,
+                carry=carry,
+                pushed=pushed,
+                action=action,
+                push=push,
+                keys=keys,
+                state=state,
+                before=before,
+                after=after,
+                metrics=metrics,
+                obs=obs,
+            )
 
         self._split = jax.jit(jax.vmap(split))
         self._randomize = jax.jit(jax.vmap(lambda k: scene.randomize(k, env.mj_model, info)))
@@ -544,8 +573,13 @@ class NativeLoop:
         xpos, xmat = world.frames()
         dist, geom = world.cast(self._poses_np, self.rays)
         n = xpos.shape[0]
-        state = Snapshot(params, jnp.asarray(xpos, jnp.float32), jnp.asarray(xmat, jnp.float32),
-                         jnp.zeros(n, bool), None)  # fmt: skip
+        state = Snapshot(
+            params=params,
+            xpos=jnp.asarray(xpos, jnp.float32),
+            xmat=jnp.asarray(xmat, jnp.float32),
+            unstable=jnp.zeros(n, bool),
+            physics=None,
+        )
         carry = self._begin(state, dist, geom, k_obs, k_seg, k_loop)
         return carry._replace(state=carry.state._replace(physics=world.state()))
 
@@ -566,8 +600,13 @@ class NativeLoop:
         metrics = self._timed("physics", world.push, waypoints)
         xpos, xmat = world.frames()
         dist, geom = self._timed("cast", self._look, world)
-        state = Snapshot(jc.state.params, jnp.asarray(xpos, jnp.float32), jnp.asarray(xmat, jnp.float32),
-                         jnp.asarray(metrics["unstable"]), None)  # fmt: skip
+        state = Snapshot(
+            params=jc.state.params,
+            xpos=jnp.asarray(xpos, jnp.float32),
+            xmat=jnp.asarray(xmat, jnp.float32),
+            unstable=jnp.asarray(metrics["unstable"]),
+            physics=None,
+        )
         report = {k: jnp.asarray(metrics[k]) for k in ("stopped", "unstable", "max_force")}
         args = (jc, pushed, action, push, keys, state, report, dist, geom)
         new, record = self._timed("learn", self._learn, *args)
@@ -581,8 +620,13 @@ class NativeLoop:
         params = jax.eval_shape(self._randomize, jax.eval_shape(self._split, keys)[0])
         v, p, nbody = self._poses_np.shape[0], self.rays.shape[0], self.env.mj_model.nbody
         like = jax.ShapeDtypeStruct
-        state = Snapshot(params, like((n, nbody, 3), jnp.float32), like((n, nbody, 3, 3), jnp.float32),
-                         like((n,), bool), None)  # fmt: skip
+        state = Snapshot(
+            params=params,
+            xpos=like((n, nbody, 3), jnp.float32),
+            xmat=like((n, nbody, 3, 3), jnp.float32),
+            unstable=like((n,), bool),
+            physics=None,
+        )
         hits = like((n, v, p), jnp.float32), like((n, v, p), jnp.int32)
         split = jax.eval_shape(self._split, keys)
         carry = jax.eval_shape(self._begin, state, *hits, *split[1:])

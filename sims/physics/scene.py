@@ -322,9 +322,23 @@ def randomize(
         subtree = subtree.at[int(model.body_parentid[b])].add(subtree[b])
     aabb = jnp.asarray(model.geom_aabb, jnp.float32) * s_geom[:, None]
     return SceneParams(
-        rgba, friction, mass, inertia, geom_size, geom_pos, rbound, body_pos, body_ipos, invweight,
-        dof_invweight, dof_m0, subtree, aabb, size, qpos,
-    )  # fmt: skip
+        geom_rgba=rgba,
+        geom_friction=friction,
+        body_mass=mass,
+        body_inertia=inertia,
+        geom_size=geom_size,
+        geom_pos=geom_pos,
+        geom_rbound=rbound,
+        body_pos=body_pos,
+        body_ipos=body_ipos,
+        body_invweight0=invweight,
+        dof_invweight0=dof_invweight,
+        dof_M0=dof_m0,
+        body_subtreemass=subtree,
+        geom_aabb=aabb,
+        scale=size,
+        qpos=qpos,
+    )
 
 
 def _dof_scale(info: SceneInfo, nv: int, factor, size):
