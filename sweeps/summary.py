@@ -6,7 +6,7 @@
 A replicated sweep ([sweep] seeds or replicates) is summarised per setting, pooled over its seeds:
 each number as "mean ± sd" between seeds, the seeds on which a test holds (t < 0 and p < 0.05) as
 k/n, the seeds where random never matches, and the quantities whose sign differs between seeds
-(studies/sweep_summary.py). Any other sweep has one line per cell, as before:
+(studies/results/sweep_summary.py). Any other sweep has one line per cell, as before:
 
   early_i_minus_r: informed minus random mean error, averaged over actions 1-3 (> 0: random ahead);
   t_8v6, p_8v6: the paper's paired t-test of 6 informed vs 8 random actions (t < 0: informed lower);
@@ -21,7 +21,7 @@ cell of a replicated sweep too; --at and --informed change the counts 15 and 13.
 import argparse
 import sys
 
-from studies import sweep_summary
+from studies.results import sweep_summary
 
 
 def main(argv: list[str]) -> int:
