@@ -86,6 +86,7 @@ class Arm:
 
     @property
     def num_joints(self) -> int:
+        """J, the arm's joints."""
         return len(self.joint_names)
 
     def model(self):
@@ -262,6 +263,7 @@ class ArmIndex(NamedTuple):
 
     @property
     def num_joints(self) -> int:
+        """J, the arm's joints in the compiled model."""
         return len(self.qpos)
 
 
@@ -354,6 +356,7 @@ class Chain(NamedTuple):
 
     @property
     def num_joints(self) -> int:
+        """J, the joints of the chain."""
         return len(self.axes)
 
 

@@ -93,6 +93,7 @@ class PushReport:
 
     @property
     def moved_arm(self) -> bool:
+        """The arm executed some of the push (a rejected push never moves it)."""
         return self.trajectory.shape[0] > 0
 
 
@@ -147,11 +148,17 @@ class Driver(Protocol):
     simulator.
     """
 
-    def connect(self) -> None: ...
+    def connect(self) -> None:
+        """Opens the link to the controller (the simulator started, the websocket connected)."""
+        ...
 
-    def close(self) -> None: ...
+    def close(self) -> None:
+        """Closes the link; idempotent."""
+        ...
 
-    def now(self) -> float: ...
+    def now(self) -> float:
+        """The driver's clock, s (wall time for a real arm, simulated time for the simulator)."""
+        ...
 
     def joint_state(self) -> tuple[np.ndarray, float]:
         """Latest ``(joints (J,) rad, stamp)`` (J: the arm's joints, in its description's order)."""
@@ -166,7 +173,9 @@ class Driver(Protocol):
         ``(W (N, 6), stamps (N,))`` (the force filter needs all of them, not the latest)."""
         ...
 
-    def protective_stop(self) -> bool: ...
+    def protective_stop(self) -> bool:
+        """Whether the controller is in a protective stop (cleared only by ``recover``)."""
+        ...
 
     def send_trajectory(self, joints: np.ndarray, times: np.ndarray) -> None:
         """Starts following ``joints`` (T, J) at ``times`` (T,) s from now; returns at once."""
@@ -190,9 +199,13 @@ class Driver(Protocol):
 class Robot(Protocol):
     """An arm with a camera that the live planner can drive (``sim`` and ``ros`` backends)."""
 
-    def connect(self) -> None: ...
+    def connect(self) -> None:
+        """Connects to the arm and checks that it is the arm described (its joints)."""
+        ...
 
-    def close(self) -> None: ...
+    def close(self) -> None:
+        """Stops the arm if it was connected and closes the connection; idempotent."""
+        ...
 
     def __enter__(self) -> Robot: ...
 
@@ -214,4 +227,6 @@ class Robot(Protocol):
         """Clears a protective stop; never called automatically."""
         ...
 
-    def state(self) -> RobotState: ...
+    def state(self) -> RobotState:
+        """The arm now: joints, wrench, whether all is well, and whether it is protectively stopped."""
+        ...

@@ -110,6 +110,7 @@ class Goal:
 
     @property
     def done(self) -> bool:
+        """The goal reached a terminal state (preempted, succeeded, aborted, rejected, recalled, lost)."""
         return self.status in ("PREEMPTED", "SUCCEEDED", "ABORTED", "REJECTED", "RECALLED", "LOST")
 
     def desired(self, t: float) -> np.ndarray:

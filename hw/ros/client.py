@@ -118,9 +118,12 @@ class TrajectoryResult:
 
     @property
     def done(self) -> bool:
+        """The goal reached a terminal state (SUCCEEDED, ABORTED, REJECTED, PREEMPTED, RECALLED, LOST)."""
         return self.state in _TERMINAL
 
     def finish(self, state: str, error_code: int = 0, error_string: str = "", text: str = "") -> None:
+        """Records the goal's terminal ``state`` and result (once: later calls are ignored) and wakes
+        whoever waits on ``event``; a SUCCEEDED with a non-zero ``error_code`` counts as ABORTED."""
         if self.done:
             return
         if state == "SUCCEEDED" and error_code != 0:  # a controller that says so in the code only
