@@ -350,8 +350,8 @@ class SimDriver:
     def segment_truth(self, obs, labels, cfg) -> tuple[np.ndarray, np.ndarray]:
         """Ground truth of every segment of the latest look, as the physics study fixes it
         (`sims.physics.loop.segment_truth`: the majority object of a segment's points, from the geoms
-        their rays hit; a segment with too few points, mostly table or of mixed objects is not
-        evaluated).
+        their rays hit, a point on the arm counted as the table's; a segment with too few points,
+        mostly table or of mixed objects is not evaluated).
 
         Args:
           obs: the ``episode.Observation`` of the last ``V`` frames this camera took, in the order

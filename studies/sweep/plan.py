@@ -45,7 +45,7 @@ def plan_batches(
 
 
 def check_memory(config: SweepConfig, ray: bool) -> None:
-    """The largest batch of each shape must fit this machine's memory (``study.check_memory``; a
+    """The largest batch of each shape must fit this machine's memory (``abstract_study.check_memory``; a
     Ray cluster's workers are not measured from here; a physics cell is a study of its own)."""
     if ray or config.study != "abstract":
         return
