@@ -24,6 +24,7 @@ __all__ = [
     "WARM_ITERATIONS",
     "IKResult",
     "PushPath",
+    "camera_mount",
     "camera_pose",
     "forward_kinematics",
     "full_precision",
@@ -225,6 +226,19 @@ def camera_pose(chain: Chain, q: jax.Array) -> jax.Array:
     rot = fk["tool_rot"] @ jnp.asarray(TOOL_TO_CAMERA, q.dtype)
     top = jnp.concatenate([rot, fk["camera"][:, None]], axis=1)
     return jnp.concatenate([top, jnp.array([[0.0, 0.0, 0.0, 1.0]], q.dtype)], axis=0)
+
+
+def camera_mount(chain: Chain) -> np.ndarray:
+    """(4, 4) tool-from-camera transform: where the wrist camera sits on the tool (NumPy).
+
+    The static half of ``camera_pose``: ``camera_pose(chain, q) = T(tool_pose(chain, q)) @
+    camera_mount(chain)``, the split a lab publishes on ``/tf`` (the arm's links at its joint state)
+    and ``/tf_static`` (the hand-eye calibration).
+    """
+    m = np.eye(4)
+    m[:3, :3] = TOOL_TO_CAMERA
+    m[:3, 3] = chain.sites["camera"]
+    return m
 
 
 @full_precision

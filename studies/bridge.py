@@ -3,7 +3,10 @@
     miil bridge [--host 127.0.0.1] [--port 9090] [--arm pa10|ur5e|PATH] [--seed 0] [--objects 4] [--speed 1]
 
 ``/joint_states`` carry the served arm's joint names (its description's, unless the ``[ros]``
-table of ``--config`` names them).
+table of ``--config`` names them). ``/tf`` carries the arm's tool at its joint state
+(``base_frame -> tool0``) and ``/tf_static`` the wrist camera's mount (``tool0 -> camera_frame``),
+the frames of the ``[ros]`` table: a client with ``camera_pose = "tf"`` finds the camera as it
+would on a lab's arm, where the driver publishes the links and the hand-eye calibration the mount.
 
 Anyone can then try the ROS path without a robot: ``miil live --robot ros --url
 ws://127.0.0.1:9090`` drives it exactly as it would drive an arm with a ROS driver.
@@ -13,7 +16,11 @@ from __future__ import annotations
 
 import argparse
 
-__all__ = ["add_sim_arguments", "main"]
+import numpy as np
+
+__all__ = ["TOOL_FRAME", "add_sim_arguments", "main"]
+
+TOOL_FRAME = "tool0"  # the tool link's tf frame (ur_robot_driver's name for the flange)
 
 
 def add_sim_arguments(parser: argparse.ArgumentParser) -> None:
@@ -39,7 +46,28 @@ def _make_driver(args):
     return SimDriver(args.seed, objects=args.objects, speed=args.speed, arm=arm)
 
 
+def _make_transforms(args, driver):
+    """``(transforms, static_transforms)`` of the simulated arm for ``/tf`` and ``/tf_static``."""
+    import jax
+
+    from robots import description, kinematics
+
+    chain = description.arm_chain(driver.model)
+    tool = jax.jit(lambda q: kinematics.tool_pose(chain, q))
+    base, camera = args.ros_config.base_frame, args.ros_config.camera_frame
+
+    def transforms(joints):  # (J,) -> the moving link at this joint state
+        pos, rot = (np.asarray(a, np.float64) for a in tool(np.asarray(joints, np.float32)))
+        m = np.eye(4)
+        m[:3, :3], m[:3, 3] = rot, pos
+        return [(base, TOOL_FRAME, m)]
+
+    return transforms, [(TOOL_FRAME, camera, kinematics.camera_mount(chain))]
+
+
 def main(argv: list[str]) -> int:
     from hw.ros import server
 
-    return server.main(argv, make_driver=_make_driver, add_arguments=add_sim_arguments)
+    return server.main(
+        argv, make_driver=_make_driver, add_arguments=add_sim_arguments, make_transforms=_make_transforms
+    )

@@ -79,6 +79,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--config", type=Path, default=None, help="TOML file with [ros], [safety] and [live] tables"
     )
+    parser.add_argument(
+        "--profile",
+        default=None,
+        help="with --robot ros: the arm's ROS driver (ur_robot_driver, franka_ros, or a .toml path; "
+        "docs/hw.md, 'Driver profiles'): its topic, action and service names; --config's [ros] keys "
+        "override it",
+    )
     parser.add_argument("--actions", type=int, default=10, help="pushes in the session")
     parser.add_argument("--segments", type=int, default=30, help="segments (K)")
     parser.add_argument("--policy", choices=planner.POLICIES, default="informed", help="how to choose pushes")
@@ -138,7 +145,9 @@ def check_options(args, config: dict):
             f"--push-speed {args.push_speed} m/s is above the safety envelope's max_cartesian_speed "
             f"{limits.max_cartesian_speed} m/s: every push would be rejected"
         )
-    RosConfig.from_table(ros_table(config, arm))  # a bad [ros] table is named now, not at connect
+    if args.profile is not None and args.robot != "ros":
+        raise ValueError("--profile names a ROS driver: it needs --robot ros")
+    RosConfig.from_table(ros_table(config, arm, args.profile))  # a bad [ros] table is named now
     live = dict(config.get("live", {}))
     unknown = sorted(set(live) - {"episode"})
     if unknown:
@@ -164,9 +173,16 @@ def check_options(args, config: dict):
 
 
 # ------------------------------------------------------------------------------------- the robot
-def ros_table(config: dict, arm) -> dict:
-    """The ``[ros]`` table with the arm's joint names unless the table names them itself."""
-    table = dict(config.get("ros", {}))
+def ros_table(config: dict, arm, profile=None) -> dict:
+    """The ``[ros]`` table over ``profile``'s (a driver profile's name or path, or None), with the
+    arm's joint names unless one of the two names them (a vendor driver's names are its own).
+
+    Raises:
+      ValueError: an unknown profile or a bad profile file.
+    """
+    from hw.ros.config import profile_table
+
+    table = {**(profile_table(profile) if profile is not None else {}), **config.get("ros", {})}
     table.setdefault("joint_names", list(description.load(arm).joint_names))
     return table
 
@@ -183,7 +199,7 @@ def _make_robot(args, config: dict, limits, make_driver=None):
     else:
         from hw.ros.client import RosDriver
 
-        driver = RosDriver(args.url, config=ros_table(config, args.arm))
+        driver = RosDriver(args.url, config=ros_table(config, args.arm, args.profile))
     return Arm(driver, limits=limits, arm=args.arm), driver
 
 
@@ -238,6 +254,8 @@ def run(args: argparse.Namespace, make_driver=None) -> dict:
         args.reconnect_timeout = 30.0
     if not hasattr(args, "arm"):
         args.arm = "pa10"
+    if not hasattr(args, "profile"):
+        args.profile = None
     config = load_config(args.config) if args.config else {}
     limits, cfg = check_options(args, config)
     out = Path(args.out)

@@ -1,8 +1,9 @@
 """Arm descriptions with any number of joints (issue 26 item 1): ``robots.description.load`` of the
 PA-10, the UR5e and a path, with its errors; the UR5e against UR's published DH table; IK reach of
 both arms over the table; every joint array sized from the description (the safety envelope,
-``hw.motion``, ``hw.Arm``, ``SimDriver``); ``miil live --robot sim --arm ur5e`` and ``miil bridge
---arm ur5e`` as real subprocesses."""
+``hw.motion``, ``hw.Arm``, ``SimDriver``); ``miil live --robot sim --arm ur5e`` (slow), and ``miil
+live --robot ros --arm ur5e`` against ``miil bridge --arm ur5e`` through FollowJointTrajectory with
+the camera from /tf (issue 26's "done when"), as real subprocesses."""
 
 from __future__ import annotations
 
@@ -312,6 +313,7 @@ def test_the_scene_of_another_arm_and_the_pa10s_default():
 
 
 # -- the commands ------------------------------------------------------------------------------
+@pytest.mark.slow  # the UR5e's session over ROS below runs the same arm through the same Arm in CI
 def test_miil_live_drives_the_simulated_ur5e(tmp_path):
     out = tmp_path / "live"
     # The default 30 segments, as tests/test_live.py: with few segments the first look may offer no
@@ -342,34 +344,101 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_miil_bridge_serves_the_ur5e_with_its_joint_names():
-    roslibpy = pytest.importorskip("roslibpy")
+def _bridge(args: list[str]):
+    """``miil bridge ARGS`` as a subprocess on 127.0.0.1: ``(process, port)`` once it serves."""
     port = _free_port()
-    cmd = [sys.executable, "-m", "studies.cli", "bridge", "--host", "127.0.0.1", "--port", str(port),
-           "--arm", "ur5e", "--speed", "4", "--duration", "120"]  # fmt: skip
+    cmd = [sys.executable, "-m", "studies.cli", "bridge", "--host", "127.0.0.1", "--port", str(port), *args]
     proc = subprocess.Popen(
         cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT, env=ENV
     )
-    reader = threading.Thread(target=proc.stdout.read, daemon=True)  # a full pipe would block the bridge
+    line = ""
+    deadline = time.monotonic() + 120
+    while "serving" not in line and time.monotonic() < deadline and proc.poll() is None:
+        line = proc.stdout.readline()
+    return proc, port, line
+
+
+def _stop(proc) -> None:
+    proc.terminate()
     try:
-        line = ""
-        deadline = time.monotonic() + 120
-        while "serving" not in line and time.monotonic() < deadline and proc.poll() is None:
-            line = proc.stdout.readline()
+        proc.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout=30)
+    proc.stdout.close()
+
+
+def test_miil_live_drives_a_ur5e_over_ros_through_the_action_with_the_camera_from_tf(tmp_path):
+    """Issue 26's "done when": ``miil live --robot ros --arm ur5e`` against ``miil bridge --arm ur5e``,
+    both ``--profile ur_robot_driver`` (UR's joint names, the scaled controller's
+    FollowJointTrajectory action, the camera pose from /tf and no configured fallback: a session
+    without /tf could not see). The served /tf chain is the arm's kinematics; the push's goal ends
+    SUCCEEDED on the action's result topic, where the live client's goal is the only one."""
+    roslibpy = pytest.importorskip("roslibpy")
+    import jax.numpy as jnp
+
+    from hw.ros.tf import TfBuffer, transform_to_matrix
+    from robots import kinematics
+
+    ur = ["--arm", "ur5e", "--profile", "ur_robot_driver"]
+    proc, port, line = _bridge([*ur, "--speed", "4", "--duration", "900"])
+    reader = None
+    try:
         assert "serving SimDriver" in line, line
+        reader = threading.Thread(target=proc.stdout.read, daemon=True)  # a full pipe would block the bridge
         reader.start()
         ros = roslibpy.Ros(host="127.0.0.1", port=port)
         ros.run(timeout=10)
-        got, names = threading.Event(), []
-        topic = roslibpy.Topic(ros, "/joint_states", "sensor_msgs/JointState")
-        topic.subscribe(lambda m: (names.append((list(m["name"]), len(m["position"]))), got.set()))
-        assert got.wait(20)
-        assert names[0] == (list(UR5E_NAMES), 6)
-        topic.unsubscribe()
+        joints, tf, results = [], TfBuffer(), []
+        seen = threading.Event()
+
+        def on_tf(msg, static):
+            for t in msg["transforms"]:
+                stamp = t["header"]["stamp"]["secs"] + 1e-9 * t["header"]["stamp"]["nsecs"]
+                tf.add(t["header"]["frame_id"], t["child_frame_id"], transform_to_matrix(t["transform"]),
+                       stamp, static)  # fmt: skip
+
+        def on_joints(m):
+            stamp = m["header"]["stamp"]["secs"] + 1e-9 * m["header"]["stamp"]["nsecs"]
+            joints.append((list(m["name"]), np.array(m["position"]), stamp))
+            seen.set()
+
+        action = "/scaled_pos_joint_traj_controller/follow_joint_trajectory"
+        topics = [
+            roslibpy.Topic(ros, "/joint_states", "sensor_msgs/JointState"),
+            roslibpy.Topic(ros, "/tf", "tf2_msgs/TFMessage"),
+            roslibpy.Topic(ros, "/tf_static", "tf2_msgs/TFMessage"),
+            roslibpy.Topic(ros, f"{action}/result", "control_msgs/FollowJointTrajectoryActionResult"),
+        ]
+        topics[0].subscribe(on_joints)
+        topics[1].subscribe(lambda m: on_tf(m, False))
+        topics[2].subscribe(lambda m: on_tf(m, True))
+        topics[3].subscribe(results.append)
+        assert seen.wait(20)
+        time.sleep(1.0)  # a few /tf samples
+        names, q, stamp = joints[-1]
+        assert names == list(UR5E_NAMES) and len(q) == 6
+        chain = description.arm_chain(description.load("ur5e").model())
+        served = tf.lookup("base", "camera_depth_optical_frame", stamp, 0.5)
+        want = kinematics.camera_pose(chain, jnp.asarray(q, jnp.float32))
+        np.testing.assert_allclose(served, np.asarray(want), atol=2e-5)
+
+        out = tmp_path / "live"
+        url = f"ws://127.0.0.1:{port}"
+        cmd = [sys.executable, "-m", "studies.cli", "live", "--robot", "ros", *ur, "--url", url,
+               "--actions", "1", "--out", str(out), "--no-rerun", "--no-png"]  # fmt: skip
+        run = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=ENV, cwd=ROOT)
+        assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+        records = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+        assert records[0]["setting"]["arm"] == "ur5e" and records[0]["arm"]["joint_names"] == list(UR5E_NAMES)
+        assert [r["kind"] for r in records] == ["begin", "push", "step"], run.stdout + run.stderr[-3000:]
+        assert records[2]["report"]["status"] in ("done", "force_stop"), records[2]["report"]
+        assert records[0]["points"] > 100 and records[2]["points"] > 100  # the clouds, placed by /tf
+        assert results and all(r["status"]["status"] == 3 for r in results), results  # SUCCEEDED
+        for t in topics:
+            t.unsubscribe()
         ros.close()
     finally:
-        proc.terminate()
-        proc.wait(timeout=30)
-        if reader.ident is not None:
+        _stop(proc)
+        if reader is not None:
             reader.join(timeout=10)
-        proc.stdout.close()

@@ -139,6 +139,23 @@ def test_every_live_option_is_checked_before_anything_starts(tmp_path, option, v
         live.check_options(_args(tmp_path), {"live": {"episode": {"aim": {"reach2": 1.0}}}})
 
 
+def test_a_driver_profile_sets_the_ros_table_under_the_config_and_is_checked_first(tmp_path):
+    """``--profile``: the vendor driver's names (its joint names over the arm's), ``[ros]`` keys of
+    ``--config`` over the profile's; an unknown profile, or one without ``--robot ros``, refused."""
+    from hw.ros.config import RosConfig
+    from robots import description
+
+    table = live.ros_table({"ros": {"wrench_topic": "/mine"}}, "ur5e", "ur_robot_driver")
+    cfg = RosConfig.from_table(table)
+    assert cfg.trajectory_interface == "action" and cfg.camera_pose == "tf" and cfg.wrench_topic == "/mine"
+    assert cfg.joint_names[0] == "shoulder_pan_joint"
+    assert live.ros_table({}, "pa10")["joint_names"] == list(description.load("pa10").joint_names)
+    with pytest.raises(ValueError, match="unknown ROS driver profile 'kuka'"):
+        live.check_options(_args(tmp_path, "--robot", "ros", "--profile", "kuka"), {})
+    with pytest.raises(ValueError, match="needs --robot ros"):
+        live.check_options(_args(tmp_path, "--profile", "ur_robot_driver"), {})
+
+
 def test_miil_live_refuses_a_nan_push_speed_before_anything_starts(tmp_path):
     out = tmp_path / "live"
     run = _live(out, "--push-speed", "nan", timeout=120)
