@@ -1,5 +1,6 @@
 """The native engine (`sims.physics.native`): scenes compiled exactly, worker processes that change
-nothing, divergence always detected, and the same pushes as MJX (the engines agree)."""
+nothing, divergence always detected. That the engines agree on the same pushes is tested in
+tests/test_physics.py, beside MJX's one compile of the pushing step."""
 
 from __future__ import annotations
 
@@ -156,56 +157,3 @@ def test_world_refuses_bad_worker_counts(setup):
         native.World(setup.config, params, workers=0)
     with pytest.raises(ValueError, match="workers"):
         native.NativeEnv(setup.config, workers=-1)
-
-
-def test_engines_agree_on_the_same_pushes(setup):
-    """The same scenes and pushes on MJX and on native MuJoCo: moved or not (the pushed part's
-    point > 2 cm) and force stop or not agree on at least 90 % of the pushes, and the displacements
-    differ by little. 4 scenes x 3 side pushes; deterministic (fixed keys), so a failure is a change
-    in one engine, not chance."""
-    from mujoco import mjx  # noqa: F401 (MJX must be importable)
-
-    n = 4
-    keys = jax.random.split(jax.random.key(11), n)
-    params = jax.device_get(jax.vmap(lambda k: scene.randomize(k, setup.mj_model, setup.info))(keys))
-    centres, hinged = _hinged_parts(setup, params, n)
-    info = setup.info
-    # Three pushes per scene: the hinged object's side push, and the same push shifted 2 cm left
-    # and right along the face.
-    shifts = (0.0, 0.02, -0.02)
-    mjx_env = env.PushEnv(setup.config)
-    actions, scene_of, waypoints = [], [], []
-    for i in range(n):
-        p0, p1 = centres[i]
-        u = (p1 - p0) * np.array([1.0, 1.0, 0.0])
-        u /= np.linalg.norm(u)
-        side = np.array([-u[1], u[0], 0.0])
-        for s in shifts:
-            contact = p0 - 0.03 * u + s * side
-            contact[2] = 0.02
-            actions.append(np.concatenate([contact, u]).astype(np.float32))
-            scene_of.append(i)
-            path = setup.plan(jnp.asarray(actions[-1][:3]), jnp.asarray(actions[-1][3:]))
-            waypoints.append(np.asarray(path.waypoints))
-    scene_of = np.asarray(scene_of)
-    rows = jax.tree.map(lambda x: np.asarray(x)[scene_of], params)
-    with native.World(setup.config, rows, workers=1) as world:
-        before = world.frames()
-        native_metrics = world.push(np.stack(waypoints))
-        native_after = world.frames()
-    states = jax.jit(jax.vmap(mjx_env.reset))(jax.numpy.asarray(keys)[scene_of])
-    after = jax.jit(jax.vmap(mjx_env.step))(states, jnp.asarray(np.stack(actions)))
-    mjx_before = np.asarray(states.data.xpos)
-    np.testing.assert_allclose(mjx_before, before[0], atol=1e-5)  # the same scenes
-    bodies = info.part_body[np.where(info.part_object == hinged)[0][0]]
-
-    def moved(b, a):
-        return np.linalg.norm(a[:, bodies] - b[:, bodies], axis=-1)
-
-    d_native = moved(before[0], native_after[0])
-    d_mjx = moved(mjx_before, np.asarray(after.data.xpos))
-    same_stop = native_metrics["stopped"] == np.asarray(after.metrics["stopped"])
-    agree = ((d_native > 0.02) == (d_mjx > 0.02)) & same_stop
-    assert not np.asarray(after.metrics["unstable"]).any() and not native_metrics["unstable"].any()
-    assert agree.mean() >= 0.9, (d_native, d_mjx)
-    assert np.median(np.abs(d_native - d_mjx)) < 0.01, (d_native, d_mjx)

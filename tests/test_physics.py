@@ -110,9 +110,16 @@ def push_env():
 
 
 @pytest.fixture(scope="module")
-def pushed(push_env):
+def mjx_batch(push_env):
+    """``(reset, step)`` over a batch of two scenes, jitted once for every test of the module."""
+    return jax.jit(jax.vmap(push_env.reset)), jax.jit(jax.vmap(push_env.step))
+
+
+@pytest.fixture(scope="module")
+def pushed(push_env, mjx_batch):
     keys = jax.random.split(jax.random.key(3), 2)
-    states = jax.jit(jax.vmap(push_env.reset))(keys)
+    reset, step = mjx_batch
+    states = reset(keys)
     start = np.asarray(states.obs["part_pos"])  # (2, parts, 3)
     info = push_env.info
     # Scene 0: push the hinged object's first part from the side facing away from its second part.
@@ -128,8 +135,70 @@ def pushed(push_env):
     # Scene 1: a corrupted state must be reported as unstable for that scene only.
     qvel = states.data.qvel.at[1, int(info.object_dof[0])].set(jnp.nan)
     states = dataclasses.replace(states, data=states.data.replace(qvel=qvel))
-    after = jax.jit(jax.vmap(push_env.step))(states, jnp.asarray(actions))
+    after = step(states, jnp.asarray(actions))
     return start, np.asarray(after.obs["part_pos"]), after, hinged
+
+
+def test_engines_agree_on_the_same_pushes(push_env, mjx_batch):
+    """The same scenes and pushes on MJX and on native MuJoCo (``sims.physics.native``): moved or not
+    (the pushed part's point > 2 cm) and force stop or not agree on at least 90 % of the pushes, and
+    the displacements differ by little. 4 scenes x 3 side pushes, on MJX as six batches of two (the
+    module's one compile); deterministic (fixed keys), so a failure is a change in one engine, not
+    chance."""
+    from sims.physics import native
+
+    n = 4
+    info = push_env.info
+    keys = jax.random.split(jax.random.key(11), n)
+    params = jax.device_get(jax.vmap(lambda k: scene.randomize(k, push_env.mj_model, info))(keys))
+    hinged = info.kinds.index("hinged") + 1
+    geoms = info.object_geoms[info.part_object == hinged]
+    first = native.Scenes(push_env.config, native.split_scenes(params))
+    centres = np.stack([d.geom_xpos[geoms] for d in first.datas])
+    # Three pushes per scene: the hinged object's side push, and the same push shifted 2 cm left
+    # and right along the face.
+    shifts = (0.0, 0.02, -0.02)
+    actions, scene_of, waypoints = [], [], []
+    for i in range(n):
+        p0, p1 = centres[i]
+        u = (p1 - p0) * np.array([1.0, 1.0, 0.0])
+        u /= np.linalg.norm(u)
+        side = np.array([-u[1], u[0], 0.0])
+        for s in shifts:
+            contact = p0 - 0.03 * u + s * side
+            contact[2] = 0.02
+            actions.append(np.concatenate([contact, u]).astype(np.float32))
+            scene_of.append(i)
+            path = push_env.plan(jnp.asarray(actions[-1][:3]), jnp.asarray(actions[-1][3:]))
+            waypoints.append(np.asarray(path.waypoints))
+    scene_of, actions = np.asarray(scene_of), np.stack(actions)
+    rows = jax.tree.map(lambda x: np.asarray(x)[scene_of], params)
+    with native.World(push_env.config, rows, workers=1) as world:
+        before = world.frames()
+        native_metrics = world.push(np.stack(waypoints))
+        native_after = world.frames()
+    reset, step = mjx_batch
+    mjx_keys = jnp.asarray(keys)[scene_of]
+    starts, afters = [], []
+    for j in range(0, len(actions), 2):
+        states = reset(mjx_keys[j : j + 2])
+        starts.append(states)
+        afters.append(step(states, jnp.asarray(actions[j : j + 2])))
+    states, after = (jax.tree.map(lambda *x: np.concatenate(x), *b) for b in (starts, afters))
+    mjx_before = np.asarray(states.data.xpos)
+    np.testing.assert_allclose(mjx_before, before[0], atol=1e-5)  # the same scenes
+    bodies = info.part_body[np.where(info.part_object == hinged)[0][0]]
+
+    def moved(b, a):
+        return np.linalg.norm(a[:, bodies] - b[:, bodies], axis=-1)
+
+    d_native = moved(before[0], native_after[0])
+    d_mjx = moved(mjx_before, np.asarray(after.data.xpos))
+    same_stop = native_metrics["stopped"] == np.asarray(after.metrics["stopped"])
+    agree = ((d_native > 0.02) == (d_mjx > 0.02)) & same_stop
+    assert not np.asarray(after.metrics["unstable"]).any() and not native_metrics["unstable"].any()
+    assert agree.mean() >= 0.9, (d_native, d_mjx)
+    assert np.median(np.abs(d_native - d_mjx)) < 0.01, (d_native, d_mjx)
 
 
 def test_push_moves_pushed_object_and_not_a_distant_one(push_env, pushed):
