@@ -90,6 +90,8 @@ def forward_kinematics(chain: Chain, q: jax.Array):
 
 
 class IKResult(NamedTuple):
+    """What `solve_ik` found: the joints, how far the tool is from the target, and whether it is there."""
+
     q: jax.Array  # (J,) joint angles
     position_error: jax.Array  # () metres
     axis_error: jax.Array  # () radians between the tool axis and the target axis
@@ -208,10 +210,12 @@ def plan_push(chain, q0, contact, direction, index, **options) -> PushPath:
     """
     tips = push_waypoints(contact, direction, **options)
     down = jnp.array([0.0, 0.0, -1.0], contact.dtype)
-    first = solve_ik(chain, q0, tips[0], down, index)
+    first = solve_ik(chain=chain, q0=q0, target_pos=tips[0], target_axis=down, index=index)
 
     def solve(q, tip):
-        result = solve_ik(chain, q, tip, down, index, iterations=WARM_ITERATIONS)
+        result = solve_ik(
+            chain=chain, q0=q, target_pos=tip, target_axis=down, index=index, iterations=WARM_ITERATIONS
+        )
         return result.q, (result.q, result.reached)
 
     _, (qs, reached) = jax.lax.scan(solve, first.q, tips[1:])
@@ -253,11 +257,11 @@ def viewpoint_joints(chain: Chain, index: ArmIndex, cameras, target) -> tuple[np
 
     def solve(c):
         return solve_ik(
-            chain,
-            jnp.asarray(index.rest, jnp.float32),
-            c,
-            target - c,
-            index,
+            chain=chain,
+            q0=jnp.asarray(index.rest, jnp.float32),
+            target_pos=c,
+            target_axis=target - c,
+            index=index,
             site="camera",
             iterations=80,
         )

@@ -79,7 +79,11 @@ class SimDriver:
         chain = description.arm_chain(self.model)
         self._pose_fn = jax.jit(lambda q: kinematics.camera_pose(chain, q))
         rgba, objects, config = np.array(self.model.geom_rgba), self.info.geom_object, self.camera
-        self._image = jax.jit(lambda d, g, key: camera.image_from_hits(d, g, rgba, key, objects, config))
+        self._image = jax.jit(
+            lambda d, g, key: camera.image_from_hits(
+                dist=d, geom=g, geom_rgba=rgba, key=key, geom_object=objects, config=config
+            )
+        )
         self._key = jax.random.key(seed)
         self._frames = 0
         self._lock = threading.Lock()
@@ -110,6 +114,7 @@ class SimDriver:
 
     # -- Driver ------------------------------------------------------------------------------
     def connect(self) -> None:
+        """Starts the simulation thread (the clock runs from where it stopped); idempotent."""
         if self._thread is not None:
             return
         self._running.set()
@@ -118,20 +123,24 @@ class SimDriver:
         self._thread.start()
 
     def close(self) -> None:
+        """Stops the simulation thread (waits up to 5 s for it); idempotent."""
         self._running.clear()
         if self._thread is not None:
             self._thread.join(timeout=5.0)
         self._thread = None
 
     def now(self) -> float:
+        """The simulated time, s (the driver's clock)."""
         with self._lock:
             return float(self.data.time)
 
     def joint_state(self):
+        """The latest ``(joints (J,) rad, stamp)``, stamped at ``state_rate``."""
         with self._lock:
             return self._joints.copy(), self._stamp
 
     def wrench(self):
+        """The latest ``(force and torque (6,), stamp)`` of the flange sensor."""
         with self._lock:
             return self._wrench.copy(), self._stamp
 
@@ -140,6 +149,7 @@ class SimDriver:
         return self._history.after(after)
 
     def protective_stop(self) -> bool:
+        """Whether the arm's own protective stop has tripped (cleared by ``recover``)."""
         with self._lock:
             return self._protective
 
@@ -198,6 +208,7 @@ class SimDriver:
             self._trajectory = (joints, times + self.data.time)
 
     def stop(self) -> None:
+        """Drops the trajectory and holds the joints where they are now."""
         with self._lock:
             self._trajectory = None
             self._hold = self.data.qpos[self.index.qpos].copy()
@@ -368,9 +379,20 @@ class SimDriver:
         if views < 1 or len(recent) < views:
             raise ValueError(f"the observation needs {views} frames of this camera; {len(recent)} were taken")
         objects, geoms = (np.stack(a) for a in zip(*recent, strict=True))
-        images = camera.Image(None, None, None, None, jnp.asarray(geoms), jnp.asarray(objects))
+        images = camera.Image(
+            points=None,
+            colors=None,
+            valid=None,
+            depth=None,
+            geom=jnp.asarray(geoms),
+            object=jnp.asarray(objects),
+        )
         g, evaluated, _ = loop.segment_truth(
-            _SceneTruth(self.info), loop.LoopConfig(episode=cfg), images, obs, jnp.asarray(labels)
+            env=_SceneTruth(self.info),
+            cfg=loop.LoopConfig(episode=cfg),
+            images=images,
+            obs=obs,
+            labels=jnp.asarray(labels),
         )
         return np.asarray(g), np.asarray(evaluated)
 
