@@ -13,8 +13,10 @@ from __future__ import annotations
 
 import hashlib
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
 import venv
 from pathlib import Path
 
@@ -46,12 +48,28 @@ def main(argv: list[str]) -> int:
     ensure_environment()
     command, rest = argv[0], argv[1:]
     if command == "test":
-        cmd = [str(BIN / "python"), "-m", "pytest", *rest]
-    elif command == "study":
+        return _test(rest)
+    if command == "study":
         cmd = [str(BIN / "miil"), "study", *rest]
     else:
         cmd = [str(BIN / "miil"), *rest]
     return subprocess.call(cmd, cwd=ROOT)
+
+
+def _test(rest: list[str]) -> int:
+    """pytest, with one JAX compilation cache for the whole run (its workers and every process the
+    tests start: a `miil` subprocess compiles what an earlier one compiled once). The cache is made
+    fresh for the run and removed after it, so a run never reads another's compilations; a cache
+    directory of your own (JAX_COMPILATION_CACHE_DIR) is used as it is."""
+    cmd = [str(BIN / "python"), "-m", "pytest", *rest]
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return subprocess.call(cmd, cwd=ROOT)
+    cache = tempfile.mkdtemp(prefix="miil-jax-test-cache-")
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=cache, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+    try:
+        return subprocess.call(cmd, cwd=ROOT, env=env)
+    finally:
+        shutil.rmtree(cache, ignore_errors=True)
 
 
 if __name__ == "__main__":
