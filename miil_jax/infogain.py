@@ -147,11 +147,12 @@ def expected_info_gain_traced(counts, params, precision="highest"):
     p1 = _kl_shifted(logit, e, t, w[0] + w[1])  # N + 1, n + 1
     p0 = _kl_shifted(logit, e, t, w[1])  # N + 1
     pushed = jnp.sum(jnp.where(off, r * p1 + (1 - r) * p0, 0.0), axis=1)
-    # Unpushed edges: [A | B] as one (K, 2, K) elementwise array, read as (K, 2K).
-    shifts = jnp.stack([w[3], w[2] + w[3]])[None, :, None]  # M + 1; M + 1 and m + 1
-    ab = _kl_shifted(logit[:, None, :], e[:, None, :], t[:, None, :], shifts)
-    ab = jnp.where(off[:, None, :], ab, 0.0).reshape(K, 2 * K)
-    rab = jnp.matmul(r, ab, precision=precision)
+    # Unpushed edges: A and B as two (K, K) arrays joined into the product's (K, 2K) operand. (One
+    # (K, 2, K) array of both, read as (K, 2K), holds the same numbers but was 1.5-2.5 times slower
+    # on XLA's CPU backend: benchmarks/bench_core.py, docs/model.md section 5.)
+    a = jnp.where(off, _kl_shifted(logit, e, t, w[3]), 0.0)  # M + 1
+    b_ = jnp.where(off, _kl_shifted(logit, e, t, w[2] + w[3]), 0.0)  # M + 1, m + 1
+    rab = jnp.matmul(r, jnp.concatenate([a, b_], axis=1), precision=precision)
     s = jnp.where(off, 1 - r, 0.0)
     one_moved = jnp.sum(s * rab[:, :K], axis=1)
     both_moved = 0.5 * jnp.sum(r * rab[:, K:], axis=1)
