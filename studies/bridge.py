@@ -1,4 +1,5 @@
-"""``miil bridge``: the simulated arm (``sims.physics.driver``) over rosbridge v2 (``hw.ros.server``).
+"""``miil bridge``: the simulated arm (``sims.physics.driver``) over rosbridge v2 (``hw.ros.server``),
+or any ``robots.interface.Driver`` through ``main(make_driver=...)``.
 
     miil bridge [--host 127.0.0.1] [--port 9090] [--arm pa10|ur5e|PATH] [--seed 0] [--objects 4] [--speed 1]
 
@@ -15,10 +16,13 @@ ws://127.0.0.1:9090`` drives it exactly as it would drive an arm with a ROS driv
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import signal
+import threading
 
 import numpy as np
 
-__all__ = ["TOOL_FRAME", "add_sim_arguments", "main"]
+__all__ = ["TOOL_FRAME", "add_sim_arguments", "build_parser", "config_from_args", "main"]
 
 TOOL_FRAME = "tool0"  # the tool link's tf frame (ur_robot_driver's name for the flange)
 
@@ -65,9 +69,111 @@ def _make_transforms(args, driver):
     return transforms, [(TOOL_FRAME, camera, kinematics.camera_mount(chain))]
 
 
-def main(argv: list[str]) -> int:
-    from hw.ros import server
-
-    return server.main(
-        argv, make_driver=_make_driver, add_arguments=add_sim_arguments, make_transforms=_make_transforms
+def build_parser(add_arguments=add_sim_arguments) -> argparse.ArgumentParser:
+    """The ``miil bridge`` argument parser: ``--host``, ``--port``, ``--config``, ``--profile``,
+    ``--duration``, and whatever ``add_arguments(parser)`` adds (the driver's own options; by default
+    the simulated arm's).
+    """
+    p = argparse.ArgumentParser(
+        prog="miil bridge",
+        description=(
+            "Serve the simulated arm (or another driver) over the rosbridge v2 websocket protocol: "
+            "/joint_states, /ft_sensor/wrench, /robot/protective_stop, /camera/depth/points out; "
+            "/arm_controller/joint_trajectory and the FollowJointTrajectory action in; /tf and /tf_static; "
+            "/robot/stop and /robot/recover services (or a --profile's names). "
+            "Runs until interrupted (Ctrl-C) or --duration ends."
+        ),
     )
+    p.add_argument(
+        "--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this machine only)"
+    )
+    p.add_argument(
+        "--port", type=int, default=None, help="port (default: [ros] port of --config, else 9090; 0: any)"
+    )
+    p.add_argument(
+        "--config", default=None, help="TOML file; its [ros] table overrides names, rates and timeouts"
+    )
+    p.add_argument(
+        "--profile",
+        default=None,
+        help="ROS driver profile to look like (ur_robot_driver, franka_ros, or a .toml path); "
+        "--config's [ros] keys override it",
+    )
+    p.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        help="stop after this many seconds (default: run until interrupted)",
+    )
+    if add_arguments is not None:
+        add_arguments(p)
+    return p
+
+
+def config_from_args(args: argparse.Namespace):
+    """The ``hw.ros.config.RosConfig`` of ``--profile`` and ``--config`` (its ``[ros]`` over the
+    profile's).
+
+    Raises:
+      OSError, ValueError: a missing or bad file, an unknown profile or key.
+    """
+    from hw.config import load_config
+    from hw.ros.config import RosConfig
+
+    table = load_config(args.config)["ros"] if args.config else {}
+    if getattr(args, "profile", None):
+        return RosConfig.from_profile(args.profile, overrides=table)
+    return RosConfig.from_table(table)
+
+
+def main(argv: list[str] | None = None, make_driver=_make_driver, make_transforms=_make_transforms,
+         add_arguments=add_sim_arguments) -> int:  # fmt: skip
+    """``miil bridge``: serve ``make_driver(args)`` until SIGINT/SIGTERM or ``--duration``.
+
+    By default the simulated arm of ``--arm``, ``--seed``, ``--objects`` and ``--speed`` with its /tf
+    (module docstring). ``make_driver(args)`` builds another driver from the parsed arguments
+    (``add_arguments`` may add its options; ``args.ros_config`` is the ``RosConfig`` by then);
+    ``make_transforms(args, driver)`` returns ``(transforms, static_transforms)`` for ``/tf`` and
+    ``/tf_static``, or is None for none. The driver is connected before serving and closed after.
+    """
+    from hw.config import load_config
+    from hw.ros.config import profile_table
+    from hw.ros.server import serve
+
+    parser = build_parser(add_arguments)
+    args = parser.parse_args(argv)
+    try:
+        config = config_from_args(args)
+    except (OSError, ValueError) as e:
+        parser.error(str(e))
+    args.ros_config = config
+    port = config.port if args.port is None else args.port
+    done = threading.Event()
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, lambda *_: done.set())
+    driver = make_driver(args)
+    names = getattr(driver, "joint_names", None)  # the served arm's joints, unless [ros] names them
+    named = (args.config and "joint_names" in load_config(args.config)["ros"]) or (
+        args.profile and "joint_names" in profile_table(args.profile)
+    )  # a profile's names are the vendor driver's: served as such, for an arm of as many joints
+    if names is not None and named and len(names) != len(config.joint_names):
+        driver.close()
+        parser.error(
+            f"the served arm has {len(names)} joints ({', '.join(names)}); [ros] joint_names (of "
+            f"--profile or --config) name {len(config.joint_names)}: pick the arm that fits (--arm)"
+        )
+    if names is not None and not named:
+        config = dataclasses.replace(config, joint_names=tuple(names))
+    driver.connect()
+    try:
+        tf, static = make_transforms(args, driver) if make_transforms is not None else (None, ())
+        with serve(driver, args.host, port, config, transforms=tf, static_transforms=static) as handle:
+            print(f"rosbridge v2 serving {type(driver).__name__} on {handle.url}", flush=True)
+            done.wait(args.duration)
+    finally:
+        driver.close()
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+    return 0

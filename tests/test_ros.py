@@ -583,17 +583,21 @@ def test_connect_to_nothing_raises_not_connected(client):
 
 
 def test_main_serves_for_a_while():
+    """``miil bridge``'s command (``studies.bridge.main``) serves any driver it is given."""
+    from studies import bridge
+
     out = {}
 
     def run():
-        out["rc"] = hb.main(["--port", "0", "--duration", "0.3"], make_driver=lambda args: FakeArm())
+        out["rc"] = bridge.main(["--port", "0", "--duration", "0.3"], make_driver=lambda args: FakeArm(),
+                                make_transforms=None)  # fmt: skip
 
     t = threading.Thread(target=run)
     t.start()
     t.join(10)
     assert not t.is_alive() and out["rc"] == 0
     with pytest.raises(SystemExit):
-        hb.main(["--port", "0", "--duration", "0.1"])  # no driver factory
+        bridge.main(["--port", "0", "--profile", "kuka"], make_driver=lambda args: FakeArm())  # unknown
 
 
 class _GarbledArm(FakeArm):

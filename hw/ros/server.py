@@ -1,31 +1,26 @@
-"""A rosbridge v2 websocket server for a ``robots.interface.Driver``: ``serve`` and ``miil bridge``.
+"""A rosbridge v2 websocket server for a ``robots.interface.Driver``: ``serve``.
 
     with serve(driver, host="127.0.0.1", port=9090) as bridge:     # asyncio server, own thread
         ...                                                        # roslibpy / RosDriver talk to it
-    # or from the command line: miil bridge --host 127.0.0.1 --port 9090 --config live.toml
 
 What is served and how each client message is answered is ``hw.ros.protocol.Bridge``; this module
 runs one behind a ``websockets`` server on an asyncio loop in its own thread: it binds the port,
 pings every client (``command_watchdog``), caps frames at ``max_message_bytes``, and on ``stop()``
-closes every connection. ``main`` is the ``miil bridge`` command around ``serve``.
+closes every connection. The ``miil bridge`` command around ``serve`` is ``studies.bridge``.
 """
 
 from __future__ import annotations
 
-import argparse
 import asyncio
-import dataclasses
 import logging
-import signal
 import threading
 from collections.abc import Callable
 
-from hw.config import load_config
-from hw.ros.config import RosConfig, profile_table
+from hw.ros.config import RosConfig
 from hw.ros.protocol import Bridge
 from robots.interface import Driver
 
-__all__ = ["BridgeHandle", "build_parser", "main", "serve"]
+__all__ = ["BridgeHandle", "serve"]
 
 LOGGER = logging.getLogger(__name__)
 
@@ -170,111 +165,3 @@ def serve(
     handle = BridgeHandle(Bridge(driver, config, transforms, static_transforms), host)
     handle._start(port, start_timeout)
     return handle
-
-
-def build_parser(
-    add_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
-) -> argparse.ArgumentParser:
-    """The ``miil bridge`` argument parser: ``--host``, ``--port``, ``--config``, ``--duration``,
-    and whatever ``add_arguments(parser)`` adds (the driver's own options).
-    """
-    p = argparse.ArgumentParser(
-        prog="miil bridge",
-        description=(
-            "Serve a driver (by default the simulated PA-10) over the rosbridge v2 websocket protocol: "
-            "/joint_states, /ft_sensor/wrench, /robot/protective_stop, /camera/depth/points out; "
-            "/arm_controller/joint_trajectory and the FollowJointTrajectory action in; /tf and /tf_static; "
-            "/robot/stop and /robot/recover services (or a --profile's names). "
-            "Runs until interrupted (Ctrl-C) or --duration ends."
-        ),
-    )
-    p.add_argument(
-        "--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this machine only)"
-    )
-    p.add_argument(
-        "--port", type=int, default=None, help="port (default: [ros] port of --config, else 9090; 0: any)"
-    )
-    p.add_argument(
-        "--config", default=None, help="TOML file; its [ros] table overrides names, rates and timeouts"
-    )
-    p.add_argument(
-        "--profile",
-        default=None,
-        help="ROS driver profile to look like (ur_robot_driver, franka_ros, or a .toml path); "
-        "--config's [ros] keys override it",
-    )
-    p.add_argument(
-        "--duration",
-        type=float,
-        default=None,
-        help="stop after this many seconds (default: run until interrupted)",
-    )
-    if add_arguments is not None:
-        add_arguments(p)
-    return p
-
-
-def config_from_args(args: argparse.Namespace) -> RosConfig:
-    """The ``RosConfig`` of ``--profile`` and ``--config`` (its ``[ros]`` over the profile's).
-
-    Raises:
-      OSError, ValueError: a missing or bad file, an unknown profile or key.
-    """
-    table = load_config(args.config)["ros"] if args.config else {}
-    if getattr(args, "profile", None):
-        return RosConfig.from_profile(args.profile, overrides=table)
-    return RosConfig.from_table(table)
-
-
-def main(
-    argv: list[str] | None = None,
-    make_driver: Callable[[argparse.Namespace], Driver] | None = None,
-    add_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
-    make_transforms: Callable | None = None,
-) -> int:
-    """``miil bridge``: serve ``make_driver(args)`` until SIGINT/SIGTERM or ``--duration``.
-
-    ``make_driver`` builds the driver from the parsed arguments (``add_arguments`` may add the
-    driver's own options to the parser); ``args.ros_config`` is the ``RosConfig`` by then.
-    ``make_transforms(args, driver)`` (optional) returns ``(transforms, static_transforms)`` for
-    ``/tf`` and ``/tf_static``. The driver is connected before serving and closed after.
-    """
-    parser = build_parser(add_arguments)
-    args = parser.parse_args(argv)
-    if make_driver is None:
-        parser.error("no driver to serve: the caller must pass make_driver")
-    try:
-        config = config_from_args(args)
-    except (OSError, ValueError) as e:
-        parser.error(str(e))
-    args.ros_config = config
-    port = config.port if args.port is None else args.port
-    done = threading.Event()
-    previous = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            previous[sig] = signal.signal(sig, lambda *_: done.set())
-    driver = make_driver(args)
-    names = getattr(driver, "joint_names", None)  # the served arm's joints, unless [ros] names them
-    named = (args.config and "joint_names" in load_config(args.config)["ros"]) or (
-        args.profile and "joint_names" in profile_table(args.profile)
-    )  # a profile's names are the vendor driver's: served as such, for an arm of as many joints
-    if names is not None and named and len(names) != len(config.joint_names):
-        driver.close()
-        parser.error(
-            f"the served arm has {len(names)} joints ({', '.join(names)}); [ros] joint_names (of "
-            f"--profile or --config) name {len(config.joint_names)}: pick the arm that fits (--arm)"
-        )
-    if names is not None and not named:
-        config = dataclasses.replace(config, joint_names=tuple(names))
-    driver.connect()
-    try:
-        tf, static = make_transforms(args, driver) if make_transforms is not None else (None, ())
-        with serve(driver, args.host, port, config, transforms=tf, static_transforms=static) as handle:
-            print(f"rosbridge v2 serving {type(driver).__name__} on {handle.url}", flush=True)
-            done.wait(args.duration)
-    finally:
-        driver.close()
-        for sig, old in previous.items():
-            signal.signal(sig, old)
-    return 0
