@@ -2,7 +2,7 @@
 
 ``robots.interface`` (the ``Robot`` and ``Driver`` interfaces, their messages and errors, re-exported
 here), ``hw.arm`` (``Arm``: a ``Robot`` from any ``Driver``), ``hw.safety`` (the envelope every
-motion passes), ``hw.motion`` (an arm's kinematics, ``robots.description``), ``hw.config`` (the live
+motion passes), ``hw.arm_motion`` (an arm's kinematics, ``robots.description``), ``hw.config`` (the live
 system's config file), and the ROS path (the ``hw.ros`` package: the client ``RosDriver``, the
 rosbridge server, their codec and ``RosConfig``); the simulated arm is ``sims.physics.driver``,
 which ``hw`` never imports. Nothing here is traced; see docs/hw.md. The implementations need MuJoCo

@@ -2,7 +2,7 @@
 
 Every motion goes the same way, for the simulator and for a real arm over ROS:
 
-1. plan it (``hw.motion``: IK, timing, the rod tip of every waypoint by forward kinematics);
+1. plan it (``hw.arm_motion``: IK, timing, the rod tip of every waypoint by forward kinematics);
 2. check it (``hw.safety.check``): a violation ends the push ``rejected`` and nothing is sent;
 3. send the joint trajectory, then watch it at the driver's rate until it ends:
    - no fresh joint state for ``watchdog_s`` (or the link drops): stop, ``comms_lost``;
@@ -26,7 +26,7 @@ import time
 import numpy as np
 
 from hw import safety
-from hw.motion import Kinematics
+from hw.arm_motion import Kinematics
 from robots import description
 from robots.interface import (
     Driver,

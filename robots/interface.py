@@ -127,7 +127,7 @@ class RobotState:
 
 @dataclass(frozen=True)
 class Plan:
-    """A push as joint motion, before anything moves (``hw.motion.plan_push``)."""
+    """A push as joint motion, before anything moves (``hw.arm_motion.Kinematics.plan_push``)."""
 
     joints: np.ndarray  # (T, J) rad: approach above the start, descend, push, retract
     times: np.ndarray  # (T,) s from the start, increasing

@@ -1,7 +1,7 @@
 """Arm descriptions with any number of joints (issue 26 item 1): ``robots.description.load`` of the
 PA-10, the UR5e and a path, with its errors; the UR5e against UR's published DH table; IK reach of
 both arms over the table; every joint array sized from the description (the safety envelope,
-``hw.motion``, ``hw.Arm``, ``SimDriver``); ``miil live --robot sim --arm ur5e`` (slow), and ``miil
+``hw.arm_motion``, ``hw.Arm``, ``SimDriver``); ``miil live --robot sim --arm ur5e`` (slow), and ``miil
 live --robot ros --arm ur5e`` against ``miil bridge --arm ur5e`` through FollowJointTrajectory with
 the camera from /tf (issue 26's "done when"), as real subprocesses."""
 
@@ -198,7 +198,7 @@ def test_ik_reaches_the_table_with_the_rod_vertical(name):
 @pytest.fixture(scope="module")
 def ur5e_kinematics():
     pytest.importorskip("mujoco")
-    from hw.motion import Kinematics
+    from hw.arm_motion import Kinematics
 
     return Kinematics(arm="ur5e")
 
