@@ -91,6 +91,7 @@ def _four_probabilities(text: str) -> tuple[float, float, float, float]:
 
 
 def config_from_args(args: argparse.Namespace) -> abstract.StudyConfig:
+    """The ``sims.abstract.StudyConfig`` of ``miil study``'s parsed options."""
     return abstract.StudyConfig(
         trials=args.trials,
         actions=args.actions,

@@ -327,6 +327,7 @@ def diagnose(data: dict) -> dict:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """``miil diagnose``'s options on ``parser``."""
     parser.add_argument("results", type=Path, nargs="+", help="physics studies' --out folders (pooled)")
     parser.add_argument(
         "--out", type=Path, default=None, help="JSON file (default: RESULTS/diagnosis.json for one study)"

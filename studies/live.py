@@ -63,6 +63,7 @@ VIEWS = ((0.3, 0.0, 0.6), (0.35, -0.3, 0.5), (0.35, 0.3, 0.5))  # camera positio
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """``miil live``'s options on ``parser``."""
     parser.add_argument(
         "--robot",
         choices=("sim", "ros"),

@@ -115,6 +115,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def configs(args):
+    """``(EnvConfig, LoopConfig)`` of the physics study's parsed options; ``ValueError`` names a bad
+    option."""
     if args.settle_time < 0 or args.retract_time < 0 or args.time_limit < 0:
         raise ValueError("--settle-time, --retract-time and --time-limit must be >= 0")
     legacy = getattr(args, "push", "careful") == "legacy"

@@ -364,6 +364,7 @@ def run(args: argparse.Namespace) -> dict:
 
 
 def main(argv=None) -> dict:
+    """``miil validate ARGV``: parse, run, and return the summary."""
     parser = argparse.ArgumentParser(prog="miil validate", description=__doc__.splitlines()[0])
     add_arguments(parser)
     return run(parser.parse_args(argv))

@@ -22,6 +22,7 @@ __all__ = ["add_arguments", "run"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """``miil view``'s options on ``parser``."""
     parser.add_argument("--objects", type=int, default=4, help="objects in the scene")
     parser.add_argument("--segments", type=int, default=30, help="segments (K)")
     parser.add_argument("--seed", type=int, default=0, help="scene seed")
@@ -31,6 +32,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> dict:
+    """Renders one simulated scene and its segmentation to ``--out``/scene.png; returns the picture's
+    path and the segment counts."""
     import matplotlib
 
     matplotlib.use("Agg")

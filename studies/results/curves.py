@@ -52,6 +52,7 @@ _KINDS = {"b": "bool", "i": "int", "f": "float"}
 
 
 class Field(NamedTuple):
+    """One array of ``curves.npz``: its dimensions, its kind and what it holds."""
     dims: tuple[str, ...]  # a name of SIZES, or "actions + 1"
     kind: str  # "b" bool, "i" integer (signed or unsigned), "f" float (always finite)
     doc: str

@@ -51,6 +51,7 @@ class SessionLog:
         self.path = Path(path)
 
     def read(self) -> list[dict]:
+        """The log's complete records (a torn last line, left by a crash mid-write, is dropped)."""
         if not self.path.exists():
             return []
         records, lines = [], self.path.read_bytes().split(b"\n")
@@ -78,6 +79,7 @@ class SessionLog:
         os.replace(tmp, self.path)
 
     def append(self, record: dict) -> None:
+        """Appends one record as a JSON line and flushes it to disk before returning."""
         with open(self.path, "a") as f:
             f.write(json.dumps(jsonable(record), allow_nan=False) + "\n")
             f.flush()
@@ -85,18 +87,22 @@ class SessionLog:
 
 
 def counts_digest(counts) -> str:
+    """A short hash of the planner's counts: equal digests, equal counts (what a resume checks)."""
     return hashlib.sha256(np.ascontiguousarray(np.asarray(counts, np.float32)).tobytes()).hexdigest()[:16]
 
 
 def segmentation_record(seg: Segmentation) -> dict:
+    """A ``Segmentation`` as a dict of arrays for the log."""
     return {name: np.asarray(getattr(seg, name)) for name in seg._fields}
 
 
 def segmentation_from(record: dict, like: Segmentation) -> Segmentation:
+    """The ``Segmentation`` of a logged record, with the dtypes of ``like``."""
     return Segmentation(*(jnp.asarray(np.asarray(record[n]), getattr(like, n).dtype) for n in like._fields))
 
 
 def steps_of(records) -> list[dict]:
+    """The step records of a log, in order."""
     return [r for r in records if r.get("kind") == "step"]
 
 
@@ -111,6 +117,7 @@ def invocation_seconds(records) -> dict[int, float]:
 
 
 def push_record(command) -> dict:
+    """A ``PushCommand`` as a log record."""
     return {
         "contact": command.contact,
         "direction": command.direction,
@@ -143,6 +150,7 @@ def settle_dangling_push(records: list[dict]) -> list[dict]:
 
 
 def report_record(report) -> dict | None:
+    """A ``PushReport`` as a log record (None if the push was interrupted before the arm answered)."""
     if report is None:  # interrupted before the arm answered
         return None
     return {

@@ -34,6 +34,7 @@ def most_likely_objects(q: np.ndarray) -> np.ndarray:
 
 
 def write_curve(out: Path, errors) -> None:
+    """Writes ``OUT/errors.png``: the session's segmentation error after each step."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -124,6 +125,7 @@ class Recorder:
         self.stream.save(str(out / name))
 
     def step(self, step, obs, ep, command, report, v):
+        """Logs one step to the Rerun recording: the cloud, the segments, the push and its report."""
         rr, s = self.rr, self.stream
         s.set_time("step", sequence=step)
         pts = np.asarray(obs.cloud.points)
@@ -147,4 +149,5 @@ class Recorder:
                 s.log("push/force", rr.Scalars(float(f)))
 
     def close(self):
+        """Flushes and closes the recording."""
         self.stream.flush()

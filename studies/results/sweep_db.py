@@ -393,6 +393,7 @@ class SweepDB:
         return {r[0] for r in self.con.execute("SELECT cell_id FROM cells").fetchall()}
 
     def next_batch_id(self) -> int:
+        """A new batch id, counting up from the database's last."""
         self._batch += 1
         return self._batch - 1
 

@@ -15,6 +15,8 @@ __all__ = ["payload", "run_batch"]
 
 
 def payload(batch: list[Cell], pad_to: int, fault: str | None, shard: bool) -> dict:
+    """What a batch of abstract cells needs to run anywhere (in process or as a Ray task): plain
+    data, no JAX arrays."""
     return {
         "cells": [(c.cell_id, abstract.config_dict(c.config, full=True)) for c in batch],
         "pad_to": pad_to,

@@ -44,6 +44,7 @@ __all__ = ["add_arguments", "main"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """``miil sweep``'s options on ``parser``."""
     parser.add_argument("config", help="the sweep's configuration (TOML; docs/sweeps.md)")
     parser.add_argument(
         "--out", help="folder of sweep.duckdb, figures and exports (required unless --dry-run)"

@@ -52,10 +52,13 @@ class Cell:
 
     @property
     def setting_id(self) -> int:
+        """The setting's id, shared by the replicates (seeds) of one setting; without replicates, the
+        cell's own id."""
         return self.cell_id if self.setting is None else self.setting
 
     @property
     def shape_key(self) -> str:
+        """The compiled shape the cell needs: cells with the same key run in one batch."""
         if not isinstance(self.config, abstract.StudyConfig):  # a physics cell
             return self.config.shape_key
         trials, segments, actions, strength, weighted, warm = abstract.batch_key(self.config)

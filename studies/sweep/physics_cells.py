@@ -71,6 +71,7 @@ class PhysicsCell:
 
     @property
     def identity(self) -> str:
+        """The cell's options as canonical JSON: two cells of the same identity compute the same study."""
         return json.dumps(self.config, sort_keys=True, separators=(",", ":"))
 
     def axis(self, name: str):
@@ -92,6 +93,7 @@ class PhysicsCell:
 
     @property
     def shape_key(self) -> str:
+        """The compiled shape the cell needs (trials, segments, actions, engine, push, movement, ...)."""
         a, defaults = self.args, env.EnvConfig()
         parts = [f"T{a.trials}", f"K{a.segments}", f"A{a.actions}", self.engine, a.push, a.movement]
         if a.movement == "truth":
