@@ -65,7 +65,12 @@ def _test(rest: list[str]) -> int:
     if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
         return subprocess.call(cmd, cwd=ROOT)
     cache = tempfile.mkdtemp(prefix="miil-jax-test-cache-")
-    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=cache, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+    # An entry that a killed process left half-written is a miss (JAX compiles afresh) and says so
+    # in a warning: silenced in the processes the tests start too, whose stderr the tests read.
+    quiet = ",".join(f"ignore:Error {v} persistent compilation cache entry" for v in ("reading", "writing"))
+    warnings = ",".join(w for w in (os.environ.get("PYTHONWARNINGS", ""), quiet) if w)
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=cache, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+               PYTHONWARNINGS=warnings)  # fmt: skip
     try:
         return subprocess.call(cmd, cwd=ROOT, env=env)
     finally:

@@ -548,6 +548,8 @@ def _limited(limit: int, *argv) -> list[str]:
     launcher = (
         "import os, resource, signal, sys; signal.signal(signal.SIGXFSZ, signal.SIG_IGN); "
         f"resource.setrlimit(resource.RLIMIT_FSIZE, ({limit}, {limit})); "
+        # The limit stands for the results' disk: the test run's compilation cache (run.py) is left out.
+        "os.environ.pop('JAX_COMPILATION_CACHE_DIR', None); "
         "os.execv(sys.executable, [sys.executable, *sys.argv[1:]])"
     )
     return [sys.executable, "-c", launcher, "-m", "studies.cli", *map(str, argv)]
