@@ -2,9 +2,10 @@
 or any ``robots.interface.Driver`` through ``main(make_driver=...)``.
 
     miil bridge [--host 127.0.0.1] [--port 9090] [--arm pa10|ur5e|PATH] [--seed 0] [--objects 4] [--speed 1]
+                [--profile ur_robot_driver|franka_ros|PATH] [--config FILE] [--duration S]
 
 ``/joint_states`` carry the served arm's joint names (its description's, unless the ``[ros]``
-table of ``--config`` names them). ``/tf`` carries the arm's tool at its joint state
+table of ``--config`` or the ``--profile`` names them). ``/tf`` carries the arm's tool at its joint state
 (``base_frame -> tool0``) and ``/tf_static`` the wrist camera's mount (``tool0 -> camera_frame``),
 the frames of the ``[ros]`` table: a client with ``camera_pose = "tf"`` finds the camera as it
 would on a lab's arm, where the driver publishes the links and the hand-eye calibration the mount.
