@@ -148,8 +148,8 @@ def expected_info_gain_traced(counts, params, precision="highest"):
     p0 = _kl_shifted(logit, e, t, w[1])  # N + 1
     pushed = jnp.sum(jnp.where(off, r * p1 + (1 - r) * p0, 0.0), axis=1)
     # Unpushed edges: A and B as two (K, K) arrays joined into the product's (K, 2K) operand. (One
-    # (K, 2, K) array of both, read as (K, 2K), holds the same numbers but was 1.5-2.5 times slower
-    # on XLA's CPU backend: benchmarks/bench_core.py, docs/model.md section 5.)
+    # (K, 2, K) array of both, read as (K, 2K), holds the same numbers but was 1.47 times slower than
+    # the reference at K = 1024 on XLA's CPU backend: benchmarks/bench_core.py at commit e85c1a0.)
     a = jnp.where(off, _kl_shifted(logit, e, t, w[3]), 0.0)  # M + 1
     b_ = jnp.where(off, _kl_shifted(logit, e, t, w[2] + w[3]), 0.0)  # M + 1, m + 1
     rab = jnp.matmul(r, jnp.concatenate([a, b_], axis=1), precision=precision)
