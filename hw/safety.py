@@ -121,10 +121,7 @@ def _joint_ranges_cached(path: str) -> tuple[tuple[float, ...], tuple[float, ...
     for name in JOINT_NAMES:
         if name not in joints:
             raise ValueError(f"{path}: no <joint name={name!r}>")
-        text = joints[name].get("range")
-        if text is None:
-            raise ValueError(f"{path}: joint {name!r} has no range")
-        lo, hi = (float(v) * scale for v in text.split())
+        lo, hi = description.joint_range(path, name, joints[name].get("range"), scale)  # the arms' rules
         lower.append(lo)
         upper.append(hi)
     return tuple(lower), tuple(upper)
@@ -236,8 +233,19 @@ class Limits:
             bad = np.flatnonzero(getattr(self, lo) >= getattr(self, hi))
             if bad.size:
                 raise ValueError(f"Limits.{lo} must be below Limits.{hi} (index {bad.tolist()})")
+        # The physical bounds of an arm joint (robots.description), re-checked here so that no arm file
+        # and no [safety] table can switch the joint checks off with a limit no arm has.
+        reach = np.maximum(np.abs(self.joint_lower), np.abs(self.joint_upper))
+        bad = np.flatnonzero(reach > description.MAX_ANGLE)
+        if bad.size:
+            raise ValueError(
+                f"Limits.joint_lower/joint_upper: joint {bad.tolist()} reaches past {description.MAX_TURNS} "
+                f"turns (|limit| <= robots.description.MAX_ANGLE = {description.MAX_ANGLE:.4g} rad): "
+                f"lower {self.joint_lower[bad].tolist()}, upper {self.joint_upper[bad].tolist()}"
+            )
         if np.any(self.joint_speed <= 0):
             raise ValueError(f"Limits.joint_speed must be positive ({self.joint_speed})")
+        description.check_joint_bounds(self.joint_speed, where="Limits.joint_speed")
         for name in (
             "max_push_length",
             "max_cartesian_speed",

@@ -28,6 +28,16 @@ them):
 - sections ``<asset>``, ``<default>`` and ``<worldbody>`` (the physics scene adds its table and
   objects there).
 
+Every description is validated once, by `load` (and again by `Arm` itself, so an `Arm` built by hand
+is held to the same rules): every number of the file (and of the files it includes) finite; each arm
+joint's ``range`` two numbers, lower below upper, both within ``MAX_TURNS`` turns of zero
+(``MAX_ANGLE`` rad); each speed limit in (0, ``MAX_JOINT_SPEED``] rad/s; every actuator's
+``forcerange`` and joint's ``actuatorfrcrange`` within ``MAX_JOINT_EFFORT`` N m; the rest posture
+inside the ranges; a file given by path must also compile in MuJoCo. A file that breaks a rule is a
+``ValueError`` naming the file, the joint (or element) and the attribute. The safety envelope
+(`hw.safety.Limits`) holds its joint limits to the same bounds (`check_joint_bounds`), so no file and
+no ``[safety]`` table can switch a joint check off.
+
 `robots/assets/pa10.xml`: Mitsubishi PA-10 (7 joints) with a pushing rod, a force-torque sensor on
 the flange and an RGB-D camera on the end effector (van Hoof et al., IROS 2012, Fig. 1).
 `robots/assets/ur5e.xml`: Universal Robots UR5e (6 joints, from UR's published DH parameters) with
@@ -47,6 +57,10 @@ import numpy as np
 __all__ = [
     "ASSET",
     "ASSETS",
+    "MAX_ANGLE",
+    "MAX_JOINT_EFFORT",
+    "MAX_JOINT_SPEED",
+    "MAX_TURNS",
     "JOINT_NAMES",
     "KNOWN",
     "NUM_JOINTS",
@@ -58,6 +72,8 @@ __all__ = [
     "Chain",
     "arm_chain",
     "arm_index",
+    "check_joint_bounds",
+    "joint_range",
     "load",
     "load_arm_model",
     "quat_to_mat",
@@ -67,6 +83,25 @@ ASSETS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets")
 KNOWN = {"pa10": os.path.join(ASSETS, "pa10.xml"), "ur5e": os.path.join(ASSETS, "ur5e.xml")}
 SITES = ("flange", "rod_tip", "camera_site", "ft_site")  # what the code looks for (module docstring)
 SPEED_KEY, REST_KEY = "arm_speed_limits", "arm_rest_posture"  # the MJCF's <custom><numeric> names
+
+# Physical bounds of an arm joint (module docstring), beyond which a number is a mistake, never an arm.
+# A hinge's range: each end within MAX_TURNS turns of zero. Two turns: the widest real ranges are one
+# turn each way (the UR5e's +-360 degrees); a range of +-177 "radians" (degrees under
+# <compiler angle="radian">) is 28 turns.
+MAX_TURNS = 2
+MAX_ANGLE = 2 * math.pi * MAX_TURNS  # rad, about 12.6
+# rad/s: above the fastest joints of industrial arms (of the order of 1,000 degrees/s, 17 rad/s; the
+# PA-10's wrist 6.28, the UR5e's pi).
+MAX_JOINT_SPEED = 30.0
+# N m: a joint's torque (an actuator's forcerange, a joint's actuatorfrcrange); the largest industrial
+# arms' base joints are of the order of 10^4 N m (the PA-10's 300, the UR5e's 150).
+MAX_JOINT_EFFORT = 1e5
+# Attributes that hold names, not numbers: a body may be called "inf" or "nan".
+_NAME_ATTRIBUTES = frozenset(
+    "name class childclass joint joint1 joint2 site site1 site2 body body1 body2 geom geom1 geom2 mesh "
+    "material texture hfield tendon tendon1 tendon2 actuator objname refname target file prefix model "
+    "cranksite slidersite jointinparent".split()
+)
 
 
 @dataclass(frozen=True, eq=False)
@@ -83,6 +118,35 @@ class Arm:
     upper: np.ndarray
     speed_limits: np.ndarray  # rad/s
     rest_posture: np.ndarray  # rad
+
+    def __post_init__(self):
+        """Holds the joints to the module docstring's rules (``ValueError`` naming file, joint, attribute)."""
+        names = tuple(self.joint_names)
+        if not names or not all(isinstance(n, str) and n for n in names):
+            _fail(self.asset, f"joint names must be non-empty strings; got {self.joint_names!r}")
+        if len(set(names)) != len(names):
+            _fail(self.asset, f"joint names repeat: {list(names)}")
+        object.__setattr__(self, "joint_names", names)
+        arrays = {}
+        for field_name, what in (("lower", "range"), ("upper", "range"), ("speed_limits", SPEED_KEY),
+                                 ("rest_posture", REST_KEY)):  # fmt: skip
+            try:
+                a = np.array(getattr(self, field_name), dtype=float)
+            except (TypeError, ValueError):
+                _fail(self.asset, f"{what} is not numbers: {getattr(self, field_name)!r}")
+            if a.shape != (len(names),):
+                _fail(self.asset, f"{what} has shape {a.shape} for {len(names)} joints")
+            a.setflags(write=False)
+            arrays[field_name] = a
+            object.__setattr__(self, field_name, a)
+        for j, name in enumerate(names):
+            _check_range(self.asset, name, arrays["lower"][j], arrays["upper"][j])
+        check_joint_bounds(arrays["speed_limits"], names, where=f"arm description {self.asset}: {SPEED_KEY}")
+        rest, lower, upper = arrays["rest_posture"], arrays["lower"], arrays["upper"]
+        for j, name in enumerate(names):
+            if not (math.isfinite(rest[j]) and lower[j] <= rest[j] <= upper[j]):
+                _fail(self.asset, f"{REST_KEY} is outside the joint ranges: joint {name!r} at {rest[j]:g} "
+                                  f"rad, range [{lower[j]:g}, {upper[j]:g}] rad")  # fmt: skip
 
     @property
     def num_joints(self) -> int:
@@ -112,18 +176,115 @@ def _numbers(path, text, what):
         _fail(path, f"{what} is not a list of numbers: {text!r}")
 
 
+def _check_range(path, joint, lower, upper, unit_hint=""):
+    """A hinge's range in rad: finite, lower < upper, each end within ``MAX_ANGLE`` of zero."""
+    lo, hi = float(lower), float(upper)
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        _fail(path, f"joint {joint!r} range: not finite ({lo:g}, {hi:g} rad); a hinge needs finite limits")
+    if lo >= hi:
+        _fail(path, f"joint {joint!r} range: empty (lower {lo:g} rad is not below upper {hi:g} rad)")
+    if max(abs(lo), abs(hi)) > MAX_ANGLE:
+        _fail(path, f"joint {joint!r} range: [{lo:g}, {hi:g}] rad reaches past {MAX_TURNS} turns "
+                    f"(|range| <= MAX_ANGLE = {MAX_ANGLE:.4g} rad){unit_hint}")  # fmt: skip
+
+
+def joint_range(path, joint: str, text, scale: float = 1.0) -> tuple[float, float]:
+    """A hinge's ``range`` attribute (``text``, in the file's units; ``scale`` rad per unit) as
+    ``(lower, upper)`` rad, held to the module docstring's rules.
+
+    Raises:
+      ValueError: naming ``path``, the joint and the attribute: not two numbers, not finite, empty,
+        or past ``MAX_TURNS`` turns.
+    """
+    if text is None:
+        _fail(path, f"joint {joint!r} has no range (every arm joint needs an explicit range)")
+    values = _numbers(path, text, f"joint {joint!r} range")
+    if len(values) != 2:
+        _fail(path, f"joint {joint!r} range={text!r}: {len(values)} number(s), expected 2 (lower upper)")
+    finite = [abs(v) for v in values if math.isfinite(v)]
+    degrees = scale == 1.0 and finite and MAX_ANGLE < max(finite) <= 360.0 * MAX_TURNS
+    hint = ' under <compiler angle="radian">: are these degrees?' if degrees else ""
+    lo, hi = values[0] * scale, values[1] * scale
+    _check_range(path, joint, lo, hi, hint)
+    return lo, hi
+
+
+def check_joint_bounds(speed, names=None, *, where: str = "joint speed limits") -> None:
+    """Joint speed limits ``(J,)`` rad/s: every one finite, > 0 and <= ``MAX_JOINT_SPEED``.
+
+    Raises ``ValueError`` starting with ``where`` and naming the joint (``names``, or the index).
+    """
+    speed = np.asarray(speed, dtype=float).reshape(-1)
+    for j, v in enumerate(speed):
+        joint = repr(names[j]) if names is not None and j < len(names) else str(j)
+        if not (math.isfinite(v) and 0.0 < v <= MAX_JOINT_SPEED):
+            raise ValueError(f"{where}: joint {joint}: {v:g} rad/s is not in (0, MAX_JOINT_SPEED = "
+                             f"{MAX_JOINT_SPEED:g}] rad/s (robots/description.py)")  # fmt: skip
+
+
+def _element(node) -> str:
+    name = node.get("name")
+    return f"<{node.tag} name={name!r}>" if name is not None else f"<{node.tag}>"
+
+
+def _check_numbers(path: str, root, seen: set) -> None:
+    """Every number of the file finite, every effort within ``MAX_JOINT_EFFORT``; the same for each
+    ``<include file>`` (relative to ``path``'s folder, as MuJoCo resolves it)."""
+    for node in root.iter():
+        for attr, text in node.attrib.items():
+            if attr in _NAME_ATTRIBUTES:
+                continue
+            try:
+                values = [float(v) for v in text.split()]
+            except ValueError:
+                continue  # a word (type="hinge", ...): no number
+            if not all(math.isfinite(v) for v in values):
+                _fail(path, f"{_element(node)} {attr}={text!r} is not finite")
+            if attr in ("forcerange", "actuatorfrcrange") and any(abs(v) > MAX_JOINT_EFFORT for v in values):
+                _fail(path, f"{_element(node)} {attr}={text!r} is past MAX_JOINT_EFFORT = "
+                            f"{MAX_JOINT_EFFORT:g} N m")  # fmt: skip
+        if node.tag == "include":
+            name = node.get("file")
+            if not name:
+                _fail(path, "<include> without a file")
+            included = os.path.join(os.path.dirname(path), name)
+            if not os.path.isfile(included):
+                _fail(path, f"<include file={name!r}>: {included} does not exist")
+            if included not in seen:
+                seen.add(included)
+                try:
+                    _check_numbers(included, ET.parse(included).getroot(), seen)
+                except ET.ParseError as e:
+                    _fail(included, f"not valid XML: {e}")
+
+
+def _compiles(path: str) -> None:
+    """MuJoCo compiles the file (when MuJoCo is installed); its refusal as one line."""
+    try:
+        import mujoco
+    except ImportError:
+        return
+    try:
+        mujoco.MjModel.from_xml_path(path)
+    except ValueError as e:
+        _fail(path, f"MuJoCo refuses it: {' '.join(str(e).split())}")
+
+
 def _read(path: str) -> Arm:
     """Parses an MJCF file by the conventions of the module docstring."""
     try:
         root = ET.parse(path).getroot()
     except ET.ParseError as e:
         _fail(path, f"not valid XML: {e}")
+    except OSError as e:
+        _fail(path, f"cannot be read: {e.strerror or e}")
     if root.tag == "robot":
         _fail(path, "a URDF; URDF has no sites, sensors or actuators for the tool: compile it to MJCF "
                     "(mujoco.MjModel.from_xml_path, then mujoco.mj_saveLastXML) and add the tool, "
                     "the actuators and the custom numerics")  # fmt: skip
     if root.tag != "mujoco":
         _fail(path, f"not an MJCF file (root element <{root.tag}>, expected <mujoco>)")
+    _check_numbers(path, root, {path})
     compiler = root.find("compiler")
     angle = compiler.get("angle", "degree") if compiler is not None else "degree"
     if angle not in ("degree", "radian"):
@@ -152,12 +313,18 @@ def _read(path: str) -> Arm:
             _fail(path, f"joint {j.get('name')!r} is not a hinge (only hinge joints are supported)")
         if j.get("name") is None or j.get("range") is None:
             _fail(path, f"every arm joint needs a name and an explicit range (body {body.get('name')!r})")
-        lo, hi = (v * scale for v in _numbers(path, j.get("range"), f"joint {j.get('name')!r} range"))
+        axis = _numbers(path, j.get("axis", "0 0 1"), f"joint {j.get('name')!r} axis")
+        if len(axis) != 3 or math.hypot(*axis) < 1e-9:
+            _fail(path, f"joint {j.get('name')!r} axis={j.get('axis')!r}: not a direction "
+                        "(3 numbers, not all 0)")  # fmt: skip
+        lo, hi = joint_range(path, j.get("name"), j.get("range"), scale)
         names.append(j.get("name"))
         lower.append(lo)
         upper.append(hi)
     if not names:
         _fail(path, "no hinge joint between body 'base' and body 'tool'")
+    if len(set(names)) != len(names):
+        _fail(path, f"arm joint names repeat: {names}")
     numeric = {n.get("name"): n.get("data") for n in root.iter("numeric")}
     arrays = {}
     for key, unit in ((SPEED_KEY, "rad/s"), (REST_KEY, "rad")):
@@ -169,19 +336,11 @@ def _read(path: str) -> Arm:
         if not np.all(np.isfinite(arrays[key])):
             _fail(path, f"{key} is not finite")
     lower, upper = np.array(lower), np.array(upper)
-    speed, rest = arrays[SPEED_KEY], arrays[REST_KEY]
-    if np.any(lower >= upper):
-        _fail(path, f"a joint range is empty: lower {lower.tolist()}, upper {upper.tolist()}")
-    if np.any(speed <= 0):
-        _fail(path, f"{SPEED_KEY} must be positive: {speed.tolist()}")
-    if np.any(rest < lower) or np.any(rest > upper):
-        _fail(path, f"{REST_KEY} {rest.tolist()} is outside the joint ranges")
+    speed, rest = arrays[SPEED_KEY], arrays[REST_KEY]  # held to the bounds by Arm itself
     sites = {s.get("name") for s in root.iter("site")}
     missing = [s for s in SITES if s not in sites]
     if missing:
         _fail(path, f"no site(s) {missing}")
-    for a in (lower, upper, speed, rest):
-        a.setflags(write=False)
     name = os.path.splitext(os.path.basename(path))[0]
     return Arm(
         name=name,
@@ -216,10 +375,16 @@ def load(name_or_path: str | Arm | os.PathLike) -> Arm:
         if not (os.sep in text or text.endswith((".xml", ".mjcf", ".urdf"))):
             raise ValueError(f"unknown arm {text!r}; known: {', '.join(KNOWN)} (or a path to an MJCF file)")
         path = os.path.abspath(text)
+        if os.path.isdir(path):
+            raise ValueError(
+                f"arm file {text!r} is a folder, not an MJCF file; known arms: {', '.join(KNOWN)}"
+            )
         if not os.path.isfile(path):
             raise ValueError(f"arm file {text!r} does not exist; known arms: {', '.join(KNOWN)}")
     if path not in _CACHE:
         arm = _read(path)
+        if path != KNOWN.get(key):  # the known assets are compiled by the tests; a user's file now
+            _compiles(path)
         if path == KNOWN.get(key):
             arm = Arm(key, *(getattr(arm, f) for f in ("asset", "joint_names", "lower", "upper",
                                                         "speed_limits", "rest_posture")))  # fmt: skip

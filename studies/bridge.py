@@ -18,12 +18,15 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import signal
+import socket
+import sys
 import threading
 
 import numpy as np
 
-__all__ = ["TOOL_FRAME", "add_sim_arguments", "build_parser", "config_from_args", "main"]
+__all__ = ["TOOL_FRAME", "add_sim_arguments", "build_parser", "check_address", "config_from_args", "main"]
 
 TOOL_FRAME = "tool0"  # the tool link's tf frame (ur_robot_driver's name for the flange)
 
@@ -42,12 +45,14 @@ def _make_driver(args):
     from robots import description
     from sims.physics.driver import SimDriver
 
-    if args.speed <= 0 or args.objects < 1:
-        raise SystemExit("miil bridge: --speed must be > 0 and --objects >= 1")
+    if not (math.isfinite(args.speed) and args.speed > 0) or args.objects < 1:
+        raise ValueError(
+            f"--speed must be a finite number > 0 and --objects >= 1; got {args.speed}, {args.objects}"
+        )
     try:
-        arm = description.load(args.arm)
+        arm = description.load(args.arm)  # every rule of an arm file, MuJoCo's compile included
     except ValueError as e:
-        raise SystemExit(f"miil bridge: --arm: {e}") from e
+        raise ValueError(f"--arm: {e}") from e
     return SimDriver(args.seed, objects=args.objects, speed=args.speed, arm=arm)
 
 
@@ -127,6 +132,32 @@ def config_from_args(args: argparse.Namespace):
     return RosConfig.from_table(table)
 
 
+def check_address(host: str, port: int) -> None:
+    """Whether ``miil bridge`` can listen on ``host:port``, asked of the OS before any work.
+
+    Raises:
+      ValueError: one line: a port outside 0..65535, a host that does not resolve, or an address
+        that cannot be bound (in use, not this machine's).
+    """
+    if not 0 <= port <= 65535:
+        raise ValueError(f"--port must be in 0..65535 (0: any free port); got {port}")
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except (OSError, UnicodeError) as e:
+        raise ValueError(f"--host {host!r}: not an address of this machine ({_reason(e)})") from None
+    family, kind, proto, _, address = infos[0]
+    with socket.socket(family, kind, proto) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the server binds (asyncio)
+        try:
+            s.bind(address)
+        except OSError as e:
+            raise ValueError(f"cannot listen on {host}:{port}: {_reason(e)}") from None
+
+
+def _reason(e: BaseException) -> str:
+    return " ".join(str(getattr(e, "strerror", None) or e).split())
+
+
 def main(argv: list[str] | None = None, make_driver=_make_driver, make_transforms=_make_transforms,
          add_arguments=add_sim_arguments) -> int:  # fmt: skip
     """``miil bridge``: serve ``make_driver(args)`` until SIGINT/SIGTERM or ``--duration``.
@@ -149,12 +180,23 @@ def main(argv: list[str] | None = None, make_driver=_make_driver, make_transform
         parser.error(str(e))
     args.ros_config = config
     port = config.port if args.port is None else args.port
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        parser.error(f"--duration must be a finite number of seconds > 0; got {args.duration}")
+    try:
+        check_address(args.host, port)
+    except ValueError as e:
+        parser.error(str(e))
     done = threading.Event()
     previous = {}
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, lambda *_: done.set())
-    driver = make_driver(args)
+    try:
+        driver = make_driver(args)
+    except ValueError as e:  # a bad --arm (any rule of robots.description), --speed, --objects
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+        parser.error(" ".join(str(e).split()))
     names = getattr(driver, "joint_names", None)  # the served arm's joints, unless [ros] names them
     named = (args.config and "joint_names" in load_config(args.config)["ros"]) or (
         args.profile and "joint_names" in profile_table(args.profile)
@@ -170,7 +212,12 @@ def main(argv: list[str] | None = None, make_driver=_make_driver, make_transform
     driver.connect()
     try:
         tf, static = make_transforms(args, driver) if make_transforms is not None else (None, ())
-        with serve(driver, args.host, port, config, transforms=tf, static_transforms=static) as handle:
+        try:
+            handle = serve(driver, args.host, port, config, transforms=tf, static_transforms=static)
+        except (OSError, OverflowError) as e:  # taken since check_address asked
+            print(f"{parser.prog}: error: cannot listen on {args.host}:{port}: {_reason(e)}", file=sys.stderr)
+            return 1
+        with handle:
             print(f"rosbridge v2 serving {type(driver).__name__} on {handle.url}", flush=True)
             done.wait(args.duration)
     finally:

@@ -547,7 +547,10 @@ def test_free_motion_has_its_own_box_and_speed_cap():
     too_high[0, 2] = LIMITS.motion_upper[2] + 0.1
     out = make_plan(Q_KEYS, too_high, timing=("joints",), slack=1.05)
     assert safety.check_motion(_replace(out, pushing=np.zeros(5, bool)), LIMITS).rule == "workspace"
-    fast_limits = safety.override(LIMITS, joint_speed=np.full(7, 1e6))
-    hurried = _replace(free, times=free.times * 1e-3)  # joints allowed, the tip far over 1 m/s
+    # Joints at the fastest any arm's may be (robots.description.MAX_JOINT_SPEED), the tip over 1 m/s.
+    fast_limits = safety.override(LIMITS, joint_speed=np.full(7, description.MAX_JOINT_SPEED))
+    joint_speed = np.abs(np.diff(free.joints, axis=0)) / np.diff(free.times)[:, None]
+    hurried = _replace(free, times=free.times * joint_speed.max() / description.MAX_JOINT_SPEED)
+    assert (np.linalg.norm(np.diff(hurried.tips, axis=0), axis=1) / np.diff(hurried.times)).max() > 1.0
     verdict = safety.check_motion(hurried, fast_limits)
     assert verdict.rule == "speed" and "max_transfer_speed" in verdict.reason
