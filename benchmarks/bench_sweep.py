@@ -33,7 +33,7 @@ TARGETS = {
 trials = 100
 actions = 30
 [axes]
-map_prior = [false, true]
+prior = ["ml", "directional"]
 flip = [0.05, 0.1, 0.2]
 stuck = [0.0, 0.1, 0.2, 0.3]
 """,

@@ -27,11 +27,14 @@ from miil_jax.model import Params
 
 __all__ = [
     "METHODS",
+    "LABEL_RULES",
+    "PI_UPDATES",
     "BetaPrior",
     "FitInfo",
     "check_method",
     "check_options",
     "check_prior",
+    "check_rules",
     "default_prior",
     "em_step",
     "fit",
@@ -97,7 +100,18 @@ def log_prior(params: Params, prior: BetaPrior | None) -> jax.Array:
     )
 
 
-def m_step(counts: jax.Array, q: jax.Array, previous: Params, prior: BetaPrior | None = None) -> Params:
+PI_UPDATES = ("all", "observed")
+LABEL_RULES = ("relabel", "none")
+
+
+def m_step(
+    counts: jax.Array,
+    q: jax.Array,
+    previous: Params,
+    prior: BetaPrior | None = None,
+    pi_update: str = "all",
+    labels: str = "relabel",
+) -> Params:
     """The M-step (eq. 5) from any edge marginals ``q`` (approximate or exact).
 
     Args:
@@ -105,9 +119,17 @@ def m_step(counts: jax.Array, q: jax.Array, previous: Params, prior: BetaPrior |
       q: ``(K, K)`` ``p(g_ij = 1 | D)``; only ``i < j`` is read.
       previous: parameters kept where a denominator is zero.
       prior: optional ``BetaPrior`` for the MAP update.
+      pi_update: ``"all"`` (the paper's ``pi = mean(q)`` over every edge) or ``"observed"`` (the
+        mean over edges with data, ``N + M > 0``). Under edge independence both have the same
+        fixed points: an edge without data has ``q = pi`` and adds nothing to the likelihood, so
+        ``"all"`` only drags ``pi`` towards its previous value by the share of such edges, and
+        converges at that rate (docs/model.md, section 4). Only for approximate ``q``: exact
+        marginals of unobserved edges are not ``pi``.
+      labels: ``"relabel"`` swaps the labels ``h`` (``theta``'s rows and ``pi -> 1 - pi``) when
+        ``theta[1, 0] < theta[0, 0]``; ``"none"`` leaves them.
 
     Returns:
-      ``Params`` with ``theta[1, 0] >= theta[0, 0]`` (labels swapped if needed).
+      ``Params`` (with ``theta[1, 0] >= theta[0, 0]`` under ``"relabel"``).
     """
     K = counts.shape[0]
     upper = model.upper_triangle(K).astype(q.dtype)
@@ -115,8 +137,12 @@ def m_step(counts: jax.Array, q: jax.Array, previous: Params, prior: BetaPrior |
     sums = jnp.einsum("hij,ijc->hc", w, counts)  # (2, 4): (n, N, m, M) weighted per h
     num = sums[:, 0::2]  # (2, 2) [h, c]: n, m
     den = sums[:, 1::2]  # N, M
-    q_sum = jnp.sum(q * upper)
-    num_edges = jnp.asarray(K * (K - 1) / 2, q.dtype)
+    if pi_update == "observed":
+        seen = upper * ((counts[..., 1] + counts[..., 3]) > 0)
+        q_sum, num_edges = jnp.sum(q * seen), jnp.sum(seen)
+    else:
+        q_sum = jnp.sum(q * upper)
+        num_edges = jnp.asarray(K * (K - 1) / 2, q.dtype)
     if prior is not None:
         num = num + prior.theta_a - 1
         den = den + prior.theta_a + prior.theta_b - 2
@@ -125,16 +151,23 @@ def m_step(counts: jax.Array, q: jax.Array, previous: Params, prior: BetaPrior |
     theta = jnp.where(den > 0, num / jnp.where(den > 0, den, 1), previous.theta)
     pi = jnp.where(num_edges > 0, q_sum / num_edges, previous.pi)
     theta, pi = jnp.clip(theta, 0.0, 1.0), jnp.clip(pi, 0.0, 1.0)
-    swap = theta[1, 0] < theta[0, 0]
+    swap = (theta[1, 0] < theta[0, 0]) & (labels == "relabel")
     theta = jnp.where(swap, theta[::-1], theta)
     pi = jnp.where(swap, 1 - pi, pi)
     return Params(theta.astype(previous.theta.dtype), pi.astype(previous.pi.dtype))
 
 
-def em_step(counts: jax.Array, params: Params, prior: BetaPrior | None = None) -> Params:
-    """One EM iteration: E-step ``q = edge_posterior``, then ``m_step``."""
+def em_step(
+    counts: jax.Array,
+    params: Params,
+    prior: BetaPrior | None = None,
+    pi_update: str = "all",
+    labels: str = "relabel",
+) -> Params:
+    """One EM iteration: E-step ``q = edge_posterior``, then ``m_step`` (``pi_update``, ``labels``:
+    its rules)."""
     q = jax.nn.sigmoid(model.log_odds(counts, params))
-    return m_step(counts, q, params, prior)
+    return m_step(counts, q, params, prior, pi_update=pi_update, labels=labels)
 
 
 METHODS = ("plain", "squarem")
@@ -166,7 +199,7 @@ def _max_change(new: Params, old: Params) -> jax.Array:
     return jnp.maximum(jnp.max(jnp.abs(new.theta - old.theta)), jnp.abs(new.pi - old.pi))
 
 
-def _plain_traced(counts, params, prior, num_iters, tol):
+def _plain_traced(counts, params, prior, num_iters, tol, pi_update="all", labels="relabel"):
     """Plain EM: ``em_step`` until a step moves no parameter by more than ``tol``."""
 
     def cond(carry):
@@ -175,7 +208,7 @@ def _plain_traced(counts, params, prior, num_iters, tol):
 
     def body(carry):
         i, p, _ = carry
-        new = em_step(counts, p, prior)
+        new = em_step(counts, p, prior, pi_update=pi_update, labels=labels)
         return i + 1, new, _max_change(new, p)
 
     init = (jnp.asarray(0), params, jnp.asarray(jnp.inf, params.pi.dtype))
@@ -200,7 +233,7 @@ def _objective_pieces(counts):
     return upper, jnp.sum(jnp.where(upper[..., None], counts, 0.0), axis=(0, 1))
 
 
-def _em_map(counts, upper, upper_sum, params, prior):
+def _em_map(counts, upper, upper_sum, params, prior, pi_update="all", labels="relabel"):
     """One EM step and the objective at its start: ``(em_step(params), objective(params))``.
 
     The objective is ``log_likelihood + log_prior`` (the log posterior up to a constant for MAP-EM),
@@ -209,7 +242,7 @@ def _em_map(counts, upper, upper_sum, params, prior):
     ``sum_{i<j} log p(D_ij | 0)`` is one dot product of the summed counts.
     """
     logit = model.log_odds(counts, params)
-    new = m_step(counts, jax.nn.sigmoid(logit), params, prior)  # em_step's arithmetic
+    new = m_step(counts, jax.nn.sigmoid(logit), params, prior, pi_update=pi_update, labels=labels)
     log_t, log_1mt = model.log_prob(params.theta[0])
     _, log_1mpi = model.log_prob(params.pi)
     w0 = jnp.stack([log_t[0] - log_1mt[0], log_1mt[0], log_t[1] - log_1mt[1], log_1mt[1]])
@@ -218,7 +251,7 @@ def _em_map(counts, upper, upper_sum, params, prior):
     return new, ll + log_prior(params, prior)
 
 
-def _squarem_traced(counts, params, prior, num_iters, tol):
+def _squarem_traced(counts, params, prior, num_iters, tol, pi_update="all", labels="relabel"):
     """SQUAREM (Varadhan and Roland 2008, scheme S3) on the EM map, in logit space.
 
     A cycle from ``x0``: two EM steps ``x1 = F(x0)``, ``x2 = F(x1)``; with ``u = logit(x)``,
@@ -240,7 +273,7 @@ def _squarem_traced(counts, params, prior, num_iters, tol):
     dtype = params.pi.dtype
     upper, upper_sum = _objective_pieces(counts)
     bound = -jnp.log(jnp.finfo(dtype).eps).astype(dtype)  # sigmoid(bound) < 1 in the dtype
-    em_map = partial(_em_map, counts, upper, upper_sum, prior=prior)
+    em_map = partial(_em_map, counts, upper, upper_sum, prior=prior, pi_update=pi_update, labels=labels)
 
     def cond(carry):
         _, steps, _, done, _ = carry
@@ -292,24 +325,52 @@ def _squarem_traced(counts, params, prior, num_iters, tol):
     return p, FitInfo(it, steps, done)
 
 
-def fit_info_traced(counts, params, prior, num_iters, tol, method: str = "plain"):
+def fit_info_traced(
+    counts,
+    params,
+    prior,
+    num_iters,
+    tol,
+    method: str = "plain",
+    pi_update: str = "all",
+    labels: str = "relabel",
+):
     """``fit(..., return_info=True)`` without input checks: ``(Params, FitInfo)``. ``num_iters`` may
     be traced (an int32 scalar)."""
+    rules = {"pi_update": pi_update, "labels": labels}
     if method == "plain":
-        return _plain_traced(counts=counts, params=params, prior=prior, num_iters=num_iters, tol=tol)
+        return _plain_traced(counts=counts, params=params, prior=prior, num_iters=num_iters, tol=tol, **rules)
     if method == "squarem":
-        return _squarem_traced(counts=counts, params=params, prior=prior, num_iters=num_iters, tol=tol)
+        return _squarem_traced(
+            counts=counts, params=params, prior=prior, num_iters=num_iters, tol=tol, **rules
+        )
     raise ValueError(f"method must be one of {METHODS}; got {method!r}")
 
 
-def fit_traced(counts, params, prior, num_iters, tol, method: str = "plain"):
+def fit_traced(
+    counts,
+    params,
+    prior,
+    num_iters,
+    tol,
+    method: str = "plain",
+    pi_update: str = "all",
+    labels: str = "relabel",
+):
     """``fit`` without input checks, for use inside a caller's ``jit``/``vmap``."""
     return fit_info_traced(
-        counts=counts, params=params, prior=prior, num_iters=num_iters, tol=tol, method=method
+        counts=counts,
+        params=params,
+        prior=prior,
+        num_iters=num_iters,
+        tol=tol,
+        method=method,
+        pi_update=pi_update,
+        labels=labels,
     )[0]
 
 
-_fit_jit = _checks.jitted(fit_info_traced, static_argnames=("num_iters", "method"))
+_fit_jit = _checks.jitted(fit_info_traced, static_argnames=("num_iters", "method", "pi_update", "labels"))
 
 
 def fit(
@@ -320,6 +381,8 @@ def fit(
     num_iters: int = 100,
     tol: float = 1e-6,
     method: str = "plain",
+    pi_update: str = "all",
+    labels: str = "relabel",
     return_info: bool = False,
 ):
     """Fits ``Params`` to the counts by EM (docs/model.md, section 4).
@@ -337,6 +400,9 @@ def fit(
         that never let a cycle lower the objective below plain EM's; it reaches plain EM's fixed
         point in fewer steps, but where plain EM is stopped by ``num_iters`` far from it (often,
         on the study's counts) it returns another, better-fitting point (docs/model.md, section 4).
+      pi_update: ``m_step``'s rule for ``pi``: ``"all"`` (the paper's mean over every edge) or
+        ``"observed"`` (over edges with data: the same fixed points, reached much faster).
+      labels: ``m_step``'s label rule, ``"relabel"`` (keep ``theta[1, 0] >= theta[0, 0]``) or ``"none"``.
       return_info: also return a ``FitInfo`` (iterations, EM steps, converged).
 
     Returns:
@@ -350,6 +416,7 @@ def fit(
     _checks.check_counts(counts, dtype=params.pi.dtype)
     num_iters, tol = check_options(num_iters, tol)
     method = check_method(method)
+    pi_update, labels = check_rules(pi_update, labels)
     if prior is not None:
         check_prior(prior, params.pi.dtype)
         prior = BetaPrior(*(jnp.asarray(x, params.pi.dtype) for x in prior))
@@ -361,6 +428,8 @@ def fit(
         num_iters=num_iters,
         tol=jnp.asarray(tol, params.pi.dtype),
         method=method,
+        pi_update=pi_update,
+        labels=labels,
     )
     return (fitted, info) if return_info else fitted
 
@@ -370,6 +439,16 @@ def check_method(method) -> str:
     if not isinstance(method, str) or method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}; got {method!r}")
     return method
+
+
+def check_rules(pi_update, labels) -> tuple[str, str]:
+    """Validates ``m_step``'s ``pi_update`` (one of ``PI_UPDATES``) and ``labels`` (one of
+    ``LABEL_RULES``); returns them."""
+    if not isinstance(pi_update, str) or pi_update not in PI_UPDATES:
+        raise ValueError(f"pi_update must be one of {PI_UPDATES}; got {pi_update!r}")
+    if not isinstance(labels, str) or labels not in LABEL_RULES:
+        raise ValueError(f"labels must be one of {LABEL_RULES}; got {labels!r}")
+    return pi_update, labels
 
 
 def check_options(num_iters, tol):

@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 
 from miil_jax import planner
+from miil_jax.learning import Learning
 from miil_jax.perception import (
     Aim,
     Cloud,
@@ -76,6 +77,8 @@ class EpisodeConfig(NamedTuple):
     table_margin: float = 0.01  # points less than this above the table are dropped
     success_weighted: bool = False  # informed: weight the gain by the push's estimated success
     aim: Aim | None = None  # aim pushes from the cloud (perception.aim_pushes); None: centre and normal only
+    learning: Learning = Learning()  # how EM refits after every push (docs/model.md, section 4)
+    warmup: int = 0  # random pushes before the informed policy takes over
 
 
 class Views(NamedTuple):
@@ -127,7 +130,7 @@ def begin(cfg: EpisodeConfig, obs: Observation, key: jax.Array) -> Episode:
         num_segments=cfg.segments,
         iterations=cfg.kmeans_iterations,
     )
-    return Episode(seg, planner.init(cfg.segments))
+    return Episode(seg, planner.init(cfg.segments, cfg.learning.start(obs.cloud.points.dtype)))
 
 
 def candidates(
@@ -168,7 +171,7 @@ def select(cfg: EpisodeConfig, ep: Episode, key: jax.Array, feasible: jax.Array,
     Both policies draw with the same ``key``, so paired trials differ only in the policy.
     """
     pick_informed = planner.select_traced(
-        ep.planner, key, feasible, "informed", success_weighted=cfg.success_weighted
+        ep.planner, key, feasible, "informed", warmup=cfg.warmup, success_weighted=cfg.success_weighted
     )
     pick_random = planner.select_traced(ep.planner, key, feasible, "random")
     return jnp.where(informed, pick_informed, pick_random).astype(jnp.int32)
@@ -187,12 +190,13 @@ def track(cfg: EpisodeConfig, ep: Episode, obs: Observation) -> tuple[Segmentati
     return seg, movement_traced(ep.segmentation, seg, cfg.move_threshold)
 
 
-def learn(ep: Episode, pushed, moved: jax.Array, segmentation: Segmentation) -> Episode:
-    """Adds the push's outcome to the counts and refits (Algorithm 1, lines 3 and 7)."""
-    return Episode(segmentation, planner.update_traced(ep.planner, pushed, moved))
+def learn(cfg: EpisodeConfig, ep: Episode, pushed, moved: jax.Array, segmentation: Segmentation) -> Episode:
+    """Adds the push's outcome to the counts and refits as ``cfg.learning`` says (Algorithm 1,
+    lines 3 and 7)."""
+    return Episode(segmentation, planner.update_traced(ep.planner, pushed, moved, learning=cfg.learning))
 
 
 def update(cfg: EpisodeConfig, ep: Episode, pushed, obs: Observation) -> tuple[Episode, Movement]:
     """``track`` then ``learn``: the perception-level half of an action after the push."""
     seg, seen = track(cfg, ep, obs)
-    return learn(ep, pushed, seen.moved, seg), seen
+    return learn(cfg, ep, pushed, seen.moved, seg), seen

@@ -20,9 +20,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from miil_jax import _checks, em, infogain, model
+from miil_jax.learning import Learning
 from miil_jax.model import Params
 
 __all__ = [
+    "DEFAULT_LEARNING",
+    "K_MAX",
     "POLICIES",
     "PlannerState",
     "choose",
@@ -39,6 +42,13 @@ __all__ = [
 
 POLICIES = ("informed", "random")
 
+# The most segments a planner takes: its dense (K, K, 4) counts at K_MAX are 16 GiB in float32, more
+# than any one device holds with the gain's (K, K) temporaries beside them. Far above it, the array's
+# size overflows XLA's shape arithmetic and aborts the process instead of raising.
+K_MAX = 2**15
+
+DEFAULT_LEARNING = Learning()  # how update refits unless told (docs/model.md, section 4)
+
 
 class PlannerState(NamedTuple):
     """What the robot knows after ``num_actions`` pushes.
@@ -47,9 +57,10 @@ class PlannerState(NamedTuple):
       counts: ``(K, K, 4)`` counts ``(n, N, m, M)``.
       params: current ``Params`` estimate.
       num_actions: ``()`` int32, pushes observed so far.
-      em_start: where EM starts after every action unless ``update(warm_start=True)``.
+      em_start: where EM starts after every action when ``Learning.warm_start`` is False.
       pushes: ``(K, 2)`` per segment: times pushed, and times the pushed segment moved
         (read by ``select(success_weighted=True)``).
+      fit: ``em.FitInfo`` of the last refit (zero steps, converged, before any push).
     """
 
     counts: jax.Array
@@ -57,15 +68,22 @@ class PlannerState(NamedTuple):
     num_actions: jax.Array
     em_start: Params
     pushes: jax.Array
+    fit: em.FitInfo
 
 
 def init(K: int, params: Params | None = None) -> PlannerState:
     """A planner for ``K`` segments with no observations.
 
-    ``params`` (default ``model.default_params()``) is the estimate before any action and
-    the starting point of EM after each action. ``K`` is an integer >= 2.
+    ``params`` (default ``model.default_params()``; a learning configuration's is
+    ``Learning.start()``) is the estimate before any action and EM's first start. ``K`` is an
+    integer in ``[2, K_MAX]``.
     """
     K = _checks.check_int(K, "K", 2)
+    if K > K_MAX:
+        raise ValueError(
+            f"K must be at most {K_MAX} (the planner's (K, K, 4) counts alone would need "
+            f"{16 * K * K / 2**30:.3g} GiB); got {K}"
+        )
     params = model.default_params() if params is None else model.as_params(params)
     counts = model.empty_counts(K, params.pi.dtype)
     return PlannerState(
@@ -74,6 +92,7 @@ def init(K: int, params: Params | None = None) -> PlannerState:
         num_actions=jnp.zeros((), jnp.int32),
         em_start=params,
         pushes=jnp.zeros((K, 2), params.pi.dtype),
+        fit=em.FitInfo(jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32), jnp.ones((), bool)),
     )
 
 
@@ -225,75 +244,61 @@ def select(
     )
 
 
-def update_traced(
-    state,
-    pushed,
-    moved,
-    prior=None,
-    num_iters: int = 100,
-    tol: float = 1e-6,
-    warm_start: bool = False,
-    em_method: str = "plain",
-):
-    """``update`` without input checks, for use inside a caller's ``jit``."""
+def update_traced(state, pushed, moved, learning: Learning = DEFAULT_LEARNING, num_iters=None):
+    """``update`` without input checks, for use inside a caller's ``jit`` (``learning`` static).
+    ``num_iters``, if given, replaces ``learning.iterations`` and may be traced."""
     counts = model.update_counts_traced(state.counts, pushed, moved)
-    start = state.params if warm_start else state.em_start
-    tol = jnp.asarray(tol, state.params.pi.dtype)
-    params = em.fit_traced(
-        counts=counts, params=start, prior=prior, num_iters=num_iters, tol=tol, method=em_method
+    start = state.params if learning.warm_start else state.em_start
+    dtype = state.params.pi.dtype
+    params, fit = em.fit_info_traced(
+        counts=counts,
+        params=start,
+        prior=learning.beta_prior(dtype),
+        num_iters=learning.iterations if num_iters is None else num_iters,
+        tol=jnp.asarray(learning.tol, dtype),
+        method=learning.method,
+        pi_update=learning.pi_update,
+        labels=learning.labels,
     )
     outcome = jnp.stack([jnp.ones((), bool), jnp.asarray(moved, bool)[pushed]]).astype(state.pushes.dtype)
     pushes = state.pushes.at[pushed].add(outcome)
-    return state._replace(counts=counts, params=params, num_actions=state.num_actions + 1, pushes=pushes)
+    return state._replace(
+        counts=counts, params=params, num_actions=state.num_actions + 1, pushes=pushes, fit=fit
+    )
 
 
-_update_jit = _checks.jitted(update_traced, static_argnames=("num_iters", "warm_start", "em_method"))
+_update_jit = _checks.jitted(update_traced, static_argnames=("learning",))
 
 
 def update(
-    state: PlannerState,
-    pushed,
-    moved: jax.Array,
-    *,
-    prior: em.BetaPrior | None = None,
-    num_iters: int = 100,
-    tol: float = 1e-6,
-    warm_start: bool = False,
-    em_method: str = "plain",
+    state: PlannerState, pushed, moved: jax.Array, *, learning: Learning | None = None
 ) -> PlannerState:
     """Adds one push's outcome and re-estimates the parameters (Algorithm 1, lines 3 and 7).
 
-    ``prior``, ``num_iters``, ``tol`` and ``em_method`` (``em.fit``'s ``method``: ``"plain"`` or
-    ``"squarem"``) are passed to ``em.fit``. EM starts from
-    ``state.em_start`` after every action. ``warm_start=True`` starts it from the previous
-    estimate instead, which is faster but can trap maximum-likelihood EM: with few
-    pushes the warm-started estimate of ``theta[0, 0]`` often reaches exactly 0 (every
-    co-moving segment explained as the same object), and ``theta[0, 0] = 0`` is a fixed
-    point of ML-EM on any data (docs/study.md shows the effect on the study).
+    Args:
+      state: the current ``PlannerState``.
+      pushed: the segment pushed.
+      moved: ``(K,)`` bool, which segments were seen to move.
+      learning: how EM refits (``learning.Learning``: prior, warm or restarted, iterations,
+        tolerance, method, rules); default ``Learning()``, the documented default
+        (docs/model.md, section 4). Restarted EM (``warm_start=False``) starts from
+        ``state.em_start`` after every push; warm-started, from the previous estimate.
+
+    Returns:
+      The new state; ``state.fit`` says how the refit ended (EM steps, converged).
 
     Raises:
-      ValueError: naming ``state``, ``pushed``, ``moved``, ``prior``, ``num_iters`` (an integer
-        >= 0), ``tol`` (finite, >= 0) or ``em_method``.
+      ValueError: naming ``state``, ``pushed``, ``moved`` or the ``learning`` field.
     """
     K = _check_state(state)
     _checks.check_segment(pushed, K)
     _checks.check_mask(moved, K, "moved")
-    num_iters, tol = em.check_options(num_iters, tol)
-    try:
-        em_method = em.check_method(em_method)
-    except ValueError as error:
-        raise ValueError(f"em_{error}") from None
-    if prior is not None:
-        em.check_prior(prior, state.params.pi.dtype)
+    learning = Learning.validated(DEFAULT_LEARNING if learning is None else learning)
     return _update_jit(
         state=state,
         pushed=jnp.asarray(pushed, jnp.int32),
         moved=jnp.asarray(moved, bool),
-        prior=prior,
-        num_iters=num_iters,
-        tol=tol,
-        warm_start=bool(warm_start),
-        em_method=em_method,
+        learning=learning,
     )
 
 

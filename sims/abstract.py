@@ -11,11 +11,11 @@ over actions in Python (one compiled step) so it can show progress.
 side by side on the batch axis, on one device (``shard=True`` splits the batch over the local
 devices, which can change the last bit of some errors). The settings that the
 step reads as traced values (``CellValues``: flip, warm-up, EM iterations; the scenes, stuck
-segments, seeds and starting parameters are inputs anyway) may differ between the cells of a
-batch; the rest (``batch_key``: trials, segments, actions, ML or MAP and the prior's strength,
-success weighting, warm start) must be equal. The prior stays a constant of the compiled step:
+segments, seeds and EM's first start are inputs anyway) may differ between the cells of a
+batch; the rest (``batch_key``: trials, segments, actions, the rest of the learning configuration,
+success weighting) must be equal. The prior stays a constant of the compiled step:
 as a traced value its pseudo-counts give other bits than the constant (XLA folds constants), so
-MAP cells of different strengths compile apart. A cell's numbers are those of ``run_study`` on its
+cells of different priors or strengths compile apart. A cell's numbers are those of ``run_study`` on its
 own: each trial's arithmetic is the same whatever else shares the batch (tests/test_sweep.py).
 """
 
@@ -31,21 +31,21 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from miil_jax import em, model, planner
+from miil_jax import model, planner
+from miil_jax.learning import Learning
 
 __all__ = [
-    "MODEL_START",
+    "ACTION_ARRAYS",
     "CellValues",
     "StudyConfig",
     "batch_key",
     "config_dict",
-    "initial_params",
+    "config_from_dict",
     "run_cells",
     "run_study",
     "sample_scene",
     "sample_stuck",
     "simulate_push",
-    "study_prior",
     "validate_config",
 ]
 
@@ -53,10 +53,10 @@ __all__ = [
 class StudyConfig(NamedTuple):
     """One abstract study (section IV-B): paired trials of ``actions`` pushes of both policies on
     scenes of ``segments`` segments over ``objects`` objects, every observed bit flipped with
-    probability ``flip``, from ``seed``; then the planner's options (``warmup`` random actions,
-    MAP-EM with ``map_prior``, at most ``em_iters`` EM iterations, ``warm_start``), pushes that
-    fail (``stuck``, ``stuck_by``, ``success_weighted``) and the model's starting point. Checked by
-    ``validate_config``; the defaults are those of ``miil study``.
+    probability ``flip``, from ``seed``; then the planner's options (``warmup`` random actions),
+    pushes that fail (``stuck``, ``stuck_by``, ``success_weighted``) and how EM learns
+    (``learning``, every study's one learning configuration). Checked by ``validate_config``; the
+    defaults are those of ``miil study``.
     """
 
     trials: int = 100
@@ -66,53 +66,20 @@ class StudyConfig(NamedTuple):
     flip: float = 0.1
     seed: int = 0
     warmup: int = 0
-    map_prior: bool = False
-    em_iters: int = 100
-    warm_start: bool = False
     stuck: float = 0.0  # fraction of segments a push cannot move (a failed push moves nothing)
     stuck_by: str = "segment"  # "object": whole objects are stuck (each with probability stuck)
     success_weighted: bool = False  # informed: weight the gain by the push's estimated success
-    # The model's starting point (EM restarts from it after every action unless warm_start) and
-    # the MAP prior's strength: theta[0, 0], theta[0, 1], theta[1, 0], theta[1, 1] and pi of
-    # model.default_params(), and the scale of em.default_prior()'s pseudo-counts above 1.
-    init_theta: tuple[float, float, float, float] = (0.25, 0.25, 0.75, 0.75)
-    init_pi: float = 0.5
-    prior_strength: float = 1.0
+    learning: Learning = Learning()  # how EM re-estimates the model after every push
 
 
-# Fields added after the first studies were written: config_dict leaves them out at their defaults.
-MODEL_START = ("init_theta", "init_pi", "prior_strength")
+def config_dict(cfg: StudyConfig) -> dict:
+    """``cfg`` as a JSON-ready dict (``learning`` a nested dict, ``Learning.as_dict``)."""
+    return {**cfg._asdict(), "learning": cfg.learning.as_dict()}
 
 
-def config_dict(cfg: StudyConfig, full: bool = False) -> dict:
-    """``cfg`` as a JSON-ready dict. Unless ``full``, the ``MODEL_START`` fields are left out
-    where they hold their defaults, so a summary reads as it did before they existed."""
-    out = cfg._asdict()
-    out["init_theta"] = [float(x) for x in cfg.init_theta]
-    for name in MODEL_START if not full else ():
-        default = StudyConfig._field_defaults[name]
-        if out[name] == (list(default) if isinstance(default, tuple) else default):
-            del out[name]
-    return out
-
-
-def initial_params(cfg: StudyConfig) -> model.Params:
-    """The model's starting point: ``init_theta`` as ``(2, 2)`` and ``init_pi`` (float32)."""
-    theta = np.asarray(cfg.init_theta, np.float32).reshape(2, 2)
-    return model.Params(jnp.asarray(theta), jnp.asarray(np.float32(cfg.init_pi)))
-
-
-def study_prior(cfg: StudyConfig) -> em.BetaPrior | None:
-    """None (maximum likelihood) unless ``map_prior``; then ``em.default_prior()`` with every
-    pseudo-count above 1 scaled by ``prior_strength`` (``a = 1 + s (a0 - 1)``: 1 is the default
-    prior itself, 0 a flat Beta(1, 1), 2 twice as strong)."""
-    if not cfg.map_prior:
-        return None
-    if cfg.prior_strength == 1:
-        return em.default_prior()
-    s, one = np.float32(cfg.prior_strength), np.float32(1)
-    scaled = (one + s * (np.asarray(x, np.float32) - one) for x in em.default_prior())
-    return em.BetaPrior(*(jnp.asarray(x) for x in scaled))
+def config_from_dict(d: dict) -> StudyConfig:
+    """The ``StudyConfig`` of ``config_dict``'s dict."""
+    return StudyConfig(**{**d, "learning": Learning.from_dict(d.get("learning", {}))})
 
 
 def sample_scene(key: jax.Array, objects: int, segments: int) -> jax.Array:
@@ -153,7 +120,7 @@ def sample_stuck(
 
 def validate_config(cfg: StudyConfig) -> None:
     """Raises ``ValueError`` for a configuration the study cannot run."""
-    for name in ("trials", "actions", "objects", "segments", "em_iters"):
+    for name in ("trials", "actions", "objects", "segments"):
         value, least = getattr(cfg, name), 0 if name == "actions" else 1
         if int(value) != value or value < least:
             kind = "a non-negative" if least == 0 else "a positive"
@@ -170,26 +137,24 @@ def validate_config(cfg: StudyConfig) -> None:
         raise ValueError(f"stuck_by must be 'segment' or 'object'; got {cfg.stuck_by!r}")
     if int(cfg.warmup) != cfg.warmup or cfg.warmup < 0:
         raise ValueError(f"warmup must be a non-negative integer; got {cfg.warmup!r}")
-    theta = np.asarray(cfg.init_theta, float)
-    if theta.shape != (4,) or not np.all((theta >= 0) & (theta <= 1)):
-        raise ValueError(
-            f"init_theta must be 4 probabilities theta[0,0], theta[0,1], theta[1,0], theta[1,1]; "
-            f"got {cfg.init_theta!r}"
-        )
-    if not theta[2] > theta[0]:
-        raise ValueError(
-            f"init_theta: theta[1,0] must exceed theta[0,0] (the label convention: segments of one "
-            f"object move together more often); got {cfg.init_theta!r}"
-        )
-    if not 0 < cfg.init_pi < 1:
-        raise ValueError(f"init_pi must lie in (0, 1); got {cfg.init_pi!r}")
-    if not (np.isfinite(cfg.prior_strength) and cfg.prior_strength >= 0):
-        raise ValueError(f"prior_strength must be a finite number >= 0; got {cfg.prior_strength!r}")
-    if cfg.prior_strength != 1 and not cfg.map_prior:
-        raise ValueError(
-            f"prior_strength ({cfg.prior_strength}) scales the MAP prior: it needs map_prior "
-            "(maximum likelihood has no prior)"
-        )
+    learning = Learning.validated(cfg.learning)
+    if learning.iterations < 1:
+        raise ValueError(f"learning.iterations must be >= 1 in a study; got {learning.iterations}")
+
+
+class _Action(NamedTuple):
+    """What one action of one policy gives back, per trial (``_batched_step``)."""
+
+    pushed: jax.Array  # () int32 segment pushed
+    error: jax.Array  # () average error per edge after the refit
+    em_steps: jax.Array  # () int32 EM steps of the refit
+    converged: jax.Array  # () bool, the refit met its tolerance (else it stopped at the cap)
+    params: jax.Array  # (5,) the estimate: theta[0, 0], theta[0, 1], theta[1, 0], theta[1, 1], pi
+
+
+# The per-trial arrays run_cells returns per policy beside the error curves, from _Action's fields:
+# "<name>_<policy>" of shape (trials, actions[, 5]).
+ACTION_ARRAYS = ("pushed", "em_steps", "converged", "params")
 
 
 class CellValues(NamedTuple):
@@ -201,20 +166,26 @@ class CellValues(NamedTuple):
     em_iters: jax.Array  # int32
 
 
+def _compiled_learning(learning: Learning) -> Learning:
+    """The part of ``learning`` that is a constant of the compiled step: EM's first start and its
+    iterations are the step's inputs (the state's ``em_start``, ``CellValues.em_iters``)."""
+    d = Learning()
+    return Learning.validated(learning)._replace(
+        init_theta=d.init_theta, init_pi=d.init_pi, iterations=d.iterations
+    )
+
+
 def batch_key(cfg: StudyConfig) -> tuple:
     """What must be equal for cells to run in one batch: the shapes (trials, segments, actions)
-    and the settings that change the step's program (ML or MAP and the prior's strength, success
-    weighting, warm start). The number of objects changes no shape: it only shapes the scenes,
-    sampled per cell."""
-    strength = float(cfg.prior_strength) if cfg.map_prior else None
-    return (cfg.trials, cfg.segments, cfg.actions, strength, cfg.success_weighted, cfg.warm_start)
+    and the settings that change the step's program (the learning configuration but its first
+    start and iterations, success weighting). The number of objects changes no shape: it only
+    shapes the scenes, sampled per cell."""
+    return (cfg.trials, cfg.segments, cfg.actions, _compiled_learning(cfg.learning), cfg.success_weighted)
 
 
 @functools.cache
-def _batched_step(prior_strength: float | None, success_weighted: bool, warm_start: bool):
-    """The step of a batch; ``prior_strength`` None for maximum likelihood."""
-    map_prior = prior_strength is not None
-    prior = study_prior(StudyConfig(map_prior=map_prior, prior_strength=prior_strength if map_prior else 1.0))
+def _batched_step(learning: Learning, success_weighted: bool):
+    """The step of a batch (``learning`` as ``_compiled_learning`` gives it)."""
 
     def one_policy(values, state, labels, stuck, key, policy):
         key_select, key_noise = jax.random.split(key)
@@ -228,26 +199,29 @@ def _batched_step(prior_strength: float | None, success_weighted: bool, warm_sta
         )
         moved = simulate_push(key=key_noise, labels=labels, pushed=v, flip=values.flip, stuck=stuck)
         state = planner.update_traced(
-            state=state,
-            pushed=v,
-            moved=moved,
-            prior=prior,
-            num_iters=values.em_iters,
-            tol=1e-6,
-            warm_start=warm_start,
+            state=state, pushed=v, moved=moved, learning=learning, num_iters=values.em_iters
         )
         return state, v
 
     def step(values, states, labels, stuck, key):
-        """One action of both policies for one trial, with the same keys (paired)."""
-        new, pushed, errors = {}, {}, {}
+        """One action of both policies for one trial, with the same keys (paired): the new states,
+        and per policy the pushed segment, the error, the refit's EM steps and whether it met its
+        tolerance, and the estimate ``(5,)`` (theta row-major, pi)."""
+        new, out = {}, {}
         g = model.same_object(labels)
         for policy in planner.POLICIES:
-            new[policy], pushed[policy] = one_policy(
+            new[policy], pushed = one_policy(
                 values=values, state=states[policy], labels=labels, stuck=stuck, key=key, policy=policy
             )
-            errors[policy] = model.average_edge_error(planner.posterior(new[policy]), g)
-        return new, pushed, errors
+            p = new[policy].params
+            out[policy] = _Action(
+                pushed=pushed,
+                error=model.average_edge_error(planner.posterior(new[policy]), g),
+                em_steps=new[policy].fit.em_steps,
+                converged=new[policy].fit.converged,
+                params=jnp.concatenate([p.theta.reshape(4), p.pi.reshape(1)]),
+            )
+        return new, out
 
     return jax.jit(jax.vmap(step))
 
@@ -287,7 +261,7 @@ def _cell_inputs(cfg: StudyConfig) -> _CellInputs:
     stuck = jax.vmap(lambda k, lab: sample_stuck(k, cfg.segments, cfg.stuck, lab if by_object else None))(
         jax.random.split(jax.random.fold_in(key, 1), cfg.trials), labels
     )
-    state = planner.init(cfg.segments, initial_params(cfg))
+    state = planner.init(cfg.segments, cfg.learning.start())
     e0 = np.asarray(jax.vmap(lambda lab: _initial_error(state, lab))(labels))
     return _CellInputs(
         labels=np.asarray(labels),
@@ -355,7 +329,7 @@ def run_cells(
     values = CellValues(
         flip=np.repeat(np.asarray([cfg.flip for cfg in cfgs], np.float32), trials),
         warmup=np.repeat(np.asarray([cfg.warmup for cfg in cfgs], np.int32), trials),
-        em_iters=np.repeat(np.asarray([cfg.em_iters for cfg in cfgs], np.int32), trials),
+        em_iters=np.repeat(np.asarray([cfg.learning.iterations for cfg in cfgs], np.int32), trials),
     )
     values = jax.tree_util.tree_map(lambda x: _rows(x, size), values)
     sharding = None
@@ -369,7 +343,7 @@ def run_cells(
         out = _action_keys(key_actions, t, trials, size)
         return jax.device_put(out, sharding) if sharding else out
 
-    settings = batch_key(first)[3:]  # prior strength, success weighting, warm start
+    settings = batch_key(first)[3:]  # the compiled learning, success weighting
     step = _batched_step(*settings)
     signature = (settings, size, K, str(state.counts.dtype), tuple(devices))
     now = time.perf_counter()
@@ -381,37 +355,33 @@ def run_cells(
     clock, now = now, time.perf_counter()
     if timings is not None:
         timings["compile"] = timings.get("compile", 0.0) + now - clock
-    errors = {p: [] for p in planner.POLICIES}
-    pushed = {p: [] for p in planner.POLICIES}
+    steps = []  # per action: {policy: _Action of (size,) arrays}
     bar = tqdm(range(actions), desc=desc, unit="action", disable=not progress)
     for t in bar:
-        states, v, err = compiled(values, states, labels, stuck, keys_at(t))
-        for p in planner.POLICIES:
-            errors[p].append(err[p])
-            pushed[p].append(v[p])
+        states, out = compiled(values, states, labels, stuck, keys_at(t))
+        steps.append(out)
         if progress:
-            bar.set_postfix({p: f"{np.asarray(err[p])[:batch].mean():.4f}" for p in planner.POLICIES})
+            bar.set_postfix({p: f"{np.asarray(out[p].error)[:batch].mean():.4f}" for p in planner.POLICIES})
         if on_action is not None:
-            jax.block_until_ready(err)
+            jax.block_until_ready(out)
             on_action(t)
-    errors, pushed = jax.device_get((errors, pushed))
+    steps = jax.device_get(steps)
     if timings is not None:
         timings["run"] = timings.get("run", 0.0) + time.perf_counter() - now
     out = []
     for c, (cfg, x) in enumerate(zip(cfgs, inputs, strict=True)):
         rows = slice(c * trials, (c + 1) * trials)
         result = {
-            p: np.stack([x.initial_error, *(np.asarray(e)[rows] for e in errors[p])], axis=1)
+            p: np.stack([x.initial_error, *(np.asarray(a[p].error)[rows] for a in steps)], axis=1)
             for p in planner.POLICIES
         }
         result["labels"] = x.labels
         result["stuck"] = x.stuck
         for p in planner.POLICIES:
-            result[f"pushed_{p}"] = (
-                np.stack([np.asarray(v)[rows] for v in pushed[p]], axis=1)
-                if actions
-                else np.zeros((cfg.trials, 0), int)
-            )
+            for name in ACTION_ARRAYS:
+                per_action = [np.asarray(getattr(a[p], name))[rows] for a in steps]
+                empty = np.zeros((cfg.trials, 0, *((5,) if name == "params" else ())), int)
+                result[f"{name}_{p}"] = np.stack(per_action, axis=1) if actions else empty
         out.append(result)
     return out
 
@@ -422,7 +392,8 @@ def run_study(cfg: StudyConfig, progress: bool = True, on_action=None) -> dict[s
 
     Returns:
       ``{"informed": (trials, actions + 1), "random": ...}`` average error per edge
-      (index 0 before any action), plus ``"labels"`` and ``"stuck"`` ``(trials, K)`` and
-      ``"pushed_<policy>"`` ``(trials, actions)``.
+      (index 0 before any action), plus ``"labels"`` and ``"stuck"`` ``(trials, K)`` and per
+      policy ``"pushed_<policy>"``, ``"em_steps_<policy>"``, ``"converged_<policy>"``
+      ``(trials, actions)`` and ``"params_<policy>"`` ``(trials, actions, 5)`` (``ACTION_ARRAYS``).
     """
     return run_cells([cfg], progress, on_action)[0]

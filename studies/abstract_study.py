@@ -7,6 +7,7 @@ import math
 import os
 import resource
 
+from miil_jax.planner import POLICIES
 from sims import abstract
 from studies import options
 from studies.results import curves, outputs, report
@@ -24,25 +25,8 @@ BYTES_PER_TRIAL_EDGE = 96
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of the abstract study beyond the common ones of ``miil study``."""
-    parser.add_argument(
-        "--warmup",
-        type=int,
-        default=0,
-        help="random actions before the informed policy takes over (the paper's bootstrapping cure)",
-    )
-    parser.add_argument(
-        "--map-prior",
-        action="store_true",
-        help="MAP-EM with em.default_prior() pseudo-counts instead of maximum likelihood",
-    )
-    parser.add_argument("--em-iters", type=int, default=100, help="maximum EM iterations after each action")
-    parser.add_argument(
-        "--warm-start",
-        action="store_true",
-        help="start EM from the previous estimate instead of the initial parameters (can trap ML-EM)",
-    )
-
+    """Options of the abstract study beyond the common ones of ``miil study`` (the learning options
+    are common: ``studies.options.add_learning``)."""
     parser.add_argument(
         "--stuck",
         type=float,
@@ -56,39 +40,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="with --stuck: draw stuck segments one by one, or stuck objects (all their segments)",
     )
 
-    options.add_success_weighted(parser)
-
-    defaults = abstract.StudyConfig._field_defaults
-    parser.add_argument(
-        "--init-theta",
-        type=_four_probabilities,
-        default=defaults["init_theta"],
-        metavar="T00,T01,T10,T11",
-        help="the model's starting theta[h, c] (EM restarts from it after each action): "
-        "h = 0 different objects, 1 same object; c = 0 one of the pair pushed, 1 neither",
-    )
-    parser.add_argument(
-        "--init-pi", type=float, default=defaults["init_pi"], help="the model's starting pi = P(same object)"
-    )
-    parser.add_argument(
-        "--prior-strength",
-        type=float,
-        default=defaults["prior_strength"],
-        help="with --map-prior: scale of em.default_prior()'s pseudo-counts above 1 "
-        "(0: flat, 2: twice as strong)",
-    )
-
-
-def _four_probabilities(text: str) -> tuple[float, float, float, float]:
-    """``"a,b,c,d"`` -> four floats (``--init-theta``)."""
-    try:
-        values = tuple(float(x) for x in text.split(","))
-    except ValueError:
-        values = ()
-    if len(values) != 4:
-        raise argparse.ArgumentTypeError(f"expected four numbers T00,T01,T10,T11; got {text!r}")
-    return values
-
 
 def config_from_args(args: argparse.Namespace) -> abstract.StudyConfig:
     """The ``sims.abstract.StudyConfig`` of ``miil study``'s parsed options."""
@@ -100,15 +51,10 @@ def config_from_args(args: argparse.Namespace) -> abstract.StudyConfig:
         flip=args.flip,
         seed=args.seed,
         warmup=args.warmup,
-        map_prior=args.map_prior,
-        em_iters=args.em_iters,
-        warm_start=args.warm_start,
         stuck=args.stuck,
         stuck_by=args.stuck_by,
         success_weighted=args.success_weighted,
-        init_theta=tuple(args.init_theta),
-        init_pi=args.init_pi,
-        prior_strength=args.prior_strength,
+        learning=options.learning_of(args),
     )
 
 
@@ -228,4 +174,11 @@ def _write(work, cfg: abstract.StudyConfig, result: dict) -> dict:
             else ""
         ),
         extra_arrays={name: result[name] for name in curves.ABSTRACT},
+        extra_summary={
+            "learning": report.learning_report(
+                result,
+                converged={p: result[f"converged_{p}"] for p in POLICIES},
+                em_steps={p: result[f"em_steps_{p}"] for p in POLICIES},
+            )
+        },
     )

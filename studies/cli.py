@@ -96,6 +96,8 @@ def _study_parser(sim: str) -> argparse.ArgumentParser:
     )  # fmt: skip
     options.add_out(parser, f"results/study-{sim}")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    options.add_success_weighted(parser)
+    options.add_learning(parser)
     _module(sim).add_arguments(parser)
     return parser
 

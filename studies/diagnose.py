@@ -57,6 +57,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from miil_jax import model, planner
+from miil_jax.learning import ML_RESTART, Learning
+from studies import options
 from studies.results import curves, outputs
 
 __all__ = ["add_arguments", "combine", "diagnose", "error_after_successes", "load", "main", "replay", "run"]
@@ -106,20 +108,39 @@ def combine(datas: list) -> dict:
     return out
 
 
-@jax.jit
-def replay(pushed, moved):
+@functools.partial(jax.jit, static_argnames="learning")
+def replay(pushed, moved, learning: Learning):
     """Final edge posterior ``(B, K, K)`` and ``theta`` ``(B, 2, 2)`` of every trial, replayed from
-    its recorded ``pushed (B, A)`` and ``moved (B, A, K)`` (default EM settings, as the study)."""
+    its recorded ``pushed (B, A)`` and ``moved (B, A, K)`` with ``learning`` (the study's own, as
+    ``study_learning`` reads it, unless the command's options change it)."""
     K = moved.shape[-1]
 
     def one(p, m):
         def step(state, pm):
-            return planner.update_traced(state, pm[0], pm[1]), None
+            return planner.update_traced(state, pm[0], pm[1], learning=learning), None
 
-        state, _ = jax.lax.scan(step, planner.init(K), (p, m))
+        state, _ = jax.lax.scan(step, planner.init(K, learning.start()), (p, m))
         return planner.posterior(state), state.params.theta
 
     return jax.vmap(one)(pushed, moved)
+
+
+def study_learning(results: Path) -> Learning:
+    """The learning configuration a study ran with: its ``summary.json``'s ``config.learning``;
+    ``learning.ML_RESTART`` for a study written before the learning options (or without a
+    readable summary, which ``load`` has already vouched the curves for). ``ValueError`` for a
+    recorded configuration that is not one."""
+    try:
+        config = json.loads((Path(results) / "summary.json").read_text()).get("config", {})
+    except (OSError, ValueError, AttributeError):
+        return ML_RESTART
+    recorded = config.get("learning") if isinstance(config, dict) else None
+    if recorded is None:
+        return ML_RESTART
+    try:
+        return Learning.from_dict(recorded)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{results}/summary.json: config.learning: {e}") from None
 
 
 def error_after_successes(errors, success) -> list[dict]:
@@ -264,8 +285,9 @@ def _explain(value, name=None):
     return value, None
 
 
-def diagnose(data: dict) -> dict:
-    """The report described in the module docstring, from ``load``'s arrays."""
+def diagnose(data: dict, learning: Learning = ML_RESTART) -> dict:
+    """The report described in the module docstring, from ``load``'s arrays; the replay refits with
+    ``learning``."""
     missing = [name for name in NEEDED if name not in data]
     if missing:
         raise ValueError(f"diagnose's arrays lack {', '.join(missing)}")
@@ -297,7 +319,7 @@ def diagnose(data: dict) -> dict:
         objects, evaluated = data["objects"][rows][keep], data["evaluated"][rows][keep]
         target_eval = np.take_along_axis(evaluated, pushed, 1)
         target_obj = np.take_along_axis(objects, pushed, 1)
-        q, theta = map(np.asarray, replay(jnp.asarray(pushed), jnp.asarray(moved)))
+        q, theta = map(np.asarray, replay(jnp.asarray(pushed), jnp.asarray(moved), learning))
         report.update(
             {
                 "pushed_targets": {
@@ -332,6 +354,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--out", type=Path, default=None, help="JSON file (default: RESULTS/diagnosis.json for one study)"
     )
+    options.add_learning(parser, inherit="the study's, from its summary.json")
 
 
 def _write_text(path: Path, text: str) -> None:
@@ -374,8 +397,15 @@ def run(args: argparse.Namespace) -> None:
     if not any(d.sizes["trials"] for d in datas):  # the error curves keep the stable pairs only
         where = ", ".join(str(d.path) for d in datas)
         raise ValueError(f"{where}: unstable: every pair had an unstable scene: nothing to diagnose")
-    report = diagnose(combine(datas))
+    recorded = {study_learning(r) for r in args.results}
+    if len(recorded) > 1:
+        raise ValueError(
+            "the studies were made with different learning configurations: diagnose them one by one"
+        )
+    learning = options.learning_of(args, base=recorded.pop())
+    report = diagnose(combine(datas), learning)
     report["studies"] = [str(r) for r in args.results]
+    report["replay_learning"] = learning.as_dict()
     text = json.dumps(report, indent=1, allow_nan=False) + "\n"  # strict JSON, the last guard
     _write_text(Path(out), text)
     for name in ("informed", "random"):

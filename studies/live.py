@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from miil_jax import episode, model, planner
+from miil_jax.learning import ML_RESTART, Learning
 from miil_jax.perception import REJECTIONS, SIDE_AIM, Aim, Segmentation
 from robots import description
 from studies import options
@@ -103,6 +104,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-rerun", action="store_true", help="no Rerun recording")
     parser.add_argument("--no-png", action="store_true", help="no PNG per step")
     options.add_success_weighted(parser)
+    options.add_learning(parser)
 
 
 # ------------------------------------------------------------------------------------- the options
@@ -153,7 +155,10 @@ def check_options(args, config: dict):
     unknown = sorted(set(live) - {"episode"})
     if unknown:
         raise ValueError(f"[live] has unknown keys {unknown}; known: ['episode']")
-    episode_options = {"success_weighted": args.success_weighted, **live.get("episode", {})}
+    learning = options.learning_of(args)  # ValueError naming the field
+    episode_options = {
+        "success_weighted": args.success_weighted, "warmup": args.warmup, **live.get("episode", {})
+    }  # fmt: skip
     unknown = sorted(set(episode_options) - set(episode.EpisodeConfig._fields))
     if unknown:
         raise ValueError(f"[live.episode] has unknown keys {unknown}; known: {episode.EpisodeConfig._fields}")
@@ -169,7 +174,20 @@ def check_options(args, config: dict):
         aim = SIDE_AIM._replace(**aim)  # the fields given, the kept aim's for the rest
     else:
         raise ValueError(f"[live.episode] aim must be true, false or a table of Aim's fields; got {aim!r}")
-    cfg = episode.EpisodeConfig(segments=args.segments, aim=aim, **episode_options)
+    table = episode_options.pop("learning", {})  # [live.episode.learning]: fields over the options'
+    if not isinstance(table, dict):
+        raise ValueError(f"[live.episode] learning must be a table of Learning's fields; got {table!r}")
+    try:
+        learning = Learning.from_dict({**learning.as_dict(), **table})
+    except ValueError as e:
+        raise ValueError(f"[live.episode.learning]: {e}") from None
+    if (
+        isinstance(episode_options["warmup"], bool)
+        or not isinstance(episode_options["warmup"], int)
+        or (episode_options["warmup"] < 0)
+    ):
+        raise ValueError(f"--warmup must be an integer >= 0; got {episode_options['warmup']!r}")
+    cfg = episode.EpisodeConfig(segments=args.segments, aim=aim, learning=learning, **episode_options)
     return limits, cfg
 
 
@@ -221,7 +239,7 @@ class Steps:
         self.observe = jax.jit(lambda v, k: episode.observe(cfg, v, k))
         self.begin = jax.jit(lambda o, k: episode.begin(cfg, o, k))
         self.track = jax.jit(lambda ep, o: episode.track(cfg, ep, o))
-        self.learn = jax.jit(episode.learn)
+        self.learn = jax.jit(lambda ep, v, moved, seg: episode.learn(cfg, ep, v, moved, seg))
         self.scores = jax.jit(lambda ep: planner.scores(ep.planner))
         # Aimed from the cloud the segments were last tracked in, as the physics study aims them.
         self.candidates = jax.jit(
@@ -280,10 +298,13 @@ def run(args: argparse.Namespace, make_driver=None) -> dict:
                   file=sys.stderr)  # fmt: skip
     names = ("robot", "arm", "segments", "policy", "seed", "objects", "push_speed", "success_weighted")
     setting = {n: getattr(args, n) for n in names}
+    setting.update(learning=cfg.learning.as_dict(), warmup=cfg.warmup)
     records = settle_dangling_push(records)
     logged = records[0].get("setting") if records else None
     if isinstance(logged, dict) and "arm" not in logged:  # logged before --arm existed: the PA-10
         logged = {**logged, "arm": "pa10"}
+    if isinstance(logged, dict) and "learning" not in logged:  # logged before the learning options
+        logged = {**logged, "learning": ML_RESTART.as_dict(), "warmup": 0}
     if records and logged != setting:
         raise ValueError(
             f"--resume: the options differ from the logged session's {records[0].get('setting')}"
@@ -443,7 +464,8 @@ def _session(args, robot, driver, steps, cfg, key, log, records, recorder, setti
         truth = _truth(driver, obs, ep.segmentation, cfg) if args.robot == "sim" else None
         aim = None if cfg.aim is None else cfg.aim._asdict()
         begin = {
-            "kind": "begin", "setting": setting, "episode_config": {**cfg._asdict(), "aim": aim},
+            "kind": "begin", "setting": setting,
+            "episode_config": {**cfg._asdict(), "aim": aim, "learning": cfg.learning.as_dict()},
             "arm": {"name": robot.arm.name, "joint_names": list(robot.arm.joint_names)},
             "segmentation": segmentation_record(ep.segmentation), "timings": {"observe_s": t_observe},
             "truth": None if truth is None else {"objects": truth[0], "evaluated": truth[1]},
@@ -554,8 +576,15 @@ def _session(args, robot, driver, steps, cfg, key, log, records, recorder, setti
                 recorder.step(step, obs, ep, command, report, v)
             if not args.no_png:
                 live_pictures.write_step_png(
-                    Path(args.out) / "steps" / f"step_{step:02d}.png", obs, ep, command, report, v,
-                    step=step, error=record.get("error"), workspace=workspace,
+                    Path(args.out) / "steps" / f"step_{step:02d}.png",
+                    obs,
+                    ep,
+                    command,
+                    report,
+                    v,
+                    step=step,
+                    error=record.get("error"),
+                    workspace=workspace,
                 )
         err = f", error {record['error']:.4f}" if "error" in record else ""
         status = report.status.value + (f": {report.reason}" if report.reason else "")
@@ -628,7 +657,7 @@ def _error(ep, truth) -> float:
 def _rebuild(records, steps, cfg, key):
     """The episode after the last logged record: counts replayed from the pushes learnt from (and
     checked against the logged digests), the segmentation of the last step or fresh observation."""
-    like = planner.init(cfg.segments)
+    like = planner.init(cfg.segments, cfg.learning.start())
     seg0 = records[0]["segmentation"]
     template = Segmentation(*(jnp.asarray(np.asarray(seg0[n])) for n in Segmentation._fields))
     ep = episode.Episode(template, like)

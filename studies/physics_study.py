@@ -69,7 +69,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "scaled down when --actions is smaller)",
     )
     parser.add_argument("--frames", type=int, default=3, help="PNG frames of the first informed trial")
-    options.add_success_weighted(parser)
     options.add_engine(parser)
     parser.add_argument(
         "--push", choices=tuple(AIMS), default="side",
@@ -145,7 +144,7 @@ def configs(args):
     loop_cfg = loop.LoopConfig(
         episode=episode.EpisodeConfig(
             segments=args.segments, success_weighted=args.success_weighted,
-            aim=AIMS[getattr(args, "push", "side")],
+            aim=AIMS[getattr(args, "push", "side")], learning=options.learning_of(args), warmup=args.warmup,
         ),
         movement=args.movement, flip=flip, camera=camera.CameraConfig(width=args.width, height=args.height),
     )  # fmt: skip
@@ -275,6 +274,8 @@ def _run(args, env_cfg, loop_cfg, ttest, out) -> dict:
         "height": args.height,
         "batch": args.batch,
         "success_weighted": loop_cfg.episode.success_weighted,
+        "warmup": loop_cfg.episode.warmup,
+        "learning": loop_cfg.episode.learning.as_dict(),
         "settle_time": env_cfg.settle_time,
         "retract_time": env_cfg.retract_time,
         "trials_used": int(keep.sum()),

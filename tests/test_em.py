@@ -10,6 +10,7 @@ import pytest
 from oracles import random_counts, random_params
 
 from miil_jax import em, model, planner
+from miil_jax.learning import ML_RESTART
 from miil_jax.model import Params
 from sims import abstract
 
@@ -59,6 +60,62 @@ def test_fixed_point_is_fixed(rng):
     np.testing.assert_allclose(again.pi, fitted.pi, atol=1e-5)
     refit = em.fit(counts, fitted)
     np.testing.assert_allclose(refit.theta, fitted.theta, atol=1e-5)
+
+
+def sparse_counts(rng, K=24, touched=4):
+    """Counts on the edges of ``touched`` segments only, as after a few pushes: most edges have no
+    data (``N = M = 0``)."""
+    counts, _ = simulate_counts(rng, K, random_params(rng), pushes=3, others=3)
+    seen = np.zeros((K, K), bool)
+    seen[:touched] = seen[:, :touched] = True
+    return np.where(seen[..., None], counts, 0.0)
+
+
+@pytest.mark.parametrize("prior", [None, em.default_prior()], ids=["ml", "map"])
+def test_pi_from_observed_edges_has_the_same_fixed_point_sooner(x64, rng, prior):
+    """An edge without data has q = pi, so pi's M-step over every edge (the paper's) only mixes in
+    the previous pi by the share of such edges: the fixed point is the one of pi over the edges with
+    data, reached far sooner (docs/model.md, section 4)."""
+    for _ in range(3):
+        counts = jnp.asarray(sparse_counts(rng))
+        start = random_params(rng)
+        fits = {
+            rule: em.fit(
+                counts, start, prior=prior, num_iters=100_000, tol=1e-12, pi_update=rule, return_info=True
+            )
+            for rule in em.PI_UPDATES
+        }
+        (slow, slow_info), (fast, fast_info) = fits["all"], fits["observed"]
+        assert bool(slow_info.converged) and bool(fast_info.converged)
+        np.testing.assert_allclose(fast.theta, slow.theta, atol=1e-7)
+        np.testing.assert_allclose(fast.pi, slow.pi, atol=1e-7)
+        assert int(fast_info.em_steps) * 1.5 < int(slow_info.em_steps), (fast_info, slow_info)
+
+
+def test_log_likelihood_never_decreases_with_pi_from_observed_edges(rng):
+    """The observed-edge M-step is EM on the same objective (the unobserved edges add log 1 = 0)."""
+    step = jax.jit(lambda c, p: em.em_step(c, p, pi_update="observed"))
+    for _ in range(3):
+        counts = jnp.asarray(sparse_counts(rng).astype(np.float32))
+        params = random_params(rng)
+        lls = [float(em.log_likelihood(counts, params))]
+        for _ in range(40):
+            params = step(counts, params)
+            lls.append(float(em.log_likelihood(counts, params)))
+        assert np.all(np.diff(lls) >= -1e-4 * np.abs(lls[1:])), np.diff(lls).min()
+
+
+def test_labels_none_leaves_a_switched_estimate(rng):
+    """``labels="none"``: an M-step that puts theta[1, 0] below theta[0, 0] is kept as it is;
+    ``"relabel"`` swaps theta's rows and pi for 1 - pi (the same likelihood)."""
+    truth = Params(np.array([[0.1, 0.1], [0.9, 0.9]], np.float32), np.float32(0.3))
+    counts, g = simulate_counts(rng, 12, truth)
+    q = jnp.asarray(1.0 - g, jnp.float32)  # the labels inverted: h = 1 gets the different-object pairs
+    kept = em.m_step(jnp.asarray(counts), q, model.default_params(), labels="none")
+    swapped = em.m_step(jnp.asarray(counts), q, model.default_params(), labels="relabel")
+    assert float(kept.theta[1, 0]) < float(kept.theta[0, 0])
+    np.testing.assert_allclose(swapped.theta, kept.theta[::-1], rtol=1e-6)
+    assert float(swapped.pi) == pytest.approx(1 - float(kept.pi), abs=1e-6)
 
 
 @pytest.mark.parametrize("method", em.METHODS)
@@ -199,7 +256,8 @@ def study_states(K=16, objects=3, trials=6, actions=10, seed=0):
         def step(state, labels, key, policy=policy):
             k_select, k_noise = jax.random.split(key)
             v = planner.select_traced(state, k_select, None, policy)
-            return planner.update_traced(state, v, abstract.simulate_push(k_noise, labels, v, 0.1))
+            moved = abstract.simulate_push(k_noise, labels, v, 0.1)
+            return planner.update_traced(state, v, moved, learning=ML_RESTART)
 
         step = jax.jit(jax.vmap(step))
         states = jax.vmap(lambda _: planner.init(K))(jnp.arange(trials))

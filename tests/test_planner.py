@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from miil_jax import em, infogain, model, planner
+from miil_jax.learning import ML_RESTART, Learning
 from sims import abstract
 
 
@@ -60,130 +61,33 @@ def test_warmup_uses_random_choices(rng):
 
 
 @pytest.mark.parametrize(
-    "kwargs, message",
+    "learning, message",
     [
-        ({"policy": "greedy"}, "policy"),
-        ({"warmup": -1}, "warmup"),
-        ({"feasible": np.zeros(4, bool)}, "no push"),
-        ({"feasible": np.ones(3, bool)}, "shape"),
+        (Learning(iterations=-1), r"learning.iterations must be an integer in \[0, 1000000\]"),
+        (Learning(iterations=2.5), r"learning.iterations must be an integer"),
+        (Learning(tol=np.nan), r"learning.tol must lie in \[0.0, 1.0\]"),
+        (Learning(tol=-1.0), r"learning.tol must lie in"),
+        (Learning(prior="beta"), r"learning.prior must be one of \('ml', 'laplace', 'directional'\)"),
+        (Learning(prior_strength=np.inf), "learning.prior_strength must lie in"),
+        (Learning(method="newton"), "learning.method must be one of"),
+        (Learning(pi_update="some"), "learning.pi_update must be one of"),
+        (Learning(labels="sorted"), "learning.labels must be one of"),
+        (Learning(init_theta=(0.9, 0.3, 0.1, 0.6)), r"theta\[1,0\] must exceed theta\[0,0\]"),
+        (Learning(init_pi=0.0), r"learning.init_pi must lie in \(0.0, 1.0\)"),
+        ({"prior": "ml"}, "learning must be a learning.Learning; got dict"),
     ],
 )
-def test_select_rejects_bad_input(kwargs, message):
+def test_update_rejects_bad_learning(learning, message):
+    """Every field of the learning configuration is checked before anything is traced (a NaN
+    tolerance or a negative iteration count used to skip EM silently; 2.5 was truncated)."""
     with pytest.raises(ValueError, match=message):
-        planner.select(planner.init(4), jax.random.PRNGKey(0), **kwargs)
+        planner.update(planner.init(4), 1, np.ones(4, bool), learning=learning)
 
 
-def test_update_rejects_bad_input():
-    with pytest.raises(ValueError, match="out of range"):
-        planner.update(planner.init(4), 9, np.zeros(4, bool))
-
-
-def _trial(labels, key, steps):
-    """One trial in Python, through the public (checked) API."""
-    state = planner.init(labels.shape[0])
-    out = []
-    for t in range(steps):
-        k_sel, k_noise = jax.random.split(jax.random.fold_in(key, t))
-        v = planner.select(state, k_sel)
-        moved = abstract.simulate_push(k_noise, labels, v, 0.1)
-        state = planner.update(state, v, moved)
-        out.append(int(v))
-    return out, state
-
-
-def test_vmap_over_trials_equals_loop():
-    K, trials, steps = 8, 3, 4
-    labels = jax.vmap(lambda k: abstract.sample_scene(k, 3, K))(
-        jax.random.split(jax.random.PRNGKey(0), trials)
-    )
-    keys = jax.random.split(jax.random.PRNGKey(1), trials)
-
-    def step(state, labels, key, t):
-        k_sel, k_noise = jax.random.split(jax.random.fold_in(key, t))
-        v = planner.select_traced(state, k_sel, None)
-        moved = abstract.simulate_push(k_noise, labels, v, 0.1)
-        return planner.update_traced(state, v, moved), v
-
-    batched = jax.jit(jax.vmap(step, in_axes=(0, 0, 0, None)))
-    states = jax.vmap(lambda _: planner.init(K))(jnp.arange(trials))
-    pushes = []
-    for t in range(steps):
-        states, v = batched(states, labels, keys, t)
-        pushes.append(np.asarray(v))
-    pushes = np.stack(pushes, 1)
-    for b in range(trials):
-        loop_pushes, loop_state = _trial(labels[b], keys[b], steps)
-        assert pushes[b].tolist() == loop_pushes
-        np.testing.assert_array_equal(states.counts[b], loop_state.counts)
-        np.testing.assert_allclose(states.params.theta[b], loop_state.params.theta, atol=1e-5)
-
-
-def test_jitted_step_does_not_recompile():
-    traces = []
-
-    def step(state, key):
-        traces.append(1)
-        v = planner.select_traced(state, key, None)
-        return planner.update_traced(state, v, jnp.arange(6) < 3)
-
-    step = jax.jit(step)
-    state = planner.init(6)
-    state = step(state, jax.random.PRNGKey(0))
-    state = step(state, jax.random.PRNGKey(1))
-    state = step(state, jax.random.PRNGKey(2))
-    assert len(traces) == 1
-    assert int(state.num_actions) == 3 and model.edge_posterior(state.counts, state.params).shape == (6, 6)
-
-
-def test_public_entry_points_compile_once(traced_at_most):
-    """``update`` and ``select`` reuse their compiled cores whatever the values (and the Python
-    types) of their arguments."""
-    traced_at_most(planner, "update_traced", 1)
-    traced_at_most(planner, "select_traced", 1)
-    state = planner.init(7)  # K = 7: no other test's shape
-    for step, (pushed, moved) in enumerate([(0, np.ones(7, bool)), (np.int64(3), [0, 1, 1, 0, 0, 0, 1])]):
-        state = planner.update(state, pushed, jnp.asarray(moved, bool))
-        planner.select(state, jax.random.PRNGKey(step), feasible=np.arange(7) != step)
-
-
-def test_update_records_push_outcomes_and_success_probability():
-    state = planner.init(4)
-    state = planner.update(state, 1, np.array([False, True, True, False]))  # moved
-    state = planner.update(state, 2, np.zeros(4, bool))  # the push failed
-    state = planner.update(state, 2, np.zeros(4, bool))
-    np.testing.assert_array_equal(np.asarray(state.pushes), [[0, 0], [1, 1], [2, 0], [0, 0]])
-    rate = (1 + 1) / (3 + 2)  # all pushes so far, Laplace
-    expected = [(0 + 2 * rate) / 2, (1 + 2 * rate) / 3, (0 + 2 * rate) / 4, rate]
-    np.testing.assert_allclose(np.asarray(planner.success_probability(state)), expected, rtol=1e-6)
-
-
-def test_success_weighted_select_avoids_a_segment_whose_pushes_failed():
-    """A push that moves nothing changes no counts, so every gain stays tied; unweighted, the
-    failed segment is picked as often as any other (about 1/6 of 600 fixed keys), weighted never."""
-    state = planner.update(planner.init(6), 0, np.zeros(6, bool))
-    keys = jax.random.split(jax.random.PRNGKey(4), 600)
-    for weighted, check in ((False, lambda n: 60 < n < 140), (True, lambda n: n == 0)):
-        picks = np.asarray(
-            jax.vmap(lambda k, w=weighted: planner.select_traced(state, k, None, success_weighted=w))(keys)
-        )
-        assert check((picks == 0).sum()), (weighted, (picks == 0).sum())
-
-
-@pytest.mark.parametrize(
-    "kwargs, message",
-    [
-        ({"num_iters": -1}, "num_iters must be an integer >= 0"),
-        ({"num_iters": 2.5}, "num_iters must be an integer >= 0"),
-        ({"tol": np.nan}, "tol must be a finite number >= 0"),
-        ({"tol": -1.0}, "tol must be a finite number >= 0"),
-        ({"prior": em.default_prior()._replace(pi_a=np.inf)}, "prior.pi_a must be finite"),
-        ({"em_method": "newton"}, "em_method must be one of"),
-    ],
-)
-def test_update_rejects_bad_em_options(kwargs, message):
-    """These used to skip EM silently (num_iters -1, tol NaN) or truncate (2.5)."""
-    with pytest.raises(ValueError, match=message):
-        planner.update(planner.init(4), 1, np.ones(4, bool), **kwargs)
+def test_init_refuses_a_planner_too_large_for_any_device():
+    """K = 10**9 used to abort the whole process inside XLA (overflow in a static extent product)."""
+    with pytest.raises(ValueError, match=r"K must be at most 32768"):
+        planner.init(10**9)
 
 
 @pytest.mark.parametrize("key", [None, 0, np.zeros(2, np.int32)])
@@ -219,15 +123,32 @@ def test_entry_points_check_the_state(state, message):
             fn()
 
 
-def test_update_passes_em_method_to_the_fit(rng):
-    """``em_method`` selects em.fit's method; either refit equals em.fit of the updated counts."""
+def test_update_refits_as_the_learning_configuration_says(rng):
+    """Each configuration's refit equals em.fit of the updated counts with its prior, start (the
+    first start restarted, or the previous estimate warm), method and rules."""
     from oracles import random_counts
 
-    state = planner.init(9, model.default_params(jnp.result_type(float)))  # float64 under x64, as em.fit
-    state = state._replace(counts=jnp.asarray(random_counts(rng, 9, 4), state.params.pi.dtype))
-    moved = np.arange(9) % 3 == 0
-    counts = model.update_counts(state.counts, 0, moved)
-    for method in em.METHODS:
-        new = planner.update(state, 0, moved, em_method=method)
-        want = em.fit(counts, state.em_start, method=method)
-        np.testing.assert_array_equal(np.asarray(new.params.theta), np.asarray(want.theta))
+    dtype = jnp.result_type(float)  # float64 under x64, as em.fit
+    base = Learning()
+    for learning in (
+        base,
+        base._replace(method="squarem"),
+        base._replace(warm_start=False, pi_update="all"),
+        ML_RESTART,
+        base._replace(prior="directional", prior_strength=2.0, labels="none"),
+    ):
+        state = planner.init(9, learning.start(dtype))._replace(params=model.default_params(dtype))
+        state = state._replace(counts=jnp.asarray(random_counts(rng, 9, 4), dtype))
+        moved = np.arange(9) % 3 == 0
+        counts = model.update_counts(state.counts, 0, moved)
+        new = planner.update(state, 0, moved, learning=learning)
+        want, info = em.fit(
+            counts, state.params if learning.warm_start else state.em_start, prior=learning.beta_prior(dtype),
+            num_iters=learning.iterations, tol=learning.tol, method=learning.method,
+            pi_update=learning.pi_update, labels=learning.labels, return_info=True,
+        )  # fmt: skip
+        # The prior is a constant of the update's program and an argument of em.fit's: XLA's constant
+        # folding may change the last bits.
+        np.testing.assert_allclose(np.asarray(new.params.theta), np.asarray(want.theta), rtol=1e-5)
+        np.testing.assert_allclose(np.asarray(new.params.pi), np.asarray(want.pi), rtol=1e-5)
+        assert int(new.fit.em_steps) == int(info.em_steps) and bool(new.fit.converged) == bool(info.converged)

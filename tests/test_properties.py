@@ -24,6 +24,7 @@ from hypothesis import strategies as st
 
 import miil_jax.perception as perception
 from miil_jax import em, exact, infogain, model, planner
+from miil_jax.learning import ML_RESTART, Learning
 
 K = 3  # segments everywhere: one shape, one compilation per static configuration
 P = 8  # points of the perception clouds
@@ -266,6 +267,39 @@ PRIOR = either(
 )
 
 
+LEARNING = either(
+    "learning",
+    # A few static configurations (each one compiles the update once): every prior, method, pi
+    # update and label rule, both starts, iterations 0 and 3, and a coarse tolerance.
+    st.sampled_from(
+        [
+            None,
+            Learning(),
+            ML_RESTART,
+            Learning(iterations=0, method="squarem", init_theta=(0.0, 0.3, 1.0, 0.6)),
+            Learning(prior="directional", prior_strength=3.5, labels="none", tol=0.1, iterations=3),
+        ]
+    ),
+    st.sampled_from(
+        [
+            Learning(prior="beta"),
+            Learning(iterations=-1),
+            Learning(iterations=2.5),
+            Learning(iterations=True),
+            Learning(tol=np.nan),
+            Learning(tol=-1.0),
+            Learning(prior_strength=np.inf),
+            Learning(init_theta=(0.9, 0.3, 0.1, 0.6)),
+            Learning(init_theta=(0.1, 0.3, 0.9)),
+            Learning(init_pi=1.0),
+            Learning(method="newton"),
+            Learning(warm_start="yes"),
+            {"prior": "ml"},
+        ]
+    ),
+)
+
+
 # ----------------------------------------------------------------------------- model
 
 MOVED = either("moved", good_mask(), bad_mask())
@@ -470,10 +504,10 @@ def test_planner_loop(data):
         return
     for _ in range(data.draw(st.integers(1, 3), label="steps")):
         a = Drawn(data, 5)
-        a("pushed", INDEX), a("moved", MOVED), a("prior", PRIOR), a("num_iters", ITERS), a("tol", TOL)
+        a("pushed", INDEX), a("moved", MOVED), a("learning", LEARNING)
         new = check(
             lambda now=state, a=a.values: planner.update(
-                now, a["pushed"], a["moved"], prior=a["prior"], num_iters=a["num_iters"], tol=a["tol"]
+                now, a["pushed"], a["moved"], learning=a["learning"]
             ),
             a.bad,
             _state_ok,

@@ -8,6 +8,7 @@ import sys
 import numpy as np
 import pytest
 
+from miil_jax.learning import ML_RESTART
 from sims import abstract
 from studies import abstract_study, cli
 from studies.results import report
@@ -58,7 +59,9 @@ def test_success_weighting_stops_the_planner_pushing_stuck_segments():
     gain never drops); weighted by the estimated push success it pushes them about as often as
     random does. Fixed seed (here 0.475 plain, 0.245 weighted, 0.26 random); in the default-size
     study the rates are 68 % vs 16 % (random 30 %)."""
-    base = abstract.StudyConfig(trials=20, actions=10, objects=4, segments=16, stuck=0.3, em_iters=30)
+    base = abstract.StudyConfig(
+        trials=20, actions=10, objects=4, segments=16, stuck=0.3, learning=ML_RESTART._replace(iterations=30)
+    )
     rates = {}
     for weighted in (False, True):
         out = abstract.run_study(base._replace(success_weighted=weighted), progress=False)

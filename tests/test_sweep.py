@@ -16,14 +16,15 @@ import duckdb
 import numpy as np
 import pytest
 
+from miil_jax.learning import Learning
 from sims import abstract
 from studies import cli, sweep
 from studies.results import sweep_figures, sweep_summary
 
-# Six tiny cells. The grid's four ML cells and the explicit ML cell run in two batches of three
-# (batch_trials = 12, four trials a cell), so the explicit cell (other seed, stuck objects,
-# warm-up, EM iterations and starting point) shares a batch with a cell of another flip and
-# stuck fraction; the MAP cell (prior strength 2) compiles on its own.
+# Six tiny cells. The grid's four cells and the last explicit cell (default learning) run in two
+# batches of three (batch_trials = 12, four trials a cell), so the explicit cell (other seed, stuck
+# objects, warm-up, EM iterations and first start) shares a batch with a cell of another flip and
+# stuck fraction; the cell of another prior (directional, strength 2) compiles on its own.
 CONFIG = """
 study = "abstract"
 
@@ -38,7 +39,7 @@ stuck = [0.0, 0.3]
 flip = [0.05, 0.2]
 
 [[cells]]
-map_prior = true
+prior = "directional"
 prior-strength = 2.0
 
 [[cells]]
@@ -116,12 +117,12 @@ def test_sweep_tables_hold_every_cell(reference):
         r[0]
         for r in _query(db, "SELECT column_name FROM information_schema.columns WHERE table_name = 'cells'")
     ]
-    for axis in ("stuck", "flip", "map_prior", "prior_strength", "init_theta", "init_pi", "seed", "warmup"):
+    for axis in ("stuck", "flip", "prior", "prior_strength", "init_theta", "init_pi", "seed", "warmup", "em_iters"):
         assert axis in columns, columns
     grid = _query(db, "SELECT stuck, flip FROM cells WHERE cell_id < 4 ORDER BY cell_id")
     assert grid == [(0.0, 0.05), (0.0, 0.2), (0.3, 0.05), (0.3, 0.2)]  # last axis fastest
-    assert _query(db, "SELECT map_prior, prior_strength, shape_key FROM cells WHERE cell_id = 4") == [
-        (True, 2.0, "T4-K8-A5-map2")
+    assert _query(db, "SELECT prior, prior_strength, shape_key FROM cells WHERE cell_id = 4") == [
+        ("directional", 2.0, "T4-K8-A5-directional2-warm-plain-pi_observed-relabel-tol1e-06")
     ]
     assert _query(db, "SELECT init_theta, init_pi, stuck_by FROM cells WHERE cell_id = 5")[0][:2] == (
         [0.1, 0.2, 0.8, 0.9],
@@ -273,9 +274,10 @@ BAD = {
         "objects (9) cannot exceed segments (4)",
     ),
     "wrong type": ("[base]\ntrials = 2.5\n", "invalid int value"),
-    "flag not boolean": ("[base]\nmap_prior = 1\n", "map_prior is an on/off option"),
+    "flag not boolean": ("[base]\nsuccess_weighted = 1\n", "success_weighted is an on/off option"),
     "list in base": ("[base]\nflip = [0.1, 0.2]\n", "put the values to sweep in [axes]"),
-    "strength without MAP": ("[base]\nprior_strength = 2.0\n", "needs map_prior"),
+    "strength without a prior": ("[base]\nprior = 'ml'\nprior_strength = 2.0\n", "has no prior to scale"),
+    "unknown prior": ("[base]\nprior = 'beta'\n", "invalid choice: 'beta'"),
     "init theta": ("[base]\ninit_theta = [0.8, 0.2, 0.1, 0.9]\n", "theta[1,0] must exceed theta[0,0]"),
     "empty axis": ("[axes]\nseed = []\n", "non-empty list"),
     "same cell twice": ("[axes]\nseed = [0, 0]\n", "cells 0 and 1 are the same study"),
@@ -359,10 +361,10 @@ def test_example_configs_are_valid(example, capsys):
 
 def test_plan_batches_balances_chunks_and_slots():
     base = abstract.StudyConfig(trials=4, actions=5, objects=3, segments=8)
-    configs = [base._replace(seed=i) for i in range(5)] + [base._replace(map_prior=True)]
+    configs = [base._replace(seed=i) for i in range(5)] + [base._replace(learning=Learning(prior="ml"))]
     cells = [sweep.Cell(i, {}, [], cfg) for i, cfg in enumerate(configs)]
     sizes = [len(b) for b in sweep.plan_batches(cells, slots=1, batch_trials=12)]
-    assert sizes == [3, 2, 1]  # five ML cells as 3 + 2 (padded to 3), then MAP alone
+    assert sizes == [3, 2, 1]  # five default cells as 3 + 2 (padded to 3), then the ML cell alone
     assert [len(b) for b in sweep.plan_batches(cells, slots=4, batch_trials=1000)] == [2, 1, 1, 1, 1]
     assert [len(b) for b in sweep.plan_batches(cells, slots=1, batch_trials=1000)] == [5, 1]
     assert [len(b) for b in sweep.plan_batches(cells[:1] * 3, slots=1, batch_trials=4)] == [1, 1, 1]

@@ -237,7 +237,7 @@ def learn(cfg: LoopConfig, carry: Carry, pushed, action, push: Push, keys: Keys,
         moved = moved_truth ^ (jax.random.uniform(keys.flip, moved_truth.shape) < cfg.flip)
         normals = jnp.einsum("kij,kj->ki", after[1][carry.anchor_body], carry.normal_local)
         seg = carry.episode.segmentation._replace(centers=world, normals=normals)
-        ep = episode.learn(carry.episode, pushed, moved, seg)
+        ep = episode.learn(cfg.episode, carry.episode, pushed, moved, seg)
         displacement, reliable = displacement_truth, jnp.ones_like(moved)
         # The next pushes are aimed from a new view of the scene (not needed otherwise).
         cloud = carry.cloud if obs is None else obs.cloud

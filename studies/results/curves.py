@@ -29,6 +29,7 @@ import numpy as np
 
 __all__ = [
     "ABSTRACT",
+    "ABSTRACT_LEARNING",
     "ERRORS",
     "FIELDS",
     "PHYSICS",
@@ -46,6 +47,7 @@ SIZES = {
     "scenes": "a physics study's scenes: both policies, informed first, dropped pairs included",
     "actions": "actions per trial",
     "K": "segments per scene",
+    "estimate": "the five numbers of an estimate: theta[0, 0], theta[0, 1], theta[1, 0], theta[1, 1], pi",
 }
 
 _KINDS = {"b": "bool", "i": "int", "f": "float"}
@@ -53,6 +55,7 @@ _KINDS = {"b": "bool", "i": "int", "f": "float"}
 
 class Field(NamedTuple):
     """One array of ``curves.npz``: its dimensions, its kind and what it holds."""
+
     dims: tuple[str, ...]  # a name of SIZES, or "actions + 1"
     kind: str  # "b" bool, "i" integer (signed or unsigned), "f" float (always finite)
     doc: str
@@ -77,7 +80,21 @@ ABSTRACT = {
     "stuck": Field(("trials", "K"), "b", "segments whose pushes fail (--stuck)"),
     "pushed_informed": Field(("trials", "actions"), "i", "segment pushed at each action", low=0, below="K"),
     "pushed_random": Field(("trials", "actions"), "i", "segment pushed at each action", low=0, below="K"),
+    **{
+        f"{name}_{policy}": spec
+        for policy in ("informed", "random")
+        for name, spec in {
+            "em_steps": Field(("trials", "actions"), "i", "EM steps of the refit after each action", low=0),
+            "converged": Field(("trials", "actions"), "b", "the refit met its tolerance (else: the cap)"),
+            "params": Field(
+                ("trials", "actions", "estimate"), "f", "the estimate after each action", low=0.0, at_most=1.0
+            ),
+        }.items()
+    },
 }
+# The learning fields (em_steps_*, converged_*, params_*) came with the learning configuration
+# (2026-12-24): abstract studies written before lack them.
+ABSTRACT_LEARNING = tuple(name for name in ABSTRACT if name.split("_")[0] in ("em", "converged", "params"))
 
 PHYSICS = {
     "pushed": Field(("scenes", "actions"), "i", "segment pushed at each action", low=0, below="K"),

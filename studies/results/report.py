@@ -18,11 +18,49 @@ from miil_jax.planner import POLICIES
 from studies.results import outputs
 
 __all__ = [
-    "EARLY_ACTIONS", "actions_to_match", "paired_ttest", "paper_observations", "plot_curves", "summarise",
-    "write_study_outputs",
+    "EARLY_ACTIONS", "JUMP", "actions_to_match", "learning_report", "paired_ttest", "paper_observations",
+    "plot_curves", "summarise", "write_study_outputs",
 ]  # fmt: skip
 
 EARLY_ACTIONS = (1, 2, 3)  # "early" in the paper's first observation (docs/study.md)
+
+# A jump of the estimate: a trial whose error rises by more than this after a single push (with
+# K = 60 that is a sixth of the error's range moving the wrong way at once). docs/model.md, section 4.
+JUMP = 0.15
+
+
+def learning_report(errors: dict, converged: dict, em_steps: dict, ttest_actions=(8, 6)) -> dict:
+    """How the refits went, per policy: the share that stopped at the iteration cap, EM steps
+    (mean, max), the trials with a jump (``JUMP``), and the headline's per-trial differences
+    (informed after ``ttest_actions[1]`` minus random after ``ttest_actions[0]``: median and tails,
+    which the mean and the t-test hide).
+
+    Args:
+      errors: ``{policy: (trials, A + 1)}``.
+      converged, em_steps: ``{policy: (trials, A)}`` per refit.
+    """
+    out = {}
+    for p in POLICIES:
+        c, steps, e = np.asarray(converged[p], bool), np.asarray(em_steps[p]), np.asarray(errors[p], float)
+        rise = np.diff(e, axis=1).max(axis=1) if e.shape[1] > 1 else np.zeros(e.shape[0])
+        out[p] = {
+            "refits": int(c.size),
+            "share_at_cap": outputs.finite_or_null(1 - c.mean()) if c.size else None,
+            "em_steps_mean": outputs.finite_or_null(steps.mean()) if steps.size else None,
+            "em_steps_max": int(steps.max()) if steps.size else None,
+            "jump_trials": int((rise > JUMP).sum()),
+        }
+    random_n, informed_n = ttest_actions
+    if max(random_n, informed_n) < errors["informed"].shape[1]:
+        d = np.asarray(errors["informed"])[:, informed_n] - np.asarray(errors["random"])[:, random_n]
+        out["headline_differences"] = {
+            "median": outputs.finite_or_null(np.median(d)),
+            "min": outputs.finite_or_null(d.min()),
+            "max": outputs.finite_or_null(d.max()),
+            "share_informed_lower": outputs.finite_or_null((d < 0).mean()),
+        }
+    out["jump"] = JUMP
+    return out
 
 
 def paired_ttest(informed: np.ndarray, random: np.ndarray) -> dict:
@@ -174,15 +212,17 @@ def write_study_outputs(
     title: str = "study",
     ttest_actions: tuple[int, int] = (8, 6),
     extra_arrays: dict | None = None,
+    extra_summary: dict | None = None,
 ) -> dict:
     """Writes ``curves.csv``, ``curves.npz``, ``summary.json`` and ``errors.png`` to ``out_dir``
-    (each atomically; ``out_dir`` is a command's work folder, ``studies.results.outputs``).
+    (each atomically; ``out_dir`` is a command's work folder, ``studies.results.outputs``);
+    ``extra_summary``'s keys are added to the summary.
 
     Returns the summary dict.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    summary = summarise(errors, config, ttest_actions)
+    summary = {**summarise(errors, config, ttest_actions), **(extra_summary or {})}
     text = io.StringIO(newline="")
     writer = csv.writer(text)
     writer.writerow(["actions"] + [f"{p}_{s}" for p in POLICIES for s in ("mean", "se")])

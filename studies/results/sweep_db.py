@@ -53,10 +53,13 @@ __all__ = [
 ]
 
 DB_NAME = "sweep.duckdb"
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 # Versions this miil knows but no longer writes, and what changed since: their DBs are refused on
 # --resume with this reason (they stay readable with SQL; studies.results.sweep_summary reads them too).
-OLD_VERSIONS = {1: "before replicates: its cells have no setting_id and replicate columns"}
+OLD_VERSIONS = {
+    1: "before replicates: its cells have no setting_id and replicate columns",
+    2: "before the learning configuration: its trials have no converged column",
+}
 TABLES = ("sweep", "cells", "curves", "tests", "trials", "batches")
 PHYSICS_TABLES = ("push_outcomes", "physics")  # a physics sweep's tables beyond TABLES
 
@@ -198,7 +201,8 @@ def _schema(axes: dict, study: str = "abstract") -> list[str]:
   trial INTEGER NOT NULL,
   action INTEGER NOT NULL,
   error DOUBLE NOT NULL,
-  pushed INTEGER
+  pushed INTEGER,
+  converged BOOLEAN
 )""",
         """CREATE TABLE batches (
   batch_id INTEGER PRIMARY KEY,
@@ -550,6 +554,12 @@ def cell_rows(result: dict, ttest: tuple[int, int] = (8, 6), trial_ids=None) -> 
     for p in ("informed", "random"):
         pushed = np.asarray(result[f"pushed_{p}"])
         pushed = np.concatenate([np.full((trials, 1), -1, np.int64), pushed.astype(np.int64)], axis=1)
+        # Whether the refit after the action met its tolerance (NULL before any action, and where the
+        # study does not record it: physics cells).
+        fit = np.asarray(result.get(f"converged_{p}", np.zeros((trials, columns - 1))), np.int8)
+        fit = np.concatenate([np.full((trials, 1), -1, np.int8), fit], axis=1)
+        if f"converged_{p}" not in result:
+            fit[:] = -1
         per.append(
             {
                 "policy": np.full(trials * columns, p, dtype=object),
@@ -557,9 +567,11 @@ def cell_rows(result: dict, ttest: tuple[int, int] = (8, 6), trial_ids=None) -> 
                 "action": np.tile(np.arange(columns), trials),
                 "error": errors[p].astype(np.float64).ravel(),
                 "pushed": np.ma.masked_less(pushed.ravel(), 0),
+                "converged": np.ma.masked_less(fit.ravel(), 0),
             }
         )
     trial_rows = {
-        k: (np.ma.concatenate if k == "pushed" else np.concatenate)([d[k] for d in per]) for k in per[0]
+        k: (np.ma.concatenate if k in ("pushed", "converged") else np.concatenate)([d[k] for d in per])
+        for k in per[0]
     }
     return {"curves": curves, "tests": tests, "trials": trial_rows}

@@ -18,15 +18,11 @@ def payload(batch: list[Cell], pad_to: int, fault: str | None, shard: bool) -> d
     """What a batch of abstract cells needs to run anywhere (in process or as a Ray task): plain
     data, no JAX arrays."""
     return {
-        "cells": [(c.cell_id, abstract.config_dict(c.config, full=True)) for c in batch],
+        "cells": [(c.cell_id, abstract.config_dict(c.config)) for c in batch],
         "pad_to": pad_to,
         "fault": fault,
         "shard": shard,
     }
-
-
-def _config_from_dict(d: dict) -> abstract.StudyConfig:
-    return abstract.StudyConfig(**{**d, "init_theta": tuple(d["init_theta"])})
 
 
 def run_batch(payload: dict) -> dict:
@@ -41,12 +37,19 @@ def run_batch(payload: dict) -> dict:
             os._exit(1)
     started = datetime.now(UTC).replace(tzinfo=None)
     ids = [cell_id for cell_id, _ in payload["cells"]]
-    cfgs = [_config_from_dict(d) for _, d in payload["cells"]]
+    cfgs = [abstract.config_from_dict(d) for _, d in payload["cells"]]
     padded = cfgs + [cfgs[-1]] * max(0, payload["pad_to"] - len(cfgs))
     timings: dict = {}
     results = abstract.run_cells(padded, progress=False, timings=timings, shard=payload.get("shard", False))
     results = results[: len(cfgs)]
-    keep = ("informed", "random", "pushed_informed", "pushed_random")
+    keep = (
+        "informed",
+        "random",
+        "pushed_informed",
+        "pushed_random",
+        "converged_informed",
+        "converged_random",
+    )
     return {
         "cells": [(i, {k: r[k] for k in keep}) for i, r in zip(ids, results, strict=True)],
         "padded_cells": len(padded),

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from sims import abstract
-from studies import abstract_study
+from studies import abstract_study, options
 from studies.results.sweep_db import SweepError
 from studies.seeds import SEED_MAX
 
@@ -61,14 +61,17 @@ class Cell:
         """The compiled shape the cell needs: cells with the same key run in one batch."""
         if not isinstance(self.config, abstract.StudyConfig):  # a physics cell
             return self.config.shape_key
-        trials, segments, actions, strength, weighted, warm = abstract.batch_key(self.config)
+        trials, segments, actions, learning, weighted = abstract.batch_key(self.config)
+        prior = "ml" if learning.prior == "ml" else f"{learning.prior}{learning.prior_strength:g}"
         parts = [
             f"T{trials}",
             f"K{segments}",
             f"A{actions}",
-            "ml" if strength is None else f"map{strength:g}",
+            prior,
+            "warm" if learning.warm_start else "restart",
         ]
-        return "-".join(parts + ["sw"] * weighted + ["ws"] * warm)
+        parts += [learning.method, f"pi_{learning.pi_update}", learning.labels, f"tol{learning.tol:g}"]
+        return "-".join(parts + ["sw"] * weighted)
 
 
 @dataclass
@@ -230,7 +233,9 @@ def load_config(path, study_parser, *, ray: str | None = None) -> SweepConfig:
         settable = physics_cells.settable(defaults)
         why_not = physics_cells.NOT_SETTABLE
     else:
-        settable = [name for name in defaults if name in abstract.StudyConfig._fields]
+        settable = [
+            name for name in defaults if name in (*abstract.StudyConfig._fields, *options.LEARNING_OPTIONS)
+        ]
         why_not = {}
     base = _normalise(raw.get("base", {}), f"{where} [base]")
     axes = _normalise(raw.get("axes", {}), f"{where} [axes]")
@@ -370,12 +375,16 @@ def _identity(cfg):
 
 def config_json(cfg) -> dict:
     """A cell's full configuration as stored in ``cells.config`` (compared on ``--resume``)."""
-    return abstract.config_dict(cfg, full=True) if isinstance(cfg, abstract.StudyConfig) else cfg.config
+    return abstract.config_dict(cfg) if isinstance(cfg, abstract.StudyConfig) else cfg.config
 
 
 def axis_value(cfg, name: str):
     """A cell's value of an axis column (for physics, the value that took effect)."""
-    return getattr(cfg, name) if isinstance(cfg, abstract.StudyConfig) else cfg.axis(name)
+    if not isinstance(cfg, abstract.StudyConfig):
+        return cfg.axis(name)
+    if name in options.LEARNING_OPTIONS and name != "warmup":
+        return options.learning_option(cfg.learning, name)
+    return getattr(cfg, name)
 
 
 def _replicated(settings: list[Cell], seeds: list[int], make, where: str) -> list[Cell]:
