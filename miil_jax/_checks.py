@@ -105,6 +105,7 @@ def check_counts(counts, name: str = "counts", dtype=None) -> int:
         return k
     if not np.issubdtype(c.dtype, np.number) or np.issubdtype(c.dtype, np.complexfloating):
         raise ValueError(f"{name} must be a real numeric array; got dtype {c.dtype}")
+    given = c.dtype if jnp.issubdtype(c.dtype, jnp.floating) else None  # what the counts arrived in
     c = c.astype(np.float64)
     if not np.all(np.isfinite(c)):
         raise ValueError(f"{name} contains NaN or infinite values")
@@ -115,6 +116,16 @@ def check_counts(counts, name: str = "counts", dtype=None) -> int:
     if np.any(v != np.round(v)):
         raise ValueError(f"{name} must hold whole numbers; found a non-integer count")
     dtype = jnp.result_type(float) if dtype is None else dtype
+    if given is not None and exact_integer_limit(given) < exact_integer_limit(dtype):
+        # Counts that arrive in a narrower float (float16: whole numbers exact up to 2048) may
+        # already have been rounded before they got here; their own limit counts too.
+        narrow = exact_integer_limit(given)
+        if np.any(v >= narrow):
+            raise ValueError(
+                f"{name} reach {v.max():.0f} as {np.dtype(given).name}, which holds every whole number "
+                f"only below {narrow} (2**{narrow.bit_length() - 1}): they may already be rounded; "
+                "pass them as integers, float32 or float64"
+            )
     limit = exact_integer_limit(dtype)
     if np.any(v >= limit):
         raise ValueError(

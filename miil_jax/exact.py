@@ -158,16 +158,44 @@ def partition_log_prob(labels, counts, params: Params, prior: str = "edge", *, a
     """Exact ``log p(G = labels | D)`` ``()`` of one partition given as ``(k,)`` object labels."""
     summary = posterior_summary(counts, params, prior, alpha=alpha, chunk_size=chunk_size)
     k = summary.best_labels.shape[0]
-    if np.shape(labels) != (k,):
-        raise ValueError(f"labels must have shape ({k},); got {np.shape(labels)}")
+    labels = _object_labels(labels, k)
     counts, params = jnp.asarray(counts, params.pi.dtype), model.as_params(params)
-    rgs = canonical_labels(jnp.asarray(labels))[None].astype(jnp.int8)
+    rgs = canonical_labels(labels)[None].astype(jnp.int8)
     a, b, shift = edge_weights(counts, params, prior)
     alpha = jnp.asarray(alpha, params.pi.dtype)
     _, score = chunk_scores(
         labels=rgs, valid=jnp.ones(1, bool), weights=jnp.concatenate([a, b]), alpha=alpha, prior=prior
     )
     return score[0] + shift - summary.log_norm
+
+
+def _object_labels(labels, k: int) -> jax.Array:
+    """``(k,)`` object labels as ``0 .. B-1`` int32 in order of value (the same partition).
+
+    Labels are integers (or bools, or floats holding whole numbers); they are compared in NumPy, so
+    labels past int32 (``2**40``) or float32 (``2**24 + 1``) stay distinct. Raises ``ValueError``
+    naming ``labels`` for another shape, a non-whole or non-finite float, or a non-numeric array.
+    """
+    if _checks.shape_of(labels, "labels") != (k,):
+        raise ValueError(f"labels must have shape ({k},); got {np.shape(labels)}")
+    dtype = _checks.dtype_of(labels, "labels")
+    whole = np.dtype(dtype) == np.bool_ or jnp.issubdtype(dtype, jnp.integer)
+    if not (whole or jnp.issubdtype(dtype, jnp.floating)):
+        raise ValueError(f"labels must be integer object labels; got dtype {np.dtype(dtype).name}")
+    values = _checks.concrete(labels)
+    if values is None:  # traced: integers compare exactly as they are
+        if not whole:
+            raise ValueError("labels must be integer object labels; got a traced float array")
+        return jnp.asarray(labels, jnp.int32)
+    if not whole:
+        v = values.astype(np.float64)
+        if not np.all(np.isfinite(v)) or np.any(v != np.round(v)):
+            raise ValueError(
+                f"labels must be whole numbers (object labels); got {values.tolist()}: a label such as 0.5 "
+                "would be neither object 0 nor object 1"
+            )
+    _, index = np.unique(values, return_inverse=True)
+    return jnp.asarray(index.reshape(k), jnp.int32)
 
 
 def log_marginal_likelihood(counts, params: Params, prior: str = "edge", *, alpha=1.0, chunk_size=None):

@@ -470,3 +470,45 @@ def test_set_partitions_names_k_for_a_non_integer(k):
     """NaN used to fail inside int() with a message that named nothing (issue 21)."""
     with pytest.raises(ValueError, match="k must be an integer >= 1"):
         set_partitions(k)
+
+
+@pytest.mark.parametrize("k", [13, 200, 1000, 1001])
+def test_large_k_is_a_value_error_naming_the_size_at_any_k(k):
+    """Issue 34, case 7: k = 1000 raised OverflowError (the GiB of Bell(1000) as a float)."""
+    import time
+
+    start = time.perf_counter()
+    with pytest.raises(ValueError, match=rf"k = {k} is above the largest supported k = 12: Bell\({k}\)"):
+        exact.edge_marginals(np.zeros((k, k, 4), np.float32), PARAMS)
+    assert time.perf_counter() - start < 10.0
+
+
+def test_gain_work_answers_or_refuses_at_once():
+    """Issue 34, case 7: gain_work(10**6) ran the Bell triangle for days."""
+    import time
+
+    from miil_jax._exact.enum import MAX_BELL_K
+
+    start = time.perf_counter()
+    assert exact.gain_work(MAX_BELL_K) == bell_number(MAX_BELL_K) * MAX_BELL_K * 2 ** (MAX_BELL_K - 1)
+    for k in (MAX_BELL_K + 1, 10**6, 10**30):
+        with pytest.raises(ValueError, match=rf"k = {k}: Bell numbers are computed up to k = {MAX_BELL_K}"):
+            exact.gain_work(k)
+    assert time.perf_counter() - start < 5.0
+
+
+def test_partition_log_prob_takes_whole_labels_only():
+    """Issue 34, case 15: float labels were compared as given (0.4 and 0.6 two objects, a float32
+    2**24 + 1 the same as 2**24); now whole numbers of any dtype, compared exactly."""
+    _, counts = random_counts(4, 12, 3)
+    want = exact.partition_log_prob(np.array([0, 0, 1, 2]), counts, PARAMS)
+    for same in (np.array([5.0, 5.0, -1.0, 7.0]), np.array([2**40, 2**40, 0, 2**40 + 1]),
+                 np.array([2**24, 2**24, 2**24 + 1, 0], np.int64), [3, 3, 1, 2]):  # fmt: skip
+        np.testing.assert_allclose(exact.partition_log_prob(same, counts, PARAMS), want, rtol=1e-6)
+    for bad in ([0.0, 0.4, 0.6, 1.0], [0.0, np.nan, 1.0, 1.0], [0.0, np.inf, 1.0, 1.0]):
+        with pytest.raises(ValueError, match="labels must be whole numbers"):
+            exact.partition_log_prob(np.array(bad), counts, PARAMS)
+    with pytest.raises(ValueError, match="labels must be integer object labels"):
+        exact.partition_log_prob(np.array(["a", "a", "b", "c"]), counts, PARAMS)
+    with pytest.raises(ValueError, match=r"labels must have shape \(4,\)"):
+        exact.partition_log_prob(np.zeros(3, int), counts, PARAMS)

@@ -25,9 +25,11 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = [
+    "MAX_BELL_K",
     "MAX_K",
     "bell_number",
     "memory_estimate",
+    "size_text",
     "set_partitions",
     "edge_index",
     "same_edge_histogram",
@@ -38,13 +40,26 @@ __all__ = [
 ]
 
 MAX_K = 12
+# Largest k whose Bell number ``bell_number`` computes: the triangle takes k^2 / 2 additions of
+# numbers of up to 1,900 digits, 0.15 s at k = 1000 (2-core CPU); k = 10^6 would take days.
+MAX_BELL_K = 1000
 
 
 @functools.cache
 def bell_number(k: int) -> int:
-    """Number of partitions of ``k`` elements (Bell triangle, exact Python ints)."""
-    if int(k) != k or k < 0:
+    """Number of partitions of ``k`` elements (Bell triangle, exact Python ints), ``k <= MAX_BELL_K``."""
+    try:
+        whole = int(k) == k and k >= 0
+    except (TypeError, ValueError, OverflowError):  # None, a string, NaN, infinity
+        whole = False
+    if not whole:
         raise ValueError(f"k must be a non-negative integer; got {k!r}")
+    k = int(k)
+    if k > MAX_BELL_K:
+        raise ValueError(
+            f"k = {k}: Bell numbers are computed up to k = {MAX_BELL_K} (Bell({MAX_BELL_K}) has 1,928 "
+            f"digits); exact inference stops at k = {MAX_K}"
+        )
     row = [1]
     for _ in range(int(k)):
         new = [row[-1]]
@@ -54,8 +69,19 @@ def bell_number(k: int) -> int:
     return row[0]
 
 
+def size_text(n: int, unit: int = 1) -> str:
+    """``n / unit`` as text for any size of Python int (``1.23e+1927``; floats overflow past 1e308)."""
+    n, unit = int(n), int(unit)
+    whole = n // unit
+    if whole < 10**15:
+        return f"{n / unit:.3g}"
+    digits = str(whole)
+    return f"{digits[0]}.{digits[1:3]}e+{len(digits) - 1}"
+
+
 def memory_estimate(k: int) -> dict:
-    """Bytes the exact computations need at ``k`` (labels table; dense ``g`` matrix if built)."""
+    """Bytes the exact computations need at ``k <= MAX_BELL_K`` (labels table; dense ``g`` matrix if
+    built), exact Python ints."""
     b, e = bell_number(k), k * (k - 1) // 2
     return {
         "partitions": b,
@@ -70,12 +96,18 @@ def _check_k(k) -> int:
     if not numeric or (isinstance(k, float | np.floating) and not np.isfinite(k)) or int(k) != k or k < 1:
         raise ValueError(f"k must be an integer >= 1; got {k!r}")
     k = int(k)
+    if k > MAX_BELL_K:
+        raise ValueError(
+            f"k = {k} is above the largest supported k = {MAX_K}: Bell({k}) > Bell({MAX_BELL_K}) = "
+            f"{size_text(bell_number(MAX_BELL_K))} partitions"
+        )
     if k > MAX_K:
         m = memory_estimate(k)
+        partitions = f"{m['partitions']:,}" if k <= 25 else size_text(m["partitions"])
         raise ValueError(
-            f"k = {k} is above the largest supported k = {MAX_K}: Bell({k}) = {m['partitions']:,} partitions "
-            f"would need {m['labels_bytes'] / 2**30:.2f} GiB for the labels table alone and "
-            f"{m['dense_g_float32_bytes'] / 2**30:.1f} GiB for a dense float32 edge matrix"
+            f"k = {k} is above the largest supported k = {MAX_K}: Bell({k}) = {partitions} partitions "
+            f"would need {size_text(m['labels_bytes'], 2**30)} GiB for the labels table alone and "
+            f"{size_text(m['dense_g_float32_bytes'], 2**30)} GiB for a dense float32 edge matrix"
         )
     return k
 
