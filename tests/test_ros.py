@@ -789,3 +789,76 @@ def test_arm_over_ros_reports_a_trajectory_the_controller_refused_as_rejected(si
     assert report.reason.startswith("controller:") and "outside its range" in report.reason, report.reason
     assert "joint7" in report.reason
     assert time.monotonic() - t0 < 3.0
+
+
+# ------------------------------------------------------------- issue 34: what the bridge will not read
+
+
+def _long_trajectory(points: int, ros_version: int = 1) -> dict:
+    joints = np.tile(0.1 * np.arange(7), (points, 1))
+    return codec.trajectory_message(joints, 0.5 + 0.01 * np.arange(points), CFG.joint_names, ros_version)
+
+
+def test_a_message_too_large_to_read_is_answered_and_the_link_stays(bridge, raw):
+    """Issue 34, case 12: a 10^5-point trajectory (16 MB of JSON) held the bridge's loop past the
+    keepalive and the client was dropped (close 1011) with no word. Now a frame over
+    ``max_message_bytes`` is answered unread: an error ``status`` with its ``id`` (on the topic), an
+    ``action_result`` ABORTED and the status (as a ROS 2 goal); the connection goes on."""
+    arm = FakeArm()
+    h = bridge(arm)
+    ws = raw(h.port)
+    body = _long_trajectory(100_000)
+    frame = json.dumps({"op": "publish", "id": "big", "topic": CFG.trajectory_topic, "msg": body})
+    assert len(frame) > CFG.max_message_bytes == 4 * 1024 * 1024
+    t0 = time.monotonic()
+    ws.send(frame)
+    status = recv_until(ws, lambda m: m.get("op") == "status" and m.get("id") == "big", timeout=10.0)
+    assert status["level"] == "error" and "not read: larger than max_message_bytes" in status["msg"], status
+    assert time.monotonic() - t0 < 5.0 and not arm.trajectories
+    goal = {"op": "send_action_goal", "id": "g1", "action": CFG.trajectory_action,
+            "action_type": CFG.trajectory_action_type, "args": {"trajectory": body}}  # fmt: skip
+    ws.send(json.dumps(goal))
+    result = recv_until(ws, lambda m: m.get("op") == "action_result" and m.get("id") == "g1", timeout=10.0)
+    assert result["result"] is False and result["status"] == 6
+    assert "max_message_bytes" in result["values"]["error_string"]
+    recv_until(ws, lambda m: m.get("op") == "status" and m.get("id") == "g1", timeout=10.0)
+    small = {"op": "publish", "id": "small", "topic": CFG.trajectory_topic, "msg": _long_trajectory(5)}
+    ws.send(json.dumps(small))  # the same connection goes on
+    wait_until(lambda: len(arm.trajectories) == 1, 5.0, "the short trajectory")
+    assert h.clients == 1
+
+
+def test_roslibpy_is_told_why_its_trajectory_was_not_read(bridge, client):
+    """Case 12 through RosDriver (roslibpy): ``trajectory_refused()`` says why, the link stays up."""
+    h = bridge(FakeArm())
+    ros = client(h.port)
+    ros.send_trajectory(np.tile(0.1 * np.arange(7), (100_000, 1)), 0.5 + 0.01 * np.arange(100_000))
+    wait_until(lambda: ros.trajectory_refused() != "", 10.0, "the refusal")
+    assert "larger than max_message_bytes" in ros.trajectory_refused()
+    assert ros.connected
+
+
+@pytest.mark.parametrize(
+    "stamp, words",
+    [
+        ({"secs": 0, "nsecs": 1e30}, "nanoseconds must be in 0..999999999"),
+        ({"secs": 0, "nsecs": -5}, "nanoseconds must be in 0..999999999"),
+        ({"secs": 2**40, "nsecs": 0}, "seconds must fit an int32"),
+        ({"secs": 0.5, "nsecs": 0}, "whole numbers"),
+        ({"sec": 1, "nanosec": 1e9}, "nanoseconds must be in 0..999999999"),
+    ],
+)
+def test_a_time_out_of_rostime_schema_is_an_error_status(bridge, raw, stamp, words):
+    """Issue 34, case 13: ``nsecs = 1e30`` was taken silently (a waypoint 10^21 s away)."""
+    arm = FakeArm()
+    h = bridge(arm)
+    ws = raw(h.port)
+    body = _long_trajectory(2)
+    body["points"][1]["time_from_start"] = stamp
+    ws.send(json.dumps({"op": "publish", "id": "late", "topic": CFG.trajectory_topic, "msg": body}))
+    status = recv_until(ws, lambda m: m.get("op") == "status" and m.get("id") == "late", timeout=5.0)
+    assert status["level"] == "error" and "points[1].time_from_start" in status["msg"], status
+    assert words in status["msg"]
+    assert not arm.trajectories
+    with pytest.raises(ValueError, match=words):
+        pc2.stamp_to_seconds(stamp)

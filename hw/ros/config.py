@@ -137,7 +137,9 @@ class RosConfig:
     stamp_clock: str = (
         "wall"  # "wall": time.time() of the reading less its age; "driver": driver.now() seconds
     )
-    max_message_bytes: int = 64 * 1024 * 1024  # largest websocket message the bridge accepts
+    # Largest client message the bridge reads (a larger one gets an error status): 4 MiB of JSON parse
+    # in about 0.2 s, well inside the keepalive (command_watchdog / 2); a 25,000-point trajectory.
+    max_message_bytes: int = 4 * 1024 * 1024
     command_watchdog: float = 2.0  # s: the commanding client silent (no pong) this long -> arm stopped
     action_status_rate: float = 5.0  # Hz: <action>/status (ROS 1) and goal feedback, as actionlib's default
     tf_rate: float = 20.0  # Hz: tf_topic while subscribed; tf_static_topic once per subscription

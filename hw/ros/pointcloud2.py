@@ -66,8 +66,15 @@ class Cloud:
     stamp: float  # s, the header stamp as one float (its own clock)
 
 
+INT32_MIN, INT32_MAX = -(2**31), 2**31 - 1  # ROS's seconds of a time or duration are an int32
+
+
 def stamp_to_seconds(stamp: dict) -> float:
-    """``header.stamp`` as seconds: ROS 1 ``{secs, nsecs}`` or ROS 2 ``{sec, nanosec}``."""
+    """``header.stamp`` (or a duration) as seconds: ROS 1 ``{secs, nsecs}`` or ROS 2 ``{sec, nanosec}``.
+
+    The schema of ROS's time and duration: whole seconds that fit an int32, whole nanoseconds in
+    ``[0, 10^9)``; anything else (``nsecs = 1e30``, ``secs = 0.5``, NaN) is a ``ValueError``."""
+    shown = repr(stamp) if len(repr(stamp)) <= 120 else repr(stamp)[:117] + "..."
     if not isinstance(stamp, dict):
         raise ValueError(f"stamp must be an object, got {type(stamp).__name__}")
     if "secs" in stamp or "nsecs" in stamp:
@@ -78,7 +85,13 @@ def stamp_to_seconds(stamp: dict) -> float:
         raise ValueError(f"stamp needs secs/nsecs (ROS 1) or sec/nanosec (ROS 2), got keys {sorted(stamp)}")
     for v in (s, ns):
         if isinstance(v, bool) or not isinstance(v, int | float):
-            raise ValueError(f"stamp fields must be numbers, got {stamp!r}")
+            raise ValueError(f"stamp fields must be numbers, got {shown}")
+        if isinstance(v, float) and not v.is_integer():  # NaN and infinity are not integers either
+            raise ValueError(f"stamp fields must be whole numbers (seconds, nanoseconds), got {shown}")
+    if not INT32_MIN <= s <= INT32_MAX:
+        raise ValueError(f"stamp seconds must fit an int32 ({INT32_MIN}..{INT32_MAX}), got {shown}")
+    if not 0 <= ns < 1_000_000_000:
+        raise ValueError(f"stamp nanoseconds must be in 0..999999999, got {shown}")
     return float(s) + float(ns) * 1e-9
 
 

@@ -50,8 +50,11 @@ fit its topic's type) is answered with an error ``status`` carrying the message'
 connection and the server go on. Not implemented (error ``status``): ``auth``,
 ``advertise_service`` / ``unadvertise_service`` (client-side service servers), the action
 operations, PNG compression, and fragmenting outgoing messages (``fragment_size`` is ignored);
-``latch`` is accepted and ignored. A frame larger than ``max_message_bytes`` ends that one
-connection (websocket close 1009), as the websocket layer does.
+``latch`` is accepted and ignored. A frame larger than ``max_message_bytes`` (4 MiB) is not read:
+it is answered with an error ``status`` (with the message's ``id`` when a JSON frame shows one) and
+the connection goes on; reading it would hold the loop past the keepalive (a 10^5-point trajectory,
+22 MB of JSON, took seconds) and the client would be dropped without a word. Only a frame larger
+than ``FRAME_LIMIT_BYTES`` (64 MiB) ends its connection (websocket close 1009, "message too big").
 
 Threads: the bridge runs on an asyncio loop (``hw.ros.server`` gives it its own thread), and the
 ``Bridge`` methods run on that loop unless said otherwise. Driver calls never run on the loop:
@@ -79,6 +82,7 @@ import concurrent.futures
 import json
 import logging
 import math
+import re
 import threading
 import time
 from collections.abc import Callable
@@ -93,7 +97,7 @@ from hw.ros.config import RosConfig
 from hw.ros.tf import matrix_to_transform
 from robots.interface import Driver, StaleData
 
-__all__ = ["OPS", "Bridge"]
+__all__ = ["FRAME_LIMIT_BYTES", "OPS", "Bridge", "top_level_fields", "top_level_id"]
 
 LOGGER = logging.getLogger(__name__)
 
@@ -210,6 +214,35 @@ class _Stream:
                 await self.client.send(data)
                 if self.throttle > 0:
                     await asyncio.sleep(self.throttle)
+
+
+FRAME_LIMIT_BYTES = 64 * 1024 * 1024  # a frame this large closes its connection (the websocket's max_size)
+_FIELD = re.compile(r'"(id|op|action)"\s*:\s*("(?:[^"\\]|\\.)*"|-?\d+)')
+
+
+def top_level_fields(raw: str | bytes) -> dict:
+    """The top-level ``id``, ``op`` and ``action`` of a JSON frame, found without parsing it (a
+    frame too large to read): each key's first ``"key": value`` at depth 1 among the first 16
+    matches (braces counted, not strings). Binary (CBOR) frames: ``{}``."""
+    found: dict = {}
+    if not isinstance(raw, str):
+        return found
+    for n, m in enumerate(_FIELD.finditer(raw)):
+        if n == 16 or len(found) == 3:
+            break
+        key = m.group(1)
+        if key in found or raw.count("{", 0, m.start()) - raw.count("}", 0, m.start()) != 1:
+            continue
+        try:
+            found[key] = json.loads(m.group(2))
+        except ValueError:
+            continue
+    return found
+
+
+def top_level_id(raw: str | bytes) -> Any:
+    """The top-level ``id`` of a JSON frame without parsing it (``top_level_fields``), or None."""
+    return top_level_fields(raw).get("id")
 
 
 class _Client:
@@ -881,8 +914,23 @@ class Bridge:
 
     async def receive(self, client: _Client, raw: str | bytes) -> None:
         """Handles one frame of ``client``: a ``ProtocolError`` (or any other failure) is answered with an
-        error ``status`` carrying the message's ``id``; it never raises.
+        error ``status`` carrying the message's ``id``; it never raises. A frame over
+        ``max_message_bytes`` is answered so without being read (module docstring).
         """
+        limit = self.config.max_message_bytes
+        if len(raw) > limit:
+            seen = top_level_fields(raw)
+            why = (
+                f"message of {len(raw):,} bytes not read: larger than max_message_bytes ({limit:,} bytes, "
+                "[ros] max_message_bytes); send it in smaller parts (a trajectory of fewer points)"
+            )
+            if seen.get("op") == "send_action_goal" and isinstance(seen.get("action"), str):
+                values = {"error_code": -1, "error_string": why}  # INVALID_GOAL, the goal ABORTED (6)
+                await client.send(encode_json({"op": "action_result", "id": seen.get("id"),
+                                               "action": seen["action"], "values": values, "status": 6,
+                                               "result": False}))  # fmt: skip
+            await client.status("error", why, seen.get("id"))
+            return
         id_ = None
         try:
             msg = self.parse(raw)

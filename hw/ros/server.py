@@ -5,7 +5,8 @@
 
 What is served and how each client message is answered is ``hw.ros.protocol.Bridge``; this module
 runs one behind a ``websockets`` server on an asyncio loop in its own thread: it binds the port,
-pings every client (``command_watchdog``), caps frames at ``max_message_bytes``, and on ``stop()``
+pings every client (``command_watchdog``), caps frames at ``FRAME_LIMIT_BYTES`` (those over
+``max_message_bytes`` are answered unread), and on ``stop()``
 closes every connection. The ``miil bridge`` command around ``serve`` is ``studies.bridge``.
 """
 
@@ -17,7 +18,7 @@ import threading
 from collections.abc import Callable
 
 from hw.ros.config import RosConfig
-from hw.ros.protocol import Bridge
+from hw.ros.protocol import FRAME_LIMIT_BYTES, Bridge
 from robots.interface import Driver
 
 __all__ = ["BridgeHandle", "serve"]
@@ -84,7 +85,9 @@ class BridgeHandle:
             self.host,
             port,
             compression=None,  # permessage-deflate costs more CPU than it saves bandwidth on 127.0.0.1
-            max_size=b.config.max_message_bytes,
+            # Frames up to FRAME_LIMIT_BYTES are received, and those over max_message_bytes answered
+            # with a status unread (Bridge.receive); only larger ones close the connection (1009).
+            max_size=max(FRAME_LIMIT_BYTES, b.config.max_message_bytes),
             max_queue=64,
             # Keepalive: a client that answers no ping within the watchdog is dropped (and, if it
             # commanded the arm, the arm stopped): a frozen or unplugged commander.
