@@ -2,7 +2,7 @@
 """Bootstrap and run miil-jax with nothing but Python 3.11+.
 
     python3 run.py study [miil study options]   the paper's simulated study -> results/study-abstract/
-    python3 run.py test  [pytest options]       the test suite (what CI runs)
+    python3 run.py test  [pytest options]       the test suite (what CI runs), one worker per core
     python3 run.py miil  COMMAND [options]      any other `miil` command (validate, view, ...)
 
 The first call creates ./.venv and installs the package with its test, physics, live and ray
@@ -56,12 +56,33 @@ def main(argv: list[str]) -> int:
     return subprocess.call(cmd, cwd=ROOT)
 
 
+def cores() -> int:
+    """The CPU cores this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # macOS, Windows
+        return os.cpu_count() or 1
+
+
+def pytest_args(rest: list[str], workers: int) -> list[str]:
+    """pytest's arguments: as CI runs it, one pytest-xdist worker per core and each test file on one
+    worker (`-n N --dist loadfile`: a file's compiled fixtures are built once), unless `rest` chooses
+    workers itself (`-n`, `--numprocesses`, `-p no:xdist`) or there is one core."""
+    chosen = any(a.startswith("-n") or a.startswith("--numprocesses") for a in rest)
+    chosen = chosen or any(a in ("no:xdist", "-pno:xdist") for a in rest)
+    if chosen or workers < 2:
+        return list(rest)
+    dist = [] if any(a.startswith("--dist") for a in rest) else ["--dist", "loadfile"]
+    return ["-n", str(workers), *dist, *rest]
+
+
 def _test(rest: list[str]) -> int:
-    """pytest, with one JAX compilation cache for the whole run (its workers and every process the
-    tests start: a `miil` subprocess compiles what an earlier one compiled once). The cache is made
-    fresh for the run and removed after it, so a run never reads another's compilations; a cache
-    directory of your own (JAX_COMPILATION_CACHE_DIR) is used as it is."""
-    cmd = [str(BIN / "python"), "-m", "pytest", *rest]
+    """pytest on one worker per core (`pytest_args`), with one JAX compilation cache for the whole
+    run (its workers and every process the tests start: a `miil` subprocess compiles what an earlier
+    one compiled once). The cache is made fresh for the run and removed after it, so a run never
+    reads another's compilations; a cache directory of your own (JAX_COMPILATION_CACHE_DIR) is used
+    as it is."""
+    cmd = [str(BIN / "python"), "-m", "pytest", *pytest_args(rest, cores())]
     if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
         return subprocess.call(cmd, cwd=ROOT)
     cache = tempfile.mkdtemp(prefix="miil-jax-test-cache-")

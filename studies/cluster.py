@@ -9,11 +9,39 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterable
 
-__all__ = ["RayMissing", "run_tasks", "slots", "start", "stop"]
+__all__ = ["RayMissing", "RayUnreachable", "run_tasks", "slots", "start", "stop"]
+
+CONNECT_TIMEOUT_S = 5.0  # how long `start` waits for a cluster's address to answer at all
 
 
 class RayMissing(ImportError):
     """Ray is not installed; the message says how to install it."""
+
+
+class RayUnreachable(RayMissing, ValueError):
+    """Nothing answers at the cluster address given (``--ray HOST:PORT``); the message says what to do.
+
+    A ``ValueError`` (a bad option, as the commands report one) and a ``RayMissing`` (Ray cannot be
+    used: callers that turn that into their own one-line error do so for this too)."""
+
+
+def _check_reachable(address: str) -> None:
+    """A ``HOST:PORT`` (or ``ray://HOST:PORT``) address answers a TCP connection, asked before Ray is:
+    Ray's own failure for a closed port is a token-authentication message naming another address."""
+    import socket
+
+    where = address.removeprefix("ray://")
+    host, sep, port = where.rpartition(":")
+    if not sep or not host or not port.isdigit():
+        return  # not HOST:PORT: Ray's own parsing says what it makes of it
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=CONNECT_TIMEOUT_S).close()
+    except (OSError, OverflowError) as e:
+        reason = " ".join(str(getattr(e, "strerror", None) or e).split())
+        raise RayUnreachable(
+            f"--ray {address}: no Ray cluster answers there ({reason}); start one there (`ray start "
+            "--head`, its address printed), or pass --ray auto for a local one"
+        ) from None
 
 
 def _ray():
@@ -37,6 +65,7 @@ def start(address: str) -> bool:
         except ConnectionError:
             ray.init(include_dashboard=False, _node_ip_address="127.0.0.1")
     else:
+        _check_reachable(address)
         ray.init(address=address)
     return True
 

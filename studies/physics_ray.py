@@ -110,8 +110,40 @@ def _encode(index: int, part: dict) -> dict:
     return arrays
 
 
-def _decode(arrays: dict, meta: dict) -> dict[int, dict]:
-    """The finished chunks of a checkpoint of :func:`run`."""
+def _check(arrays: dict, meta: dict, trials: int, actions: int, segments) -> None:
+    """Everything :func:`_decode` reads of a checkpoint of :func:`run`, checked first: a hand-edited
+    one is a one-line ``ValueError`` naming the array (``sims.physics.batch.check_records``)."""
+    from sims.physics import batch
+
+    def bad(why):
+        raise ValueError(f"the checkpoint cannot be resumed: {why}; --overwrite discards the interrupted run")
+
+    pairs = meta.get("pairs") if isinstance(meta, dict) else None
+    if isinstance(pairs, bool) or not isinstance(pairs, int) or pairs < 1:
+        bad(f"progress pairs is {pairs!r}, not a count >= 1")
+    chunks = plan_chunks(trials, pairs)
+    done = meta.get("done")
+    if not isinstance(done, list) or not all(isinstance(i, int) and 0 <= i < len(chunks) for i in done):
+        bad(f"progress done is {done!r}, not chunk indices below {len(chunks)}")
+    names = {**batch.CHUNK_NAMES, "segments_evaluated": ()}
+    if done and meta.get("names") != sorted(names):
+        bad(f"progress names is {meta.get('names')!r}, not {sorted(names)}")
+    timings = meta.get("timings")
+    if not isinstance(timings, dict) or any(not isinstance(timings.get(str(i)), dict) for i in done):
+        bad("progress timings do not cover every finished chunk")
+    for i in done:
+        lo, hi = chunks[i]
+        batch.check_records(arrays, f"part{i}.", names, 2 * (hi - lo), actions, segments)
+    if 0 in done:
+        batch.check_frames(arrays, meta, actions, segments)
+
+
+def _decode(arrays: dict, meta: dict, trials: int | None = None, actions: int | None = None,
+            segments: int | None = None) -> dict[int, dict]:  # fmt: skip
+    """The finished chunks of a checkpoint of :func:`run` (checked first when ``trials`` and
+    ``actions`` are given)."""
+    if trials is not None and actions is not None:
+        _check(arrays, meta, trials, actions, segments)
     parts = {}
     for index in meta["done"]:
         parts[index] = {k: arrays[f"part{index}.{k}"] for k in meta["names"]}
@@ -133,14 +165,15 @@ def run(env_cfg, loop_cfg, keys, actions: int, *, address: str, pairs: int = 0, 
     ``T`` scenes) would for the ``2 T`` scenes, and the run's timings (``ray``: chunks, slots,
     pairs per chunk, wall seconds of the chunks' run)."""
     trials = keys.shape[0]
+    parts: dict[int, dict] = {}
+    if resume is not None:  # checked before any cluster starts
+        arrays, meta = resume
+        segments = getattr(getattr(loop_cfg, "episode", None), "segments", None)
+        parts = _decode(arrays, meta, trials, actions, segments)
+        pairs = meta["pairs"]
     started = cluster.start(address)
     try:
         slots, _ = cluster.slots()
-        parts: dict[int, dict] = {}
-        if resume is not None:
-            arrays, meta = resume
-            pairs = meta["pairs"]
-            parts = _decode(arrays, meta)
         pairs = pairs or default_pairs(trials, slots)
         chunks = plan_chunks(trials, pairs)
         key_data = np.asarray(jax.random.key_data(keys))

@@ -113,3 +113,19 @@ def test_chunks_keep_pairs_together():
     assert out["frames"] == ["f0"]
     with pytest.raises(ValueError):
         physics_ray.plan_chunks(0, 1)
+
+
+def test_a_ray_address_where_nothing_listens_is_one_line(environ, tmp_path):
+    """Issue 34, case 9: ``--ray 127.0.0.1:1`` gave Ray's token-authentication message, and its log
+    named another address. Now the address is asked first: one line naming it, exit 2, nothing written."""
+    import socket
+
+    with socket.socket() as s:  # a port that was free a moment ago: nothing listens on it now
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "out"
+    run = _study(environ, "--ray", f"127.0.0.1:{port}", "--out", out, timeout=300)
+    assert run.returncode == 2 and "Traceback" not in run.stderr, run.stderr[-3000:]
+    last = run.stderr.strip().splitlines()[-1]
+    assert f"--ray 127.0.0.1:{port}: no Ray cluster answers there" in last, run.stderr[-3000:]
+    assert not out.exists()

@@ -301,7 +301,8 @@ def test_run_batches_resumes_from_every_checkpoint(arm_model, tmp_path, monkeypa
             noise = jax.random.uniform(k2, (k,))
             record = loop.Record(**{f: noise for f in loop.Record._fields})._replace(
                 error=seg.centers.mean() + informed, pushed=jnp.argmax(noise), moved=moved,
-                unstable=noise[0] > 2, action=jnp.arange(6.0) * data.qpos[0],
+                unstable=noise[0] > 2, action=jnp.arange(6.0) * data.qpos[0], stopped=noise[1] > 0.5,
+                max_force=noise[2],
             )  # fmt: skip
             return carry, record
 
@@ -344,3 +345,39 @@ def test_run_batches_resumes_from_every_checkpoint(arm_model, tmp_path, monkeypa
     assert len(traced) == 1  # a restored state has the types of a computed one: no new compile
     with pytest.raises(ValueError, match="structured unlike"):
         resumed(saved[0], lambda meta: meta["carry"].update(treedef="another structure"))
+
+    # Issue 34, cases 6 and 11: a checkpoint edited by hand (still a valid npz) is refused in one line
+    # naming the array, before anything runs: it used to crash later (KeyError 'chunk0.errors'; "every
+    # trial produced an unstable physics state"; matplotlib's "Data cannot be log-scaled" for NaN).
+    def edited(folder, edit):
+        arrays, manifest = outputs.read_checkpoint(folder)
+        arrays = dict(arrays)
+        edit(arrays, manifest["progress"])
+        resume = (arrays, manifest["progress"])
+        return batch.run_batches(env_obj, cfg, keys, informed, 3, resume=resume, **run)
+
+    finished, midway = saved[5], saved[4]  # after chunk 1 (2 chunks done); during chunk 1 (1 done)
+    cases = [
+        (finished, lambda a, m: a.pop("chunk0.errors"), r"the array chunk0.errors is missing"),
+        (finished, lambda a, m: a.update({"chunk1.moved": a["chunk1.moved"][:, :, :2]}),
+         r"chunk1.moved has shape \(2, 3, 2\), not \(2, 3, 5\)"),
+        (finished, lambda a, m: a.update({"chunk0.unstable": np.zeros(7, bool)}), r"chunk0.unstable has"),
+        (finished, lambda a, m: a.update({"chunk0.errors": np.full_like(a["chunk0.errors"], np.nan)}),
+         r"chunk0.errors holds NaN or infinite errors"),
+        (finished, lambda a, m: a.update({"chunk0.pushed": a["chunk0.pushed"].astype(str)}), r"not numbers"),
+        (finished, lambda a, m: m.update(chunks=1), r"2 chunks done|1 chunks done but the next scene is 4"),
+        (finished, lambda a, m: m.update(actions="3"), r"progress actions is '3'"),
+        (finished, lambda a, m: a.pop("frame2.centers"), r"the array frame2.centers is missing"),
+        (midway, lambda a, m: a.pop("record.moved"), r"record.moved is missing"),
+        (midway, lambda a, m: a.update({"errors": a["errors"][:1]}), r"the array errors .* missing or not"),
+        (midway, lambda a, m: a.pop("carry.0"), r"the array carry.0 \(the loop state\) is missing"),
+    ]  # fmt: skip
+    for folder, edit, words in cases:
+        with pytest.raises(ValueError, match=rf"the checkpoint cannot be resumed: .*{words}") as e:
+            edited(folder, edit)
+        assert "\n" not in str(e.value)
+    assert len(traced) == 1  # refused before anything ran
+
+    # Case 8: a time limit that passes before any action began was "need at least one array to stack".
+    with pytest.raises(ValueError, match=r"time_limit \(--time-limit\) of 1e-09 s passed before the first"):
+        batch.run_batches(env_obj, cfg, keys, informed, 3, time_limit=1e-9, **run)

@@ -13,7 +13,10 @@ Checkpoints: `run_batches(..., save=f, checkpoint_every=n)` calls `f(arrays, met
 flattened generically, PRNG keys as their key data) and a JSON-able `meta` (where the run stands,
 the loop state's tree structure as a string, the timings). `run_batches(..., resume=(arrays, meta))`
 continues from such a checkpoint and returns what the uninterrupted run would have returned; a
-checkpoint whose structure differs from this code's loop state is refused (`ValueError`).
+checkpoint whose structure differs from this code's loop state is refused (`ValueError`), and so is
+one edited by hand before anything runs: an array missing, of another shape (``CHUNK_NAMES``: trials,
+actions, the loop config's K segments) or not numbers, progress counts that do not add up, NaN errors
+of a trial not flagged unstable (each a one-line ``ValueError`` naming the array).
 """
 
 from __future__ import annotations
@@ -32,9 +35,28 @@ from tqdm import tqdm
 
 from sims.physics import loop
 
-__all__ = ["PER_TRIAL", "chunk_size", "combine_chunks", "device_sharding", "pad_batch", "run_batches"]
+__all__ = [
+    "CHUNK_NAMES",
+    "PER_TRIAL",
+    "check_frames",
+    "check_records",
+    "chunk_size",
+    "combine_chunks",
+    "device_sharding",
+    "pad_batch",
+    "run_batches",
+]
 
 PER_TRIAL = ("unstable", "evaluated", "objects")  # (n, ...) per trial, not per action
+# What a finished chunk holds (run_batches), and each array's axes after (n,): "A" the actions
+# (errors: A + 1), "K" the segments.
+CHUNK_NAMES = {
+    "errors": ("A+1",), "unstable": (), "stopped": ("A",), "pushed": ("A",), "feasible": ("A",),
+    "moved": ("A", "K"), "moved_truth": ("A", "K"), "reliable": ("A", "K"), "displacement": ("A", "K"),
+    "displacement_truth": ("A", "K"), "evaluated": ("K",), "objects": ("K",),
+}  # fmt: skip
+_FRAME_AXES = {"centers": ("K", 3), "valid": ("K",), "g": ("K",), "evaluated": ("K",), "action": (6,),
+               "pushed": (), "moved": ("K",)}  # fmt: skip
 
 
 def device_sharding():
@@ -133,9 +155,11 @@ def run_batches(
     if resume is not None:
         if keep_carry:
             raise ValueError("keep_carry cannot be combined with resume")
+        segments = getattr(getattr(loop_cfg, "episode", None), "segments", None)
         start, actions, chunks, frames, restored = _restore(
-            resume=resume, size=size, total=total, sharding=sharding, init_b=init_b, keys=keys
-        )
+            resume=resume, size=size, total=total, sharding=sharding, init_b=init_b, keys=keys,
+            actions=actions, segments=segments,
+        )  # fmt: skip
         for name in ("init_s", "action_s"):
             timings[name][:0] = resume[1]["timings"][name]
     deadline = None if time_limit is None else time.perf_counter() + time_limit
@@ -181,6 +205,12 @@ def run_batches(
         while len(records) < actions:
             last = timings["action_s"][-1] if timings["action_s"] else 0.0
             if deadline is not None and time.perf_counter() + last > deadline:
+                if not records:  # nothing to keep: no trial ran an action
+                    raise ValueError(
+                        f"time_limit (--time-limit) of {time_limit:g} s passed before the first action "
+                        f"began (starting the scenes took {sum(timings['init_s']):.1f} s, compiling "
+                        "included): allow more time"
+                    )
                 actions = len(records)  # later chunks run only as many
                 print(f"physics study: time_limit reached after {actions} actions", file=sys.stderr)
                 break
@@ -265,14 +295,120 @@ def _structure(treedef) -> str:
     return re.sub(r" at 0x[0-9a-fA-F]+", "", str(treedef))
 
 
-def _restore(resume, size, total, sharding, init_b, keys):
-    """(first scene to run, actions, chunks, frames, (carry, errors, records) or None) of a checkpoint."""
-    arrays, meta = resume
-    if meta["chunk_scenes"] != size or meta["scenes"] != total:
+def _bad(why: str):
+    raise ValueError(f"the checkpoint cannot be resumed: {why}; --overwrite discards the interrupted run")
+
+
+def _count(meta: dict, key: str, low: int = 0, high: int | None = None) -> int:
+    v = meta.get(key)
+    if isinstance(v, bool) or not isinstance(v, int) or v < low or (high is not None and v > high):
+        _bad(f"progress {key} is {v!r}, not a count in {low}..{'' if high is None else high}")
+    return v
+
+
+def check_records(arrays: dict, prefix: str, names: dict, n: int, actions: int, segments: int | None) -> None:
+    """The arrays ``prefix + name`` of one chunk (``names``: name -> axes after the ``n`` trials, as
+    `CHUNK_NAMES`) are there, numeric, of those shapes (``actions`` A, ``segments`` K when known),
+    and the errors of every trial not flagged unstable are finite.
+
+    Raises:
+      ValueError: one line naming the array (a checkpoint edited by hand, or of another version).
+    """
+    sizes = {"A": actions, "A+1": actions + 1, "K": segments}
+    for name, axes in names.items():
+        key = prefix + name
+        if key not in arrays:
+            _bad(f"the array {key} is missing")
+        x = arrays[key]
+        if not (np.issubdtype(x.dtype, np.number) or x.dtype == np.bool_):
+            _bad(f"{key} has dtype {x.dtype}, not numbers")
+        want = [n] + [sizes[a] if isinstance(a, str) else a for a in axes]
+        if x.ndim != len(want) or any(w is not None and d != w for d, w in zip(x.shape, want, strict=True)):
+            shown = tuple("K" if w is None else w for w in want)
+            _bad(f"{key} has shape {x.shape}, not {shown}")
+        if "K" in axes and segments is None:
+            sizes["K"] = segments = x.shape[1 + axes.index("K")]  # the same K everywhere after
+    errors = np.asarray(arrays.get(prefix + "errors"), float) if "errors" in names else None
+    stable = ~np.asarray(arrays[prefix + "unstable"], bool) if "unstable" in names else np.ones(n, bool)
+    kept = errors[stable] if errors is not None else np.zeros(0)
+    if not np.all(np.isfinite(kept)):
+        _bad(f"{prefix}errors holds NaN or infinite errors of trials not flagged unstable (only an unstable "
+             "trial's error may be undefined)")  # fmt: skip
+
+
+def check_frames(arrays: dict, meta: dict, actions: int, segments: int | None) -> None:
+    """The frames of trial 0 in a checkpoint: at most ``actions`` + 1, each array of its shape."""
+    count = _count(meta, "frames", 0, actions + 1)
+    keys = meta.get("frame_keys")
+    if not isinstance(keys, list) or (count and sorted(keys) != sorted(_FRAME_AXES)):
+        _bad(f"progress frame_keys is {keys!r}, not {sorted(_FRAME_AXES)}")
+    for i in range(count):
+        for k in keys:
+            x = arrays.get(f"frame{i}.{k}")
+            if x is None:
+                if i == 0 and k in ("action", "pushed", "moved"):  # the first look has no push
+                    continue
+                _bad(f"the array frame{i}.{k} is missing")
+            want = tuple(segments if a == "K" else a for a in _FRAME_AXES[k])
+            if x.ndim != len(want) or any(a != "K" and d != w for d, w, a in
+                                          zip(x.shape, want, _FRAME_AXES[k], strict=True)):  # fmt: skip
+                _bad(f"frame{i}.{k} has shape {x.shape}, not {want}")
+            if segments is not None and "K" in _FRAME_AXES[k] and x.shape[0] != segments:
+                _bad(f"frame{i}.{k} has shape {x.shape}, not {want}")
+
+
+def _check_resume(arrays: dict, meta: dict, size: int, total: int, actions: int, segments) -> None:
+    """Everything `_restore` reads of a checkpoint, before it reads it (module docstring)."""
+    if not isinstance(arrays, dict) or not isinstance(meta, dict):
+        _bad("not the arrays and progress run_batches saves")
+    if meta.get("chunk_scenes") != size or meta.get("scenes") != total:
         raise ValueError(
-            f"the checkpoint has {meta['scenes']} scenes in chunks of {meta['chunk_scenes']}, "
+            f"the checkpoint has {meta.get('scenes')} scenes in chunks of {meta.get('chunk_scenes')}, "
             f"not {total} in chunks of {size}"
         )
+    done_actions = _count(meta, "actions", 1, actions)
+    lo = _count(meta, "next_scene", 0, total + size)
+    chunks = _count(meta, "chunks", 0, math.ceil(total / size))
+    if meta.get("chunks") and meta.get("chunk_names") != sorted(CHUNK_NAMES):
+        _bad(f"progress chunk_names is {meta.get('chunk_names')!r}, not {sorted(CHUNK_NAMES)}")
+    if lo != chunks * size:
+        _bad(f"progress says {chunks} chunks done but the next scene is {lo}")
+    most = done_actions  # chunk 0 (the frames' trial) may have run more before a time limit cut the rest
+    for i in range(chunks):
+        n = min(size, total - i * size)
+        a = arrays.get(f"chunk{i}.stopped")
+        a = a.shape[1] if isinstance(a, np.ndarray) and a.ndim == 2 else done_actions
+        if a < done_actions:
+            _bad(f"chunk{i} ran {a} actions, fewer than the {done_actions} of the progress")
+        check_records(arrays, f"chunk{i}.", CHUNK_NAMES, n, a, segments)
+        segments = segments or arrays[f"chunk{i}.evaluated"].shape[1]
+        most = max(most, a) if i == 0 else most
+    check_frames(arrays, meta, most, segments)
+    c = meta.get("carry")
+    if c is None:
+        return
+    if not isinstance(c, dict) or not isinstance(c.get("keys"), dict) or not isinstance(
+        c.get("record_fields"), list
+    ):
+        _bad("progress carry is not what run_batches saves")
+    done = _count(c, "done", 0, done_actions)
+    _count(c, "leaves", 0)
+    if "errors" not in arrays or arrays["errors"].shape != (size, done + 1):
+        _bad(f"the array errors (the chunk under way) is missing or not ({size}, {done + 1})")
+    for f in c["record_fields"]:
+        x = arrays.get(f"record.{f}")
+        if x is None or x.ndim < 2 or x.shape[:2] != (size, done):
+            _bad(f"the array record.{f} is missing or not ({size}, {done}, ...)")
+    for j in range(c["leaves"]):
+        if f"carry.{j}" not in arrays:
+            _bad(f"the array carry.{j} (the loop state) is missing")
+
+
+def _restore(resume, size, total, sharding, init_b, keys, actions=None, segments=None):
+    """(first scene to run, actions, chunks, frames, (carry, errors, records) or None) of a checkpoint,
+    every array of it checked first (`_check_resume`: a ``ValueError`` naming the first bad one)."""
+    arrays, meta = resume
+    _check_resume(arrays, meta, size, total, meta.get("actions") if actions is None else actions, segments)
     chunks = [{n: arrays[f"chunk{i}.{n}"] for n in meta["chunk_names"]} for i in range(meta["chunks"])]
     frames = []
     for i in range(meta["frames"]):
