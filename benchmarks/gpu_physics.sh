@@ -7,7 +7,8 @@
 #   bash benchmarks/gpu_physics.sh extra     # bench_physics.py (time per action and its split)
 #   bash benchmarks/gpu_physics.sh push      # push_success.py: every row, 50 scenes x 6 pushes
 #   bash benchmarks/gpu_physics.sh large     # the 1,000-trial study (2,000 scenes)
-#   bash benchmarks/gpu_physics.sh careful   # issue 39 (a): the default study plain and
+#   bash benchmarks/gpu_physics.sh careful   # issue 39 (a): the default study plain (PLAIN_MARGIN s
+#                                            # left for the rest, default 200) and
 #                                            # --movement truth --flip 0 (each with miil diagnose),
 #                                            # then push_success.py's main rows, one process a row
 #   bash benchmarks/gpu_physics.sh compare   # the same pushes on native MuJoCo and MJX (60 x 6)
@@ -85,7 +86,7 @@ for part in ${parts//,/ }; do
     push)
       push push "${ROWS:-all}" ;;
     careful)  # issue 39 (a): the default study plain and truth, then the push benchmark's main rows
-      study physics --time-limit "$(left 200)"
+      study physics --time-limit "$(left "${PLAIN_MARGIN:-200}")"
       study physics-truth --movement truth --flip 0 --time-limit "$(left 60)"
       for row in ${ROWS:-aimed-vertical baseline firm aimed-firm}; do push "push-$row" "$row"; done ;;
     compare)  # the same pushes on both engines (first states from the native engine)

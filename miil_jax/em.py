@@ -27,6 +27,7 @@ from miil_jax.model import Params
 
 __all__ = [
     "METHODS",
+    "DIRECTIONAL",
     "LABEL_RULES",
     "PI_UPDATES",
     "BetaPrior",
@@ -60,19 +61,24 @@ class BetaPrior(NamedTuple):
     pi_b: jax.Array
 
 
+# default_prior()'s pseudo-counts as NumPy constants (usable while tracing).
+DIRECTIONAL = BetaPrior(
+    theta_a=np.asarray([[2.0, 2.0], [4.0, 4.0]]),
+    theta_b=np.asarray([[4.0, 4.0], [2.0, 2.0]]),
+    pi_a=np.asarray(1.5),
+    pi_b=np.asarray(1.5),
+)
+
+
 def default_prior() -> BetaPrior:
     """Weak pseudo-counts: Beta(2, 4) on ``theta[0]`` (different objects rarely move
-    together), Beta(4, 2) on ``theta[1]`` and Beta(1.5, 1.5) on ``pi``.
+    together), Beta(4, 2) on ``theta[1]`` and Beta(1.5, 1.5) on ``pi`` (``DIRECTIONAL``; the
+    learning configuration's prior ``"directional"``).
 
     Worth about four observations per parameter: it keeps the first few M-steps away
     from 0 and 1 and is swamped after a handful of pushes.
     """
-    return BetaPrior(
-        theta_a=jnp.asarray([[2.0, 2.0], [4.0, 4.0]]),
-        theta_b=jnp.asarray([[4.0, 4.0], [2.0, 2.0]]),
-        pi_a=jnp.asarray(1.5),
-        pi_b=jnp.asarray(1.5),
-    )
+    return BetaPrior(*(jnp.asarray(x) for x in DIRECTIONAL))
 
 
 def log_likelihood(counts: jax.Array, params: Params) -> jax.Array:

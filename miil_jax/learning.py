@@ -62,10 +62,10 @@ class Learning(NamedTuple):
     prior_strength: float = 1.0
     init_theta: tuple[float, float, float, float] = (0.1, 0.3, 0.9, 0.6)
     init_pi: float = 0.2
-    warm_start: bool = True
-    iterations: int = 100
-    tol: float = 1e-6
-    method: str = "plain"
+    warm_start: bool = False
+    iterations: int = 1000
+    tol: float = 2e-5
+    method: str = "squarem"
     pi_update: str = "observed"
     labels: str = "relabel"
 
@@ -78,9 +78,7 @@ class Learning(NamedTuple):
             theta_a = theta_b = np.full((2, 2), 2.0)
             pi_a = pi_b = 2.0
         else:
-            base = em.default_prior()
-            theta_a, theta_b = np.asarray(base.theta_a), np.asarray(base.theta_b)
-            pi_a, pi_b = float(base.pi_a), float(base.pi_b)
+            theta_a, theta_b, pi_a, pi_b = em.DIRECTIONAL
         s = float(self.prior_strength)
         scaled = (1.0 + s * (np.asarray(x, np.float64) - 1.0) for x in (theta_a, theta_b, pi_a, pi_b))
         return em.BetaPrior(*(jnp.asarray(x, dtype) for x in scaled))
@@ -177,5 +175,6 @@ def _validated(learning) -> Learning:
 # push, pi over every edge: the paper read literally, and the learning of every study and live session
 # before 2026-12-24 (a live log without a learning record was made with it).
 ML_RESTART = Learning(
-    prior="ml", init_theta=(0.25, 0.25, 0.75, 0.75), init_pi=0.5, warm_start=False, pi_update="all"
-)
+    prior="ml", init_theta=(0.25, 0.25, 0.75, 0.75), init_pi=0.5, warm_start=False, iterations=100, tol=1e-6,
+    method="plain", pi_update="all",
+)  # fmt: skip

@@ -35,7 +35,7 @@ import numpy as np
 
 from miil_jax import episode
 from miil_jax.perception import SIDE_AIM, Aim
-from sims.physics import batch, camera, env, loop, native
+from sims.physics import batch, camera, env, loop, memory, native
 from studies import options, physics_ray
 from studies.results import curves, frames, outputs, physics_metrics, report
 
@@ -168,6 +168,9 @@ def run(args: argparse.Namespace) -> dict:
     or nothing (module docstring); returns the summary."""
     env_cfg, loop_cfg = configs(args)
     ttest = ttest_pair(args.ttest, args.actions)
+    memory.check_memory(
+        args.batch or 2 * args.trials, args.segments, args.width, args.height, len(loop_cfg.views)
+    )
     resume = getattr(args, "resume", False)
     with outputs.output_dir(args.out, args.overwrite, resumable=True, resume=resume) as work:
         return _run(args, env_cfg, loop_cfg, ttest, work)
@@ -281,7 +284,7 @@ def _run(args, env_cfg, loop_cfg, ttest, out) -> dict:
         "trials_used": int(keep.sum()),
     }
     if keep.sum() == 0:
-        raise RuntimeError("every trial produced an unstable physics state; see physics.json")
+        raise ValueError("every trial produced an unstable physics state: nothing to report")
     summary = report.write_study_outputs(
         out,
         errors,

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from miil_jax import model, planner
+from miil_jax.learning import ML_RESTART, Learning
 from studies import diagnose
 from studies.results import curves
 
@@ -82,15 +83,17 @@ def test_counts_and_rates_by_hand():
     assert hist["success_after_only_failures"] == 0.0 and hist["success_after_a_success"] == 1.0
 
 
-def test_replay_matches_the_planner_and_final_error_splits():
+@pytest.mark.parametrize("learning", [ML_RESTART, Learning()], ids=["ml-restart", "default"])
+def test_replay_matches_the_planner_and_final_error_splits(learning):
+    """The replay refits as the learning configuration says, as the planner did in the study."""
     data = _data()
-    q, theta = diagnose.replay(data["pushed"], data["moved"])
-    state = planner.init(K)
+    q, theta = diagnose.replay(data["pushed"], data["moved"], learning)
+    state = planner.init(K, learning.start())
     for a in range(A):
-        state = planner.update(state, data["pushed"][0, a], data["moved"][0, a])
+        state = planner.update(state, data["pushed"][0, a], data["moved"][0, a], learning=learning)
     np.testing.assert_allclose(q[0], planner.posterior(state), atol=1e-5)
     np.testing.assert_allclose(theta[0], state.params.theta, atol=1e-5)
-    report = diagnose.diagnose(data)
+    report = diagnose.diagnose(data, learning)
     final = report["informed"]["final_error"]
     g = model.same_object(data["objects"][0])
     want = float(model.average_edge_error(q[0], g, data["evaluated"][0]))
@@ -99,11 +102,26 @@ def test_replay_matches_the_planner_and_final_error_splits():
     assert final["same_object_edge_share"] == pytest.approx(1 / 3)  # (0, 1) of (0,1), (0,2), (1,2)
 
 
+def test_replay_learns_as_the_study_did_unless_told_otherwise(tmp_path):
+    """The replay takes the study's learning from its summary.json; an option changes one field."""
+    np.savez(tmp_path / "curves.npz", **_data())
+    recorded = Learning(prior="directional")
+    (tmp_path / "summary.json").write_text(json.dumps({"config": {"learning": recorded.as_dict()}}))
+    assert diagnose.main([str(tmp_path), "--out", str(tmp_path / "a.json")]) == 0
+    assert json.loads((tmp_path / "a.json").read_text())["replay_learning"] == recorded.as_dict()
+    assert diagnose.main([str(tmp_path), "--out", str(tmp_path / "b.json"), "--em-start", "restart"]) == 0
+    want = recorded._replace(warm_start=False).as_dict()
+    assert json.loads((tmp_path / "b.json").read_text())["replay_learning"] == want
+    (tmp_path / "summary.json").write_text(json.dumps({"config": {"learning": {"prior": "beta"}}}))
+    assert diagnose.main([str(tmp_path), "--out", str(tmp_path / "c.json")]) == 2
+
+
 def test_cli_writes_json_and_rejects_old_files(tmp_path, capsys):
     np.savez(tmp_path / "curves.npz", **_data())
     assert diagnose.main([str(tmp_path)]) == 0
     report = json.loads((tmp_path / "diagnosis.json").read_text())
-    assert set(report) == {"pairs", "informed", "random", "studies"}
+    assert set(report) == {"pairs", "informed", "random", "studies", "replay_learning"}
+    assert report["replay_learning"] == ML_RESTART.as_dict()  # no summary.json: a study from before
     (tmp_path / "b").mkdir()
     np.savez(tmp_path / "b" / "curves.npz", **_data())
     assert diagnose.main([str(tmp_path), str(tmp_path / "b"), "--out", str(tmp_path / "both.json")]) == 0
@@ -328,8 +346,8 @@ def test_a_computed_nan_is_null_with_its_reason(monkeypatch):
     """Should EM's estimate come out NaN, the report says null and why, never a bare NaN."""
     real = diagnose.replay
 
-    def nan_theta(pushed, moved):
-        q, theta = real(pushed, moved)
+    def nan_theta(pushed, moved, learning):
+        q, theta = real(pushed, moved, learning)
         return q, np.full(theta.shape, np.nan)
 
     monkeypatch.setattr(diagnose, "replay", nan_theta)

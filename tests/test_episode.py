@@ -129,7 +129,7 @@ def test_update_is_track_then_learn(run):
         seen.moved, movement_traced(ep0.segmentation, tracked, CFG.move_threshold).moved
     )
     np.testing.assert_array_equal(seen.moved, run["seen"].moved)
-    learnt = episode.learn(ep0, run["pushed"], seen.moved, seg)
+    learnt = episode.learn(CFG, ep0, run["pushed"], seen.moved, seg)
     np.testing.assert_array_equal(learnt.planner.counts, run["ep1"].planner.counts)
 
 

@@ -7,7 +7,6 @@ import pytest
 
 from miil_jax import em, infogain, model, planner
 from miil_jax.learning import ML_RESTART, Learning
-from sims import abstract
 
 
 def test_choose_breaks_ties_uniformly():

@@ -117,12 +117,13 @@ def test_sweep_tables_hold_every_cell(reference):
         r[0]
         for r in _query(db, "SELECT column_name FROM information_schema.columns WHERE table_name = 'cells'")
     ]
-    for axis in ("stuck", "flip", "prior", "prior_strength", "init_theta", "init_pi", "seed", "warmup", "em_iters"):
+    axes = ("stuck", "flip", "prior", "prior_strength", "init_theta", "init_pi", "seed", "warmup", "em_iters")
+    for axis in axes:
         assert axis in columns, columns
     grid = _query(db, "SELECT stuck, flip FROM cells WHERE cell_id < 4 ORDER BY cell_id")
     assert grid == [(0.0, 0.05), (0.0, 0.2), (0.3, 0.05), (0.3, 0.2)]  # last axis fastest
     assert _query(db, "SELECT prior, prior_strength, shape_key FROM cells WHERE cell_id = 4") == [
-        ("directional", 2.0, "T4-K8-A5-directional2-warm-plain-pi_observed-relabel-tol1e-06")
+        ("directional", 2.0, "T4-K8-A5-directional2-warm")
     ]
     assert _query(db, "SELECT init_theta, init_pi, stuck_by FROM cells WHERE cell_id = 5")[0][:2] == (
         [0.1, 0.2, 0.8, 0.9],
@@ -144,7 +145,8 @@ def test_sweep_tables_hold_every_cell(reference):
     ) == [(0,)]
     # two ML batches of three cells (the second padded with a copy) and one MAP batch
     batches = _query(db, "SELECT shape_key, cells, padded_cells FROM batches ORDER BY batch_id")
-    assert sorted(batches) == [("T4-K8-A5-map2", 1, 1), ("T4-K8-A5-ml", 2, 3), ("T4-K8-A5-ml", 3, 3)]
+    default = "T4-K8-A5-laplace1-restart"
+    assert sorted(batches) == [("T4-K8-A5-directional2-warm", 1, 1), (default, 2, 3), (default, 3, 3)]
     assert _query(db, "SELECT count(DISTINCT batch_id) FROM cells WHERE cell_id IN (3, 5)") == [(1,)]
     out = db.parent
     for name in ("heatmap.png", "curves.png", "cells.csv", "curves.csv", "tests.csv", "trials.csv"):
@@ -626,7 +628,7 @@ def test_replicated_cells_are_stored_with_their_seeds(replicated):
     cell's configuration and its command; the six cells ran as one batch of one shape."""
     db = replicated
     assert _query(db, "SELECT schema_version, cells, settings, seeds, axes FROM sweep") == [
-        (2, 6, 2, "[5,0,9]", '["flip","seed"]')
+        (3, 6, 2, "[5,0,9]", '["flip","seed"]')
     ]
     rows = _query(db, "SELECT cell_id, setting_id, replicate, seed, flip, config, argv FROM cells ORDER BY 1")
     expected = [
@@ -873,7 +875,12 @@ def test_a_db_of_schema_version_1_is_refused_on_resume_and_still_summarised(tiny
     assert sweep_summary.per_cell(db) == before
     assert [p.name for p in sweep_figures.make_figures(db, out)] == ["heatmap.png", "curves.png"]
     con = duckdb.connect(str(db))
-    con.execute("UPDATE sweep SET schema_version = 3")
+    con.execute("UPDATE sweep SET schema_version = 2")
     con.close()
     err = _refused(capsys, tiny, "--out", out, "--resume")
-    assert "schema version 3; this miil writes 2 (a newer miil's DB?)" in err, err
+    assert "(schema version 2, before the learning configuration" in err, err
+    con = duckdb.connect(str(db))
+    con.execute("UPDATE sweep SET schema_version = 4")
+    con.close()
+    err = _refused(capsys, tiny, "--out", out, "--resume")
+    assert "schema version 4; this miil writes 3 (a newer miil's DB?)" in err, err

@@ -106,7 +106,7 @@ def test_an_interrupted_physics_sweep_resumes_skipping_its_committed_cell(swept)
 def test_physics_cells_fill_the_sweep_tables_and_the_push_outcomes(swept):
     db = swept["db"]
     assert _query(db, "SELECT schema_version, study, cells, axes FROM sweep") == [
-        (2, "physics", 2, '["seed"]')
+        (3, "physics", 2, '["seed"]')
     ]
     rows = _query(db, "SELECT cell_id, setting_id, seed, shape_key, argv, config FROM cells ORDER BY 1")
     assert [r[:3] for r in rows] == [(0, 0, 0), (1, 1, 3)]

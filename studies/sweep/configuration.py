@@ -17,8 +17,10 @@ from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from miil_jax.learning import Learning
 from sims import abstract
-from studies import abstract_study, options
+from studies import abstract_study
+from studies.options import LEARNING_OPTIONS, learning_option
 from studies.results.sweep_db import SweepError
 from studies.seeds import SEED_MAX
 
@@ -70,7 +72,12 @@ class Cell:
             prior,
             "warm" if learning.warm_start else "restart",
         ]
-        parts += [learning.method, f"pi_{learning.pi_update}", learning.labels, f"tol{learning.tol:g}"]
+        # The rest of the compiled learning where it is not the default's.
+        default = Learning()
+        parts += [learning.method] * (learning.method != default.method)
+        parts += [f"pi_{learning.pi_update}"] * (learning.pi_update != default.pi_update)
+        parts += [f"labels_{learning.labels}"] * (learning.labels != default.labels)
+        parts += [f"tol{learning.tol:g}"] * (learning.tol != default.tol)
         return "-".join(parts + ["sw"] * weighted)
 
 
@@ -233,9 +240,7 @@ def load_config(path, study_parser, *, ray: str | None = None) -> SweepConfig:
         settable = physics_cells.settable(defaults)
         why_not = physics_cells.NOT_SETTABLE
     else:
-        settable = [
-            name for name in defaults if name in (*abstract.StudyConfig._fields, *options.LEARNING_OPTIONS)
-        ]
+        settable = [name for name in defaults if name in (*abstract.StudyConfig._fields, *LEARNING_OPTIONS)]
         why_not = {}
     base = _normalise(raw.get("base", {}), f"{where} [base]")
     axes = _normalise(raw.get("axes", {}), f"{where} [axes]")
@@ -382,8 +387,8 @@ def axis_value(cfg, name: str):
     """A cell's value of an axis column (for physics, the value that took effect)."""
     if not isinstance(cfg, abstract.StudyConfig):
         return cfg.axis(name)
-    if name in options.LEARNING_OPTIONS and name != "warmup":
-        return options.learning_option(cfg.learning, name)
+    if name in LEARNING_OPTIONS and name != "warmup":
+        return learning_option(cfg.learning, name)
     return getattr(cfg, name)
 
 

@@ -116,9 +116,11 @@ def run_sweep(
     if config.study == "physics":  # the value that took effect in the first cell gives the type
         first = config.cells[0].config
         columns = {name: sweep_db.column_type(configuration.axis_value(first, name)) for name in config.axes}
-    else:
-        defaults = abstract.StudyConfig._field_defaults
-        columns = {name: sweep_db.column_type(defaults[name]) for name in config.axes}
+    else:  # the default configuration's value gives the type (a learning option's too)
+        default = abstract.StudyConfig()
+        columns = {
+            name: sweep_db.column_type(configuration.axis_value(default, name)) for name in config.axes
+        }
     cells = {c.cell_id: c for c in config.cells}
     db = sweep_db.SweepDB.open(
         db_path,
@@ -177,7 +179,7 @@ def run_sweep(
                             cell_id,
                             setting_id=cell.setting_id,
                             replicate=cell.replicate,
-                            axes={name: getattr(cell.config, name) for name in config.axes},
+                            axes={name: configuration.axis_value(cell.config, name) for name in config.axes},
                             config=configuration.config_json(cell.config),
                             argv=shlex.join(["miil", "study", *cell.argv]),
                             shape_key=cell.shape_key,
