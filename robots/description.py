@@ -33,7 +33,9 @@ is held to the same rules): every number of the file (and of the files it includ
 joint's ``range`` two numbers, lower below upper, both within ``MAX_TURNS`` turns of zero
 (``MAX_ANGLE`` rad); each speed limit in (0, ``MAX_JOINT_SPEED``] rad/s; every actuator's
 ``forcerange`` and joint's ``actuatorfrcrange`` within ``MAX_JOINT_EFFORT`` N m; the rest posture
-inside the ranges; a file given by path must also compile in MuJoCo. A file that breaks a rule is a
+inside the ranges; a file given by path must also compile in MuJoCo, with every limit in force
+(no ``limited="false"`` on an arm joint, no ``<flag limit="disable"/>``, every arm joint's torque bounded
+by a ``forcerange`` or ``actuatorfrcrange``). A file that breaks a rule is a
 ``ValueError`` naming the file, the joint (or element) and the attribute. The safety envelope
 (`hw.safety.Limits`) holds its joint limits to the same bounds (`check_joint_bounds`), so no file and
 no ``[safety]`` table can switch a joint check off.
@@ -258,16 +260,43 @@ def _check_numbers(path: str, root, seen: set) -> None:
                     _fail(included, f"not valid XML: {e}")
 
 
-def _compiles(path: str) -> None:
-    """MuJoCo compiles the file (when MuJoCo is installed); its refusal as one line."""
+def _compiles(path: str, joint_names: tuple[str, ...]) -> None:
+    """MuJoCo compiles the file (when MuJoCo is installed), its refusal as one line, and applies the
+    limits the file states (`_check_limits_on`)."""
     try:
         import mujoco
     except ImportError:
         return
     try:
-        mujoco.MjModel.from_xml_path(path)
+        model = mujoco.MjModel.from_xml_path(path)
     except ValueError as e:
         _fail(path, f"MuJoCo refuses it: {' '.join(str(e).split())}")
+    _check_limits_on(path, model, joint_names)
+
+
+def _check_limits_on(path: str, model, joint_names: tuple[str, ...]) -> None:
+    """The compiled model applies every limit of the arm: each arm joint's range is a hard limit
+    (not switched off by ``limited="false"``, on the joint or its default class, nor by ``<option><flag
+    limit="disable"/>``) and each arm joint's torque is bounded (the ``forcerange`` of every actuator
+    driving it in force, not ``forcelimited="false"``, or the joint's ``actuatorfrcrange``)."""
+    import mujoco
+
+    if model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_LIMIT:
+        _fail(path, '<option><flag limit="disable"/> switches every joint limit off')
+    for name in joint_names:
+        j = model.joint(name).id
+        if not model.jnt_limited[j]:
+            _fail(path, f"joint {name!r}: limited='false' switches its range off in MuJoCo (an arm joint's "
+                        "range must be a hard limit)")  # fmt: skip
+        if model.jnt_actfrclimited[j]:
+            continue
+        for a in range(model.nu):
+            on_joint = model.actuator_trntype[a] == mujoco.mjtTrn.mjTRN_JOINT
+            if on_joint and model.actuator_trnid[a, 0] == j and not model.actuator_forcelimited[a]:
+                actuator = f"<actuator name={model.actuator(a).name!r}> on joint {name!r}"
+                why = "forcelimited='false', or no forcerange"
+                _fail(path, f"{actuator} has no torque limit ({why}): give it a forcerange (or the joint an "
+                            "actuatorfrcrange)")  # fmt: skip
 
 
 def _read(path: str) -> Arm:
@@ -384,7 +413,7 @@ def load(name_or_path: str | Arm | os.PathLike) -> Arm:
     if path not in _CACHE:
         arm = _read(path)
         if path != KNOWN.get(key):  # the known assets are compiled by the tests; a user's file now
-            _compiles(path)
+            _compiles(path, arm.joint_names)
         if path == KNOWN.get(key):
             arm = Arm(key, *(getattr(arm, f) for f in ("asset", "joint_names", "lower", "upper",
                                                         "speed_limits", "rest_posture")))  # fmt: skip

@@ -164,3 +164,36 @@ def test_miil_live_refuses_a_folder_as_the_arm(tmp_path):
     assert run.returncode == 2 and "Traceback" not in run.stderr, run.stderr
     assert "is a folder, not an MJCF file" in run.stderr.strip().splitlines()[-1]
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(
+    "old, new, words",
+    [
+        (JOINT2, JOINT2.replace("/>", ' limited="false"/>'), ["joint 'joint2'", "limited='false'", "hard"]),
+        ('<joint damping="8"', '<joint limited="false" damping="8"', ["joint 'joint1'", "limited='false'"]),
+        (
+            'integrator="implicitfast"/>',
+            'integrator="implicitfast"><flag limit="disable"/></option>',
+            ['<flag limit="disable"/>', "every joint limit off"],
+        ),
+        (
+            'forcerange="-300 300"',
+            'forcerange="-300 300" forcelimited="false"',
+            ["<actuator name='act1'>", "joint 'joint1'", "no torque limit"],
+        ),
+        (' forcerange="-300 300"', "", ["<actuator name='act1'>", "no torque limit"]),
+    ],
+)
+def test_an_arm_file_cannot_switch_a_limit_off_in_mujoco(tmp_path, old, new, words):
+    """The audit of issue 34: a range or forcerange MuJoCo does not apply (``limited="false"`` on a
+    joint or its default class, ``<flag limit="disable"/>``, ``forcelimited="false"``, no forcerange)
+    is a limit switched off, refused in one line like the numbers above."""
+    pytest.importorskip("mujoco")
+    path = _arm_file(tmp_path, old, new)
+    with pytest.raises(ValueError) as e:
+        description.load(path)
+    message = str(e.value)
+    assert message.startswith(f"arm description {path}"), message
+    assert "\n" not in message, message
+    for w in words:
+        assert w in message, (w, message)
