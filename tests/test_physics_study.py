@@ -356,6 +356,9 @@ def test_run_batches_resumes_from_every_checkpoint(arm_model, tmp_path, monkeypa
         resume = (arrays, manifest["progress"])
         return batch.run_batches(env_obj, cfg, keys, informed, 3, resume=resume, **run)
 
+    def shift(key, by):
+        return lambda a, m: a.update({key: a[key] + by})
+
     finished, midway = saved[5], saved[4]  # after chunk 1 (2 chunks done); during chunk 1 (1 done)
     cases = [
         (finished, lambda a, m: a.pop("chunk0.errors"), r"the array chunk0.errors is missing"),
@@ -365,6 +368,12 @@ def test_run_batches_resumes_from_every_checkpoint(arm_model, tmp_path, monkeypa
         (finished, lambda a, m: a.update({"chunk0.errors": np.full_like(a["chunk0.errors"], np.nan)}),
          r"chunk0.errors holds NaN or infinite errors"),
         (finished, lambda a, m: a.update({"chunk0.pushed": a["chunk0.pushed"].astype(str)}), r"not numbers"),
+        # the audit of issue 34: a float or out-of-range pushed segment was NumPy's IndexError traceback
+        # (or, negative, silently another segment's record)
+        (finished, shift("chunk0.pushed", 0.5), r"chunk0.pushed has dtype float64, not integers"),
+        (finished, shift("chunk1.pushed", 99), r"chunk1.pushed holds"),
+        (finished, shift("chunk0.pushed", -9), r"not segment indices in 0..5-1"),
+        (midway, shift("record.pushed", -99), r"record.pushed holds -99"),
         (finished, lambda a, m: m.update(chunks=1), r"2 chunks done|1 chunks done but the next scene is 4"),
         (finished, lambda a, m: m.update(actions="3"), r"progress actions is '3'"),
         (finished, lambda a, m: a.pop("frame2.centers"), r"the array frame2.centers is missing"),

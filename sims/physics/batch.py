@@ -328,12 +328,23 @@ def check_records(arrays: dict, prefix: str, names: dict, n: int, actions: int, 
             _bad(f"{key} has shape {x.shape}, not {shown}")
         if "K" in axes and segments is None:
             sizes["K"] = segments = x.shape[1 + axes.index("K")]  # the same K everywhere after
+    if "pushed" in names:
+        _check_pushed(prefix + "pushed", arrays[prefix + "pushed"], segments)
     errors = np.asarray(arrays.get(prefix + "errors"), float) if "errors" in names else None
     stable = ~np.asarray(arrays[prefix + "unstable"], bool) if "unstable" in names else np.ones(n, bool)
     kept = errors[stable] if errors is not None else np.zeros(0)
     if not np.all(np.isfinite(kept)):
         _bad(f"{prefix}errors holds NaN or infinite errors of trials not flagged unstable (only an unstable "
              "trial's error may be undefined)")  # fmt: skip
+
+
+def _check_pushed(key: str, x: np.ndarray, segments: int | None) -> None:
+    """The pushed segments index the records (``moved[..., pushed]``): whole numbers in 0..K-1."""
+    if not np.issubdtype(x.dtype, np.integer):
+        _bad(f"{key} has dtype {x.dtype}, not integers (segment indices)")
+    if x.size and (x.min() < 0 or (segments is not None and x.max() >= segments)):
+        k = "K" if segments is None else segments
+        _bad(f"{key} holds {x.min()}..{x.max()}, not segment indices in 0..{k}-1")
 
 
 def check_frames(arrays: dict, meta: dict, actions: int, segments: int | None) -> None:
@@ -399,6 +410,8 @@ def _check_resume(arrays: dict, meta: dict, size: int, total: int, actions: int,
         x = arrays.get(f"record.{f}")
         if x is None or x.ndim < 2 or x.shape[:2] != (size, done):
             _bad(f"the array record.{f} is missing or not ({size}, {done}, ...)")
+        if f == "pushed":
+            _check_pushed("record.pushed", x, segments)
     for j in range(c["leaves"]):
         if f"carry.{j}" not in arrays:
             _bad(f"the array carry.{j} (the loop state) is missing")
