@@ -26,6 +26,7 @@ import argparse
 import dataclasses
 import functools
 import json
+import math
 import sys
 import time
 
@@ -116,8 +117,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def configs(args):
     """``(EnvConfig, LoopConfig)`` of the physics study's parsed options; ``ValueError`` names a bad
     option."""
-    if args.settle_time < 0 or args.retract_time < 0 or args.time_limit < 0:
-        raise ValueError("--settle-time, --retract-time and --time-limit must be >= 0")
+    times = {"--settle-time": args.settle_time, "--retract-time": args.retract_time}
+    times["--time-limit"] = args.time_limit
+    for flag, value in times.items():  # NaN too: a --time-limit of NaN was no limit at all
+        if not (math.isfinite(value) and value >= 0):
+            raise ValueError(f"{flag} must be a finite number of seconds >= 0; got {value}")
     legacy = getattr(args, "push", "careful") == "legacy"
     env_cfg = env.default_config(
         objects=args.objects, settle_time=args.settle_time, retract_time=args.retract_time,

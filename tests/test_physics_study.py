@@ -104,6 +104,25 @@ def _two_device_env():
     return environ
 
 
+@pytest.mark.parametrize(
+    "option, value",
+    [("--time-limit", "nan"), ("--time-limit", "inf"), ("--settle-time", "nan"), ("--retract-time", "inf")],
+)
+def test_a_time_option_that_is_no_number_of_seconds_is_refused_in_one_line(tmp_path, capsys, option, value):
+    """The audit of issue 34: ``--time-limit nan`` was no time limit at all (the study ran whole), and a
+    NaN or infinite settle or retract time "Out of range float values are not JSON compliant"."""
+    from studies import cli
+
+    out = tmp_path / "o"
+    argv = [*"study --sim physics --trials 1 --actions 1".split(), option, value, "--out", str(out)]
+    with pytest.raises(SystemExit) as e:  # argparse's error: exit 2 with the message
+        cli.main(argv)
+    assert e.value.code == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert last == f"miil study: error: {option} must be a finite number of seconds >= 0; got {float(value)}"
+    assert not out.exists()
+
+
 def test_trial_batch_is_padded_and_sharded_over_two_devices():
     import subprocess
     import sys
