@@ -73,7 +73,7 @@ DIRECTIONAL = BetaPrior(
 def default_prior() -> BetaPrior:
     """Weak pseudo-counts: Beta(2, 4) on ``theta[0]`` (different objects rarely move
     together), Beta(4, 2) on ``theta[1]`` and Beta(1.5, 1.5) on ``pi`` (``DIRECTIONAL``; the
-    learning configuration's prior ``"directional"``).
+    learning configuration's prior ``"directional"``, its default).
 
     Worth about four observations per parameter: it keeps the first few M-steps away
     from 0 and 1 and is swamped after a handful of pushes.

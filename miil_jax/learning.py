@@ -4,7 +4,8 @@ After every push the planner re-estimates ``Params`` by EM (Algorithm 1, line 3)
 section III-D of the paper leaves open are gathered here as one small, hashable value:
 
     learning = Learning()                               # the documented default
-    learning = Learning(prior="ml", warm_start=False)   # the paper read literally
+    learning = ML_RESTART                               # the paper read literally
+    learning = Learning(warm_start=True)                # the default, each refit warm
     state = planner.init(K, learning.start())           # EM's first start
     state = planner.update(state, v, moved, learning=learning)
 
@@ -29,9 +30,11 @@ __all__ = ["ML_RESTART", "PRIORS", "Learning"]
 # The priors on every binomial parameter (theta[h, c] and pi) as Beta pseudo-counts (a, b):
 #   ml           maximum likelihood, no pseudo-counts (the paper, section III-D)
 #   laplace      Beta(2, 2) on every theta and on pi: the MAP estimate is (k + 1) / (n + 2), Laplace's
-#                rule of succession, which no handful of counts drives to 0 or 1
-#   directional  em.default_prior(): Beta(2, 4) on theta[0], Beta(4, 2) on theta[1], Beta(1.5, 1.5)
-#                on pi (it says which way the labels point)
+#                rule of succession, which no handful of counts drives to 0 or 1; symmetric in the
+#                labels, so its mode is EM's label-symmetric fixed point
+#   directional  em.DIRECTIONAL (the default): Beta(2, 4) on theta[0], Beta(4, 2) on theta[1],
+#                Beta(1.5, 1.5) on pi: the label convention of docs/model.md, section 1 (segments of
+#                one object move together) on every theta, besides no handful of counts at 0 or 1
 PRIORS = ("ml", "laplace", "directional")
 
 
@@ -58,7 +61,7 @@ class Learning(NamedTuple):
       labels: ``em.LABEL_RULES``: ``"relabel"`` keeps ``theta[1, 0] >= theta[0, 0]``.
     """
 
-    prior: str = "laplace"
+    prior: str = "directional"
     prior_strength: float = 1.0
     init_theta: tuple[float, float, float, float] = (0.1, 0.3, 0.9, 0.6)
     init_pi: float = 0.2

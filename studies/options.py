@@ -139,7 +139,8 @@ def add_learning(parser: argparse.ArgumentParser, inherit: str | None = None) ->
         "--prior", choices=PRIORS, default=default("prior"),
         help="Beta pseudo-counts on every theta and on pi: ml (none, maximum likelihood: the paper), "
         "laplace (Beta(2, 2): (k + 1) / (n + 2), Laplace's rule), directional (Beta(2, 4) on "
-        f"different-object theta, Beta(4, 2) on same-object theta, Beta(1.5, 1.5) on pi) {said('prior')}",
+        "different-object theta, Beta(4, 2) on same-object theta, Beta(1.5, 1.5) on pi: the labels' "
+        f"meaning as a prior) {said('prior')}",
     )  # fmt: skip
     group.add_argument(
         "--prior-strength", type=float, default=default("prior_strength"),

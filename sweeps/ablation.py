@@ -14,7 +14,10 @@ mean ± sd between seeds, with "k/n" the seeds on which a claim holds:
 - r_match_13: random actions whose mean error reaches that of 13 informed ones (the paper: 16);
 - e6, e15, e30: each policy's mean error after 6, 15 and 30 actions;
 - capped: the share of refits that stopped at the iteration cap (else they met their tolerance);
-- jumps: trials per seed whose error rose by more than 0.15 after a single push.
+- jumps: trials per seed whose error rose by more than 0.15 after a single push;
+- t_sd_trials: the spread of the t-test that 100 trials alone give, the standard deviation of t over
+  bootstrap resamples of a seed's trials (averaged over seeds), beside the spread between seeds: if
+  the two agree, the seeds differ by no more than the luck of drawing 100 trials.
 
 Writes ``ablation.md`` (the table), ``ablation.json`` (every number, per seed too) and
 ``ablation.png`` (each setting's two mean curves, every seed's trials pooled, and the spread of the
@@ -26,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from pathlib import Path
 
@@ -34,6 +38,26 @@ import numpy as np
 from scipy import stats
 
 JUMP = 0.15  # studies.results.report.JUMP
+BOOTSTRAP = 400  # resamples per seed for t_sd_trials (fixed generator: the table is reproducible)
+
+
+def _paired_t(d: np.ndarray) -> np.ndarray:
+    """The paired t statistic of the differences along the last axis."""
+    n = d.shape[-1]
+    return d.mean(-1) / (d.std(-1, ddof=1) / np.sqrt(n))
+
+
+def _finite(x) -> float | None:
+    return float(x) if np.isfinite(x) else None
+
+
+def bootstrap_t_sd(d: np.ndarray, resamples: int = BOOTSTRAP) -> float:
+    """The standard deviation of the paired t over resamples of the trials (with replacement)."""
+    rng = np.random.default_rng(0)
+    idx = rng.integers(0, d.size, size=(resamples, d.size))
+    t = _paired_t(d[idx])
+    t = t[np.isfinite(t)]  # a resample of equal differences has no t
+    return float(np.std(t, ddof=1)) if t.size > 1 else float("nan")
 
 
 def _label(options: dict) -> str:
@@ -79,11 +103,17 @@ def load(db: Path) -> dict:
 def cell_metrics(cell: dict) -> dict:
     i, r = cell["informed"], cell["random"]
     mi, mr = i.mean(0), r.mean(0)
-    t, p = stats.ttest_rel(i[:, 6], r[:, 8])
-    hits = np.nonzero(mr <= mi[13])[0]
+    actions = len(mi) - 1
+    if actions < 8:
+        raise SystemExit(f"the ablation needs 8 actions a trial or more (the 6-vs-8 test), not {actions}")
+    with np.errstate(all="ignore"):  # equal differences: no variance, t undefined (None below)
+        t, p = stats.ttest_rel(i[:, 6], r[:, 8])
+        t_sd = bootstrap_t_sd(i[:, 6] - r[:, 8])
+    hits = np.nonzero(mr <= mi[13])[0] if actions >= 13 else np.array([])
     out = {
-        "t_8v6": float(t),
-        "p_8v6": float(p),
+        "t_8v6": _finite(t),
+        "p_8v6": _finite(p),
+        "t_sd_trials": _finite(t_sd),
         "early": float((mi[1:4] - mr[1:4]).mean()),
         "lower_from_6": bool(np.all(mi[6:] < mr[6:])),
         "r_match_13": int(hits[0]) if hits.size else None,
@@ -109,7 +139,7 @@ def pooled(setting: dict) -> dict:
     per_seed = {seed: cell_metrics(cell) for seed, cell in sorted(setting["seeds"].items())}
     ms = list(per_seed.values())
     out = {"label": setting["label"], "seeds": len(ms)}
-    out["holds_8v6"] = sum(m["t_8v6"] < 0 and m["p_8v6"] < 0.05 for m in ms)
+    out["holds_8v6"] = sum(m["t_8v6"] is not None and m["t_8v6"] < 0 and m["p_8v6"] < 0.05 for m in ms)
     out["early_holds"] = sum(m["early"] > 0 for m in ms)
     out["lower_from_6"] = sum(m["lower_from_6"] for m in ms)
     for key in ms[0]:
@@ -129,14 +159,16 @@ def _f(ms, digits=3):
 
 def table(rows: list[dict]) -> str:
     head = (
-        "| setting | t(6 vs 8) | holds | early (random ahead) | lower from 6th | r to match 13 | "
+        "| setting | t(6 vs 8) | t's sd from 100 trials | holds | early (random ahead) | lower from 6th | "
+        "r to match 13 | "
         "e6 i / r | e15 i / r | e30 i / r | capped i / r | jumps i / r |"
     )
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         n = r["seeds"]
         lines.append(
-            f"| {r['label']} | {_f(r['t_8v6'], 2)} | {r['holds_8v6']}/{n} | {_f(r['early'], 4)} "
+            f"| {r['label']} | {_f(r['t_8v6'], 2)} | {_f(r['t_sd_trials'], 2)} | {r['holds_8v6']}/{n} | "
+            f"{_f(r['early'], 4)} "
             f"({r['early_holds']}/{n}) | {r['lower_from_6']}/{n} | {_f(r['r_match_13'], 1)} | "
             f"{_f(r['e6_informed'])} / {_f(r['e6_random'])} | "
             f"{_f(r['e15_informed'])} / {_f(r['e15_random'])} | "
@@ -183,6 +215,12 @@ def figure(settings: dict, rows: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+def _replace(path: Path, write) -> None:
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    write(tmp)
+    os.replace(tmp, path)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("db", type=Path)
@@ -192,9 +230,12 @@ def main(argv=None) -> int:
     rows = [pooled(s) for s in settings.values()]
     args.out.mkdir(parents=True, exist_ok=True)
     text = table(rows)
-    (args.out / "ablation.md").write_text(text + "\n")
-    (args.out / "ablation.json").write_text(json.dumps(rows, indent=1) + "\n")
-    figure(settings, rows, args.out / "ablation.png")
+    # each file whole or not at all: written beside its name, then renamed over it
+    _replace(args.out / "ablation.md", lambda p: p.write_text(text + "\n"))
+    _replace(
+        args.out / "ablation.json", lambda p: p.write_text(json.dumps(rows, indent=1, allow_nan=False) + "\n")
+    )
+    _replace(args.out / "ablation.png", lambda p: figure(settings, rows, p))
     print(text)
     return 0
 

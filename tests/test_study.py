@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from miil_jax.learning import ML_RESTART
+from miil_jax.learning import ML_RESTART, Learning
 from sims import abstract
 from studies import abstract_study, cli
 from studies.results import report
@@ -103,6 +103,10 @@ def test_study_cli_writes_every_output(tmp_path, capsys):
     rows = (out / "curves.csv").read_text().strip().splitlines()
     assert rows[0].startswith("actions,informed_mean") and len(rows) == 11
     assert "paired t-test" in capsys.readouterr().out
+    # the default learning (docs/model.md, section 4) is recorded whole, and its refits converge
+    assert summary["config"]["learning"] == Learning().as_dict()
+    for policy in ("informed", "random"):
+        assert summary["learning"][policy]["share_at_cap"] == 0, summary["learning"]
 
 
 def test_study_rejects_bad_options(tmp_path):

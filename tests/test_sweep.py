@@ -24,7 +24,7 @@ from studies.results import sweep_figures, sweep_summary
 # Six tiny cells. The grid's four cells and the last explicit cell (default learning) run in two
 # batches of three (batch_trials = 12, four trials a cell), so the explicit cell (other seed, stuck
 # objects, warm-up, EM iterations and first start) shares a batch with a cell of another flip and
-# stuck fraction; the cell of another prior (directional, strength 2) compiles on its own.
+# stuck fraction; the cell of another prior (Laplace, strength 2) compiles on its own.
 CONFIG = """
 study = "abstract"
 
@@ -39,7 +39,7 @@ stuck = [0.0, 0.3]
 flip = [0.05, 0.2]
 
 [[cells]]
-prior = "directional"
+prior = "laplace"
 prior-strength = 2.0
 
 [[cells]]
@@ -123,7 +123,7 @@ def test_sweep_tables_hold_every_cell(reference):
     grid = _query(db, "SELECT stuck, flip FROM cells WHERE cell_id < 4 ORDER BY cell_id")
     assert grid == [(0.0, 0.05), (0.0, 0.2), (0.3, 0.05), (0.3, 0.2)]  # last axis fastest
     assert _query(db, "SELECT prior, prior_strength, shape_key FROM cells WHERE cell_id = 4") == [
-        ("directional", 2.0, "T4-K8-A5-directional2-warm")
+        ("laplace", 2.0, "T4-K8-A5-laplace2-restart")
     ]
     assert _query(db, "SELECT init_theta, init_pi, stuck_by FROM cells WHERE cell_id = 5")[0][:2] == (
         [0.1, 0.2, 0.8, 0.9],
@@ -143,10 +143,10 @@ def test_sweep_tables_hold_every_cell(reference):
         """SELECT count(*) FROM curves i JOIN curves r USING (cell_id, action)
         WHERE i.policy = 'informed' AND r.policy = 'random' AND action = 0 AND i.mean <> r.mean""",
     ) == [(0,)]
-    # two ML batches of three cells (the second padded with a copy) and one MAP batch
+    # two batches of three default-learning cells (the second padded with a copy) and one Laplace batch
     batches = _query(db, "SELECT shape_key, cells, padded_cells FROM batches ORDER BY batch_id")
-    default = "T4-K8-A5-laplace1-restart"
-    assert sorted(batches) == [("T4-K8-A5-directional2-warm", 1, 1), (default, 2, 3), (default, 3, 3)]
+    default = "T4-K8-A5-directional1-restart"
+    assert sorted(batches) == [(default, 2, 3), (default, 3, 3), ("T4-K8-A5-laplace2-restart", 1, 1)]
     assert _query(db, "SELECT count(DISTINCT batch_id) FROM cells WHERE cell_id IN (3, 5)") == [(1,)]
     out = db.parent
     for name in ("heatmap.png", "curves.png", "cells.csv", "curves.csv", "tests.csv", "trials.csv"):
@@ -638,7 +638,9 @@ def test_replicated_cells_are_stored_with_their_seeds(replicated):
     for *_, seed, _, config, argv in rows:
         assert json.loads(config)["seed"] == seed
         assert shlex.split(argv)[-1] == f"--seed={seed}"
-    assert _query(db, "SELECT shape_key, cells, padded_cells FROM batches") == [("T3-K6-A8-ml", 6, 6)]
+    assert _query(db, "SELECT shape_key, cells, padded_cells FROM batches") == [
+        ("T3-K6-A8-directional1-restart", 6, 6)
+    ]
     assert _query(db, "SELECT count(DISTINCT cell_id) FROM trials") == [(6,)]
     # the seeds differ: no two replicates of a setting have the same trials
     errors = _query(
@@ -647,6 +649,34 @@ def test_replicated_cells_are_stored_with_their_seeds(replicated):
     assert len({tuple(e) for _, e in errors}) == 6
     for name in ("heatmap.png", "curves.png"):
         assert (db.parent / name).stat().st_size > 0, name
+
+
+def test_the_ablation_table_reads_a_replicated_sweep(replicated, tmp_path):
+    """sweeps/ablation.py (the learning ablation's table, docs/model.md) on a real sweep DB, as a
+    subprocess: one row per setting over its three seeds, each seed's t the paired test of 6
+    informed against 8 random actions of the DB's own trials."""
+    from scipy import stats
+
+    out = tmp_path / "ablation"
+    run = subprocess.run(
+        [sys.executable, str(ROOT / "sweeps" / "ablation.py"), str(replicated), "--out", str(out)],
+        capture_output=True, text=True, timeout=300, cwd=ROOT,
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr
+    rows = json.loads((out / "ablation.json").read_text())
+    assert [(r["seeds"], sorted(r["per_seed"])) for r in rows] == [(3, ["0", "5", "9"])] * 2
+    for setting_id, row in enumerate(rows):
+        for seed, metrics in row["per_seed"].items():
+            cell = setting_id * 3 + SEEDS.index(int(seed))
+            pick = "SELECT error FROM trials WHERE cell_id = ? AND policy = ? AND action = ? ORDER BY trial"
+            informed = [e for (e,) in _query(replicated, pick, [cell, "informed", 6])]
+            random = [e for (e,) in _query(replicated, pick, [cell, "random", 8])]
+            assert len(informed) == len(random) == 3
+            t = stats.ttest_rel(informed, random).statistic
+            assert metrics["t_8v6"] == (pytest.approx(t) if np.isfinite(t) else None)
+        assert 0 <= row["holds_8v6"] <= 3
+    assert len((out / "ablation.md").read_text().splitlines()) == 4  # head, rule, two settings
+    assert (out / "ablation.png").stat().st_size > 0
 
 
 def test_a_replicated_cell_equals_miil_study_with_its_seed(replicated, tmp_path):
