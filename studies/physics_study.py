@@ -90,8 +90,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     parser.add_argument(
         "--time-limit", type=float, default=0.0,
-        help="soft limit in seconds (0: none): no action starts that would run past it; the results "
-        "then cover the actions done by every trial",
+        help="soft limit in seconds (0: none): no action starts that would run past it, judged by the "
+        "last action after the first (which compiles); the results then cover the actions done by "
+        "every trial",
     )  # fmt: skip
     parser.add_argument(
         "--checkpoint-every", type=int, default=5,

@@ -203,7 +203,9 @@ def run_batches(
         if lo == 0:
             first = carry
         while len(records) < actions:
-            last = timings["action_s"][-1] if timings["action_s"] else 0.0
+            # the next action takes about as long as the last one that did not compile (the run's
+            # first action compiles the step: on the H200 98 s against 1.4 s for the others)
+            last = timings["action_s"][-1] if len(timings["action_s"]) > 1 else 0.0
             if deadline is not None and time.perf_counter() + last > deadline:
                 if not records:  # nothing to keep: no trial ran an action
                     raise ValueError(
