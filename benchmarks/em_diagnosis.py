@@ -18,7 +18,12 @@ from ``--restarts`` random starts. Per policy it reports:
   and what moved at that push (pi, theta's rows);
 - the error split by edges with data (``N + M > 0``) and without (whose posterior is ``pi``):
   ``error_observed_by_action``, ``error_unobserved_by_action`` and ``unobserved_share_by_action``,
-  and the estimate's ``pi`` by action.
+  and the estimate's ``pi`` by action (``params_median_by_action``: every parameter's median);
+- ``error_oracle_by_action``: the error of the posterior on the same counts under the oracle's
+  parameters, the M-step with the true labels for ``q`` (the complete-data estimate: what the
+  estimator would reach if it knew which pairs are one object), and those parameters' medians: a
+  curve that stalls under the oracle too is the data's (and the edge-independent posterior's), one
+  that stalls only under the estimate is the estimator's.
 
     python benchmarks/em_diagnosis.py --seeds 0 1 --trials 20 --out results/em-diagnosis.json
     python benchmarks/em_diagnosis.py --prior ml --em-start restart --pi-update all \\
@@ -135,10 +140,22 @@ def diagnose(cfg: abstract.StudyConfig, restarts: int, long_steps: int) -> dict:
         )
 
     split = jax.jit(jax.vmap(split))
+
+    def oracle(c, p, gg):
+        """The complete-data parameters (the M-step with q = the true labels) and their error."""
+        best = em.m_step(c, gg.astype(c.dtype), p, None, "all", "none")
+        return best, model.average_edge_error(model.edge_posterior_traced(c, best), gg)
+
+    oracle = jax.jit(jax.vmap(oracle))
+
+    def medians(p):
+        flat = np.concatenate([np.asarray(p.theta).reshape(-1, 4), np.asarray(p.pi).reshape(-1, 1)], 1)
+        return np.median(flat, 0).round(4).tolist()
     out = {}
     for policy, per_action in rows.items():
         capped, distance, rate, trapped, err_fixed, err_best = [], [], [], [], [], []
         errors, parts, pis = [], [], []
+        err_oracle, params_median, oracle_median = [], [], []
         for t, (counts, params, start, info) in enumerate(per_action):
             c64 = jnp.asarray(counts, jnp.float64)
             s64 = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), start)
@@ -167,6 +184,10 @@ def diagnose(cfg: abstract.StudyConfig, restarts: int, long_steps: int) -> dict:
             errors.append(np.asarray(err(jnp.asarray(counts), params, g)))
             parts.append([np.asarray(x).mean() for x in split(jnp.asarray(counts), params, g)])
             pis.append(float(np.asarray(params.pi).mean()))
+            best_params, e_oracle = oracle(jnp.asarray(counts), params, g)
+            err_oracle.append(float(np.asarray(e_oracle).mean()))
+            params_median.append(medians(params))
+            oracle_median.append(medians(best_params))
         capped, trapped = np.stack(capped, 1), np.stack(trapped, 1)
         distance, rate = np.concatenate(distance), np.concatenate(rate)
         errors = np.stack(errors, 1)
@@ -206,6 +227,9 @@ def diagnose(cfg: abstract.StudyConfig, restarts: int, long_steps: int) -> dict:
             "error_unobserved_by_action": [round(float(p[1]), 4) for p in parts],
             "unobserved_share_by_action": [round(float(p[2]), 4) for p in parts],
             "pi_by_action": [round(x, 4) for x in pis],
+            "params_median_by_action": params_median,  # theta00, theta01, theta10, theta11, pi
+            "error_oracle_by_action": [round(x, 4) for x in err_oracle],
+            "oracle_params_median_by_action": oracle_median,
             "jump_trials": len(jumps),
             "jumps": jumps[:10],
         }

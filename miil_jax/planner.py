@@ -74,9 +74,9 @@ class PlannerState(NamedTuple):
 def init(K: int, params: Params | None = None) -> PlannerState:
     """A planner for ``K`` segments with no observations.
 
-    ``params`` (default ``model.default_params()``; a learning configuration's is
-    ``Learning.start()``) is the estimate before any action and EM's first start. ``K`` is an
-    integer in ``[2, K_MAX]``.
+    ``params`` (default ``DEFAULT_LEARNING.start()``, the first start of the learning ``update``
+    uses unless told; another configuration's is its ``Learning.start()``) is the estimate before
+    any action and EM's first start. ``K`` is an integer in ``[2, K_MAX]``.
     """
     K = _checks.check_int(K, "K", 2)
     if K > K_MAX:
@@ -84,7 +84,7 @@ def init(K: int, params: Params | None = None) -> PlannerState:
             f"K must be at most {K_MAX} (the planner's (K, K, 4) counts alone would need "
             f"{16 * K * K / 2**30:.3g} GiB); got {K}"
         )
-    params = model.default_params() if params is None else model.as_params(params)
+    params = DEFAULT_LEARNING.start() if params is None else model.as_params(params)
     counts = model.empty_counts(K, params.pi.dtype)
     return PlannerState(
         counts=counts,

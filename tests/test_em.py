@@ -260,7 +260,7 @@ def study_states(K=16, objects=3, trials=6, actions=10, seed=0):
             return planner.update_traced(state, v, moved, learning=ML_RESTART)
 
         step = jax.jit(jax.vmap(step))
-        states = jax.vmap(lambda _: planner.init(K))(jnp.arange(trials))
+        states = jax.vmap(lambda _: planner.init(K, ML_RESTART.start()))(jnp.arange(trials))
         for t in range(actions):
             states = step(states, labels, jax.random.split(jax.random.fold_in(key_actions, t), trials))
             out.append(np.asarray(states.counts))
