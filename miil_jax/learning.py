@@ -58,7 +58,9 @@ class Learning(NamedTuple):
       pi_update: ``em.PI_UPDATES``: ``pi`` from every edge (``"all"``, the paper) or from the
         edges with data (``"observed"``: the same fixed points, reached without the drag of the
         edges no push has touched).
-      labels: ``em.LABEL_RULES``: ``"relabel"`` keeps ``theta[1, 0] >= theta[0, 0]``.
+      labels: ``em.LABEL_RULES``: ``"relabel"`` keeps ``theta[1, 0] >= theta[0, 0]`` by swapping the
+        labels; ``"none"`` (the default) leaves them to the prior: under the directional prior a swap
+        is not a symmetry of the posterior, and EM without it never lowers the posterior.
     """
 
     prior: str = "directional"
@@ -70,7 +72,7 @@ class Learning(NamedTuple):
     tol: float = 2e-5
     method: str = "squarem"
     pi_update: str = "observed"
-    labels: str = "relabel"
+    labels: str = "none"
 
     def beta_prior(self, dtype=jnp.float32) -> em.BetaPrior | None:
         """The ``em.BetaPrior`` in ``dtype`` (None for maximum likelihood, or a strength of 0,
@@ -175,9 +177,10 @@ def _validated(learning) -> Learning:
 
 
 # Maximum-likelihood EM restarted from model.default_params() (theta 0.25 / 0.75, pi 0.5) after every
-# push, pi over every edge: the paper read literally, and the learning of every study and live session
-# before 2026-12-24 (a live log without a learning record was made with it).
+# push, at most 100 plain steps to 1e-6, pi over every edge, the labels kept in order: the paper read
+# literally, and the learning of every study and live session before 2026-12-24 (a live log without a
+# learning record was made with it).
 ML_RESTART = Learning(
     prior="ml", init_theta=(0.25, 0.25, 0.75, 0.75), init_pi=0.5, warm_start=False, iterations=100, tol=1e-6,
-    method="plain", pi_update="all",
+    method="plain", pi_update="all", labels="relabel",
 )  # fmt: skip

@@ -225,8 +225,17 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("db", type=Path)
     parser.add_argument("--out", type=Path, required=True, help="folder for ablation.md, .json, .png")
+    parser.add_argument(
+        "--names", type=lambda s: s.split(";"), default=None, metavar="NAME;NAME;...",
+        help="a short name per setting, in the sweep's order (default: the options it sets)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     settings = load(args.db)
+    if args.names is not None:
+        if len(args.names) != len(settings):
+            parser.error(f"--names gives {len(args.names)} names for {len(settings)} settings")
+        for setting, name in zip(settings.values(), args.names, strict=True):
+            setting["label"] = name
     rows = [pooled(s) for s in settings.values()]
     args.out.mkdir(parents=True, exist_ok=True)
     text = table(rows)

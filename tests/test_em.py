@@ -10,7 +10,7 @@ import pytest
 from oracles import random_counts, random_params
 
 from miil_jax import em, model, planner
-from miil_jax.learning import ML_RESTART
+from miil_jax.learning import ML_RESTART, Learning
 from miil_jax.model import Params
 from sims import abstract
 
@@ -325,6 +325,24 @@ def test_squarem_reaches_plain_em_on_model_counts(x64, rng):
     counts = jnp.asarray(np.stack([simulate_counts(rng, 12, truth, 4, 4)[0] for _ in range(8)]), jnp.float64)
     at_fixed_point, _ = check_squarem_against_plain(counts, None)
     assert at_fixed_point.all()
+
+
+def test_map_em_without_relabelling_never_lowers_the_posterior(x64):
+    """The default learning's EM step (directional prior, pi over the edges with data, no label
+    rule) is EM for the log posterior: on the study states no step lowers it (float64, 40 plain
+    steps from the default start). Unobserved edges add nothing to the likelihood, so pi's M-step
+    over the observed edges is EM's own for that objective."""
+    counts = jnp.asarray(study_states(), jnp.float64)
+    learning = Learning()
+    prior = learning.beta_prior(jnp.float64)
+    params = jax.vmap(lambda _: learning.start(jnp.float64))(jnp.arange(counts.shape[0]))
+    step = jax.jit(jax.vmap(lambda c, p: em.em_step(c, p, prior, "observed", "none")))
+    before = _objective(counts, params, prior)
+    for _ in range(40):
+        params = step(counts, params)
+        after = _objective(counts, params, prior)
+        assert np.all(after >= before - 1e-10 * np.abs(before)), (after - before).min()
+        before = after
 
 
 def test_squarem_never_lowers_the_objective(x64):
