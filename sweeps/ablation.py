@@ -170,10 +170,10 @@ def table(rows: list[dict]) -> str:
             f"| {r['label']} | {_f(r['t_8v6'], 2)} | {_f(r['t_sd_trials'], 2)} | {r['holds_8v6']}/{n} | "
             f"{_f(r['early'], 4)} "
             f"({r['early_holds']}/{n}) | {r['lower_from_6']}/{n} | {_f(r['r_match_13'], 1)} | "
-            f"{_f(r['e6_informed'])} / {_f(r['e6_random'])} | "
-            f"{_f(r['e15_informed'])} / {_f(r['e15_random'])} | "
+            f"{_f(r.get('e6_informed', (None, None)))} / {_f(r.get('e6_random', (None, None)))} | "
+            f"{_f(r.get('e15_informed', (None, None)))} / {_f(r.get('e15_random', (None, None)))} | "
             f"{_f(r.get('e30_informed', (None, None)))} / {_f(r.get('e30_random', (None, None)))} | "
-            f"{_f(r['capped_informed'], 3)} / {_f(r['capped_random'], 3)} | "
+            f"{_f(r['capped_informed'], 4)} / {_f(r['capped_random'], 4)} | "
             f"{_f(r['jumps_informed'], 1)} / {_f(r['jumps_random'], 1)} |"
         )
     return "\n".join(lines)

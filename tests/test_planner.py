@@ -147,7 +147,11 @@ def test_update_refits_as_the_learning_configuration_says(rng):
             pi_update=learning.pi_update, labels=learning.labels, return_info=True,
         )  # fmt: skip
         # The prior is a constant of the update's program and an argument of em.fit's: XLA's constant
-        # folding may change the last bits.
-        np.testing.assert_allclose(np.asarray(new.params.theta), np.asarray(want.theta), rtol=1e-5)
-        np.testing.assert_allclose(np.asarray(new.params.pi), np.asarray(want.pi), rtol=1e-5)
-        assert int(new.fit.em_steps) == int(info.em_steps) and bool(new.fit.converged) == bool(info.converged)
+        # folding may change the last bits, and so the step at which a fit first moves less than tol.
+        # A fit stopped there is within about tol / (1 - rate) of its fixed point (EM's rate on these
+        # states is at most about 0.98): the two agree to that precision.
+        close = dict(rtol=1e-5, atol=50 * learning.tol)
+        np.testing.assert_allclose(np.asarray(new.params.theta), np.asarray(want.theta), **close)
+        np.testing.assert_allclose(np.asarray(new.params.pi), np.asarray(want.pi), **close)
+        assert abs(int(new.fit.em_steps) - int(info.em_steps)) <= 3  # at most one SQUAREM cycle apart
+        assert bool(new.fit.converged) == bool(info.converged)

@@ -83,6 +83,21 @@ def _trials(db: Path):
     return _query(db, "SELECT cell_id, policy, trial, action, error, pushed FROM trials ORDER BY ALL")
 
 
+def _same_to_rounding(rows, other, tol=1e-5):
+    """Rows equal, their floats to within ``tol``. A cell's numbers do not depend on the other cells
+    of its batch beyond float32's last bits: under the default learning's SQUAREM a batch of other
+    size moved a cell's errors by up to 5e-6 on this CPU, with the same pushes (under plain EM they
+    were equal bit for bit)."""
+    assert len(rows) == len(other)
+    for a, b in zip(rows, other, strict=True):
+        assert len(a) == len(b), (a, b)
+        for x, y in zip(a, b, strict=True):
+            if isinstance(x, float) and isinstance(y, float):
+                assert x == pytest.approx(y, abs=tol, nan_ok=True), (a, b)
+            else:
+                assert x == y, (a, b)
+
+
 def _curve(db: Path, cell_id: int, policy: str) -> np.ndarray:
     rows = _query(
         db,
@@ -155,7 +170,8 @@ def test_sweep_tables_hold_every_cell(reference):
 
 def test_a_cell_equals_miil_study_alone(reference, tmp_path):
     """Cell 5 ran in a batch with cell 3 (other flip, stuck fraction, seed and starting point);
-    its numbers are bit for bit those of `miil study` with the command stored for it."""
+    its numbers are those of `miil study` with the command stored for it: the same pushes, the
+    errors to float32 rounding (``_same_to_rounding``)."""
     db = reference
     (argv,) = _query(db, "SELECT argv FROM cells WHERE cell_id = 5")[0]
     words = shlex.split(argv)
@@ -165,7 +181,7 @@ def test_a_cell_equals_miil_study_alone(reference, tmp_path):
     alone = _arrays(out / "curves.npz")
     summary = json.loads((out / "summary.json").read_text())
     for policy in ("informed", "random"):
-        assert np.array_equal(_curve(db, 5, policy), alone[policy]), policy
+        np.testing.assert_allclose(_curve(db, 5, policy), alone[policy], rtol=0, atol=1e-5, err_msg=policy)
         pushed = _query(
             db,
             "SELECT pushed FROM trials WHERE cell_id = 5 AND policy = ? AND action > 0 "
@@ -178,9 +194,9 @@ def test_a_cell_equals_miil_study_alone(reference, tmp_path):
         means = _query(
             db, "SELECT mean FROM curves WHERE cell_id = 5 AND policy = ? ORDER BY action", (policy,)
         )
-        assert [m for (m,) in means] == summary["mean_error"][policy]
+        assert [m for (m,) in means] == pytest.approx(summary["mean_error"][policy], abs=1e-5)
     t = _query(db, "SELECT t FROM tests WHERE cell_id = 5 AND kind = 'equal' ORDER BY informed_actions")
-    assert [x for (x,) in t] == [e["t"] for e in summary["paired_ttest_equal_actions"]]
+    _same_to_rounding(t, [(e["t"],) for e in summary["paired_ttest_equal_actions"]], tol=1e-3)
     match = _query(
         db, "SELECT random_to_match FROM tests WHERE cell_id = 5 AND kind = 'equal' ORDER BY 1 NULLS LAST"
     )
@@ -858,10 +874,10 @@ def test_resume_of_a_replicated_sweep_skips_the_committed_cell_seed_pairs(
     assert _sweep(replicated_config, "--out", out, "--resume", "--no-figures") == 0
     assert "4 computed, 2 already there" in capsys.readouterr().out
     assert _query(db, "SELECT setting_id, seed, committed_at FROM cells ORDER BY cell_id")[:2] == committed
-    assert _trials(db) == _trials(replicated)
+    _same_to_rounding(_trials(db), _trials(replicated))  # the resumed batch holds 4 cells, not 6
     for table in ("curves", "tests"):
         sql = f"SELECT * FROM {table} ORDER BY ALL"
-        assert _query(db, sql) == _query(replicated, sql), table
+        _same_to_rounding(_query(db, sql), _query(replicated, sql), tol=1e-3 if table == "tests" else 1e-5)
     sql = "SELECT cell_id, setting_id, replicate, flip, seed, config, argv FROM cells ORDER BY ALL"
     assert _query(db, sql) == _query(replicated, sql)
     changed = tmp_path / "changed.toml"
