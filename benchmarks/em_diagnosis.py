@@ -21,7 +21,8 @@ from ``--restarts`` random starts. Per policy it reports:
   and the estimate's ``pi`` by action (``params_median_by_action``: every parameter's median);
 - ``error_oracle_by_action``: the error of the posterior on the same counts under the oracle's
   parameters, the M-step with the true labels for ``q`` (the complete-data estimate: what the
-  estimator would reach if it knew which pairs are one object), and those parameters' medians: a
+  estimator would reach if it knew which pairs are one object), on every edge and on the edges with
+  data (``error_oracle_observed_by_action``), and those parameters' medians: a
   curve that stalls under the oracle too is the data's (and the edge-independent posterior's), one
   that stalls only under the estimate is the estimator's.
 
@@ -126,7 +127,7 @@ def diagnose(cfg: abstract.StudyConfig, restarts: int, long_steps: int) -> dict:
     g = jax.vmap(model.same_object)(jnp.asarray(labels))
     err = jax.jit(jax.vmap(lambda c, p, gg: model.average_edge_error(model.edge_posterior_traced(c, p), gg)))
 
-    def split(c, p, gg):
+    def split_one(c, p, gg):
         """(error on edges with data, error on edges without, share of edges without)."""
         q = model.edge_posterior_traced(c, p)
         upper = model.upper_triangle(c.shape[0])
@@ -139,23 +140,29 @@ def diagnose(cfg: abstract.StudyConfig, restarts: int, long_steps: int) -> dict:
             unseen.sum() / upper.sum(),
         )
 
-    split = jax.jit(jax.vmap(split))
+    split = jax.jit(jax.vmap(split_one))
 
     def oracle(c, p, gg):
-        """The complete-data parameters (the M-step with q = the true labels) and their error."""
+        """The complete-data parameters (the M-step with q = the true labels), their error, and their
+        error on the edges with data."""
         best = em.m_step(c, gg.astype(c.dtype), p, None, "all", "none")
-        return best, model.average_edge_error(model.edge_posterior_traced(c, best), gg)
+        return (
+            best,
+            model.average_edge_error(model.edge_posterior_traced(c, best), gg),
+            split_one(c, best, gg)[0],
+        )
 
     oracle = jax.jit(jax.vmap(oracle))
 
     def medians(p):
         flat = np.concatenate([np.asarray(p.theta).reshape(-1, 4), np.asarray(p.pi).reshape(-1, 1)], 1)
         return np.median(flat, 0).round(4).tolist()
+
     out = {}
     for policy, per_action in rows.items():
         capped, distance, rate, trapped, err_fixed, err_best = [], [], [], [], [], []
         errors, parts, pis = [], [], []
-        err_oracle, params_median, oracle_median = [], [], []
+        err_oracle, err_oracle_seen, params_median, oracle_median = [], [], [], []
         for t, (counts, params, start, info) in enumerate(per_action):
             c64 = jnp.asarray(counts, jnp.float64)
             s64 = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), start)
@@ -184,8 +191,9 @@ def diagnose(cfg: abstract.StudyConfig, restarts: int, long_steps: int) -> dict:
             errors.append(np.asarray(err(jnp.asarray(counts), params, g)))
             parts.append([np.asarray(x).mean() for x in split(jnp.asarray(counts), params, g)])
             pis.append(float(np.asarray(params.pi).mean()))
-            best_params, e_oracle = oracle(jnp.asarray(counts), params, g)
+            best_params, e_oracle, e_oracle_seen = oracle(jnp.asarray(counts), params, g)
             err_oracle.append(float(np.asarray(e_oracle).mean()))
+            err_oracle_seen.append(float(np.asarray(e_oracle_seen).mean()))
             params_median.append(medians(params))
             oracle_median.append(medians(best_params))
         capped, trapped = np.stack(capped, 1), np.stack(trapped, 1)
@@ -229,6 +237,7 @@ def diagnose(cfg: abstract.StudyConfig, restarts: int, long_steps: int) -> dict:
             "pi_by_action": [round(x, 4) for x in pis],
             "params_median_by_action": params_median,  # theta00, theta01, theta10, theta11, pi
             "error_oracle_by_action": [round(x, 4) for x in err_oracle],
+            "error_oracle_observed_by_action": [round(x, 4) for x in err_oracle_seen],
             "oracle_params_median_by_action": oracle_median,
             "jump_trials": len(jumps),
             "jumps": jumps[:10],
