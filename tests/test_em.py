@@ -378,16 +378,18 @@ def test_squarem_takes_at_most_num_iters_em_steps(num_iters):
 def test_each_trial_of_a_batch_stops_on_its_own(method):
     """A trial that converges at once keeps its result while a slow one of the same batch goes on:
     every trial's parameters and iterations under vmap are those of its fit alone."""
-    states = jnp.asarray(study_states())
+    dtype = jnp.result_type(float)  # one dtype for both paths (float64 in CI's x64 pass)
+    states = jnp.asarray(study_states(), dtype)
     _, plain = _batched_fit(states, None, 100, 1e-6, "plain")
     slow = states[int(np.argmax(np.asarray(plain.iterations)))]
-    batch = jnp.stack([model.empty_counts(16), slow])
-    start = model.default_params()
-    fitted, info = jax.vmap(lambda c: em.fit_info_traced(c, start, None, 100, 1e-6, method))(batch)
+    batch = jnp.stack([model.empty_counts(16, dtype), slow])
+    start = model.default_params(dtype)
+    tol = jnp.asarray(1e-6, dtype)
+    fitted, info = jax.vmap(lambda c: em.fit_info_traced(c, start, None, 100, tol, method))(batch)
     iterations = np.asarray(info.iterations)
     assert iterations[0] == 1 and iterations[1] > 3, iterations
     for b in range(2):
-        one, one_info = em.fit(batch[b], method=method, return_info=True)
+        one, one_info = em.fit(batch[b], start, method=method, return_info=True)
         np.testing.assert_allclose(fitted.theta[b], one.theta, rtol=1e-6, atol=1e-7)
         assert int(one_info.iterations) == iterations[b] and bool(one_info.converged) == bool(
             info.converged[b]
