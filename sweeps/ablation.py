@@ -37,7 +37,8 @@ import duckdb
 import numpy as np
 from scipy import stats
 
-JUMP = 0.15  # studies.results.report.JUMP
+from studies.results.report import JUMP
+
 BOOTSTRAP = 400  # resamples per seed for t_sd_trials (fixed generator: the table is reproducible)
 
 
