@@ -118,8 +118,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def configs(args):
     """``(EnvConfig, LoopConfig)`` of the physics study's parsed options; ``ValueError`` names a bad
     option."""
-    times = {"--settle-time": args.settle_time, "--retract-time": args.retract_time}
-    times["--time-limit"] = args.time_limit
+    times = {
+        "--settle-time": args.settle_time, "--retract-time": args.retract_time, "--time-limit": args.time_limit,
+    }  # fmt: skip
     for flag, value in times.items():  # NaN too: a --time-limit of NaN was no limit at all
         if not (math.isfinite(value) and value >= 0):
             raise ValueError(f"{flag} must be a finite number of seconds >= 0; got {value}")
