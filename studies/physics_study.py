@@ -119,8 +119,10 @@ def configs(args):
     """``(EnvConfig, LoopConfig)`` of the physics study's parsed options; ``ValueError`` names a bad
     option."""
     times = {
-        "--settle-time": args.settle_time, "--retract-time": args.retract_time, "--time-limit": args.time_limit,
-    }  # fmt: skip
+        "--settle-time": args.settle_time,
+        "--retract-time": args.retract_time,
+        "--time-limit": args.time_limit,
+    }
     for flag, value in times.items():  # NaN too: a --time-limit of NaN was no limit at all
         if not (math.isfinite(value) and value >= 0):
             raise ValueError(f"{flag} must be a finite number of seconds >= 0; got {value}")
