@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
-import resource
 
 from miil_jax.planner import POLICIES
 from sims import abstract
+from sims.physics.memory import memory_available  # one probe of free memory for both studies
 from studies import options
 from studies.results import curves, outputs, report
 
@@ -62,61 +61,6 @@ def config_from_args(args: argparse.Namespace) -> abstract.StudyConfig:
 def memory_needed(segments: int, trials: int) -> int:
     """Bytes the study step needs for a batch of ``trials`` trials of ``segments`` segments."""
     return BYTES_PER_TRIAL_EDGE * int(trials) * int(segments) ** 2
-
-
-def _meminfo_available() -> int | None:
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        pass
-    return None
-
-
-def _cgroup_available() -> int | None:
-    try:
-        limit = open("/sys/fs/cgroup/memory.max").read().strip()
-        used = int(open("/sys/fs/cgroup/memory.current").read().strip())
-    except (OSError, ValueError):
-        return None
-    return None if limit == "max" else max(0, int(limit) - used)
-
-
-def _address_space_available() -> int | None:
-    soft, _ = resource.getrlimit(resource.RLIMIT_AS)
-    if soft == resource.RLIM_INFINITY:
-        return None
-    try:
-        with open(f"/proc/{os.getpid()}/status") as f:
-            size = next(int(line.split()[1]) * 1024 for line in f if line.startswith("VmSize:"))
-    except (OSError, StopIteration, ValueError):
-        size = 0
-    return max(0, soft - size)
-
-
-def memory_available() -> tuple[int | None, str]:
-    """Bytes the study can still use and where that limit comes from: the accelerator's memory
-    (JAX's ``bytes_limit`` less what is in use), else the least of the host's available memory,
-    the cgroup's limit and the address-space limit (``ulimit -v``); ``(None, ...)`` if unknown."""
-    import jax
-
-    stats = jax.local_devices()[0].memory_stats() or {}
-    if "bytes_limit" in stats:
-        return stats["bytes_limit"] - stats.get(
-            "bytes_in_use", 0
-        ), f"{jax.local_devices()[0].device_kind} memory"
-    found = [
-        (v, name)
-        for v, name in (
-            (_meminfo_available(), "available host memory"),
-            (_cgroup_available(), "the cgroup's memory limit"),
-            (_address_space_available(), "the address-space limit (ulimit -v)"),
-        )
-        if v is not None
-    ]
-    return min(found) if found else (None, "unknown")
 
 
 def _gib(n: float) -> str:

@@ -73,7 +73,7 @@ def memory_available() -> tuple[int | None, str]:
     """Bytes still usable and where that limit comes from: the accelerator's memory (JAX's
     ``bytes_limit`` less what is in use), else the least of the host's available memory, the
     cgroup's limit and the address-space limit (``ulimit -v``); ``(None, "unknown")`` if none is known.
-    (The same rule as ``studies.abstract_study.memory_available``.)"""
+    (The abstract study's memory check uses it too.)"""
     import jax
 
     device = jax.local_devices()[0]
