@@ -15,6 +15,7 @@ maximum likelihood the swap leaves the likelihood unchanged.
 
 from __future__ import annotations
 
+import functools
 from functools import partial
 from typing import NamedTuple
 
@@ -141,14 +142,20 @@ def m_step(
     upper = model.upper_triangle(K).astype(q.dtype)
     w = jnp.stack([(1 - q) * upper, q * upper])  # (2, K, K) indexed [h]
     sums = jnp.einsum("hij,ijc->hc", w, counts)  # (2, 4): (n, N, m, M) weighted per h
-    num = sums[:, 0::2]  # (2, 2) [h, c]: n, m
-    den = sums[:, 1::2]  # N, M
     if pi_update == "observed":
         seen = upper * ((counts[..., 1] + counts[..., 3]) > 0)
         q_sum, num_edges = jnp.sum(q * seen), jnp.sum(seen)
     else:
         q_sum = jnp.sum(q * upper)
         num_edges = jnp.asarray(K * (K - 1) / 2, q.dtype)
+    return _m_step_from_sums(sums, q_sum, num_edges, previous, prior, labels)
+
+
+def _m_step_from_sums(sums, q_sum, num_edges, previous, prior, labels):
+    """The M-step's ratios from its sums: ``sums`` ``(2, 4)`` the counts ``(n, N, m, M)`` weighted by
+    ``w_h``, ``q_sum`` and ``num_edges`` pi's numerator and denominator (``m_step``)."""
+    num = sums[:, 0::2]  # (2, 2) [h, c]: n, m
+    den = sums[:, 1::2]  # N, M
     if prior is not None:
         num = num + prior.theta_a - 1
         den = den + prior.theta_a + prior.theta_b - 2
@@ -205,22 +212,41 @@ def _max_change(new: Params, old: Params) -> jax.Array:
     return jnp.maximum(jnp.max(jnp.abs(new.theta - old.theta)), jnp.abs(new.pi - old.pi))
 
 
+def _plain_init(params):
+    return jnp.asarray(0), params, jnp.asarray(jnp.inf, params.pi.dtype)
+
+
+def _plain_active(carry, num_iters, tol):
+    i, _, change = carry
+    return (i < num_iters) & (change > tol)
+
+
+def _plain_cycle(em_map, carry, num_iters, tol):
+    """One plain EM step of the loop's carry ``(i, params, change)``; ``em_map`` is ``Params -> (EM
+    step, objective)`` (the objective unused)."""
+    i, p, _ = carry
+    new, _ = em_map(p)
+    return i + 1, new, _max_change(new, p)
+
+
+def _plain_result(carry, tol):
+    i, p, change = carry
+    i = jnp.asarray(i, jnp.int32)
+    return p, FitInfo(i, i, change <= tol)
+
+
 def _plain_traced(counts, params, prior, num_iters, tol, pi_update="all", labels="relabel"):
     """Plain EM: ``em_step`` until a step moves no parameter by more than ``tol``."""
 
-    def cond(carry):
-        i, _, change = carry
-        return (i < num_iters) & (change > tol)
+    def step(p):
+        return em_step(counts, p, prior, pi_update=pi_update, labels=labels), None
 
-    def body(carry):
-        i, p, _ = carry
-        new = em_step(counts, p, prior, pi_update=pi_update, labels=labels)
-        return i + 1, new, _max_change(new, p)
-
-    init = (jnp.asarray(0), params, jnp.asarray(jnp.inf, params.pi.dtype))
-    i, p, change = jax.lax.while_loop(cond, body, init)
-    i = jnp.asarray(i, jnp.int32)
-    return p, FitInfo(i, i, change <= tol)
+    carry = jax.lax.while_loop(
+        partial(_plain_active, num_iters=num_iters, tol=tol),
+        partial(_plain_cycle, step, num_iters=num_iters, tol=tol),
+        _plain_init(params),
+    )
+    return _plain_result(carry, tol)
 
 
 def _as_vector(p: Params) -> jax.Array:
@@ -239,22 +265,123 @@ def _objective_pieces(counts):
     return upper, jnp.sum(jnp.where(upper[..., None], counts, 0.0), axis=(0, 1))
 
 
-def _em_map(counts, upper, upper_sum, params, prior, pi_update="all", labels="relabel"):
-    """One EM step and the objective at its start: ``(em_step(params), objective(params))``.
-
-    The objective is ``log_likelihood + log_prior`` (the log posterior up to a constant for MAP-EM),
-    computed from the E-step's log-odds ``L``: per edge
+def _objective_from(total, num_edges, softplus_sum, params, prior):
+    """The objective ``log_likelihood + log_prior`` from the E-step's log-odds ``L``: per edge
     ``log sum_h p(h) p(D | h) = log p(D | 0) + log(1 - pi) + softplus(L)``, and
-    ``sum_{i<j} log p(D_ij | 0)`` is one dot product of the summed counts.
-    """
-    logit = model.log_odds(counts, params)
-    new = m_step(counts, jax.nn.sigmoid(logit), params, prior, pi_update=pi_update, labels=labels)
+    ``sum_{i<j} log p(D_ij | 0)`` is one dot product of the counts summed over the edges, ``total``."""
     log_t, log_1mt = model.log_prob(params.theta[0])
     _, log_1mpi = model.log_prob(params.pi)
     w0 = jnp.stack([log_t[0] - log_1mt[0], log_1mt[0], log_t[1] - log_1mt[1], log_1mt[1]])
+    ll = total @ w0 + num_edges * log_1mpi + softplus_sum
+    return ll + log_prior(params, prior)
+
+
+def _em_map(counts, upper, upper_sum, params, prior, pi_update="all", labels="relabel"):
+    """One EM step and the objective at its start: ``(em_step(params), objective(params))``
+    (``_objective_from``) on the dense ``(K, K, 4)`` counts (``implementation="dense"``)."""
+    logit = model.log_odds(counts, params)
+    new = m_step(counts, jax.nn.sigmoid(logit), params, prior, pi_update=pi_update, labels=labels)
     num_edges = counts.shape[0] * (counts.shape[0] - 1) / 2
-    ll = upper_sum @ w0 + num_edges * log_1mpi + jnp.sum(jnp.where(upper, jax.nn.softplus(logit), 0.0))
-    return new, ll + log_prior(params, prior)
+    softplus_sum = jnp.sum(jnp.where(upper, jax.nn.softplus(logit), 0.0))
+    return new, _objective_from(upper_sum, num_edges, softplus_sum, params, prior)
+
+
+class _Edges(NamedTuple):
+    """A refit's counts as the list of its edges ``i < j`` (``implementation`` ``"edges"`` and
+    ``"compact"``): each EM step reads ``E = K (K - 1) / 2`` edges, not the dense ``K^2``."""
+
+    counts: jax.Array  # (4, E) n, N, m, M of every edge i < j, one row per count
+    seen: jax.Array  # (E,) 1.0 where N + M > 0 (pi's M-step over the edges with data)
+    num_seen: jax.Array  # () the number of such edges
+    total: jax.Array  # (4,) the counts summed over the edges
+
+
+def _edges(counts) -> _Edges:
+    """The ``_Edges`` of ``(K, K, 4)`` counts (their upper triangle)."""
+    i, j = np.triu_indices(counts.shape[0], 1)
+    c = counts[i, j].T  # (4, E)
+    seen = ((c[1] + c[3]) > 0).astype(c.dtype)
+    return _Edges(counts=c, seen=seen, num_seen=jnp.sum(seen), total=jnp.sum(c, axis=1))
+
+
+def _edge_map(edges: _Edges, params, prior, pi_update="all", labels="relabel"):
+    """``_em_map`` over the edge list: the same EM step and objective, with one exponential and one
+    ``log1p`` per edge for both the E-step's ``q = sigmoid(L)`` and the objective's ``softplus(L)``.
+    Equal to the dense form to float rounding (the sums run in another order)."""
+    c = edges.counts
+    w, b = model.log_odds_weights(params)
+    logit = w[0] * c[0] + w[1] * c[1] + w[2] * c[2] + w[3] * c[3] + b  # (E,)
+    e = jnp.exp(-jnp.abs(logit))
+    q = jnp.where(logit >= 0, 1.0, e) / (1 + e)
+    sums = jnp.stack([jnp.sum((1 - q)[None] * c, axis=1), jnp.sum(q[None] * c, axis=1)])  # (2, 4) per h
+    if pi_update == "observed":
+        q_sum, num_edges = jnp.sum(q * edges.seen), edges.num_seen
+    else:
+        q_sum, num_edges = jnp.sum(q), jnp.asarray(c.shape[1], q.dtype)
+    new = _m_step_from_sums(sums, q_sum, num_edges, params, prior, labels)
+    softplus_sum = jnp.sum(jnp.maximum(logit, 0.0) + jnp.log1p(e))
+    return new, _objective_from(edges.total, c.shape[1], softplus_sum, params, prior)
+
+
+def _squarem_init(params):
+    dtype = params.pi.dtype
+    return (
+        jnp.zeros((), jnp.int32),
+        jnp.zeros((), jnp.int32),
+        params,
+        jnp.zeros((), bool),
+        jnp.ones((), dtype),
+    )
+
+
+def _squarem_active(carry, num_iters, tol):
+    _, steps, _, done, _ = carry
+    return ~done & (steps < num_iters)
+
+
+def _squarem_cycle(em_map, carry, num_iters, tol):
+    """One SQUAREM cycle (``_squarem_traced``) of the loop's carry ``(cycles, EM steps, params, done,
+    step_max)``; ``em_map`` is ``Params -> (EM step, objective)``."""
+    it, steps, x0, done, step_max = carry
+    dtype = x0.pi.dtype
+    bound = -jnp.log(jnp.finfo(dtype).eps).astype(dtype)  # sigmoid(bound) < 1 in the dtype
+    x1, _ = em_map(x0)
+    x2, f1 = em_map(x1)
+    v0, v1, v2 = _as_vector(x0), _as_vector(x1), _as_vector(x2)
+    inside = (v0 > 0) & (v0 < 1) & (v1 > 0) & (v1 < 1) & (v2 > 0) & (v2 < 1)
+    u0, u1, u2 = (jax.scipy.special.logit(jnp.where(inside, v, 0.5)) for v in (v0, v1, v2))
+    r = jnp.where(inside, u1 - u0, 0.0)
+    v = jnp.where(inside, (u2 - u1) - r, 0.0)
+    sr2, sv2 = jnp.sum(r * r), jnp.sum(v * v)
+    alpha = jnp.sqrt(sr2 / jnp.where(sv2 > 0, sv2, 1.0))
+    alpha = jnp.where(sv2 > 0, alpha, jnp.where(sr2 > 0, step_max, 1.0))
+    alpha = jnp.clip(jnp.where(jnp.isfinite(alpha), alpha, 1.0), 1.0, step_max)
+    u_ext = jnp.clip(u0 + 2 * alpha * r + alpha**2 * v, -bound, bound)
+    x_ext = _as_params(jnp.where(inside, jax.nn.sigmoid(u_ext), v2))
+    x3, f_ext = em_map(x_ext)
+    v3 = _as_vector(x3)
+    ok = jnp.isfinite(f_ext) & jnp.all(jnp.isfinite(v3)) & (f_ext >= f1)
+    at_max = alpha >= step_max
+    grown = jnp.where(ok, step_max * STEP_FACTOR, jnp.maximum(step_max / STEP_FACTOR, 1.0))
+    step_max = jnp.where(at_max, jnp.minimum(grown, STEP_MAX), step_max)
+    # The result: one EM step when it meets tol or is all that remains, two when two remain.
+    remaining = num_iters - steps
+    first = (_max_change(x1, x0) <= tol) | (remaining <= 1)
+    second = ~first & (remaining == 2)
+    cycle = _as_params(jnp.where(ok, v3, v2))
+    change = jnp.where(ok, jnp.max(jnp.abs(v3 - _as_vector(x_ext))), jnp.max(jnp.abs(v2 - v1)))
+    pick = lambda a, b, c: jnp.where(first, a, jnp.where(second, b, c))  # noqa: E731
+    new = jax.tree_util.tree_map(pick, x1, x2, cycle)
+    change = pick(_max_change(x1, x0), jnp.max(jnp.abs(v2 - v1)), change)
+    taken = pick(1, 2, 3)
+    out = (it + 1, steps + taken, new, change <= tol, step_max)
+    # A finished trial's carry stays as it is (under vmap, the loop runs for the slowest).
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), carry, out)
+
+
+def _squarem_result(carry, tol):
+    it, steps, p, done, _ = carry
+    return p, FitInfo(it, steps, done)
 
 
 def _squarem_traced(counts, params, prior, num_iters, tol, pi_update="all", labels="relabel"):
@@ -274,61 +401,142 @@ def _squarem_traced(counts, params, prior, num_iters, tol, pi_update="all", labe
     Per-trial stopping: the fit ends when its last EM step moved no parameter by more than
     ``tol`` (checked after the first step of a cycle, and after its last), or after ``num_iters``
     EM steps; a finished fit's carry stops changing. Under ``vmap`` the loop runs until every
-    trial of the batch has finished.
+    trial of the batch has finished (``implementation="compact"`` avoids that).
     """
-    dtype = params.pi.dtype
     upper, upper_sum = _objective_pieces(counts)
-    bound = -jnp.log(jnp.finfo(dtype).eps).astype(dtype)  # sigmoid(bound) < 1 in the dtype
     em_map = partial(_em_map, counts, upper, upper_sum, prior=prior, pi_update=pi_update, labels=labels)
-
-    def cond(carry):
-        _, steps, _, done, _ = carry
-        return ~done & (steps < num_iters)
-
-    def body(carry):
-        it, steps, x0, done, step_max = carry
-        x1, _ = em_map(x0)
-        x2, f1 = em_map(x1)
-        v0, v1, v2 = _as_vector(x0), _as_vector(x1), _as_vector(x2)
-        inside = (v0 > 0) & (v0 < 1) & (v1 > 0) & (v1 < 1) & (v2 > 0) & (v2 < 1)
-        u0, u1, u2 = (jax.scipy.special.logit(jnp.where(inside, v, 0.5)) for v in (v0, v1, v2))
-        r = jnp.where(inside, u1 - u0, 0.0)
-        v = jnp.where(inside, (u2 - u1) - r, 0.0)
-        sr2, sv2 = jnp.sum(r * r), jnp.sum(v * v)
-        alpha = jnp.sqrt(sr2 / jnp.where(sv2 > 0, sv2, 1.0))
-        alpha = jnp.where(sv2 > 0, alpha, jnp.where(sr2 > 0, step_max, 1.0))
-        alpha = jnp.clip(jnp.where(jnp.isfinite(alpha), alpha, 1.0), 1.0, step_max)
-        u_ext = jnp.clip(u0 + 2 * alpha * r + alpha**2 * v, -bound, bound)
-        x_ext = _as_params(jnp.where(inside, jax.nn.sigmoid(u_ext), v2))
-        x3, f_ext = em_map(x_ext)
-        v3 = _as_vector(x3)
-        ok = jnp.isfinite(f_ext) & jnp.all(jnp.isfinite(v3)) & (f_ext >= f1)
-        at_max = alpha >= step_max
-        grown = jnp.where(ok, step_max * STEP_FACTOR, jnp.maximum(step_max / STEP_FACTOR, 1.0))
-        step_max = jnp.where(at_max, jnp.minimum(grown, STEP_MAX), step_max)
-        # The result: one EM step when it meets tol or is all that remains, two when two remain.
-        remaining = num_iters - steps
-        first = (_max_change(x1, x0) <= tol) | (remaining <= 1)
-        second = ~first & (remaining == 2)
-        cycle = _as_params(jnp.where(ok, v3, v2))
-        change = jnp.where(ok, jnp.max(jnp.abs(v3 - _as_vector(x_ext))), jnp.max(jnp.abs(v2 - v1)))
-        pick = lambda a, b, c: jnp.where(first, a, jnp.where(second, b, c))  # noqa: E731
-        new = jax.tree_util.tree_map(pick, x1, x2, cycle)
-        change = pick(_max_change(x1, x0), jnp.max(jnp.abs(v2 - v1)), change)
-        taken = pick(1, 2, 3)
-        out = (it + 1, steps + taken, new, change <= tol, step_max)
-        # A finished trial's carry stays as it is (under vmap, the loop runs for the slowest).
-        return jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), carry, out)
-
-    init = (
-        jnp.zeros((), jnp.int32),
-        jnp.zeros((), jnp.int32),
-        params,
-        jnp.zeros((), bool),
-        jnp.ones((), dtype),
+    carry = jax.lax.while_loop(
+        partial(_squarem_active, num_iters=num_iters, tol=tol),
+        partial(_squarem_cycle, em_map, num_iters=num_iters, tol=tol),
+        _squarem_init(params),
     )
-    it, steps, p, done, _ = jax.lax.while_loop(cond, body, init)
-    return p, FitInfo(it, steps, done)
+    return _squarem_result(carry, tol)
+
+
+class _Loop(NamedTuple):
+    """A fit method as a loop over a carry: ``init(params)``, ``active(carry, num_iters, tol)``,
+    ``cycle(em_map, carry, num_iters, tol)`` (one trip) and ``result(carry, tol) -> (Params,
+    FitInfo)``."""
+
+    init: object
+    active: object
+    cycle: object
+    result: object
+
+
+_LOOPS = {
+    "plain": _Loop(_plain_init, _plain_active, _plain_cycle, _plain_result),
+    "squarem": _Loop(_squarem_init, _squarem_active, _squarem_cycle, _squarem_result),
+}
+
+IMPLEMENTATIONS = ("compact", "edges", "dense")
+
+
+def _edge_fit(counts, params, prior, num_iters, tol, method, pi_update, labels):
+    """One fit over the edge list (``implementation="edges"``; ``"compact"`` outside ``vmap``)."""
+    loop = _LOOPS[method]
+    em_map = partial(_edge_map, _edges(counts), prior=prior, pi_update=pi_update, labels=labels)
+    carry = jax.lax.while_loop(
+        partial(loop.active, num_iters=num_iters, tol=tol),
+        partial(loop.cycle, em_map, num_iters=num_iters, tol=tol),
+        loop.init(params),
+    )
+    return loop.result(carry, tol)
+
+
+def _compaction_widths(size: int) -> tuple[int, ...]:
+    """The batch widths of a compacted fit: the whole batch, then a quarter of the width at each
+    compaction, down to 1 (measured in benchmarks/bench_core.py)."""
+    widths = [size]
+    while widths[-1] > 1:
+        widths.append(max(1, widths[-1] // COMPACTION_FACTOR))
+    return tuple(widths)
+
+
+COMPACTION_FACTOR = 10
+
+
+def _compacted(loop: _Loop, em_map, trials, shared, carry, widths):
+    """Runs ``loop`` on a batch at ``widths[0]`` until at most ``widths[1]`` of its trials are still
+    active, gathers those (and finished ones to fill the width) into a batch of ``widths[1]``, and so
+    on: the batch's time is the sum over the widths of each width times its trips, not the batch
+    times its slowest trial. ``trials`` (per-trial inputs: ``edges``, and what of ``num_iters``,
+    ``tol``, ``prior`` is batched) and ``carry`` have the batch's leading axis; ``shared`` holds the
+    unbatched rest."""
+
+    def unpack(inputs):
+        inputs = {**shared, **inputs}
+        return inputs["edges"], inputs["num_iters"], inputs["tol"], inputs["prior"]
+
+    def active(inputs, c):
+        _, num_iters, tol, _ = unpack(inputs)
+        return loop.active(c, num_iters, tol)
+
+    def cycle(inputs, c):
+        edges, num_iters, tol, prior = unpack(inputs)
+        return loop.cycle(partial(em_map, edges, prior=prior), c, num_iters, tol)
+
+    batch_active = jax.vmap(active)
+    batch_cycle = jax.vmap(cycle)
+    follow = widths[1] if len(widths) > 1 else 0
+
+    def cond(c):
+        return jnp.sum(batch_active(trials, c)) > follow
+
+    def body(c):
+        keep = batch_active(trials, c)
+        new = batch_cycle(trials, c)
+        return jax.tree_util.tree_map(
+            lambda a, b: jnp.where(keep.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), new, c
+        )
+
+    carry = jax.lax.while_loop(cond, body, carry)
+    if not follow:
+        return carry
+    # The active trials first (a stable sort keeps the batch's order among them).
+    rows = jnp.argsort(~batch_active(trials, carry), stable=True)[:follow]
+    take = partial(jax.tree_util.tree_map, lambda x: x[rows])
+    sub = _compacted(loop, em_map, take(trials), shared, take(carry), widths[1:])
+    return jax.tree_util.tree_map(lambda x, s: x.at[rows].set(s), carry, sub)
+
+
+@functools.cache
+def _compact_fit(method: str, pi_update: str, labels: str):
+    """``_edge_fit`` for one trial, and under ``vmap`` the batch compacted as it converges
+    (``_compacted``): ``jax.custom_batching.custom_vmap``, so callers write the one-trial fit and
+    batch it with ``vmap`` as before."""
+    loop = _LOOPS[method]
+    em_map = partial(_edge_map, pi_update=pi_update, labels=labels)
+
+    def one(counts, params, prior, num_iters, tol):
+        return _edge_fit(counts, params, prior, num_iters, tol, method, pi_update, labels)
+
+    fit = jax.custom_batching.custom_vmap(one)
+
+    @fit.def_vmap
+    def rule(axis_size, in_batched, counts, params, prior, num_iters, tol):
+        counts_b, params_b, prior_b, iters_b, tol_b = in_batched
+        spread = lambda x, b: x if b else jnp.broadcast_to(x, (axis_size, *jnp.shape(x)))  # noqa: E731
+        edges = (
+            jax.vmap(_edges)(counts)
+            if counts_b
+            else jax.tree_util.tree_map(partial(spread, b=False), _edges(counts))
+        )
+        params = jax.tree_util.tree_map(spread, params, params_b)
+        trials, shared = {"edges": edges}, {}
+        for name, value, batched in (("num_iters", num_iters, iters_b), ("tol", tol, tol_b)):
+            (trials if batched else shared)[name] = value
+        if prior is not None and any(jax.tree_util.tree_leaves(prior_b)):
+            trials["prior"] = jax.tree_util.tree_map(spread, prior, prior_b)
+        else:
+            shared["prior"] = prior
+        carry = jax.vmap(loop.init)(params)
+        carry = _compacted(loop, em_map, trials, shared, carry, _compaction_widths(axis_size))
+        tol_all = trials.get("tol", shared.get("tol"))
+        out = jax.vmap(loop.result, in_axes=(0, 0 if "tol" in trials else None))(carry, tol_all)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    return fit
 
 
 def fit_info_traced(
@@ -340,17 +548,38 @@ def fit_info_traced(
     method: str = "plain",
     pi_update: str = "all",
     labels: str = "relabel",
+    implementation: str = "compact",
 ):
     """``fit(..., return_info=True)`` without input checks: ``(Params, FitInfo)``. ``num_iters`` may
-    be traced (an int32 scalar)."""
-    rules = {"pi_update": pi_update, "labels": labels}
-    if method == "plain":
-        return _plain_traced(counts=counts, params=params, prior=prior, num_iters=num_iters, tol=tol, **rules)
-    if method == "squarem":
-        return _squarem_traced(
-            counts=counts, params=params, prior=prior, num_iters=num_iters, tol=tol, **rules
+    be traced (an int32 scalar).
+
+    ``implementation`` says how, not what: ``"compact"`` (default) runs EM over the list of edges
+    ``i < j`` and, under ``vmap``, compacts the batch as its trials converge, so that the batch does
+    not wait for its slowest trial (``_compacted``); ``"edges"`` the same steps batched by plain
+    ``vmap`` (every trial's loop runs until the slowest is done); ``"dense"`` the code before
+    issue 36, on the dense ``(K, K, 4)`` counts, plainly batched. All three take the same steps
+    and agree to float rounding (docs/model.md, section 4)."""
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}; got {method!r}")
+    if implementation == "dense":
+        fit = _plain_traced if method == "plain" else _squarem_traced
+        return fit(
+            counts=counts,
+            params=params,
+            prior=prior,
+            num_iters=num_iters,
+            tol=tol,
+            pi_update=pi_update,
+            labels=labels,
         )
-    raise ValueError(f"method must be one of {METHODS}; got {method!r}")
+    if implementation == "edges":
+        return _edge_fit(counts, params, prior, num_iters, tol, method, pi_update, labels)
+    if implementation == "compact":
+        fit = _compact_fit(method, pi_update, labels)
+        return fit(
+            counts, params, prior, jnp.asarray(num_iters, jnp.int32), jnp.asarray(tol, params.pi.dtype)
+        )
+    raise ValueError(f"implementation must be one of {IMPLEMENTATIONS}; got {implementation!r}")
 
 
 def fit_traced(
