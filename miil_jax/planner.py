@@ -244,9 +244,14 @@ def select(
     )
 
 
-def update_traced(state, pushed, moved, learning: Learning = DEFAULT_LEARNING, num_iters=None):
+def update_traced(
+    state, pushed, moved, learning: Learning = DEFAULT_LEARNING, num_iters=None, em_implementation="compact"
+):
     """``update`` without input checks, for use inside a caller's ``jit`` (``learning`` static).
-    ``num_iters``, if given, replaces ``learning.iterations`` and may be traced."""
+    ``num_iters``, if given, replaces ``learning.iterations`` and may be traced. ``em_implementation``
+    (static) is ``em.fit_info_traced``'s ``implementation``: how the refit runs, not what it
+    computes (``"compact"``: a batch under ``vmap`` does not wait for its slowest trial; ``"dense"``:
+    the refit before issue 36, for benchmarks/bench_core.py's same-run baseline)."""
     counts = model.update_counts_traced(state.counts, pushed, moved)
     start = state.params if learning.warm_start else state.em_start
     dtype = state.params.pi.dtype
@@ -259,6 +264,7 @@ def update_traced(state, pushed, moved, learning: Learning = DEFAULT_LEARNING, n
         method=learning.method,
         pi_update=learning.pi_update,
         labels=learning.labels,
+        implementation=em_implementation,
     )
     outcome = jnp.stack([jnp.ones((), bool), jnp.asarray(moved, bool)[pushed]]).astype(state.pushes.dtype)
     pushes = state.pushes.at[pushed].add(outcome)
