@@ -87,7 +87,8 @@ def build_parser(add_arguments=add_sim_arguments) -> argparse.ArgumentParser:
             "/joint_states, /ft_sensor/wrench, /robot/protective_stop, /camera/depth/points out; "
             "/arm_controller/joint_trajectory and the FollowJointTrajectory action in; /tf and /tf_static; "
             "/robot/stop and /robot/recover services (or a --profile's names). "
-            "Runs until interrupted (Ctrl-C) or --duration ends."
+            "Runs until interrupted (Ctrl-C: exit 130; SIGTERM: exit 143) or --duration ends (exit 0); "
+            "the arm is stopped first."
         ),
     )
     p.add_argument(
@@ -160,7 +161,9 @@ def _reason(e: BaseException) -> str:
 
 def main(argv: list[str] | None = None, make_driver=_make_driver, make_transforms=_make_transforms,
          add_arguments=add_sim_arguments) -> int:  # fmt: skip
-    """``miil bridge``: serve ``make_driver(args)`` until SIGINT/SIGTERM or ``--duration``.
+    """``miil bridge``: serve ``make_driver(args)`` until SIGINT/SIGTERM or ``--duration``; the arm is
+    stopped (``driver.stop()``) before the server and the driver close. Returns 0 after
+    ``--duration``, 130 after SIGINT, 143 after SIGTERM (a service manager's stop, ``docker stop``).
 
     By default the simulated arm of ``--arm``, ``--seed``, ``--objects`` and ``--speed`` with its /tf
     (module docstring). ``make_driver(args)`` builds another driver from the parsed arguments
@@ -187,10 +190,17 @@ def main(argv: list[str] | None = None, make_driver=_make_driver, make_transform
     except ValueError as e:
         parser.error(str(e))
     done = threading.Event()
+    received = []  # the signal that ended the bridge, if one did
+
+    def on_signal(signum, frame):
+        if not received:
+            received.append(signum)
+        done.set()
+
     previous = {}
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
-            previous[sig] = signal.signal(sig, lambda *_: done.set())
+            previous[sig] = signal.signal(sig, on_signal)
     try:
         driver = make_driver(args)
     except ValueError as e:  # a bad --arm (any rule of robots.description), --speed, --objects
@@ -220,8 +230,22 @@ def main(argv: list[str] | None = None, make_driver=_make_driver, make_transform
         with handle:
             print(f"rosbridge v2 serving {type(driver).__name__} on {handle.url}", flush=True)
             done.wait(args.duration)
+            stopped = _stop_arm(driver)  # before the clients go: the arm holds, whoever commanded it
     finally:
         driver.close()
         for sig, old in previous.items():
             signal.signal(sig, old)
+    if received:
+        word = "terminated (SIGTERM)" if received[0] == signal.SIGTERM else "interrupted"
+        print(f"{parser.prog}: {word}; {stopped}", file=sys.stderr, flush=True)
+        return 128 + received[0]
     return 0
+
+
+def _stop_arm(driver) -> str:
+    """Holds the served arm (``driver.stop()``) as the bridge ends; what happened, in words."""
+    try:
+        driver.stop()
+    except Exception as e:  # noqa: BLE001 (the bridge ends either way; say why the stop failed)
+        return f"stopping the arm failed: {type(e).__name__}: {e}"
+    return "the arm was stopped"

@@ -11,8 +11,9 @@ the arm's side is ``hw.Arm``: plan, safety envelope, execution, fault handling).
 appended to ``DIR/log.jsonl`` and fsynced before the next one starts: what was seen, the
 segments, the chosen push and its report, the parameters and counts, the timings. ``--resume``
 rebuilds the state from the log (the counts are replayed from the logged pushes and checked
-against the logged ones) and continues. A Ctrl-C stops the arm before the process exits; the log
-then ends with the last complete step.
+against the logged ones) and continues. A Ctrl-C (exit 130) or SIGTERM (exit 143: a service
+manager's stop, ``docker stop``) stops the arm before the process exits; the log then ends with the
+last complete step.
 
 With ``--robot sim``, where the truth is known, each step also logs the average error per edge
 and the session writes ``curves.csv`` and ``errors.png``. Pictures: ``DIR/session.rrd``, a Rerun
@@ -322,7 +323,9 @@ def run(args: argparse.Namespace, make_driver=None) -> dict:
     key = jax.random.key(args.seed)
     recorder = None if args.no_rerun else live_pictures.Recorder(out, resumed=len(steps_of(records)))
     clock = _Clock(invocation)
-    previous = signal.signal(signal.SIGINT, _interrupt(robot.cancel))
+    received = []  # the signal that interrupted the session (SIGINT or SIGTERM), if one did
+    handler = _interrupt(robot.cancel, received)
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         with robot:
             records = _session(args, robot, driver, steps, cfg, key, log, records, recorder, setting, clock)
@@ -342,9 +345,12 @@ def run(args: argparse.Namespace, make_driver=None) -> dict:
         logged = log.read()
         where = (f"{log.path} holds {len(steps_of(logged))} complete steps (--resume continues)" if logged
                  else f"nothing was logged in {out} (run the same command again)")  # fmt: skip
-        _leave(130, f"\nmiil live: interrupted; the arm was stopped and {where}")
+        signum = received[0] if received else signal.SIGINT
+        word = "terminated (SIGTERM)" if signum == signal.SIGTERM else "interrupted"
+        _leave(128 + signum, f"\nmiil live: {word}; the arm was stopped and {where}")
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for sig, old in previous.items():
+            signal.signal(sig, old)
     truth = records[0].get("truth")
     taken = steps_of(records)
     seconds = {**earlier, invocation: clock.elapsed()}
@@ -401,12 +407,16 @@ class _Clock:
         return {"invocation": self.invocation, "elapsed_s": self.elapsed()}
 
 
-def _interrupt(cancel):
-    """A SIGINT handler that never loses the interrupt: Python may deliver KeyboardInterrupt
+def _interrupt(cancel, received):
+    """The SIGINT and SIGTERM handler (a service manager's stop, ``docker stop``: as Ctrl-C, exit
+    128 + the signal) that never loses the interrupt: Python may deliver KeyboardInterrupt
     inside a callback that swallows it (JAX's garbage-collection hook does), so the handler also
-    sets ``cancel``, which the arm's watch loop and every step check."""
+    sets ``cancel``, which the arm's watch loop and every step check; the first signal's number
+    is appended to ``received``."""
 
     def handler(signum, frame):
+        if not received:
+            received.append(signum)
         cancel.set()
         raise KeyboardInterrupt
 

@@ -386,6 +386,43 @@ def test_miil_live_ctrl_c_during_a_push_then_resume(tmp_path):
     assert (out / "steps" / "step_02.png").exists() == (records[-1]["outcome"] == "observed"), records[-1]
 
 
+def test_miil_live_sigterm_during_a_push_stops_the_arm_and_exits_143(tmp_path):
+    """Issue 38 item 3: SIGTERM (a service manager's stop, ``docker stop``) as Ctrl-C: a real
+    ``miil live`` process sent SIGTERM during its first push stops the arm, logs the push
+    ``interrupted`` and exits 143, the log complete JSON to its last line."""
+    out = tmp_path / "live"
+    cmd = [sys.executable, "-m", "studies.cli", "live", "--robot", "sim", "--speed", "1",
+           "--actions", "1", "--out", str(out), "--no-png", "--no-rerun"]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+                            env=dict(os.environ, JAX_PLATFORMS="cpu"))  # fmt: skip
+    lines = []
+    reader = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)
+    reader.start()
+    try:
+        deadline = time.monotonic() + 300
+        while not any("step 1/1: pushing segment" in line for line in lines):
+            assert proc.poll() is None, proc.stderr.read()[-3000:]
+            assert time.monotonic() < deadline
+            time.sleep(0.1)
+        time.sleep(1.0)  # the push is under way (real time: the transfer alone takes seconds)
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=60)
+        err = proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        reader.join(timeout=10)
+        proc.stdout.close()
+        proc.stderr.close()
+    assert proc.returncode == 143, "".join(lines)[-2000:] + err[-3000:]
+    assert "terminated (SIGTERM); the arm was stopped" in err and "Traceback" not in err, err[-3000:]
+    records = _records(out)
+    assert [r["kind"] for r in records] == ["begin", "push", "step"]
+    assert records[2]["outcome"] == "interrupted" and not records[2]["learnt"]
+    assert not (out / "summary.json").exists()  # the session did not end: --resume continues it
+
+
 def test_safety_defaults_are_the_pa10s():
     limits = safety.default_limits()
     assert np.all(limits.joint_lower < 0) and np.all(limits.joint_upper > 0)
