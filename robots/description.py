@@ -3,7 +3,7 @@ chain read from a compiled model, for any number of joints. NumPy and the standa
 (MuJoCo is imported only to compile a model: `Arm.model`, `load_arm_model`): `sims` and `hw` both
 build on it, neither on the other.
 
-    arm = load("ur5e")                 # or "pa10", or a path to an MJCF file (KNOWN lists the names)
+    arm = load("ur5e")                 # or "pa10", "panda", or a path to an MJCF file (KNOWN lists the names)
     arm.joint_names, arm.num_joints    # ('shoulder_pan_joint', ...), 6
     arm.lower, arm.upper               # (J,) rad, the MJCF's joint ranges
     arm.speed_limits, arm.rest_posture # (J,) rad/s and rad, the MJCF's custom numeric data
@@ -43,7 +43,8 @@ no ``[safety]`` table can switch a joint check off.
 `robots/assets/pa10.xml`: Mitsubishi PA-10 (7 joints) with a pushing rod, a force-torque sensor on
 the flange and an RGB-D camera on the end effector (van Hoof et al., IROS 2012, Fig. 1).
 `robots/assets/ur5e.xml`: Universal Robots UR5e (6 joints, from UR's published DH parameters) with
-the same tool.
+the same tool. `robots/assets/panda.xml`: Franka Emika Panda (7 joints, from Franka's published DH
+parameters and limits, the masses of Gaz et al. 2019's identification) with the same tool.
 """
 
 from __future__ import annotations
@@ -82,7 +83,11 @@ __all__ = [
 ]
 
 ASSETS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets")
-KNOWN = {"pa10": os.path.join(ASSETS, "pa10.xml"), "ur5e": os.path.join(ASSETS, "ur5e.xml")}
+KNOWN = {
+    "pa10": os.path.join(ASSETS, "pa10.xml"),
+    "ur5e": os.path.join(ASSETS, "ur5e.xml"),
+    "panda": os.path.join(ASSETS, "panda.xml"),
+}
 SITES = ("flange", "rod_tip", "camera_site", "ft_site")  # what the code looks for (module docstring)
 SPEED_KEY, REST_KEY = "arm_speed_limits", "arm_rest_posture"  # the MJCF's <custom><numeric> names
 
@@ -113,7 +118,7 @@ class Arm:
     Arrays are read-only float arrays of shape (num_joints,).
     """
 
-    name: str  # "pa10", "ur5e", or the file's stem
+    name: str  # "pa10", "ur5e", "panda", or the file's stem
     asset: str  # absolute path of the MJCF
     joint_names: tuple[str, ...]
     lower: np.ndarray  # rad, the joints' ranges
@@ -386,7 +391,7 @@ _CACHE: dict[str, Arm] = {}
 
 
 def load(name_or_path: str | Arm | os.PathLike) -> Arm:
-    """The description of a known arm (`KNOWN`: ``"pa10"``, ``"ur5e"``) or of an MJCF file.
+    """The description of a known arm (`KNOWN`: ``"pa10"``, ``"ur5e"``, ``"panda"``) or of an MJCF file.
 
     An `Arm` is returned as it is. Raises ``ValueError`` naming the known arms for an unknown
     name or a missing file, and saying what is wrong with a file that breaks the conventions.

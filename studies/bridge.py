@@ -1,7 +1,8 @@
 """``miil bridge``: the simulated arm (``sims.physics.driver``) over rosbridge v2 (``hw.ros.server``),
 or any ``robots.interface.Driver`` through ``main(make_driver=...)``.
 
-    miil bridge [--host 127.0.0.1] [--port 9090] [--arm pa10|ur5e|PATH] [--seed 0] [--objects 4] [--speed 1]
+    miil bridge [--host 127.0.0.1] [--port 9090] [--arm pa10|ur5e|panda|PATH] [--seed 0] [--objects 4]
+                [--speed 1]
                 [--profile ur_robot_driver|franka_ros|PATH] [--config FILE] [--duration S]
 
 ``/joint_states`` carry the served arm's joint names (its description's, unless the ``[ros]``
@@ -34,7 +35,9 @@ TOOL_FRAME = "tool0"  # the tool link's tf frame (ur_robot_driver's name for the
 def add_sim_arguments(parser: argparse.ArgumentParser) -> None:
     """The simulated arm's options (the arm, its scene and clock)."""
     parser.add_argument(
-        "--arm", default="pa10", help="the arm: pa10, ur5e, or a path to an arm's MJCF (docs/hw.md, 'Arms')"
+        "--arm",
+        default="pa10",
+        help="the arm: pa10, ur5e, panda, or a path to an arm's MJCF (docs/hw.md, 'Arms')",
     )
     parser.add_argument("--seed", type=int, default=0, help="the scene (the study's randomisation)")
     parser.add_argument("--objects", type=int, default=4, help="objects on the table")

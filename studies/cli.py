@@ -4,7 +4,7 @@
     miil validate [options]                         approximation vs exact inference
     miil view [options]                             PNGs of a simulated scene
     miil diagnose RESULTS [...]                     where a physics study's pushes went
-    miil live --robot sim|ros [--arm pa10|ur5e]     the planner driving an arm, one push at a time
+    miil live --robot sim|ros [--arm pa10|ur5e|panda] the planner driving an arm, one push at a time
     miil bridge [--host --port --arm]               the simulated arm served over rosbridge
     miil sweep CONFIG.toml --out DIR [--ray auto]   many abstract studies into one DuckDB file
 

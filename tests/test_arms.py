@@ -1,9 +1,11 @@
 """Arm descriptions with any number of joints (issue 26 item 1): ``robots.description.load`` of the
 PA-10, the UR5e and a path, with its errors; the UR5e against UR's published DH table; IK reach of
-both arms over the table; every joint array sized from the description (the safety envelope,
+the arms over the table; every joint array sized from the description (the safety envelope,
 ``hw.arm_motion``, ``hw.Arm``, ``SimDriver``); ``miil live --robot sim --arm ur5e`` (slow), and ``miil
 live --robot ros --arm ur5e`` against ``miil bridge --arm ur5e`` through FollowJointTrajectory with
-the camera from /tf (issue 26's "done when"), as real subprocesses."""
+the camera from /tf (issue 26's "done when"), as real subprocesses. The Franka Panda (issue 38 item
+2) against Franka's published (modified) DH table and limits, and its session through ``miil bridge
+--arm panda --profile franka_ros``."""
 
 from __future__ import annotations
 
@@ -29,6 +31,16 @@ ROOT = Path(__file__).resolve().parent.parent
 ENV = dict(os.environ, JAX_PLATFORMS="cpu")
 UR5E_NAMES = ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint",
               "wrist_3_joint")  # fmt: skip
+PANDA_NAMES = tuple(f"panda_joint{i}" for i in range(1, 8))  # franka_ros
+# Franka's published DH table of the Panda, Craig's convention: a, d, alpha per joint, then the flange.
+PANDA_DH = [(0.0, 0.333, 0.0), (0.0, 0.0, -math.pi / 2), (0.0, 0.316, math.pi / 2),
+            (0.0825, 0.0, math.pi / 2), (-0.0825, 0.384, -math.pi / 2), (0.0, 0.0, math.pi / 2),
+            (0.088, 0.0, math.pi / 2)]  # fmt: skip
+PANDA_FLANGE = 0.107
+PANDA_LOWER = [-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973]  # rad, Franka's specs
+PANDA_UPPER = [2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973]
+PANDA_SPEED = [2.175] * 4 + [2.61] * 3  # rad/s
+PANDA_TORQUE = [87.0] * 4 + [12.0] * 3  # N m
 # UR's published DH table of the UR5e: d, a, alpha per joint.
 UR5E_DH = [(0.1625, 0.0, math.pi / 2), (0.0, -0.425, 0.0), (0.0, -0.3922, 0.0), (0.1333, 0.0, math.pi / 2),
            (0.0997, 0.0, -math.pi / 2), (0.0996, 0.0, 0.0)]  # fmt: skip
@@ -53,6 +65,78 @@ def test_the_known_arms_load_by_name_with_their_numbers():
         np.testing.assert_array_equal(index.rest, arm.rest_posture)
         np.testing.assert_array_equal(index.speed_limits, arm.speed_limits)
         assert index.num_joints == arm.num_joints and not arm.lower.flags.writeable
+
+
+def test_the_panda_has_frankas_published_limits_names_and_weight():
+    import mujoco
+
+    panda = description.load("Panda")
+    assert panda.name == "panda" and panda.num_joints == 7 and panda.joint_names == PANDA_NAMES
+    np.testing.assert_array_equal(panda.lower, PANDA_LOWER)
+    np.testing.assert_array_equal(panda.upper, PANDA_UPPER)
+    np.testing.assert_array_equal(panda.speed_limits, PANDA_SPEED)
+    model = panda.model()
+    index = description.arm_index(model)
+    np.testing.assert_allclose(index.lower, panda.lower, atol=1e-12)
+    np.testing.assert_array_equal(index.rest, panda.rest_posture)
+    forces = [model.actuator_forcerange[i] for i in range(7)]
+    assert [model.actuator(i).trnid[0] for i in range(7)] == [model.joint(n).id for n in PANDA_NAMES]
+    np.testing.assert_array_equal([f[1] for f in forces], PANDA_TORQUE)
+    np.testing.assert_array_equal([f[0] for f in forces], [-t for t in PANDA_TORQUE])
+    arm_mass = model.body_subtreemass[model.body("base").id] - model.body_subtreemass[model.body("tool").id]
+    assert arm_mass == pytest.approx(18.0, abs=1e-9)  # Franka's specifications: approx. 18 kg
+    # Gaz et al. 2019's identified link masses, link 1 to 7
+    masses = [model.body_mass[model.body(f"panda_link{i}").id] for i in range(1, 8)]
+    np.testing.assert_array_equal(
+        masses, [4.970684, 0.646926, 3.228604, 3.587895, 1.225946, 1.666555, 0.735522]
+    )
+    assert all(model.jnt_limited[model.joint(n).id] for n in PANDA_NAMES)
+    assert model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_LIMIT == 0
+    limits = safety.default_limits(arm="panda")  # shrunk by a degree at each end, never widened
+    np.testing.assert_allclose(limits.joint_upper, np.array(PANDA_UPPER) - safety.JOINT_MARGIN)
+    np.testing.assert_allclose(limits.joint_lower, np.array(PANDA_LOWER) + safety.JOINT_MARGIN)
+    assert np.all(panda.rest_posture > limits.joint_lower) and np.all(panda.rest_posture < limits.joint_upper)
+
+
+def _mdh(q):
+    """Franka's forward kinematics, written out from the published (Craig) table, to the flange."""
+
+    def rx(a):
+        c, s = math.cos(a), math.sin(a)
+        return np.array([[1, 0, 0, 0], [0, c, -s, 0], [0, s, c, 0], [0, 0, 0, 1]])
+
+    def rz(a):
+        c, s = math.cos(a), math.sin(a)
+        return np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
+
+    def tx(x, z):
+        m = np.eye(4)
+        m[0, 3], m[2, 3] = x, z
+        return m
+
+    t = np.eye(4)
+    for qi, (a, d, alpha) in zip(q, PANDA_DH, strict=True):
+        t = t @ rx(alpha) @ tx(a, 0.0) @ rz(qi) @ tx(0.0, d)
+    return t @ tx(0.0, PANDA_FLANGE)
+
+
+def test_the_panda_model_is_frankas_dh_table():
+    import jax.numpy as jnp
+
+    from robots import kinematics
+
+    panda = description.load("panda")
+    chain = description.arm_chain(panda.model())
+    rng = np.random.default_rng(0)
+    for q in [np.zeros(7), *rng.uniform(panda.lower, panda.upper, (20, 7))]:
+        fk = kinematics.forward_kinematics(chain, jnp.asarray(q, jnp.float32))
+        t = _mdh(q)
+        np.testing.assert_allclose(np.asarray(fk["flange"]), t[:3, 3], atol=2e-6)
+        np.testing.assert_allclose(np.asarray(fk["tool_rot"]), t[:3, :3], atol=2e-6)
+    # At zero: straight up, 0.333 + 0.316 + 0.384 - 0.107 (the flange turned down), 0.088 forward.
+    np.testing.assert_allclose(
+        _mdh(np.zeros(7))[:3, 3], [0.088, 0.0, 0.333 + 0.316 + 0.384 - 0.107], atol=1e-12
+    )
 
 
 def test_the_ur5e_weighs_what_ur_publishes_and_its_actuators_come_first():
@@ -100,9 +184,9 @@ def test_a_file_that_breaks_the_conventions_says_what_is_wrong(tmp_path, edit, w
 
 
 def test_bad_names_and_files_are_clear_errors(tmp_path):
-    with pytest.raises(ValueError, match=r"unknown arm 'kuka'; known: pa10, ur5e"):
+    with pytest.raises(ValueError, match=r"unknown arm 'kuka'; known: pa10, ur5e, panda"):
         description.load("kuka")
-    with pytest.raises(ValueError, match=r"does not exist; known arms: pa10, ur5e"):
+    with pytest.raises(ValueError, match=r"does not exist; known arms: pa10, ur5e, panda"):
         description.load(str(tmp_path / "none.xml"))
     (tmp_path / "bad.xml").write_text("<mujoco><worldbody>")
     with pytest.raises(ValueError, match="not valid XML"):
@@ -141,7 +225,7 @@ def test_the_ur5e_model_is_urs_dh_table():
     np.testing.assert_allclose(_dh(np.zeros(6))[:3, 3], [-0.425 - 0.3922, -0.1333 - 0.0996, 0.1625 - 0.0997])
 
 
-@pytest.mark.parametrize("name", ["pa10", "ur5e"])
+@pytest.mark.parametrize("name", ["pa10", "ur5e", "panda"])
 def test_the_chain_is_mujocos_kinematics(name):
     import jax.numpy as jnp
     import mujoco
@@ -165,10 +249,12 @@ def test_the_chain_is_mujocos_kinematics(name):
 # The table in front of both arms where pushes happen: the objects' slots and the approach above
 # them (x 0.4-0.75 m, |y| <= 0.35 m, rod tip 0.012-0.2 m up). Neither arm reaches every corner of
 # the envelope's workspace box (0.3-0.95 m, |y| <= 0.45 m; docs/hw.md, "Arms").
+# The Panda (its shoulder 0.333 m up, 855 mm reach) reaches x 0.4-0.65 m there (docs/hw.md, "Arms").
 REACH_X, REACH_Y, REACH_Z = np.linspace(0.4, 0.75, 8), np.linspace(-0.35, 0.35, 8), (0.012, 0.1, 0.2)
+REACH_X_OF = {"pa10": REACH_X, "ur5e": REACH_X, "panda": np.linspace(0.4, 0.65, 6)}
 
 
-@pytest.mark.parametrize("name", ["pa10", "ur5e"])
+@pytest.mark.parametrize("name", ["pa10", "ur5e", "panda"])
 def test_ik_reaches_the_table_with_the_rod_vertical(name):
     import jax
     import jax.numpy as jnp
@@ -182,7 +268,7 @@ def test_ik_reaches_the_table_with_the_rod_vertical(name):
     fk = kinematics.forward_kinematics(chain, rest)  # the rest posture: the rod down, over the table
     assert float(fk["tool_axis"][2]) < -0.999 and 0.45 < float(fk["rod_tip"][0]) < 0.75
     solve = jax.jit(jax.vmap(lambda t: kinematics.solve_ik(chain, rest, t, down, index)))
-    targets = np.array([(x, y, z) for x in REACH_X for y in REACH_Y for z in REACH_Z], np.float32)
+    targets = np.array([(x, y, z) for x in REACH_X_OF[name] for y in REACH_Y for z in REACH_Z], np.float32)
     result = solve(jnp.asarray(targets))
     assert bool(np.all(result.reached)), targets[~np.asarray(result.reached)]
     tips = jax.vmap(lambda q: kinematics.forward_kinematics(chain, q)["rod_tip"])(result.q)
@@ -334,7 +420,7 @@ def test_miil_live_names_the_known_arms_for_a_bad_one(tmp_path):
     cmd = [sys.executable, "-m", "studies.cli", "live", "--robot", "sim", "--arm", "kuka",
            "--out", str(tmp_path)]  # fmt: skip
     run = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=ENV, cwd=ROOT)
-    assert run.returncode != 0 and "unknown arm 'kuka'; known: pa10, ur5e" in run.stderr
+    assert run.returncode != 0 and "unknown arm 'kuka'; known: pa10, ur5e, panda" in run.stderr
     assert not any(tmp_path.iterdir())  # nothing started
 
 
@@ -368,19 +454,34 @@ def _stop(proc) -> None:
     proc.stdout.close()
 
 
-def test_miil_live_drives_a_ur5e_over_ros_through_the_action_with_the_camera_from_tf(tmp_path):
-    """Issue 26's "done when": ``miil live --robot ros --arm ur5e`` against ``miil bridge --arm ur5e``,
-    both ``--profile ur_robot_driver`` (UR's joint names, the scaled controller's
-    FollowJointTrajectory action, the camera pose from /tf and no configured fallback: a session
-    without /tf could not see). The served /tf chain is the arm's kinematics; the push's goal ends
-    SUCCEEDED on the action's result topic, where the live client's goal is the only one."""
+# Each arm's ROS session (below): the arm, its driver profile, its base frame, the profile's action.
+SESSIONS = {
+    "ur5e": ("ur_robot_driver", "base", "/scaled_pos_joint_traj_controller/follow_joint_trajectory",
+             UR5E_NAMES),
+    "panda": ("franka_ros", "panda_link0", "/position_joint_trajectory_controller/follow_joint_trajectory",
+              PANDA_NAMES),
+}  # fmt: skip
+
+
+# The Panda's session is as long as the UR5e's (80 s on the 2-core CI machine): slow, beside it.
+@pytest.mark.parametrize("name", ["ur5e", pytest.param("panda", marks=pytest.mark.slow)])
+def test_miil_live_drives_an_arm_over_ros_through_the_action_with_the_camera_from_tf(tmp_path, name):
+    """Issue 26's "done when" (the UR5e) and issue 38's (the Panda): ``miil live --robot ros --arm
+    ARM`` against ``miil bridge --arm ARM``, both ``--profile`` of the arm's driver (ur_robot_driver:
+    UR's joint names, the scaled controller's FollowJointTrajectory action; franka_ros: Franka's
+    names, the position trajectory controller's action; the camera pose from /tf and no configured
+    fallback: a session without /tf could not see). The served /tf chain is the arm's kinematics;
+    the push's goal ends SUCCEEDED on the action's result topic, where the live client's goal is
+    the only one; the session's pushes are the study's (side pushes, every candidate checked by the
+    arm)."""
     roslibpy = pytest.importorskip("roslibpy")
     import jax.numpy as jnp
 
     from hw.ros.tf import TfBuffer, transform_to_matrix
     from robots import kinematics
 
-    ur = ["--arm", "ur5e", "--profile", "ur_robot_driver"]
+    profile, base, action, names = SESSIONS[name]
+    ur = ["--arm", name, "--profile", profile]
     proc, port, line = _bridge([*ur, "--speed", "4", "--duration", "900"])
     reader = None
     try:
@@ -403,7 +504,6 @@ def test_miil_live_drives_a_ur5e_over_ros_through_the_action_with_the_camera_fro
             joints.append((list(m["name"]), np.array(m["position"]), stamp))
             seen.set()
 
-        action = "/scaled_pos_joint_traj_controller/follow_joint_trajectory"
         topics = [
             roslibpy.Topic(ros, "/joint_states", "sensor_msgs/JointState"),
             roslibpy.Topic(ros, "/tf", "tf2_msgs/TFMessage"),
@@ -416,10 +516,10 @@ def test_miil_live_drives_a_ur5e_over_ros_through_the_action_with_the_camera_fro
         topics[3].subscribe(results.append)
         assert seen.wait(20)
         time.sleep(1.0)  # a few /tf samples
-        names, q, stamp = joints[-1]
-        assert names == list(UR5E_NAMES) and len(q) == 6
-        chain = description.arm_chain(description.load("ur5e").model())
-        served = tf.lookup("base", "camera_depth_optical_frame", stamp, 0.5)
+        served_names, q, stamp = joints[-1]
+        assert served_names == list(names) and len(q) == len(names)
+        chain = description.arm_chain(description.load(name).model())
+        served = tf.lookup(base, "camera_depth_optical_frame", stamp, 0.5)
         want = kinematics.camera_pose(chain, jnp.asarray(q, jnp.float32))
         np.testing.assert_allclose(served, np.asarray(want), atol=2e-5)
 
@@ -430,7 +530,8 @@ def test_miil_live_drives_a_ur5e_over_ros_through_the_action_with_the_camera_fro
         run = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=ENV, cwd=ROOT)
         assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
         records = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
-        assert records[0]["setting"]["arm"] == "ur5e" and records[0]["arm"]["joint_names"] == list(UR5E_NAMES)
+        assert records[0]["setting"]["arm"] == name and records[0]["arm"]["joint_names"] == list(names)
+        assert records[0]["episode_config"]["aim"]["headings"] == 9  # the study's side aim
         assert [r["kind"] for r in records] == ["begin", "push", "step"], run.stdout + run.stderr[-3000:]
         assert records[2]["report"]["status"] in ("done", "force_stop"), records[2]["report"]
         assert records[0]["points"] > 100 and records[2]["points"] > 100  # the clouds, placed by /tf
