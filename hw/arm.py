@@ -167,6 +167,20 @@ class Arm:
         return joints
 
     # -- motions -----------------------------------------------------------------------------
+    def check(self, push: PushCommand) -> str:
+        """Why ``execute(push)`` would refuse ``push`` from the arm's joints now, or ``""`` if it
+        would send it: the same plan and envelope as ``execute`` (``"rule: reason"``, ``"ik: ..."``
+        for an unreachable waypoint), nothing sent. ``execute`` checks again before it moves.
+
+        Raises:
+          RobotError: no fresh joint state (the link is down or stale).
+        """
+        verdict = safety.check_push(push, self.limits)
+        if verdict.ok:
+            plan = self.kinematics.plan_push(push, self._fresh_joints())
+            verdict = safety.check(push, plan, self.limits)
+        return "" if verdict.ok else f"{verdict.rule}: {verdict.reason}"
+
     def execute(self, push: PushCommand) -> PushReport:
         """Plans, checks and executes ``push`` (module docstring); never raises for a bad push."""
         if self.driver.protective_stop():

@@ -215,6 +215,10 @@ class Robot(Protocol):
         """Looks from each camera position of ``views`` (V, 3) at the table."""
         ...
 
+    def check(self, push: PushCommand) -> str:
+        """Why ``execute`` would refuse ``push`` now (``"rule: reason"``), or ``""``; moves nothing."""
+        ...
+
     def execute(self, push: PushCommand) -> PushReport:
         """Checks ``push`` against the safety envelope, then executes it (or rejects it)."""
         ...

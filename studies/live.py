@@ -57,8 +57,8 @@ from studies.results.live_log import (
 )
 
 __all__ = [
-    "OUTCOMES", "VIEWS", "Steps", "add_arguments", "check_options", "ros_table", "run",
-    "views_of",
+    "ARM_REJECTIONS", "OUTCOMES", "VIEWS", "Steps", "add_arguments", "check_options", "passed_over",
+    "ros_table", "run", "views_of",
 ]  # fmt: skip
 
 VIEWS = ((0.3, 0.0, 0.6), (0.35, -0.3, 0.5), (0.35, 0.3, 0.5))  # camera positions, as the study's
@@ -75,7 +75,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--arm",
         default="pa10",
-        help="the arm's description: pa10, ur5e, or a path to an arm's MJCF (docs/hw.md, 'Arms'); "
+        help="the arm's description: pa10, ur5e, panda, or a path to an arm's MJCF (docs/hw.md, 'Arms'); "
         "its joints, limits and kinematics (and with --robot sim, the simulated arm)",
     )
     parser.add_argument("--url", default="ws://127.0.0.1:9090", help="rosbridge websocket (with --robot ros)")
@@ -525,19 +525,40 @@ def _session(args, robot, driver, steps, cfg, key, log, records, recorder, setti
         t0 = time.perf_counter()
         push = steps.candidates(ep, obs.cloud)
         reasons = [REJECTIONS[i] for i in np.asarray(push.reason).tolist()]
-        feasible = np.asarray(push.feasible) & ~refused
+        commands = [PushCommand(np.asarray(push.contact[i], float), np.asarray(push.direction[i], float),
+                                length=LENGTH, approach=APPROACH, speed=args.push_speed)
+                    for i in range(cfg.segments)]  # fmt: skip
+        # The paper's III-F: an infeasible or dangerous push is never chosen; the next most
+        # informative feasible one is. Every push the aim kept is planned and checked by the arm
+        # (IK reachability and the whole envelope, from the joints now), nothing sent.
+        try:
+            refusals = _arm_refusals(robot, commands, np.asarray(push.feasible) & ~refused)
+        except RobotError as e:  # no fresh joint state to plan from: wait for the arm, then check again
+            if isinstance(e, SafetyViolation) or args.reconnect_timeout <= 0:
+                raise
+            _wait_for_link(args, robot, driver, write, step, e)
+            refusals = _arm_refusals(robot, commands, np.asarray(push.feasible) & ~refused)
+        for i, why in enumerate(refusals):
+            if why:
+                reasons[i] = "unreachable" if why.startswith("ik:") else "envelope"
+        feasible = np.asarray(push.feasible) & ~refused & np.array([not w for w in refusals])
         if not feasible.any():
             print(f"miil live: no feasible push ({_rejections(reasons)}, the others refused by the "
-                  "envelope since the last look); stopping", file=sys.stderr)  # fmt: skip
+                  "controller since the last look); stopping", file=sys.stderr)  # fmt: skip
             break
         k_step = jax.random.fold_in(key, 1000 + step)
         scores = np.asarray(steps.scores(ep))
         v = int(steps.select(ep, k_step, jnp.asarray(feasible), informed))
-        command = PushCommand(np.asarray(push.contact[v], float), np.asarray(push.direction[v], float),
-                              length=LENGTH, approach=APPROACH, speed=args.push_speed)  # fmt: skip
+        command = commands[v]
+        passed = passed_over(v, scores, feasible, reasons, refusals, refused) if informed else []
         timings["choose_s"] = time.perf_counter() - t0
         report, look_error, moved = None, "", np.zeros(cfg.segments, bool)
         print(f"step {step}/{args.actions}: pushing segment {v}", flush=True)
+        if passed:
+            said = "; ".join(f"{p['segment']} ({_short(p['why'])})" for p in passed)
+            print(
+                f"step {step}/{args.actions}: passed over {len(passed)} more informative: {said}", flush=True
+            )
         write({"kind": "push", "step": step, "pushed": v, "push": push_record(command)})  # before it runs
         try:
             t0 = time.perf_counter()
@@ -564,7 +585,7 @@ def _session(args, robot, driver, steps, cfg, key, log, records, recorder, setti
             robot.stop()
             record = step_record(step, v, "interrupted", moved, feasible, scores, command, report, ep,
                                   timings)  # fmt: skip
-            record.update(reasons=reasons, world=_world_of(driver),
+            record.update(reasons=reasons, arm_refusals=refusals, passed_over=passed, world=_world_of(driver),
                           object_positions=_truth_positions(args, driver))  # fmt: skip
             if truth is not None:
                 record["error"] = _error(ep, truth)
@@ -574,6 +595,8 @@ def _session(args, robot, driver, steps, cfg, key, log, records, recorder, setti
         refused = refused | rejected_now if outcome == "rejected" else np.zeros_like(refused)
         record = step_record(step, v, outcome, moved, feasible, scores, command, report, ep, timings)
         record["reasons"] = reasons
+        record["arm_refusals"] = refusals
+        record["passed_over"] = passed
         record["look_error"] = look_error or None
         record["points"] = int(np.asarray(obs.cloud.valid).sum()) if outcome == "observed" else None
         if truth is not None:
@@ -609,9 +632,43 @@ def _session(args, robot, driver, steps, cfg, key, log, records, recorder, setti
     return records
 
 
+# What the arm adds to the aim's reasons (`REJECTIONS`): IK cannot reach a waypoint (the physics
+# study's word), or another rule of the safety envelope refuses the plan (`arm_refusals` says which).
+ARM_REJECTIONS = ("unreachable", "envelope")
+
+
+def _arm_refusals(robot, commands, candidates) -> list:
+    """Per push: None where it is not a candidate, else ``robot.check``'s answer ("" = it would be
+    sent; else the envelope's ``"rule: reason"``)."""
+    return [robot.check(c) if ok else None for c, ok in zip(commands, candidates.tolist(), strict=True)]
+
+
+def passed_over(v, scores, feasible, reasons, refusals, refused) -> list[dict]:
+    """The pushes more informative than the chosen ``v`` (expected gain above its), most
+    informative first, each with why it was passed over."""
+    out = []
+    for i in np.argsort(-scores, kind="stable").tolist():
+        if scores[i] <= scores[v]:
+            break
+        if feasible[i]:  # as informative but not drawn (warm-up or success weighting): no reason
+            why = "feasible, not chosen (warm-up or success weighting)"
+        elif refusals[i]:
+            why = f"{reasons[i]}: {refusals[i]}"
+        elif refused[i]:
+            why = "refused by the controller since the last look"
+        else:
+            why = reasons[i]
+        out.append({"segment": i, "gain": float(scores[i]), "why": why})
+    return out
+
+
+def _short(text: str, width: int = 90) -> str:
+    return text if len(text) <= width else text[: width - 3] + "..."
+
+
 def _rejections(reasons) -> str:
     """The candidates in words: how many were feasible, and why the others were rejected."""
-    counts = {n: reasons.count(n) for n in REJECTIONS}
+    counts = {n: reasons.count(n) for n in (*REJECTIONS, *ARM_REJECTIONS)}
     why = ", ".join(f"{c} {n}" for n, c in counts.items() if c and n != "ok")
     return f"{counts['ok']} of {len(reasons)} pushes feasible" + (f" (rejected: {why})" if why else "")
 

@@ -119,6 +119,41 @@ def test_a_push_whose_look_fails_is_logged_unknown_and_observed_again(tmp_path, 
     assert "outcome unknown, observed again first" in printed
 
 
+@pytest.mark.slow  # 60 s on the 2-core CI machine; the UR5e's ROS session checks every candidate in CI
+def test_every_candidate_is_checked_by_the_arm_and_the_next_most_informative_is_pushed(tmp_path, capsys):
+    """Issue 38 item 1 (the paper's III-F): every push the aim kept is planned and checked by the
+    arm before the choice (here a [safety] workspace that ends at x 0.62 m refuses the far
+    objects' pushes, which the aim, with the study's larger box, keeps); a refused push is never
+    chosen, the log names each refusal (``arm_refusals``, reason ``envelope``) and every more
+    informative push passed over with why (``passed_over``), and the console counts them."""
+    config = tmp_path / "live.toml"
+    config.write_text("[safety]\nworkspace_upper = [0.62, 0.45, 0.4]\n")
+    out = tmp_path / "live"
+    live.run(_args(out, "--actions", "2", "--no-png", "--config", str(config)))
+    steps = [r for r in _records(out) if r["kind"] == "step"]
+    assert len(steps) == 2
+    refused_any = False
+    for r in steps:
+        refusals, reasons, v = r["arm_refusals"], r["reasons"], r["pushed"]
+        assert len(refusals) == 30 and refusals[v] == "" and reasons[v] == "ok"
+        for i, (why, reason) in enumerate(zip(refusals, reasons, strict=True)):
+            if why is None:  # not a candidate: the aim (or, "ok", the controller earlier) rejected it
+                assert reason not in ("envelope", "unreachable") and not r["feasible"][i]
+            elif why:
+                refused_any = True
+                assert reason == ("unreachable" if why.startswith("ik:") else "envelope")
+                assert why.startswith(("workspace:", "ik:", "joint_", "table:", "speed:")), why
+        gains = np.array(r["scores"])
+        passed = {p["segment"]: p for p in r["passed_over"]}
+        more = [i for i in range(30) if gains[i] > gains[v] and not r["feasible"][i]]
+        assert set(more) <= set(passed), (more, passed)
+        for i in more:
+            assert passed[i]["why"].startswith(reasons[i])
+    assert refused_any  # the narrowed envelope refused some of the aim's pushes
+    printed = capsys.readouterr().out
+    assert re.search(r"\d+ of 30 pushes feasible \(rejected: .*\d+ envelope", printed), printed
+
+
 @pytest.mark.parametrize(
     ("option", "value", "words"),
     [
@@ -222,6 +257,34 @@ def _in_contact(arm, push):
     """Simulated seconds from now until the rod is in the push phase of ``push``."""
     plan = arm.kinematics.plan_push(push, arm.driver.joint_state()[0])
     return float(plan.times[np.argmax(plan.pushing)]) + 0.2
+
+
+def test_check_answers_what_execute_would_do_and_moves_nothing(arm):
+    """Issue 38 item 1: ``Arm.check`` is ``execute``'s plan and envelope without sending: "" for a
+    push it would send, the same ``rule: reason`` as ``execute``'s rejection otherwise."""
+    good = _object_push(arm)
+    before = arm.state().joints
+    assert arm.check(good) == ""
+    far = PushCommand(np.array([0.9, 0.44, 0.03]), np.array([0.0, 1.0, 0.0]))  # its end past the box
+    fast = PushCommand(good.contact, good.direction, speed=0.5)
+    for bad, rule in ((far, "workspace:"), (fast, "speed:")):
+        why = arm.check(bad)
+        assert why.startswith(rule), why
+        report = arm.execute(bad)
+        assert report.status is PushStatus.REJECTED and report.reason == why
+    np.testing.assert_allclose(arm.state().joints, before, atol=1e-3)  # nothing moved
+
+
+def test_passed_over_names_every_more_informative_push_and_why():
+    scores = np.array([0.1, 0.9, 0.5, 0.7, 0.5])
+    feasible = np.array([True, False, True, False, True])
+    reasons = ["ok", "unreachable", "ok", "friction cone", "ok"]
+    refusals = ["", "ik: waypoint 3 not reached", "", None, ""]
+    passed = live.passed_over(2, scores, feasible, reasons, refusals, np.zeros(5, bool))
+    assert [p["segment"] for p in passed] == [1, 3]  # most informative first; 4 ties with 2: not passed
+    assert (
+        passed[0]["why"] == "unreachable: ik: waypoint 3 not reached" and passed[1]["why"] == "friction cone"
+    )
 
 
 def test_a_single_force_spike_does_not_stop_a_push_but_a_sustained_one_does(arm):
