@@ -7,6 +7,7 @@ Every motion goes the same way, for the simulator and for a real arm over ROS:
 3. send the joint trajectory, then watch it at the driver's rate until it ends:
    - no fresh joint state for ``watchdog_s`` (or the link drops): stop, ``comms_lost``;
    - the driver reports a protective stop: ``protective_stop`` (only ``recover()`` clears it);
+   - the driver has a heartbeat (`robots.interface.Heartbeat`, over ROS): sent every poll;
    - the force, tared when the rod is above the start and filtered over ``force_filter_s``,
      exceeds ``force_limit``: stop, lift the rod straight up, ``force_stop``;
    - the arm has not arrived (every joint within ``ARRIVED_RAD`` of the last waypoint) by the
@@ -30,6 +31,7 @@ from hw.arm_motion import Kinematics
 from robots import description
 from robots.interface import (
     Driver,
+    Heartbeat,
     NotConnected,
     Plan,
     PointCloud,
@@ -64,6 +66,8 @@ class Arm:
         look_at=LOOK_AT, poll_s: float = 0.002, connect_timeout_s: float = 10.0, cancel=None, arm=None,
     ):  # fmt: skip
         self.driver = driver
+        # A driver with a heartbeat (over ROS) is told from the watch loop that the planner is alive.
+        self._beat = driver.heartbeat if isinstance(driver, Heartbeat) else (lambda: None)
         if arm is None:
             arm = kinematics.arm if kinematics is not None else "pa10"
         self.arm = description.load(arm)
@@ -273,11 +277,13 @@ class Arm:
 
         try:
             try:
+                self._beat()
                 drv.send_trajectory(plan.joints, plan.times)
             except SafetyViolation as e:  # the controller's own limits refused it: nothing moved
                 return report(PushStatus.REJECTED, f"controller: {e}")
             while True:
                 time.sleep(self.poll_s)
+                self._beat()
                 if self.cancel.is_set():
                     raise KeyboardInterrupt  # stopped below, before it propagates
                 now = drv.now()

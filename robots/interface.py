@@ -23,6 +23,7 @@ import numpy as np
 __all__ = [
     "CommandTimeout",
     "Driver",
+    "Heartbeat",
     "NotConnected",
     "Plan",
     "PointCloud",
@@ -192,6 +193,18 @@ class Driver(Protocol):
     def cloud(self, after: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
         """The first camera frame stamped after ``after``: ``(points (P, 3) camera frame,
         colors (P, 3), valid (P,), stamp)``; raises ``StaleData`` if none comes in time."""
+        ...
+
+
+@runtime_checkable
+class Heartbeat(Protocol):
+    """An optional ability of a ``Driver`` (``hw.ros.client.RosDriver`` has it): the commander's
+    application-level heartbeat, sent from the planner's own thread (``hw.Arm``'s watch loop), which
+    the far end watches beside its transport's keepalive, so that a planner that hangs while its
+    network thread still answers stops the arm (``miil bridge``: within ``command_watchdog``)."""
+
+    def heartbeat(self) -> None:
+        """Says "the planner is alive" (rate-limited by the driver; never raises)."""
         ...
 
 

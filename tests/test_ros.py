@@ -721,6 +721,31 @@ def test_the_arm_stops_when_its_commander_goes_silent_or_away(sim_bridge, client
         proc.stderr.close()
 
 
+def test_a_commander_whose_planner_hangs_stops_the_arm_within_the_watchdog(sim_bridge, client):
+    """Issue 38 item 5: the application-level heartbeat beside the websocket ping. A commander that
+    heartbeats from its own thread (as ``hw.Arm``'s watch loop does) keeps the arm moving past the
+    watchdog; once that thread stops (a hung planner) while roslibpy's network thread goes on
+    answering pings, the bridge stops the arm within ``command_watchdog`` and the link stays up."""
+    driver, h, config = sim_bridge
+    watcher = client(h.port, config)
+    ros = client(h.port, config)
+    ros.heartbeat()
+    q, _ = ros.joint_state()
+    target = q.copy()
+    target[0] += 0.5
+    ros.send_trajectory(np.stack([q, target]), np.array([0.0, 60.0]))  # 60 simulated s: slow
+    alive = time.monotonic() + 2 * config.command_watchdog
+    while time.monotonic() < alive:  # the planner alive: heartbeats from this thread
+        ros.heartbeat()
+        time.sleep(0.02)
+    assert _moving(watcher, 0.2) > 1e-3  # still following the trajectory, twice the watchdog on
+    hung = time.monotonic()  # from here on no heartbeat: the planner hangs
+    wait_until(lambda: _moving(watcher, 0.1) < 1e-4, config.command_watchdog + 1.0, "the arm to stop")
+    assert time.monotonic() - hung < config.command_watchdog + 1.0
+    assert ros.connected and ros.joint_state()[1] > hung  # the pings alone kept the link: it is up
+    assert _moving(watcher, 0.5) < 1e-4  # held
+
+
 def test_the_controller_refuses_out_of_limit_trajectories_with_the_reason(sim_bridge, client):
     """Issue 20 item 6: a 1.5 rad step of joint1 in 1 s (limit 1 rad/s) and a target beyond joint2's
     range are refused by the simulated controller; the reason comes back as an error status."""

@@ -316,6 +316,7 @@ class RosDriver:
         self._ids = itertools.count(1)
         self.statuses: collections.deque = collections.deque(maxlen=100)  # the bridge's status messages
         self._last_trajectory, self._refused = None, ""  # the last trajectory's publish id; its refusal
+        self._beats, self._last_beat = 0, -math.inf  # heartbeats sent, and when the last went
         self._goal: TrajectoryResult | None = None  # the last FollowJointTrajectory goal
         self._recover_goal: TrajectoryResult | None = None
         self.feedback: dict | None = None  # the last goal feedback (desired, actual, error)
@@ -408,6 +409,10 @@ class RosDriver:
             self._topics.append(t)
         self._trajectory = self._topic(c.trajectory_topic, c.trajectory_type, queue_size=1)
         self._trajectory.advertise()
+        if c.heartbeat_topic:  # advertised as a rosbridge_server wants it; published by heartbeat()
+            beat = self._topic(c.heartbeat_topic, c.heartbeat_type, queue_size=1)
+            beat.advertise()
+            self._topics.append(beat)
         if c.ros_version == 1:
             for action, type_, _ in self._ros1_actions():
                 for name, ttype in (
@@ -506,6 +511,23 @@ class RosDriver:
         before the first one).
         """
         return self._pstop
+
+    def heartbeat(self) -> None:
+        """The commander's application-level heartbeat (``robots.interface.Heartbeat``): publishes a
+        count on ``heartbeat_topic`` from the calling thread, at most every ``command_watchdog / 4``
+        s. ``hw.Arm`` calls it from its watch loop, so a planner that hangs stops it while the
+        network thread goes on answering pings; ``miil bridge`` then stops the arm within
+        ``command_watchdog``. Never raises (a link that is down is the watch loop's to see)."""
+        c = self.config
+        now = time.monotonic()
+        if not c.heartbeat_topic or now - self._last_beat < c.command_watchdog / 4:
+            return
+        self._last_beat = now
+        self._beats += 1
+        try:
+            self._send({"op": "publish", "topic": c.heartbeat_topic, "msg": {"data": self._beats}})
+        except Exception as e:  # noqa: BLE001 (the link is down: nothing to keep alive)
+            LOGGER.debug("heartbeat not sent: %s", e)
 
     def send_trajectory(self, joints: np.ndarray, times: np.ndarray) -> None:
         """Publishes ``joints`` (T, J) rad at ``times`` (T,) s from now as a ``JointTrajectory``

@@ -259,6 +259,8 @@ class _Client:
         self.tasks: set[asyncio.Task] = set()
         self.send_lock = asyncio.Lock()
         self.closed = False
+        self.heartbeat: float | None = None  # loop time of its last heartbeat or command; None: sent none
+        self.heartbeat_stopped = False  # the arm was stopped for this silence already
 
     async def send(self, data: str | bytes) -> None:
         """Sends one frame (text or binary), one at a time; after a failed send the client is closed
@@ -327,6 +329,9 @@ class Bridge:
             c.cloud_topic: c.cloud_type,
         }
         self.subscribed = {c.trajectory_topic: c.trajectory_type}  # topics the bridge takes
+        if c.heartbeat_topic:
+            self.subscribed[c.heartbeat_topic] = c.heartbeat_type
+        self.motion_until = -math.inf  # loop time by which the commander's last motion has ended
         if transforms is not None or self.static_transforms:
             self.published[c.tf_topic] = c.tf_type
             self.published[c.tf_static_topic] = c.tf_type
@@ -669,6 +674,7 @@ class Bridge:
             self.end_goal(previous, "PREEMPTED", 0, "preempted by a new goal")
         goal.status = "ACTIVE"
         self.commander = client
+        self.commanded(client, float(goal.times[-1]))
         if self.config.ros_version == 1:
             self.publish_status(action)
 
@@ -904,6 +910,40 @@ class Bridge:
                 self.commander = None
                 await self.stop_for("the commanding client disconnected or went silent")
 
+    def beat(self, client: _Client) -> None:
+        """``client``'s application-level heartbeat arrived (``heartbeat_topic``): it is alive above
+        its network thread, and from now on it is held to it (``heartbeat_loop``)."""
+        client.heartbeat = self.loop.time()
+        client.heartbeat_stopped = False
+
+    def commanded(self, client: _Client, duration: float) -> None:
+        """``client`` made the arm move for ``duration`` s: a command counts as a heartbeat (of a client
+        that sends them), and the motion is watched until it has ended (plus ``command_watchdog``)."""
+        now = self.loop.time()
+        if client.heartbeat is not None:
+            client.heartbeat, client.heartbeat_stopped = now, False
+        self.motion_until = now + max(duration, 0.0) + self.config.command_watchdog
+
+    async def heartbeat_loop(self) -> None:
+        """The application-level watchdog beside the websocket ping: while the commander's motion may
+        be running, a commander that has sent heartbeats and whose last one (or last command) is
+        older than ``command_watchdog`` s gets the arm stopped (once per silence) and its goal
+        aborted: a planner that hangs while its network thread still answers pings."""
+        period = self.config.command_watchdog / 4
+        while True:
+            await asyncio.sleep(period)
+            client, now = self.commander, self.loop.time()
+            if client is None or client.heartbeat is None or client.heartbeat_stopped:
+                continue
+            age = now - client.heartbeat
+            if age > self.config.command_watchdog and now <= self.motion_until:
+                client.heartbeat_stopped = True
+                limit = self.config.command_watchdog
+                why = f"the commander's heartbeat is {age:.1f} s old (command_watchdog {limit:g} s)"
+                await self.stop_for(why)
+                if self.active is not None and self.active.client is client:
+                    self.end_goal(self.active, "ABORTED", -4, f"{why}: the arm was stopped")
+
     async def stop_for(self, why: str) -> None:
         """Stops the arm because its commander is gone, as a real controller's watchdog does."""
         try:
@@ -1060,7 +1100,9 @@ class Bridge:
         id_ = msg.get("id")
         self._refuse_output(topic, "publish on")
         if topic in self.subscribed:
-            if topic == self.config.trajectory_topic:
+            if topic == self.config.heartbeat_topic:
+                self.beat(client)
+            elif topic == self.config.trajectory_topic:
                 await self.take_trajectory(client, body, id_)
             elif topic in self.action_topics:
                 await self.take_ros1_action_message(client, topic, body)
@@ -1093,6 +1135,7 @@ class Bridge:
             await client.status("error", f"send_trajectory refused: {type(e).__name__}: {e}", id_)
         else:
             self.commander = client
+            self.commanded(client, float(times[-1]))
             if self.active is not None:  # the arm follows the topic's trajectory now
                 self.end_goal(
                     self.active,

@@ -95,7 +95,7 @@ class BridgeHandle:
             ping_timeout=b.config.command_watchdog / 2,
             close_timeout=b.config.command_watchdog / 2,  # a frozen client never answers the close either
         )
-        loops = (b.state_loop(), b.cloud_loop(), b.action_loop(), b.tf_loop())
+        loops = (b.state_loop(), b.cloud_loop(), b.action_loop(), b.tf_loop(), b.heartbeat_loop())
         tasks = [b.loop.create_task(coro) for coro in loops]
         try:
             self.port = server.sockets[0].getsockname()[1]
