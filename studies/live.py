@@ -446,7 +446,7 @@ def _truth_positions(args, driver):
 
 def _session(args, robot, driver, steps, cfg, key, log, records, recorder, setting, clock):
     """The steps of a session (module docstring); returns every record of the log."""
-    from robots.interface import PushCommand, PushStatus, RobotError, SafetyViolation
+    from robots.interface import NotConnected, PushCommand, PushStatus, RobotError, SafetyViolation
 
     informed = args.policy == "informed"
     workspace = (cfg.workspace_lower, cfg.workspace_upper)  # the step pictures' fixed axes
@@ -566,7 +566,15 @@ def _session(args, robot, driver, steps, cfg, key, log, records, recorder, setti
             timings["execute_s"] = time.perf_counter() - t0
             ran = report.status is not PushStatus.REJECTED  # a rejected push sent nothing: no action
             outcome = "observed" if ran else "rejected"
-            if ran:
+            lost = None  # the link lost during the push and not back in time
+            if ran and report.status is PushStatus.COMMS_LOST and args.reconnect_timeout > 0:
+                # The link dropped during the push: wait for it here, read the arm's state back (the
+                # link record), then resolve the step by looking (observed) or, failing that, unknown.
+                try:
+                    _wait_for_link(args, robot, driver, write, step, NotConnected(report.reason), during=True)
+                except NotConnected as e:
+                    lost, outcome, look_error = e, "unknown", f"NotConnected: {e}"
+            if ran and lost is None:
                 _checkpoint(robot.cancel)
                 t0 = time.perf_counter()
                 try:
@@ -626,6 +634,8 @@ def _session(args, robot, driver, steps, cfg, key, log, records, recorder, setti
             status += f"; the look afterwards failed ({look_error}): outcome unknown, observed again first"
         print(f"step {step}/{args.actions}: pushed {v} ({status}), {int(moved.sum())} segments "
               f"moved{err}, {sum(timings.values()):.1f} s; {_rejections(reasons)}", flush=True)  # fmt: skip
+        if lost is not None:  # logged complete; the arm did not come back: end as before the next push
+            raise lost
         if report.status is PushStatus.PROTECTIVE_STOP:
             print("miil live: the arm is in a protective stop; recover it, then --resume", file=sys.stderr)
             break
@@ -673,19 +683,21 @@ def _rejections(reasons) -> str:
     return f"{counts['ok']} of {len(reasons)} pushes feasible" + (f" (rejected: {why})" if why else "")
 
 
-def _wait_for_link(args, robot, driver, write, step, error) -> None:
+def _wait_for_link(args, robot, driver, write, step, error, during=False) -> None:
     """Waits at most ``--reconnect-timeout`` s for the arm to answer again: every attempt rebuilds
     the client (``driver.reconnect()``, where the driver has one: a new roslibpy client, topics
     and services registered again) and checks the arm's state (connected, a fresh joint state, no
     protective stop); attempts back off from 0.5 s to 8 s. Logs a ``link`` record either way
-    (with ``write``; None before the log has begun) and raises ``NotConnected`` if the arm did not
-    come back."""
+    (with ``write``; None before the log has begun; ``during``: the link was lost during step
+    ``step``'s push, else before it), with the arm's state read back when it is (joints, protective
+    stop), and raises ``NotConnected`` if the arm did not come back."""
     from robots.interface import NotConnected, RobotError
 
     print(f"miil live: the arm does not answer ({type(error).__name__}: {error}); waiting up to "
           f"{args.reconnect_timeout:g} s for the link", file=sys.stderr, flush=True)  # fmt: skip
     t0, delay, attempts, last = time.monotonic(), 0.5, 0, str(error)
     lost = f"{type(error).__name__}: {error}"
+    where = {"during_step": step} if during else {"before_step": step}
     log = write or (lambda record: None)
     while True:
         _checkpoint(robot.cancel)
@@ -696,8 +708,9 @@ def _wait_for_link(args, robot, driver, write, step, error) -> None:
             state = robot.state()
             if state.ok:
                 waited = time.monotonic() - t0
-                log({"kind": "link", "before_step": step, "lost": lost, "ok": True, "attempts": attempts,
-                     "waited_s": waited})  # fmt: skip
+                log({"kind": "link", **where, "lost": lost, "ok": True, "attempts": attempts,
+                     "waited_s": waited, "joints": state.joints,
+                     "protective_stop": state.protective_stop})  # fmt: skip
                 print(f"miil live: the link is back after {waited:.1f} s ({attempts} attempts)",
                       file=sys.stderr)  # fmt: skip
                 return
@@ -705,7 +718,7 @@ def _wait_for_link(args, robot, driver, write, step, error) -> None:
         except RobotError as e:
             last = f"{type(e).__name__}: {e}"
         if time.monotonic() - t0 + delay > args.reconnect_timeout:
-            log({"kind": "link", "before_step": step, "lost": lost, "ok": False, "attempts": attempts,
+            log({"kind": "link", **where, "lost": lost, "ok": False, "attempts": attempts,
                  "waited_s": time.monotonic() - t0, "last": last})  # fmt: skip
             raise NotConnected(
                 f"the arm did not come back within --reconnect-timeout {args.reconnect_timeout:g} s "

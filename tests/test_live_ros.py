@@ -205,6 +205,100 @@ def test_miil_live_waits_for_a_restarted_bridge_and_goes_on(bridge, tmp_path):
     assert "the link is back" in err
 
 
+class Proxy:
+    """A TCP relay on 127.0.0.1 between ``miil live`` and the bridge, whose link the test cuts (every
+    connection closed; new ones refused until ``restore``): a network that drops while the bridge
+    and its world go on. Its threads end with ``close``."""
+
+    def __init__(self, target_port: int):
+        self.target, self.up, self.pairs = target_port, True, []
+        self.listener = socket.socket()
+        self.listener.bind(("127.0.0.1", 0))
+        self.listener.listen()
+        self.port = self.listener.getsockname()[1]
+        self.threads = [threading.Thread(target=self._accept, daemon=True)]
+        self.threads[0].start()
+
+    def _accept(self):
+        while True:
+            try:
+                conn, _ = self.listener.accept()
+            except OSError:  # closed
+                return
+            if not self.up:
+                conn.close()
+                continue
+            far = socket.create_connection(("127.0.0.1", self.target))
+            self.pairs.append((conn, far))
+            for a, b in ((conn, far), (far, conn)):
+                t = threading.Thread(target=self._pump, args=(a, b), daemon=True)
+                t.start()
+                self.threads.append(t)
+
+    @staticmethod
+    def _pump(a, b):
+        try:
+            while data := a.recv(65536):
+                b.sendall(data)
+        except OSError:
+            pass
+        for s in (a, b):
+            try:
+                s.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+
+    def cut(self):
+        self.up = False
+        for pair in self.pairs:
+            for s in pair:
+                try:
+                    s.shutdown(socket.SHUT_RDWR)
+                except OSError:
+                    pass
+                s.close()
+        self.pairs.clear()
+
+    def restore(self):
+        self.up = True
+
+    def close(self):
+        self.cut()
+        self.listener.close()
+        for t in self.threads:
+            t.join(timeout=10)
+
+
+@pytest.mark.slow  # a ROS session of 2 pushes (about 2 min on the 2-core CI machine)
+def test_a_link_lost_during_a_push_is_resolved_in_its_step_and_the_session_goes_on(bridge, tmp_path):
+    """Issue 38 item 4: the network between ``miil live`` and the bridge drops during push 1 (the
+    bridge stops the arm: its commander's connection went) and comes back 2 s later: the push is
+    recorded, the link waited for within the step and the arm's state read back (a ``link`` record
+    ``during_step`` 1 with the joints), the step resolved by a look (observed, learnt from), and the
+    session goes on to push 2."""
+    proxy = Proxy(bridge.port)
+    out = tmp_path / "live"
+    live = Live(f"ws://127.0.0.1:{proxy.port}", out, "--actions", "2")
+    try:
+        live.wait_for("step 1/2: pushing segment")
+        time.sleep(0.3)  # under way (the bridge's arm runs 8x real time: a push takes about 1 s)
+        proxy.cut()
+        time.sleep(2.0)
+        proxy.restore()
+        assert live.finish() == 0, "".join(live.errors)[-3000:]
+    finally:
+        live.close()
+        proxy.close()
+    records = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    kinds = [r["kind"] for r in records]
+    assert kinds == ["begin", "push", "link", "step", "push", "step"], kinds
+    link, step1 = records[2], records[3]
+    assert link["during_step"] == 1 and link["ok"] and len(link["joints"]) == 7, link
+    assert step1["report"]["status"] == "comms_lost" and step1["outcome"] == "observed" and step1["learnt"]
+    assert records[5]["step"] == 2 and records[5]["outcome"] in ("observed", "rejected")
+    assert "the link is back" in "".join(live.errors)
+
+
 class Live:
     """``miil live --robot ros`` as a subprocess whose output is read as it comes."""
 
