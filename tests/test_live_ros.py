@@ -162,9 +162,11 @@ def test_link_dropped_mid_push_then_the_bridge_restarts_and_the_client_reconnect
 
 def test_miil_live_waits_for_a_restarted_bridge_and_goes_on(bridge, tmp_path):
     """Issue 20 item 3: the bridge killed after step 1 and restarted on the same port: ``miil live``
-    logs the push it could not look after (outcome unknown, ``comms_lost``), waits for the link
-    (``--reconnect-timeout``, back-off, a new roslibpy client), logs the ``link`` record, observes
-    afresh and finishes; every push is logged exactly once."""
+    waits for the link (``--reconnect-timeout``, back-off, a new roslibpy client), logs the ``link``
+    record and finishes; every push is logged exactly once. Since issue 38 (items 1 and 4) the
+    link is found down either by the arm's check of step 2's candidates (``before_step`` 2:
+    nothing was sent blind) or during step 2's push (``during_step`` 2: resolved in that step by a
+    look); a step whose look failed is ``unknown`` and observed afresh before the next."""
     out = tmp_path / "live"
     cmd = [sys.executable, "-m", "studies.cli", "live", "--robot", "ros", "--url", bridge.url,
            "--actions", "3", "--out", str(out), "--no-rerun", "--no-png",
@@ -199,9 +201,15 @@ def test_miil_live_waits_for_a_restarted_bridge_and_goes_on(bridge, tmp_path):
     assert [r["step"] for r in steps] == [1, 2, 3]  # each push exactly once
     links = [r for r in records if r["kind"] == "link"]
     assert len(links) == 1 and links[0]["ok"], links
-    assert any(r["kind"] == "observe" and r["why"] == "unknown outcome" for r in records)
-    lost = [r for r in steps if r["outcome"] == "unknown"]
-    assert lost and lost[0]["report"]["status"] == "comms_lost"
+    if "during_step" in links[0]:  # lost during that push: the step resolved there
+        lost = steps[links[0]["during_step"] - 1]
+        assert lost["report"]["status"] == "comms_lost" and lost["outcome"] in ("observed", "unknown"), lost
+    else:  # lost before a push: the arm's checks found it down and waited
+        assert links[0]["before_step"] in (2, 3), links
+    looks = [(o["why"], o["before_step"]) for o in records if o["kind"] == "observe"]
+    for r in steps[:-1]:
+        if r["outcome"] == "unknown":
+            assert ("unknown outcome", r["step"] + 1) in looks, looks
     assert "the link is back" in err
 
 
