@@ -444,16 +444,19 @@ def _edge_fit(counts, params, prior, num_iters, tol, method, pi_update, labels):
     return loop.result(carry, tol)
 
 
+# Each loop of a compacted fit is its own program to compile (about 0.4 s on this 2-core CPU at K = 60):
+# widths 100, 10, 1 beat 100, 1 (the tail at 100 times the cost) and 100, 25, 6, 1 (one more loop to
+# compile for 0.1 s less run) in the default study (docs/benchmarks.md).
+COMPACTION_FACTOR = 10
+
+
 def _compaction_widths(size: int) -> tuple[int, ...]:
-    """The batch widths of a compacted fit: the whole batch, then a quarter of the width at each
-    compaction, down to 1 (measured in benchmarks/bench_core.py)."""
+    """The batch widths of a compacted fit: the whole batch, then ``1 / COMPACTION_FACTOR`` of the
+    width at each compaction, down to 1."""
     widths = [size]
     while widths[-1] > 1:
         widths.append(max(1, widths[-1] // COMPACTION_FACTOR))
     return tuple(widths)
-
-
-COMPACTION_FACTOR = 10
 
 
 def _compacted(loop: _Loop, em_map, trials, shared, carry, widths):
@@ -605,7 +608,9 @@ def fit_traced(
     )[0]
 
 
-_fit_jit = _checks.jitted(fit_info_traced, static_argnames=("num_iters", "method", "pi_update", "labels"))
+_fit_jit = _checks.jitted(
+    fit_info_traced, static_argnames=("num_iters", "method", "pi_update", "labels", "implementation")
+)
 
 
 def fit(

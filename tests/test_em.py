@@ -403,3 +403,111 @@ def test_fit_info_of_plain_em_counts_its_steps():
     counts = jnp.asarray(study_states()[-1])
     _, info = em.fit(counts, method="plain", num_iters=5, tol=0.0, return_info=True)
     assert (int(info.iterations), int(info.em_steps), bool(info.converged)) == (5, 5, False)
+
+
+def _fit_by(implementation, counts, learning, dtype, tol=None):
+    """The default learning's refit of every state of ``counts``, batched by ``vmap``."""
+    prior, start = learning.beta_prior(dtype), learning.start(dtype)
+    tol = jnp.asarray(learning.tol if tol is None else tol, dtype)
+
+    def one(c):
+        return em.fit_info_traced(
+            c, start, prior, learning.iterations, tol, learning.method, learning.pi_update, learning.labels,
+            implementation=implementation,
+        )  # fmt: skip
+
+    return jax.jit(jax.vmap(one))(jnp.asarray(counts, dtype))
+
+
+@pytest.mark.parametrize("method", em.METHODS)
+def test_implementations_take_the_same_steps(x64, method):
+    """Compacted, edge-list and dense refits (the code before issue 36) of the study states agree in
+    float64, where rounding does not move a stopping decision: the same EM steps and parameters within
+    the tolerance (SQUAREM's extrapolation, up to 4^10 times a difference of iterates, carries the
+    sums' rounding to about 1e-8)."""
+    learning = Learning(method=method, tol=1e-8)
+    counts = study_states()
+    dense, dense_info = _fit_by("dense", counts, learning, jnp.float64)
+    for implementation in ("edges", "compact"):
+        fitted, info = _fit_by(implementation, counts, learning, jnp.float64)
+        np.testing.assert_array_equal(np.asarray(info.em_steps), np.asarray(dense_info.em_steps))
+        np.testing.assert_array_equal(np.asarray(info.converged), np.asarray(dense_info.converged))
+        np.testing.assert_allclose(_vector(fitted), _vector(dense), rtol=0, atol=learning.tol)
+
+
+def test_compacted_batch_equals_each_trial_alone(x64):
+    """Under vmap the compacted fit gives every trial what its fit alone gives (no vmap), though the
+    trials finish at different times (float64, the default learning)."""
+    learning = Learning()
+    counts = study_states()[::3]
+    fitted, info = _fit_by("compact", counts, learning, jnp.float64)
+    steps = np.asarray(info.em_steps)
+    assert steps.max() >= 2.5 * np.median(steps), steps  # a batch whose slowest trial is far behind
+    prior, start = learning.beta_prior(jnp.float64), learning.start(jnp.float64)
+    one = jax.jit(
+        lambda c: em.fit_info_traced(
+            c, start, prior, 1000, jnp.asarray(2e-5, jnp.float64), "squarem", "observed", "none"
+        )
+    )
+    for b in range(counts.shape[0]):
+        alone, alone_info = one(jnp.asarray(counts[b], jnp.float64))
+        assert int(alone_info.em_steps) == steps[b]
+        np.testing.assert_allclose(_vector(alone)[0], _vector(fitted)[b], rtol=0, atol=1e-10)
+
+
+def test_compacted_fit_runs_in_shrinking_batches():
+    """The compacted fit of a batch of 100 runs its loop at widths 100, 10 and 1 (three loops in the
+    program), the plainly batched one in one loop of 100."""
+    assert em._compaction_widths(100) == (100, 10, 1)
+    assert em._compaction_widths(1) == (1,)
+    counts = jnp.zeros((100, 6, 6, 4))
+    learning = Learning()
+    prior, start = learning.beta_prior(), learning.start()
+
+    def text(implementation):
+        fit = jax.vmap(
+            lambda c: em.fit_info_traced(
+                c,
+                start,
+                prior,
+                1000,
+                jnp.asarray(2e-5),
+                "squarem",
+                "observed",
+                "none",
+                implementation=implementation,
+            )
+        )  # noqa: E501
+        return jax.jit(fit).lower(counts).as_text()
+
+    assert text("edges").count("stablehlo.while") == 1
+    assert text("compact").count("stablehlo.while") == 3
+
+
+def test_compacted_fit_with_batched_iterations_and_prior():
+    """Per-trial ``num_iters`` (a sweep's cells) and a batched prior reach the compacted fit's trials:
+    each trial as its fit alone."""
+    counts = jnp.asarray(study_states()[-4:])
+    num_iters = jnp.asarray([0, 1, 5, 1000], jnp.int32)
+    prior = jax.tree_util.tree_map(lambda x: jnp.stack([x] * 4), Learning().beta_prior())
+    start, tol = Learning().start(), jnp.asarray(2e-5)
+    batched = jax.vmap(lambda c, n, p: em.fit_info_traced(c, start, p, n, tol, "squarem", "observed", "none"))
+    fitted, info = batched(counts, num_iters, prior)
+    np.testing.assert_array_equal(np.asarray(info.em_steps)[:3], [0, 1, 5])
+    for b in range(4):
+        alone, alone_info = em.fit_info_traced(
+            counts[b], start, Learning().beta_prior(), num_iters[b], tol, "squarem", "observed", "none"
+        )
+        assert int(alone_info.em_steps) == int(info.em_steps[b])
+        np.testing.assert_allclose(_vector(alone)[0], _vector(fitted)[b], rtol=1e-5, atol=1e-6)
+
+
+def test_fit_does_not_recompile(traced_at_most):
+    traced_at_most(em, "fit_info_traced", 1)
+    counts = jnp.asarray(study_states()[-1][:13, :13])  # K = 13: no other test's shape
+    em.fit(counts, prior=em.default_prior(), method="squarem", pi_update="observed", labels="none")
+    em.fit(counts * 2, prior=em.default_prior(), method="squarem", pi_update="observed", labels="none")
+    with pytest.raises(AssertionError, match="traced"):
+        em.fit(
+            counts[:12, :12], prior=em.default_prior(), method="squarem", pi_update="observed", labels="none"
+        )

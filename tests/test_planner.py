@@ -155,3 +155,36 @@ def test_update_refits_as_the_learning_configuration_says(rng):
         np.testing.assert_allclose(np.asarray(new.params.pi), np.asarray(want.pi), **close)
         assert abs(int(new.fit.em_steps) - int(info.em_steps)) <= 3  # at most one SQUAREM cycle apart
         assert bool(new.fit.converged) == bool(info.converged)
+
+
+def test_batched_update_does_not_depend_on_the_em_implementation(rng):
+    """``update_traced`` batched by vmap (the study's way) with the default compacted refit against
+    the dense refit of the code before issue 36: the same counts and pushes, estimates within the
+    refit's precision (float32 sums in another order), the compacted batch as each trial alone."""
+    from oracles import random_counts
+
+    dtype = jnp.result_type(float)
+    K, trials = 10, 6
+    counts = jnp.asarray(np.stack([random_counts(rng, K, 1 + 2 * b) for b in range(trials)]), dtype)
+    state = jax.vmap(lambda c: planner.init(K)._replace(counts=c))(counts)
+    pushed = jnp.asarray(rng.integers(0, K, trials), jnp.int32)
+    moved = jnp.asarray(rng.random((trials, K)) < 0.4)
+
+    def update(implementation):
+        one = lambda s, v, o: planner.update_traced(s, v, o, em_implementation=implementation)  # noqa: E731
+        return jax.jit(jax.vmap(one))(state, pushed, moved)
+
+    dense, compact = update("dense"), update("compact")
+    np.testing.assert_array_equal(np.asarray(compact.counts), np.asarray(dense.counts))
+    close = dict(rtol=1e-5, atol=50 * Learning().tol)
+    np.testing.assert_allclose(np.asarray(compact.params.theta), np.asarray(dense.params.theta), **close)
+    np.testing.assert_allclose(np.asarray(compact.params.pi), np.asarray(dense.params.pi), **close)
+    # float32: the sums' order moves a stopping decision now and then (a cycle or two), not the estimate.
+    np.testing.assert_array_equal(np.asarray(compact.fit.converged), np.asarray(dense.fit.converged))
+    for b in range(trials):
+        one = jax.tree_util.tree_map(lambda x, b=b: x[b], state)
+        alone = jax.jit(planner.update_traced)(one, pushed[b], moved[b])
+        np.testing.assert_allclose(
+            np.asarray(alone.params.theta), np.asarray(compact.params.theta[b]), **close
+        )
+        np.testing.assert_allclose(np.asarray(alone.params.pi), np.asarray(compact.params.pi[b]), **close)

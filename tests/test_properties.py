@@ -15,6 +15,8 @@ few programs: the module took 25 s on a 2-core CPU (50 s with JAX_ENABLE_X64=1).
 
 from __future__ import annotations
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -424,6 +426,44 @@ def _squarem_against_plain(counts, params, prior):
     flat = 1e-12 * max(1.0, abs(f_plain))
     assert abs(objective(mid) - f_plain) <= flat, (distance, objective(mid), f_plain)
     event("a ridge of maximisers")
+
+
+@pytest.mark.slow
+@settings(SETTINGS, max_examples=12)
+@given(counts=good_counts(), params=good_params(), prior=good_prior(), method=st.sampled_from(em.METHODS))
+def test_em_implementations_agree(counts, params, prior, method):
+    """In float64 the default refit (over the edge list, compacted under vmap) and the dense one of
+    the code before issue 36 take the same EM steps to the same point (within tol) in a batch of three
+    (the counts, doubled, halved). Fewer examples than the others: each compiles two batched fits."""
+    with jax.enable_x64(True):
+        counts = jnp.asarray(counts, jnp.float64)
+        start = model.Params(jnp.asarray(params.theta, jnp.float64), jnp.asarray(params.pi, jnp.float64))
+        if prior is not None:
+            prior = em.BetaPrior(*(jnp.asarray(x, jnp.float64) for x in prior))
+        tol = jnp.asarray(1e-9, jnp.float64)
+        batch = jnp.stack([counts, 2 * counts, jnp.round(0.5 * counts)])
+
+        def fit(implementation):
+            rules = {"method": method, "pi_update": "observed", "labels": "none"}
+            one = partial(
+                em.fit_info_traced,
+                params=start,
+                prior=prior,
+                num_iters=300,
+                tol=tol,
+                implementation=implementation,
+                **rules,
+            )
+            return jax.jit(jax.vmap(one))(batch)
+
+        dense_b, dense_b_info = fit("dense")
+        new_b, new_b_info = fit("compact")
+        np.testing.assert_array_equal(np.asarray(new_b_info.em_steps), np.asarray(dense_b_info.em_steps))
+        for b in range(3):
+            np.testing.assert_allclose(
+                _vector(jax.tree_util.tree_map(lambda x, b=b: x[b], new_b)),
+                _vector(jax.tree_util.tree_map(lambda x, b=b: x[b], dense_b)), rtol=0, atol=1e-8,
+            )  # fmt: skip
 
 
 PRECISION = either("precision", st.just("highest"), st.sampled_from(["fp8", None, 3]))
