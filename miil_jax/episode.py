@@ -26,10 +26,14 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from miil_jax import planner
 from miil_jax.learning import Learning
 from miil_jax.perception import (
+    DEFAULT_RESEED_ROUNDS,
+    DEFAULT_TRACK_PASSES,
+    DEFAULT_TRACK_REGAIN,
     Aim,
     Cloud,
     Movement,
@@ -53,6 +57,7 @@ __all__ = [
     "learn",
     "observe",
     "select",
+    "sparse_look",
     "track",
     "update",
 ]
@@ -65,12 +70,15 @@ class EpisodeConfig(NamedTuple):
 
     segments: int = 30  # K
     move_threshold: float = 0.02  # a segment moved when its centre moved further
-    voxel_size: float = 0.008
-    max_points: int = 2048  # rows of the downsampled cloud
+    voxel_size: float = 0.005  # docs/perception.md, "Where missed movement came from"
+    max_points: int = 4096  # rows of the downsampled cloud
     compactness: float = 10.0  # SLIC's m, CIELAB units
     spacing: float = 0.04  # SLIC's S: the intended segment size
     kmeans_iterations: int = 10
     min_points: int = 5  # fewest points of a reliable segment
+    reseed: int = DEFAULT_RESEED_ROUNDS  # first look: rounds of re-seeding segments under min_points
+    track_passes: int = DEFAULT_TRACK_PASSES  # tracking: motion-propagated passes after the first
+    track_regain: int = DEFAULT_TRACK_REGAIN  # tracking: rounds of re-seeding segments a merge emptied
     workspace_lower: tuple = (0.3, -0.45, -0.05)
     workspace_upper: tuple = (0.95, 0.45, 0.4)
     table_height: float = 0.0  # the table plane z, known from calibration
@@ -129,6 +137,7 @@ def begin(cfg: EpisodeConfig, obs: Observation, key: jax.Array) -> Episode:
         viewpoint=obs.viewpoint,
         num_segments=cfg.segments,
         iterations=cfg.kmeans_iterations,
+        reseed=cfg.reseed,
     )
     return Episode(seg, planner.init(cfg.segments, cfg.learning.start(obs.cloud.points.dtype)))
 
@@ -186,6 +195,8 @@ def track(cfg: EpisodeConfig, ep: Episode, obs: Observation) -> tuple[Segmentati
         up=jnp.asarray(UP),
         viewpoint=obs.viewpoint,
         iterations=cfg.kmeans_iterations,
+        passes=cfg.track_passes,
+        regain=cfg.track_regain,
     )
     return seg, movement_traced(ep.segmentation, seg, cfg.move_threshold)
 
@@ -200,3 +211,25 @@ def update(cfg: EpisodeConfig, ep: Episode, pushed, obs: Observation) -> tuple[E
     """``track`` then ``learn``: the perception-level half of an action after the push."""
     seg, seen = track(cfg, ep, obs)
     return learn(cfg, ep, pushed, seen.moved, seg), seen
+
+
+def sparse_look(cfg: EpisodeConfig, obs: Observation, segmentation: Segmentation) -> str | None:
+    """Why a look is too sparse to trust, or None (host-side: reads concrete arrays).
+
+    A segment with fewer than ``cfg.min_points`` points is never seen moving, so every push that
+    moves it is a missed movement (docs/perception.md, "Where missed movement came from"); voxels
+    beyond ``cfg.max_points`` were dropped from the cloud, the highest first. Either is said.
+    """
+    counts = np.asarray(segmentation.counts)
+    active = np.asarray(segmentation.active)
+    few = int(((counts < cfg.min_points) & active).sum())
+    voxels = int(np.asarray(obs.num_voxels))
+    why = []
+    if few:
+        why.append(
+            f"{few} of {counts.size} segments have fewer than {cfg.min_points} points "
+            f"(their movement cannot be seen; {int(np.asarray(obs.cloud.valid).sum())} points in the cloud)"
+        )
+    if voxels > cfg.max_points:
+        why.append(f"{voxels} occupied voxels, {voxels - cfg.max_points} beyond max_points dropped")
+    return "; ".join(why) or None

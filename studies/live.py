@@ -471,6 +471,7 @@ def _session(args, robot, driver, steps, cfg, key, log, records, recorder, setti
             _wait_for_link(args, robot, driver, None, 0, e)
             obs, t_observe = look(jax.random.fold_in(key, 0))
         ep = steps.begin(obs, jax.random.fold_in(key, 1))
+        _say_if_sparse(cfg, obs, ep.segmentation, "the first look")
         truth = _truth(driver, obs, ep.segmentation, cfg) if args.robot == "sim" else None
         aim = None if cfg.aim is None else cfg.aim._asdict()
         begin = {
@@ -510,6 +511,7 @@ def _session(args, robot, driver, steps, cfg, key, log, records, recorder, setti
                 _wait_for_link(args, robot, driver, write, step, e)
                 obs, t_observe = look(jax.random.fold_in(key, 3000 + step))
             seg, _ = steps.track(ep, obs)
+            _say_if_sparse(cfg, obs, seg, f"the look before step {step}")
             ep = ep._replace(segmentation=seg)
             write({
                 "kind": "observe", "before_step": step, "why": stale,
@@ -586,6 +588,7 @@ def _session(args, robot, driver, steps, cfg, key, log, records, recorder, setti
                     t0 = time.perf_counter()
                     obs = new_obs
                     seg, seen = steps.track(ep, obs)
+                    _say_if_sparse(cfg, obs, seg, f"the look after step {step}")
                     moved = np.asarray(seen.moved)
                     ep = jax.block_until_ready(steps.learn(ep, v, jnp.asarray(moved), seg))
                     timings["learn_s"] = time.perf_counter() - t0
@@ -645,6 +648,13 @@ def _session(args, robot, driver, steps, cfg, key, log, records, recorder, setti
 # What the arm adds to the aim's reasons (`REJECTIONS`): IK cannot reach a waypoint (the physics
 # study's word), or another rule of the safety envelope refuses the plan (`arm_refusals` says which).
 ARM_REJECTIONS = ("unreachable", "envelope")
+
+
+def _say_if_sparse(cfg, obs, seg, which: str) -> None:
+    """The console's line when a look is too sparse to trust (`episode.sparse_look`)."""
+    why = episode.sparse_look(cfg, obs, seg)
+    if why:
+        print(f"miil live: {which} is too sparse to trust: {why}", file=sys.stderr, flush=True)
 
 
 def _arm_refusals(robot, commands, candidates) -> list:

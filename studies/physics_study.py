@@ -55,8 +55,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="perception",
         help="detect movement by tracking segments, or from the simulator's ground truth",
     )
-    parser.add_argument("--width", type=int, default=64, help="camera image width (pixels)")
-    parser.add_argument("--height", type=int, default=48, help="camera image height (pixels)")
+    parser.add_argument(
+        "--width", type=int, default=camera.CameraConfig().width, help="camera image width (pixels)"
+    )
+    parser.add_argument(
+        "--height", type=int, default=camera.CameraConfig().height, help="camera image height (pixels)"
+    )
     parser.add_argument(
         "--batch", type=int, default=0, help="scenes per device batch (0: all 2 x trials at once)"
     )

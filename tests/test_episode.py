@@ -140,3 +140,15 @@ def test_a_batch_of_episodes_is_a_vmap(run):
     batched = jax.jit(jax.vmap(lambda v, k: episode.begin(CFG, episode.observe(CFG, v, k), k)))(views, keys)
     single = jax.jit(lambda v, k: episode.begin(CFG, episode.observe(CFG, v, k), k))(run["after"], keys[1])
     np.testing.assert_array_equal(batched.segmentation.labels[1], single.segmentation.labels)
+
+
+def test_sparse_look_names_what_cannot_be_trusted(run):
+    """A look is trusted when every segment has min_points points and no voxel was dropped; a
+    cloud capped below its occupied voxels, and segments left with a point or two, are both said."""
+    assert episode.sparse_look(CFG, run["obs0"], run["ep0"].segmentation) is None
+    few = run["ep0"].segmentation.counts.at[:2].set(1)
+    message = episode.sparse_look(CFG, run["obs0"], run["ep0"].segmentation._replace(counts=few))
+    assert message.startswith("2 of 16 segments have fewer than 5 points")
+    capped = run["obs0"]._replace(num_voxels=jnp.asarray(CFG.max_points + 7))
+    message = episode.sparse_look(CFG, capped, run["ep0"].segmentation)
+    assert message == f"{CFG.max_points + 7} occupied voxels, 7 beyond max_points dropped"

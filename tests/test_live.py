@@ -350,7 +350,8 @@ def test_a_stale_camera_is_an_error_not_an_old_cloud(arm):
 
 def test_observe_returns_base_frame_clouds_of_the_table(arm):
     cloud = arm.observe([(0.3, 0.0, 0.6)])
-    assert cloud.points.shape[:2] == cloud.valid.shape == (1, 64 * 48)
+    size = arm.driver.camera.width * arm.driver.camera.height  # the study's camera (CameraConfig())
+    assert cloud.points.shape[:2] == cloud.valid.shape == (1, size)
     pts = cloud.points[cloud.valid]
     assert pts.shape[0] > 1000
     assert np.median(pts[:, 2]) == pytest.approx(0.0, abs=0.01)  # most of what it sees is the table

@@ -477,6 +477,82 @@ def test_large_push_moves_every_segment_of_the_box(before):
     assert all(majority_after[i][0] == MOVED_BOX for i in np.flatnonzero(on_box))
 
 
+def _blob_and_sliver():
+    """400 grey points of a 20 cm patch and, 20 cm beyond its edge, a 3-point sliver of the same
+    colour: k-means++ (which seeds on far points) can give the sliver a segment of its own (with
+    keys 0-5: on 4 of them; key 1 is one)."""
+    rng = np.random.default_rng(3)
+    blob = np.c_[rng.uniform(0.4, 0.6, (400, 2)), np.full(400, 0.05)]
+    sliver = np.c_[np.full((3, 1), 0.8), rng.uniform(0.5, 0.51, (3, 1)), np.full((3, 1), 0.05)]
+    points = np.concatenate([blob, sliver]).astype(np.float32)
+    return points, np.full_like(points, 0.5)
+
+
+def test_reseed_leaves_no_segment_too_small_to_be_seen_moving():
+    """The fix of docs/perception.md, "Where missed movement came from": without re-seeding a
+    segment holds only the sliver's 3 points (it can never be reliable); with it, every segment
+    has at least min_points points and the sliver joins its nearest other segment."""
+    points, colors = _blob_and_sliver()
+    key = jax.random.key(1)
+    plain = perception.oversegment(points, colors, 6, key, reseed=0)
+    assert np.asarray(plain.counts).min() < perception.DEFAULT_MIN_POINTS  # the failure is real
+    seg = perception.oversegment(points, colors, 6, key)
+    counts = np.asarray(seg.counts)
+    assert counts.min() >= perception.DEFAULT_MIN_POINTS and counts.sum() == len(points)
+    assert np.asarray(seg.reliable).all()
+
+
+def test_tracking_passes_and_regain_are_checked(before):
+    c = before["obs"].cloud
+    for name in ("passes", "regain"):
+        for bad in (-1, 1.5, True):
+            with pytest.raises(ValueError, match=name):
+                perception.track(c.points, c.colors, before["seg"], valid=c.valid, **{name: bad})
+
+
+def test_reseed_segments_splits_the_one_that_gained_where_it_reaches_furthest():
+    """Two blobs merged into segment 0 (segment 1 emptied): re-seeding segment 1 into the segment
+    of the highest score puts it at the merged segment's farthest point, and Lloyd steps then give
+    each blob its own segment back. Segment 2 (not small) and a small one with no target stay."""
+    rng = np.random.default_rng(0)
+    a = rng.normal(0.0, 0.01, (20, 2))
+    b = rng.normal(0.0, 0.01, (20, 2)) + [1.5, 0.0]
+    c = rng.normal(0.0, 0.01, (20, 2)) + [0.0, 5.0]
+    features = jnp.asarray(np.concatenate([a, b, c]), jnp.float32)
+    valid = jnp.ones(60, bool)
+    labels = jnp.asarray([0] * 40 + [2] * 20, jnp.int32)
+    centers = jnp.asarray([features[:40].mean(0), [9.0, 9.0], features[40:].mean(0)], jnp.float32)
+    centers = centers.at[0, 0].set(0.6)  # nearer blob a, so blob b holds the farthest point
+    small = jnp.asarray([False, True, False])
+    new = segment.reseed_segments(features, valid, centers, labels, small, jnp.asarray([40, 0, 0]))
+    assert float(new[1, 0]) > 1.4  # in blob b
+    np.testing.assert_array_equal(np.asarray(new)[[0, 2]], np.asarray(centers)[[0, 2]])
+    centers, labels = segment.lloyd(features, valid, new, jnp.ones(3, bool), iterations=5)
+    np.testing.assert_array_equal(np.asarray(labels), [0] * 20 + [1] * 20 + [2] * 20)
+    # No target with a positive score: nothing moves.
+    same = segment.reseed_segments(features, valid, centers, labels, small, jnp.zeros(3))
+    np.testing.assert_array_equal(same, centers)
+
+
+def test_more_passes_follow_a_long_push_at_least_as_well(before):
+    """A 12 cm push (three segments' size): each propagated pass closes part of the lag the one
+    before left, so the default's passes leave no segment of the box behind that one pass kept."""
+    c = before["obs"].cloud
+    seg = perception.oversegment(c.points, c.colors, 30, jax.random.key(2), valid=c.valid)
+    boxes = DEFAULT_BOXES.copy()
+    boxes[MOVED_BOX, 1] += 0.12
+    points, colors, _ = _scene(5, boxes)
+    obs = perception.observe_scene(points, colors, key=jax.random.key(6), **OPTIONS)
+    on_box = np.array([_majority(seg, before["owner"])[i][0] == MOVED_BOX for i in range(30)])
+
+    def seen(passes):
+        cur = perception.track(obs.cloud.points, obs.cloud.colors, seg, valid=obs.cloud.valid, passes=passes)
+        return np.asarray(perception.moved(seg, cur))[on_box].sum()
+
+    assert seen(perception.DEFAULT_TRACK_PASSES) >= seen(1)
+    assert seen(perception.DEFAULT_TRACK_PASSES) == on_box.sum()
+
+
 def _tiny_cloud(n=8):
     rng = np.random.default_rng(1)
     return rng.uniform(0, 0.2, (n, 3)).astype(np.float32), rng.uniform(0, 1, (n, 3)).astype(np.float32)
@@ -508,6 +584,7 @@ def test_valid_must_be_a_bool_mask(valid):
     [
         ({"num_segments": True}, "num_segments"),
         ({"iterations": 2.0}, "iterations"),
+        ({"reseed": -1}, "reseed"),
         ({"compactness": "x"}, "compactness"),
         ({"up": ["a", "b", "c"]}, "up"),
     ],

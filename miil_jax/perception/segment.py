@@ -40,14 +40,18 @@ __all__ = [
     "DEFAULT_ITERATIONS",
     "DEFAULT_MIN_POINTS",
     "DEFAULT_MOTION_BANDWIDTH",
+    "DEFAULT_RESEED_ROUNDS",
     "DEFAULT_SPACING",
     "DEFAULT_TRACK_ITERATIONS",
+    "DEFAULT_TRACK_PASSES",
+    "DEFAULT_TRACK_REGAIN",
     "Segmentation",
     "check_segmentation",
     "kmeans_plus_plus",
     "lloyd",
     "oversegment",
     "oversegment_traced",
+    "reseed_segments",
     "segment_statistics",
     "track",
     "track_traced",
@@ -57,7 +61,10 @@ DEFAULT_COMPACTNESS = 10.0  # SLIC's m, CIELAB units
 DEFAULT_SPACING = 0.05  # SLIC's S, metres: the intended segment size
 DEFAULT_ITERATIONS = 50  # Lloyd steps of a fresh over-segmentation: run it to convergence
 DEFAULT_TRACK_ITERATIONS = 5  # from the previous centres; more steps let unmoved centres drift
+DEFAULT_TRACK_PASSES = 3  # motion-propagated passes of tracking after the first
+DEFAULT_TRACK_REGAIN = 1  # tracking: rounds of re-seeding segments emptied by a merge
 DEFAULT_MIN_POINTS = 5
+DEFAULT_RESEED_ROUNDS = 4  # rounds of re-seeding segments with fewer than min_points points
 DEFAULT_MOTION_BANDWIDTH = 20.0  # CIELAB units: 2 x compactness, one segment of the same colour
 
 
@@ -222,10 +229,57 @@ def _features(cloud: Cloud, weight):
     return lab, jnp.concatenate([lab, cloud.points * weight], -1)
 
 
-def oversegment_traced(cloud, key, weight, min_points, up, viewpoint, *, num_segments, iterations):
-    """Traceable core of :func:`oversegment`: k-means++ seeds, then Lloyd steps.
+def _fit(features, valid, centers, labels):
+    """Per point: inside a segment, and squared distance to its centre; per segment: points and
+    spread (the sum of those distances)."""
+    k = centers.shape[0]
+    inside = valid & (labels < k)
+    own = centers[jnp.minimum(labels, k - 1)]
+    d2 = jnp.where(inside, jnp.sum((features - own) ** 2, -1), 0.0)
+    counts = jax.ops.segment_sum(inside.astype(jnp.int32), labels, k + 1)[:k]
+    spread = jax.ops.segment_sum(d2, labels, k + 1)[:k]
+    return inside, d2, counts, spread
 
-    ``weight`` is ``compactness / spacing``; ``num_segments`` and ``iterations`` must be static.
+
+def reseed_segments(features, valid, centers, labels, small, score):
+    """Moves the centre of every ``small`` segment into the segment of the highest ``score``
+    among the others, at that segment's point farthest from its centre: it is split where it
+    reaches furthest, and the next Lloyd steps share its points between the two. Each segment is
+    split at most once a call.
+
+    Over-segmentation re-seeds segments too small to be seen moving into the widest segment
+    (``score``: the spread); tracking re-seeds a segment that lost its points into the one that
+    gained the most (``score``: points gained), where a merge put them
+    (docs/perception.md, "Where missed movement came from").
+
+    Returns:
+      ``centers (K, F)``, with the small segments' centres moved.
+    """
+    k = centers.shape[0]
+    inside, d2, _, _ = _fit(features, valid, centers, labels)
+    score = jnp.where(small, -jnp.inf, score.astype(d2.dtype))
+
+    def body(j, state):
+        centers, score = state
+        target = jnp.argmax(score)
+        far_score = jnp.where(inside & (labels == target), d2, -1.0)
+        far = jnp.argmax(far_score)
+        split = small[j] & jnp.isfinite(score[target]) & (score[target] > 0) & (far_score[far] > 0)
+        centers = centers.at[j].set(jnp.where(split, features[far], centers[j]))
+        return centers, score.at[target].set(jnp.where(split, -jnp.inf, score[target]))
+
+    return lax.fori_loop(0, k, body, (centers, score))[0]
+
+
+def oversegment_traced(
+    cloud, key, weight, min_points, up, viewpoint, *, num_segments, iterations, reseed=DEFAULT_RESEED_ROUNDS
+):
+    """Traceable core of :func:`oversegment`: k-means++ seeds, Lloyd steps, then ``reseed``
+    rounds of :func:`reseed_segments` (segments under ``min_points`` into the widest) and Lloyd steps
+    again.
+
+    ``weight`` is ``compactness / spacing``; ``num_segments``, ``iterations`` and ``reseed``
+    must be static.
     """
     weight = jnp.asarray(weight, cloud.points.dtype)
     lab, feats = _features(cloud, weight)
@@ -234,6 +288,13 @@ def oversegment_traced(cloud, key, weight, min_points, up, viewpoint, *, num_seg
     centers, labels = lloyd(
         features=feats, valid=cloud.valid, centers=seeds, active=active, iterations=iterations
     )
+    for _ in range(reseed):
+        _, _, counts, spread = _fit(feats, cloud.valid, centers, labels)
+        small = active & (counts < min_points)
+        centers = reseed_segments(feats, cloud.valid, centers, labels, small, spread)
+        centers, labels = lloyd(
+            features=feats, valid=cloud.valid, centers=centers, active=active, iterations=iterations
+        )
     return segment_statistics(
         cloud=cloud,
         lab=lab,
@@ -273,12 +334,17 @@ def track_traced(
     bandwidth=DEFAULT_MOTION_BANDWIDTH,
     *,
     iterations,
-    propagate=True,
+    passes=DEFAULT_TRACK_PASSES,
+    regain=DEFAULT_TRACK_REGAIN,
 ):
     """Traceable core of :func:`track`: Lloyd steps started from ``previous``'s centres.
 
-    With ``propagate``, a second run of Lloyd steps starts from the previous centres
-    shifted by their neighbours' smoothed displacement (:func:`_propagated_motion`).
+    Then ``passes`` times (static) Lloyd steps again, from the previous centres shifted by their
+    neighbours' smoothed displacement in the pass before (:func:`_propagated_motion`). Then
+    ``regain`` times (static): every segment that was reliable and has fewer than ``min_points``
+    points now is re-seeded into the segment that gained the most points (at least
+    ``min_points``; :func:`reseed_segments`), and Lloyd steps again (only when one was: more
+    steps alone let unmoved centres drift).
     """
     dtype = cloud.points.dtype
     weight = previous.spatial_weight.astype(dtype)
@@ -287,7 +353,7 @@ def track_traced(
     centers, labels = lloyd(
         features=feats, valid=cloud.valid, centers=start, active=previous.active, iterations=iterations
     )
-    if propagate:
+    for _ in range(passes):
         counts = jax.ops.segment_sum(jnp.ones_like(labels), labels, start.shape[0] + 1)[:-1]
         shift = _propagated_motion(
             start=start,
@@ -304,6 +370,19 @@ def track_traced(
             active=previous.active,
             iterations=iterations,
         )
+    for _ in range(regain):
+        _, _, counts, _ = _fit(feats, cloud.valid, centers, labels)
+        lost = previous.active & previous.reliable & (counts < min_points)
+        gain = counts - previous.counts
+        gain = jnp.where(gain >= min_points, gain, 0)
+        split = reseed_segments(feats, cloud.valid, centers, labels, lost, gain)
+        split_centers, split_labels = lloyd(
+            features=feats, valid=cloud.valid, centers=split, active=previous.active, iterations=iterations
+        )
+        # Only where a segment was re-seeded: more Lloyd steps alone let unmoved centres drift.
+        again = jnp.any(split != centers)
+        centers = jnp.where(again, split_centers, centers)
+        labels = jnp.where(again, split_labels, labels)
     return segment_statistics(
         cloud=cloud,
         lab=lab,
@@ -317,8 +396,8 @@ def track_traced(
     )
 
 
-_oversegment_jit = jitted(oversegment_traced, static_argnames=("num_segments", "iterations"))
-_track_jit = jitted(track_traced, static_argnames=("iterations", "propagate"))
+_oversegment_jit = jitted(oversegment_traced, static_argnames=("num_segments", "iterations", "reseed"))
+_track_jit = jitted(track_traced, static_argnames=("iterations", "passes", "regain"))
 
 
 def oversegment(
@@ -334,13 +413,16 @@ def oversegment(
     min_points=DEFAULT_MIN_POINTS,
     up=(0.0, 0.0, 1.0),
     viewpoint=None,
+    reseed: int = DEFAULT_RESEED_ROUNDS,
 ) -> Segmentation:
     """Over-segments a cloud by k-means on CIELAB colour and position (section III-A).
 
     Distance ``D^2 = |dLab|^2 + (compactness / spacing)^2 |dx|^2`` (SLIC's form in 3-D):
     ``spacing`` metres cost as much as ``compactness`` CIELAB units. Seeds by k-means++
     with noise hashed from each point's values and ``key``, so the result is the same for
-    any order of the points. Rows with NaN or infinite values, or ``valid`` False, are
+    any order of the points. Then ``reseed`` times, every segment with fewer than ``min_points``
+    points is re-seeded where the widest segment is (:func:`reseed_segments`) and the Lloyd steps
+    run again. Rows with NaN or infinite values, or ``valid`` False, are
     ignored (label -1). When ``num_segments`` exceeds the number of distinct valid points,
     the surplus segments are inactive and empty (documented masking, not an error).
 
@@ -356,6 +438,8 @@ def oversegment(
       min_points: fewest points of a *reliable* segment, an integer >= 1.
       up: ``(3,)`` table normal, to orient segment normals.
       viewpoint: optional ``(3,)`` camera position; near-vertical normals are turned to it.
+      reseed: rounds of re-seeding segments with fewer than ``min_points`` points (static;
+        0: plain k-means).
 
     Returns:
       A :class:`Segmentation` with ``K`` segments.
@@ -363,11 +447,13 @@ def oversegment(
     Raises:
       ValueError: naming the argument: ``points``, ``colors``, ``valid`` (a bool mask of shape
         ``(P,)``), ``num_segments`` (integer >= 1), ``key``, ``iterations`` (integer >= 0),
-        ``min_points`` (integer >= 1), ``compactness``, ``spacing``, ``up``, ``viewpoint``.
+        ``reseed`` (integer >= 0), ``min_points`` (integer >= 1), ``compactness``, ``spacing``,
+        ``up``, ``viewpoint``.
     """
     check_cloud(points, colors, valid)
     num_segments = check_int(num_segments, "num_segments", 1)
     iterations = check_int(iterations, "iterations", 0)
+    reseed = check_int(reseed, "reseed", 0)
     min_points = check_int(min_points, "min_points", 1, traced=True)
     check_key(key)
     check_positive(compactness, "compactness")
@@ -387,6 +473,7 @@ def oversegment(
         viewpoint=viewpoint,
         num_segments=num_segments,
         iterations=iterations,
+        reseed=reseed,
     )
 
 
@@ -400,7 +487,8 @@ def track(
     min_points=DEFAULT_MIN_POINTS,
     up=(0.0, 0.0, 1.0),
     viewpoint=None,
-    propagate: bool = True,
+    passes: int = DEFAULT_TRACK_PASSES,
+    regain: int = DEFAULT_TRACK_REGAIN,
     bandwidth=DEFAULT_MOTION_BANDWIDTH,
 ) -> Segmentation:
     """Clusters a new observation starting from ``previous``'s centres (section III-G).
@@ -410,18 +498,23 @@ def track(
     (``valid`` False, ``counts`` 0) and keeps its previous centre; it is never relabelled.
 
     Plain k-means from the old centres loses segments when an object moves by more than
-    about half a segment: its trailing segments end up empty or half-way. With
-    ``propagate`` (default) a second run starts every centre shifted by the smoothed
-    displacement of its neighbours of similar colour and position from the first run
-    (Gaussian kernel of ``bandwidth`` in units of ``D``), so the segments of a pushed
-    object move together. Cost: twice the Lloyd steps.
+    about half a segment: its trailing segments end up empty or half-way. So ``passes`` more
+    runs each start every centre shifted by the smoothed displacement of its neighbours of
+    similar colour and position in the run before (Gaussian kernel of ``bandwidth`` in units
+    of ``D``), so the segments of a pushed object move together; each pass closes part of the
+    lag the one before left. Two segments of a pushed object can still merge (one takes the
+    other's points, which is left empty and never seen moving); ``regain`` rounds re-seed such a
+    segment into the one that gained the points. Cost: ``1 + passes + regain`` times the Lloyd
+    steps.
 
     Args:
       points: ``(P, 3)`` metres; ``P`` may differ from the previous observation.
       colors: ``(P, 3)`` sRGB in [0, 1].
       previous: the previous :class:`Segmentation`.
       valid, iterations, min_points, up, viewpoint: as in :func:`oversegment`.
-      propagate: run the second, motion-propagated pass (static).
+      passes: motion-propagated passes after the first (static, integer >= 0; 0: plain
+        warm-started k-means).
+      regain: rounds of re-seeding segments emptied by a merge (static, integer >= 0).
       bandwidth: kernel width of the propagation, CIELAB units (``D``).
 
     Returns:
@@ -430,6 +523,8 @@ def track(
     check_cloud(points, colors, valid)
     check_segmentation(previous, "previous")
     iterations = check_int(iterations, "iterations", 0)
+    passes = check_int(passes, "passes", 0)
+    regain = check_int(regain, "regain", 0)
     min_points = check_int(min_points, "min_points", 1, traced=True)
     check_vector(up, "up")
     if viewpoint is not None:
@@ -444,5 +539,6 @@ def track(
         viewpoint=viewpoint,
         bandwidth=bandwidth,
         iterations=iterations,
-        propagate=bool(propagate),
+        passes=passes,
+        regain=regain,
     )

@@ -39,8 +39,8 @@ VISIBLE_GROUPS = (1, 0, 0, 0, 0, 0)  # table and objects only
 class CameraConfig(NamedTuple):
     """The simulated RGB-D camera: image size, field of view and sensor noise (static numbers)."""
 
-    width: int = 64
-    height: int = 48
+    width: int = 160  # docs/perception.md, "The camera": chosen by the perception benchmark
+    height: int = 120
     fovy: float = 58.0  # degrees (vertical field of view, as the MJCF camera)
     depth_noise: float = 0.003  # m of depth standard deviation at 1 m (scales with depth^2)
     hole_fraction: float = 0.03  # fraction of pixels with no return

@@ -67,7 +67,7 @@ class SimDriver:
             raise ValueError(f"speed must be > 0; got {speed}")
         self.speed = float(speed)
         self.protective_force = float(protective_force)
-        self.camera = camera_config or camera.CameraConfig(width=64, height=48)
+        self.camera = camera_config or camera.CameraConfig()
         self.arm = description.load(arm)
         nominal, self.info = scene.make_scene(objects, self.arm)
         params = jax.device_get(scene.randomize(jax.random.key(seed), nominal, self.info))

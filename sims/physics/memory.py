@@ -19,11 +19,13 @@ from __future__ import annotations
 import os
 import resource
 
+from miil_jax.episode import EpisodeConfig
+
 __all__ = ["BYTES_PER_EDGE", "BYTES_PER_PIXEL", "check_memory", "memory_available", "memory_needed"]
 
 BYTES_PER_PIXEL = 29  # points (3 x float32), colours (3 x float32), depth (float32), valid (bool)
 BYTES_PER_EDGE = 20  # counts (n, N, m, M as float32) and the posterior (float32) of a pair of segments
-MAX_POINTS = 2048  # miil_jax.episode.EpisodeConfig.max_points: the downsampled cloud's rows
+MAX_POINTS = EpisodeConfig().max_points  # the downsampled cloud's rows
 
 
 def memory_needed(scenes: int, segments: int, width: int, height: int, views: int = 3,
