@@ -59,6 +59,8 @@ VARIANTS = {
     "camera": {**_OLD, "reseed": 4, "track_passes": 3, "camera": (160, 120)},
     "voxels": {**_OLD, "reseed": 4, "track_passes": 3, "camera": (160, 120), "voxel_size": 0.005,
                "max_points": 4096},  # fmt: skip
+    "regain": {**_OLD, "reseed": 4, "track_passes": 3, "camera": (160, 120), "voxel_size": 0.005,
+               "max_points": 4096, "track_regain": 1},  # fmt: skip; measured, not the default
     "today": dict(camera=None),
 }
 
