@@ -63,7 +63,9 @@ def test_resume_continues_in_the_world_the_last_step_left_with_aimed_pushes(tmp_
     learning, and every push is aimed from the cloud like the study's, the reasons on the console
     and in the log; summary.json's seconds add up all invocations."""
     out = tmp_path / "live"
-    first = _live(out, "--actions", "1", "--no-png")
+    # Six objects: a crowded table, so that some pushes are rejected by the aim (with four, every
+    # push of seed 0 has been feasible since the camera of issue 35).
+    first = _live(out, "--actions", "1", "--no-png", "--objects", "6")
     assert first.returncode == 0, first.stderr[-3000:]
     assert "Failed to import" not in first.stdout  # MJX's note about mujoco_warp (issue 20 item 8)
     feasible = r"step 1/1: .* \d+ of 30 pushes feasible \(rejected: .*(friction cone|neighbour)"
@@ -77,7 +79,7 @@ def test_resume_continues_in_the_world_the_last_step_left_with_aimed_pushes(tmp_
     assert AIMED & set(step1["reasons"])  # rejections that only aimed pushes make
     start, after1 = np.array(records[0]["object_positions"]), np.array(step1["object_positions"])
     assert np.linalg.norm(after1 - start, axis=1).max() > 0.01  # step 1 moved an object
-    resumed = _live(out, "--actions", "2", "--resume", "--no-png")
+    resumed = _live(out, "--actions", "2", "--resume", "--no-png", "--objects", "6")
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert "observed afresh before step 2 (resume)" in resumed.stdout and "step 2/2" in resumed.stdout
     records = _records(out)
