@@ -402,13 +402,10 @@ def test_the_simulated_world_is_saved_and_restored_exactly(arm):
         SimDriver(seed=0, objects=3, speed=SPEED).restore_world(saved)
 
 
-def test_miil_live_ctrl_c_during_a_push_then_resume(tmp_path):
-    """``miil live --robot sim`` as a user runs it: a SIGINT during the first push stops the arm and
-    leaves a complete log; the same command again is refused (never overwrites a session);
-    ``--resume`` continues and finishes with the curve, the PNGs and a Rerun recording."""
-    out = tmp_path / "live"
-    cmd = [sys.executable, "-m", "studies.cli", "live", "--robot", "sim", "--speed", "1",
-           "--actions", "2", "--out", str(out), "--no-png"]  # fmt: skip
+def _signal_during_first_push(cmd, marker: str, signum):
+    """Runs ``cmd`` (a ``miil live`` command line), sends ``signum`` 1 s after the console printed
+    ``marker`` (the first push is under way: the transfer alone takes seconds), and returns
+    ``(returncode, stdout, stderr)``; the process is killed in any case before returning."""
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
                             env=dict(os.environ, JAX_PLATFORMS="cpu"))  # fmt: skip
     lines = []
@@ -416,12 +413,12 @@ def test_miil_live_ctrl_c_during_a_push_then_resume(tmp_path):
     reader.start()
     try:
         deadline = time.monotonic() + 300
-        while not any("step 1/2: pushing segment" in line for line in lines):
+        while not any(marker in line for line in lines):
             assert proc.poll() is None, proc.stderr.read()[-3000:]
             assert time.monotonic() < deadline
             time.sleep(0.1)
-        time.sleep(1.0)  # the first push is under way (real time: the transfer alone takes seconds)
-        proc.send_signal(signal.SIGINT)
+        time.sleep(1.0)
+        proc.send_signal(signum)
         proc.wait(timeout=60)
         err = proc.stderr.read()
     finally:
@@ -431,7 +428,18 @@ def test_miil_live_ctrl_c_during_a_push_then_resume(tmp_path):
         reader.join(timeout=10)
         proc.stdout.close()
         proc.stderr.close()
-    assert proc.returncode == 130, "".join(lines)[-2000:] + err[-3000:]
+    return proc.returncode, "".join(lines), err
+
+
+def test_miil_live_ctrl_c_during_a_push_then_resume(tmp_path):
+    """``miil live --robot sim`` as a user runs it: a SIGINT during the first push stops the arm and
+    leaves a complete log; the same command again is refused (never overwrites a session);
+    ``--resume`` continues and finishes with the curve, the PNGs and a Rerun recording."""
+    out = tmp_path / "live"
+    cmd = [sys.executable, "-m", "studies.cli", "live", "--robot", "sim", "--speed", "1",
+           "--actions", "2", "--out", str(out), "--no-png"]  # fmt: skip
+    returncode, out_text, err = _signal_during_first_push(cmd, "step 1/2: pushing segment", signal.SIGINT)
+    assert returncode == 130, out_text[-2000:] + err[-3000:]
     assert "arm was stopped" in err
     records = _records(out)  # every line is complete JSON
     assert [r["kind"] for r in records] == ["begin", "push", "step"]  # the push that ran is logged
@@ -459,29 +467,8 @@ def test_miil_live_sigterm_during_a_push_stops_the_arm_and_exits_143(tmp_path):
     out = tmp_path / "live"
     cmd = [sys.executable, "-m", "studies.cli", "live", "--robot", "sim", "--speed", "1",
            "--actions", "1", "--out", str(out), "--no-png", "--no-rerun"]  # fmt: skip
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
-                            env=dict(os.environ, JAX_PLATFORMS="cpu"))  # fmt: skip
-    lines = []
-    reader = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)
-    reader.start()
-    try:
-        deadline = time.monotonic() + 300
-        while not any("step 1/1: pushing segment" in line for line in lines):
-            assert proc.poll() is None, proc.stderr.read()[-3000:]
-            assert time.monotonic() < deadline
-            time.sleep(0.1)
-        time.sleep(1.0)  # the push is under way (real time: the transfer alone takes seconds)
-        proc.send_signal(signal.SIGTERM)
-        proc.wait(timeout=60)
-        err = proc.stderr.read()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        reader.join(timeout=10)
-        proc.stdout.close()
-        proc.stderr.close()
-    assert proc.returncode == 143, "".join(lines)[-2000:] + err[-3000:]
+    returncode, out_text, err = _signal_during_first_push(cmd, "step 1/1: pushing segment", signal.SIGTERM)
+    assert returncode == 143, out_text[-2000:] + err[-3000:]
     assert "terminated (SIGTERM); the arm was stopped" in err and "Traceback" not in err, err[-3000:]
     records = _records(out)
     assert [r["kind"] for r in records] == ["begin", "push", "step"]
