@@ -35,7 +35,7 @@ from hw.ros import codec
 from hw.ros import pointcloud2 as pc2
 from hw.ros import server as hb
 from hw.ros.client import RosDriver
-from hw.ros.config import RosConfig
+from hw.ros.settings import RosConfig
 from robots.interface import StaleData
 
 HOST = "127.0.0.1"

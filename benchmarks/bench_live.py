@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hw import safety
-from hw.arm import Arm
+from hw.executor import Executor
 from miil_jax import episode
 from miil_jax.perception import Aim
 from robots.interface import PushCommand
@@ -47,7 +47,7 @@ def main(argv=None):
     parser.add_argument("--seed", type=int, default=0, help="scene")
     parser.add_argument("--out", default="results/bench_live.json", help="JSON output")
     args = parser.parse_args(argv)
-    with jax.numpy_rank_promotion("allow"), Arm(SimDriver(args.seed, speed=8.0)) as robot:
+    with jax.numpy_rank_promotion("allow"), Executor(SimDriver(args.seed, speed=8.0)) as robot:
         cloud = robot.observe(live.VIEWS)
         q0, _ = robot.driver.joint_state()
     cfg = episode.EpisodeConfig(segments=args.segments, aim=Aim())  # aimed, as miil live's

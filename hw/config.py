@@ -2,7 +2,7 @@
 
     cfg = load_config("live.toml")          # {"ros": {...}, "safety": {...}, "live": {...}}
 
-Each table is parsed by its own module: ``[ros]`` by ``hw.ros.config.RosConfig.from_table``,
+Each table is parsed by its own module: ``[ros]`` by ``hw.ros.settings.RosConfig.from_table``,
 ``[safety]`` by ``hw.safety.limits_from_toml``, ``[live]`` by ``studies.live``; this module only
 reads the file and hands the tables over, so that a misspelt table name is an error and not
 ignored in silence.

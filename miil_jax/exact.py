@@ -18,8 +18,8 @@ over all partitions (``posterior_summary``), and re-exports from the private pac
 ``expected_info_gain_traced``, ``edge_weights``: ``_exact/core.py``, where the weight shift and
 the gain computation are described), the enumeration (``set_partitions``, ``partition_chunks``,
 ``edge_index``, ...: ``_exact/enum.py``) and exact EM (``fit``, ``em_step``,
-``fit_restricted_pi``: ``_exact/em.py``). Import order: ``_exact.enum <- _exact.core <-
-_exact.em <- exact``.
+``fit_restricted_pi``: ``_exact/fit.py``). Import order: ``_exact.enum <- _exact.core <-
+_exact.fit <- exact``.
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ from miil_jax._exact.core import (
     posterior_summary_traced,
     prepare_inputs,
 )
-from miil_jax._exact.em import em_step, fit, fit_restricted_pi
+from miil_jax._exact.fit import em_step, fit, fit_restricted_pi
 from miil_jax._exact.enum import (
     MAX_K,
     bell_number,

@@ -144,7 +144,7 @@ class Plan:
 class Driver(Protocol):
     """What an arm's controller offers: the simulator (``sims.physics.driver``) or ROS (``hw.ros.client``).
 
-    ``Arm`` (``hw.arm``) turns a driver into a ``Robot``: it checks, plans, sends and watches.
+    ``Arm`` (``hw.executor``) turns a driver into a ``Robot``: it checks, plans, sends and watches.
     Times are the driver's clock (``now()``): wall time for a real arm, simulated time for the
     simulator.
     """
@@ -199,7 +199,7 @@ class Driver(Protocol):
 @runtime_checkable
 class Heartbeat(Protocol):
     """An optional ability of a ``Driver`` (``hw.ros.client.RosDriver`` has it): the commander's
-    application-level heartbeat, sent from the planner's own thread (``hw.Arm``'s watch loop), which
+    application-level heartbeat, sent from the planner's own thread (``hw.executor.Executor``'s watch loop), which
     the far end watches beside its transport's keepalive, so that a planner that hangs while its
     network thread still answers stops the arm (``miil bridge``: within ``command_watchdog``)."""
 

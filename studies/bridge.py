@@ -121,14 +121,14 @@ def build_parser(add_arguments=add_sim_arguments) -> argparse.ArgumentParser:
 
 
 def config_from_args(args: argparse.Namespace):
-    """The ``hw.ros.config.RosConfig`` of ``--profile`` and ``--config`` (its ``[ros]`` over the
+    """The ``hw.ros.settings.RosConfig`` of ``--profile`` and ``--config`` (its ``[ros]`` over the
     profile's).
 
     Raises:
       OSError, ValueError: a missing or bad file, an unknown profile or key.
     """
     from hw.config import load_config
-    from hw.ros.config import RosConfig
+    from hw.ros.settings import RosConfig
 
     table = load_config(args.config)["ros"] if args.config else {}
     if getattr(args, "profile", None):
@@ -175,7 +175,7 @@ def main(argv: list[str] | None = None, make_driver=_make_driver, make_transform
     ``/tf_static``, or is None for none. The driver is connected before serving and closed after.
     """
     from hw.config import load_config
-    from hw.ros.config import profile_table
+    from hw.ros.settings import profile_table
     from hw.ros.server import serve
 
     parser = build_parser(add_arguments)

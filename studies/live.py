@@ -7,7 +7,7 @@
 
 Each step: observe from the viewpoints, merge, segment (first step) or track, score every
 candidate push, choose, check, push, and learn from the movement seen (``miil_jax.episode``;
-the arm's side is ``hw.Arm``: plan, safety envelope, execution, fault handling). Every step is
+the arm's side is ``hw.executor.Executor``: plan, safety envelope, execution, fault handling). Every step is
 appended to ``DIR/log.jsonl`` and fsynced before the next one starts: what was seen, the
 segments, the chosen push and its report, the parameters and counts, the timings. ``--resume``
 rebuilds the state from the log (the counts are replayed from the logged pushes and checked
@@ -123,7 +123,7 @@ def check_options(args, config: dict):
     """Every option and config table, before anything starts (no robot, no folder, no JAX):
     returns ``(limits, episode config)`` or raises ``ValueError`` naming the first bad one."""
     from hw import safety
-    from hw.ros.config import RosConfig
+    from hw.ros.settings import RosConfig
 
     if args.actions < 1:
         raise ValueError(f"--actions must be >= 1; got {args.actions}")
@@ -200,7 +200,7 @@ def ros_table(config: dict, arm, profile=None) -> dict:
     Raises:
       ValueError: an unknown profile or a bad profile file.
     """
-    from hw.ros.config import profile_table
+    from hw.ros.settings import profile_table
 
     table = {**(profile_table(profile) if profile is not None else {}), **config.get("ros", {})}
     table.setdefault("joint_names", list(description.load(arm).joint_names))
@@ -208,7 +208,7 @@ def ros_table(config: dict, arm, profile=None) -> dict:
 
 
 def _make_robot(args, config: dict, limits, make_driver=None):
-    from hw.arm import Arm
+    from hw.executor import Executor
 
     if make_driver is not None:
         driver = make_driver(args)
@@ -220,7 +220,7 @@ def _make_robot(args, config: dict, limits, make_driver=None):
         from hw.ros.client import RosDriver
 
         driver = RosDriver(args.url, config=ros_table(config, args.arm, args.profile))
-    return Arm(driver, limits=limits, arm=args.arm), driver
+    return Executor(driver, limits=limits, arm=args.arm), driver
 
 
 def views_of(cloud) -> episode.Views:
@@ -266,7 +266,7 @@ def run(args: argparse.Namespace, make_driver=None) -> dict:
     """Runs (or resumes) a live session; returns its summary (module docstring).
 
     ``make_driver(args)``, if given, builds the arm's driver instead of ``--robot`` (a simulator
-    with faults injected, in the tests); the safety envelope and ``hw.Arm`` are the same."""
+    with faults injected, in the tests); the safety envelope and ``hw.executor.Executor`` are the same."""
     from hw.config import load_config
     from robots.interface import RobotError
 

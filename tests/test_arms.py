@@ -1,7 +1,7 @@
 """Arm descriptions with any number of joints (issue 26 item 1): ``robots.description.load`` of the
 PA-10, the UR5e and a path, with its errors; the UR5e against UR's published DH table; IK reach of
 the arms over the table; every joint array sized from the description (the safety envelope,
-``hw.arm_motion``, ``hw.Arm``, ``SimDriver``); ``miil live --robot sim --arm ur5e`` (slow), and ``miil
+``hw.arm_motion``, ``hw.executor.Executor``, ``SimDriver``); ``miil live --robot sim --arm ur5e`` (slow), and ``miil
 live --robot ros --arm ur5e`` against ``miil bridge --arm ur5e`` through FollowJointTrajectory with
 the camera from /tf (issue 26's "done when"), as real subprocesses. The Franka Panda (issue 38 item
 2) against Franka's published (modified) DH table and limits, and its session through ``miil bridge
@@ -344,23 +344,23 @@ class _SixJoints:
 
 
 def test_an_arm_whose_driver_has_another_number_of_joints_does_not_connect(ur5e_kinematics):
-    from hw.arm import Arm
+    from hw.executor import Executor
 
     driver = _SixJoints()
     with pytest.raises(RobotError, match=r"shape \(6,\), but the arm 'pa10' has 7 joints"):
-        Arm(driver).connect()
+        Executor(driver).connect()
     assert driver.closed
     with pytest.raises(ValueError, match="has 6 joints, but the kinematics have 6 and the safety limits 7"):
-        Arm(driver, kinematics=ur5e_kinematics, limits=safety.default_limits())
+        Executor(driver, kinematics=ur5e_kinematics, limits=safety.default_limits())
 
 
 @pytest.fixture(scope="module")
 def ur5e_arm(ur5e_kinematics):
-    from hw.arm import Arm
+    from hw.executor import Executor
     from sims.physics.driver import SimDriver
 
     driver = SimDriver(0, speed=8.0, arm="ur5e")
-    with Arm(driver, kinematics=ur5e_kinematics) as arm:
+    with Executor(driver, kinematics=ur5e_kinematics) as arm:
         yield arm
 
 

@@ -347,7 +347,7 @@ def test_exact_em_does_not_decrease_marginal_likelihood():
 
 # ----------------------------------------------------------------------------- module structure
 
-EXACT_MODULES = ("_exact.enum", "_exact.core", "_exact.em", "exact")  # bottom to top
+EXACT_MODULES = ("_exact.enum", "_exact.core", "_exact.fit", "exact")  # bottom to top
 PRIVATE_MODULES = EXACT_MODULES[:-1]
 PACKAGE_DIR = pathlib.Path(exact.__file__).parent
 EXACT_PREFIXES = ("miil_jax.exact", "miil_jax._exact")
@@ -400,7 +400,7 @@ def test_every_module_has_all_and_exact_keeps_its_names():
         "posterior_summary_traced", "expected_info_gain_traced", "edge_weights", "PosteriorSummary",
     ]  # fmt: skip
     assert set(kept) <= set(exact.__all__)
-    core, em = modules["_exact.core"], modules["_exact.em"]
+    core, em = modules["_exact.core"], modules["_exact.fit"]
     assert exact.fit is em.fit and exact.posterior_summary_traced is core.posterior_summary_traced
 
 

@@ -1,4 +1,4 @@
-"""The live planner on the simulated PA-10: the arm (``hw.Arm`` over ``sims.physics.driver.SimDriver``), its
+"""The live planner on the simulated PA-10: the arm (``hw.executor.Executor`` over ``sims.physics.driver.SimDriver``), its
 faults, and ``miil live`` as a real subprocess (log, resume, Ctrl-C).
 
 The simulator runs ``SPEED`` times faster than real time; one module-scoped arm serves the fault
@@ -24,7 +24,7 @@ import pytest
 pytest.importorskip("mujoco")
 
 from hw import safety  # noqa: E402
-from hw.arm import Arm  # noqa: E402
+from hw.executor import Executor  # noqa: E402
 from robots.interface import Driver, PushCommand, PushStatus, Robot, SafetyViolation, StaleData  # noqa: E402
 from sims.physics.driver import SimDriver  # noqa: E402
 from studies import live  # noqa: E402
@@ -179,7 +179,7 @@ def test_every_live_option_is_checked_before_anything_starts(tmp_path, option, v
 def test_a_driver_profile_sets_the_ros_table_under_the_config_and_is_checked_first(tmp_path):
     """``--profile``: the vendor driver's names (its joint names over the arm's), ``[ros]`` keys of
     ``--config`` over the profile's; an unknown profile, or one without ``--robot ros``, refused."""
-    from hw.ros.config import RosConfig
+    from hw.ros.settings import RosConfig
     from robots import description
 
     table = live.ros_table({"ros": {"wrench_topic": "/mine"}}, "ur5e", "ur_robot_driver")
@@ -203,7 +203,7 @@ def test_miil_live_refuses_a_nan_push_speed_before_anything_starts(tmp_path):
 
 @pytest.fixture(scope="module")
 def arm(mjx_rank_promotion):
-    robot = Arm(SimDriver(seed=0, speed=SPEED))
+    robot = Executor(SimDriver(seed=0, speed=SPEED))
     robot.connect()
     try:
         yield robot
@@ -262,7 +262,7 @@ def _in_contact(arm, push):
 
 
 def test_check_answers_what_execute_would_do_and_moves_nothing(arm):
-    """Issue 38 item 1: ``Arm.check`` is ``execute``'s plan and envelope without sending: "" for a
+    """Issue 38 item 1: ``Executor.check`` is ``execute``'s plan and envelope without sending: "" for a
     push it would send, the same ``rule: reason`` as ``execute``'s rejection otherwise."""
     good = _object_push(arm)
     before = arm.state().joints

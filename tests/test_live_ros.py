@@ -1,6 +1,6 @@
 """The ROS path end to end on loopback: ``miil bridge`` (the simulated PA-10 behind a real rosbridge
 v2 server, its own process) and the real ``roslibpy`` client, through ``miil live --robot ros`` and
-through ``hw.Arm`` for the faults that need a network: the link dropped mid-push, and the bridge
+through ``hw.executor.Executor`` for the faults that need a network: the link dropped mid-push, and the bridge
 restarted (the client reconnects by itself).
 
 Every bridge process is stopped by its fixture, also when a test fails; all traffic is on 127.0.0.1.
@@ -25,7 +25,7 @@ import pytest
 pytest.importorskip("mujoco")
 pytest.importorskip("roslibpy")
 
-from hw.arm import Arm  # noqa: E402
+from hw.executor import Executor  # noqa: E402
 from hw.ros.client import RosDriver  # noqa: E402
 from robots.interface import PushCommand, PushStatus  # noqa: E402
 
@@ -136,7 +136,7 @@ def test_miil_bridge_and_miil_live_run_a_session_over_ros(bridge, tmp_path):
 
 def test_link_dropped_mid_push_then_the_bridge_restarts_and_the_client_reconnects(bridge):
     free = PushCommand(np.array([0.6, 0.32, 0.03]), np.array([0.0, 1.0, 0.0]))  # nothing there
-    arm = Arm(RosDriver(bridge.url))
+    arm = Executor(RosDriver(bridge.url))
     arm.connect()
     try:
         result = {}

@@ -26,7 +26,7 @@ from hw.ros import codec  # noqa: E402
 from hw.ros import pointcloud2 as pc2  # noqa: E402
 from hw.ros import server as hb  # noqa: E402
 from hw.ros.client import RosDriver, StampClock  # noqa: E402
-from hw.ros.config import RosConfig  # noqa: E402
+from hw.ros.settings import RosConfig  # noqa: E402
 from robots.interface import CommandTimeout, Driver, NotConnected, RobotError, SafetyViolation, StaleData  # noqa: E402
 
 HOST = "127.0.0.1"
@@ -723,7 +723,7 @@ def test_the_arm_stops_when_its_commander_goes_silent_or_away(sim_bridge, client
 
 def test_a_commander_whose_planner_hangs_stops_the_arm_within_the_watchdog(sim_bridge, client):
     """Issue 38 item 5: the application-level heartbeat beside the websocket ping. A commander that
-    heartbeats from its own thread (as ``hw.Arm``'s watch loop does) keeps the arm moving past the
+    heartbeats from its own thread (as ``hw.executor.Executor``'s watch loop does) keeps the arm moving past the
     watchdog; once that thread stops (a hung planner) while roslibpy's network thread goes on
     answering pings, the bridge stops the arm within ``command_watchdog`` and the link stays up."""
     driver, h, config = sim_bridge
@@ -790,11 +790,11 @@ def test_recover_clears_a_joint_limit_stop_or_refuses_saying_why(sim_bridge, cli
 
 
 def test_arm_over_ros_reports_a_trajectory_the_controller_refused_as_rejected(sim_bridge, client):
-    """Issue 20 item 6 through ``hw.Arm``: an envelope widened to the hard joint range lets a move
+    """Issue 20 item 6 through ``hw.executor.Executor``: an envelope widened to the hard joint range lets a move
     within 5 mrad of joint7's stop through; the simulated controller refuses it, the bridge says
     why, and the move ends ``rejected`` with the controller's reason at once (not at its deadline)."""
     from hw import safety
-    from hw.arm import Arm
+    from hw.executor import Executor
     from robots.interface import PushStatus
 
     driver, h, config = sim_bridge
@@ -803,7 +803,7 @@ def test_arm_over_ros_reports_a_trajectory_the_controller_refused_as_rejected(si
         safety.default_limits(), joint_lower=lower - 0.1, joint_upper=upper + 0.1,
         motion_lower=(-2.0, -2.0, -1.0), motion_upper=(2.0, 2.0, 2.0),
     )  # fmt: skip
-    arm = Arm(client(h.port, config, connect=False), limits=hard)
+    arm = Executor(client(h.port, config, connect=False), limits=hard)
     arm.connect()
     q, _ = arm.driver.joint_state()
     target = q.copy()

@@ -19,17 +19,17 @@ pytest.importorskip("websockets")
 
 from hw.ros import server as hb  # noqa: E402
 from hw.ros.client import RosDriver  # noqa: E402
-from hw.ros.config import PROFILES, RosConfig  # noqa: E402
+from hw.ros.settings import PROFILES, RosConfig  # noqa: E402
 from hw.ros.tf import TfBuffer, pose7_to_matrix  # noqa: E402
 from robots.interface import Plan, PushStatus, RobotError, SafetyViolation, StaleData  # noqa: E402
 
 HOST = "127.0.0.1"
 NAMES6 = tuple(f"j{i}" for i in range(1, 7))
-NAMES7 = tuple(f"joint{i}" for i in range(1, 8))  # the PA-10's, for hw.arm.Arm
+NAMES7 = tuple(f"joint{i}" for i in range(1, 8))  # the PA-10's, for hw.executor.Executor
 
 
 class Kin:
-    """Kinematics stand-in for ``hw.arm.Arm`` (the motions here are given as plans)."""
+    """Kinematics stand-in for ``hw.executor.Executor`` (the motions here are given as plans)."""
 
     arm = "pa10"
     num_joints = 7
@@ -159,14 +159,14 @@ def test_a_goal_succeeds_with_feedback(rig, ros_version):
 
 @pytest.mark.parametrize("ros_version", [1, 2])
 def test_the_controller_aborts_a_goal_and_the_arm_reports_it_rejected_with_the_reason(rig, ros_version):
-    """A controller that gives up mid-goal (PATH_TOLERANCE_VIOLATED) -> ``hw.arm.Arm`` ends the motion
+    """A controller that gives up mid-goal (PATH_TOLERANCE_VIOLATED) -> ``hw.executor.Executor`` ends the motion
     ``rejected`` with ``controller: goal aborted: PATH_TOLERANCE_VIOLATED (-4): ...`` at once."""
-    from hw.arm import Arm
+    from hw.executor import Executor
 
     arm, h, ros = rig(base_config(ros_version=ros_version, joint_names=NAMES7))
     joints, times = segment(arm, ros, seconds=3.0)
     plan = Plan(joints, times, np.zeros((2, 3)), True)
-    robot = Arm(ros, kinematics=Kin())
+    robot = Executor(ros, kinematics=Kin())
     robot._connected = True
     timer = threading.Timer(0.5, h.abort_goal, (-4, "joint 2 left the path (test)"))
     timer.start()
@@ -214,14 +214,14 @@ def test_path_tolerance_and_goal_tolerance_violations_abort(rig, ros_version):
 
 @pytest.mark.parametrize("ros_version", [1, 2])
 def test_ctrl_c_mid_goal_cancels_it_and_the_arm_stops(rig, ros_version):
-    """Ctrl-C (``Arm.cancel``) mid-motion: ``Arm`` stops the driver, which cancels the goal; the
+    """Ctrl-C (``Arm.cancel``) mid-motion: ``Executor`` stops the driver, which cancels the goal; the
     bridge sees the cancel (the goal ends preempted, the arm holds) and it is no refusal."""
-    from hw.arm import Arm
+    from hw.executor import Executor
 
     cfg = base_config(ros_version=ros_version, stop_service="", joint_names=NAMES7)  # the cancel is the stop
     arm, h, ros = rig(cfg)
     joints, times = segment(arm, ros, seconds=3.0)
-    robot = Arm(ros, kinematics=Kin())
+    robot = Executor(ros, kinematics=Kin())
     robot._connected = True
     timer = threading.Timer(0.4, robot.cancel.set)
     timer.start()
@@ -325,8 +325,8 @@ def test_camera_pose_falls_back_on_camera_transform_or_says_what_is_missing(rig)
 
 
 def test_arm_observe_uses_the_drivers_camera_pose():
-    """``hw.arm.Arm.observe`` takes ``driver.camera_pose(stamp)`` when there is one."""
-    from hw.arm import Arm
+    """``hw.executor.Executor.observe`` takes ``driver.camera_pose(stamp)`` when there is one."""
+    from hw.executor import Executor
 
     pose = pose7_to_matrix([0.5, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0])
 
@@ -337,7 +337,7 @@ def test_arm_observe_uses_the_drivers_camera_pose():
         def camera_pose(self, stamp):
             return pose
 
-    robot = Arm(Drv(7), kinematics=Kin())
+    robot = Executor(Drv(7), kinematics=Kin())
     robot.move_to = lambda q: type("R", (), {"status": PushStatus.DONE, "reason": ""})()
     cloud = robot.observe(np.array([[0.5, 0.0, 0.8]]))
     np.testing.assert_allclose(cloud.points[0, 0], [0.5, 0.0, 0.0], atol=1e-12)

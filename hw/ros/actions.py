@@ -43,7 +43,7 @@ from hw.ros.codec import (
     error_name,
     parse_goal,
 )
-from hw.ros.config import RosConfig
+from hw.ros.settings import RosConfig
 
 __all__ = [
     "Goal",

@@ -9,7 +9,7 @@
     driver.connected                  # False within stale_after of a dropped link (comms_lost)
     driver.close()
 
-Topics and services are those of ``hw.ros.config.RosConfig`` (served by ``hw.ros.server``, or by a real
+Topics and services are those of ``hw.ros.settings.RosConfig`` (served by ``hw.ros.server``, or by a real
 ``rosbridge_server`` in front of the arm's ROS drivers).
 
 Clock. ``now()`` is this process's ``time.monotonic()``, and every stamp this driver returns is on
@@ -50,7 +50,7 @@ first status; here a goal, like a published trajectory, goes out only on a fresh
 outcome is ``trajectory_result()`` (``wait_trajectory(timeout)`` blocks for it);
 ``trajectory_refused()`` says why a goal was rejected (INVALID_JOINTS, INVALID_GOAL, ...), aborted
 (PATH_TOLERANCE_VIOLATED, GOAL_TOLERANCE_VIOLATED, ...) or preempted by someone else, which
-``hw.arm.Arm`` reports as ``rejected`` with ``controller: <why>``; a goal we cancelled ourselves
+``hw.executor.Executor`` reports as ``rejected`` with ``controller: <why>``; a goal we cancelled ourselves
 (``stop()``) is no refusal: the motion was stopped for the reason the caller already has. An abort
 while the arm reports a protective stop is left to that stop (``protective_stop``). ``stop()``
 cancels the goal first (best effort), then calls ``stop_service``; with no stop service the cancel
@@ -60,7 +60,7 @@ Camera pose. With ``camera_pose = "tf"`` the driver subscribes to ``tf_topic`` a
 ``tf_static_topic`` and ``camera_pose(stamp)`` composes ``base_frame -> camera_frame``, every
 moving link at its sample nearest the cloud's stamp within ``tf_tolerance`` (``hw.ros.tf``); if the
 chain is not there it falls back on ``camera_transform``, and without one it raises ``StaleData``
-naming the missing link. With ``"kinematics"`` ``camera_pose`` returns None and ``hw.arm.Arm`` uses
+naming the missing link. With ``"kinematics"`` ``camera_pose`` returns None and ``hw.executor.Executor`` uses
 the arm's forward kinematics.
 
 Camera. The driver subscribes to the camera topic on the first ``cloud()`` call and unsubscribes
@@ -86,7 +86,7 @@ import numpy as np
 
 from hw.ros import pointcloud2
 from hw.ros.codec import HAS_CBOR, decode_cbor, error_name, goal_message, trajectory_message
-from hw.ros.config import RosConfig
+from hw.ros.settings import RosConfig
 from hw.ros.tf import TfBuffer, TfLookupError, pose7_to_matrix, transform_to_matrix
 from robots.interface import CommandTimeout, NotConnected, RobotError, StaleData
 from robots.wrench import WrenchHistory
@@ -515,7 +515,7 @@ class RosDriver:
     def heartbeat(self) -> None:
         """The commander's application-level heartbeat (``robots.interface.Heartbeat``): publishes a
         count on ``heartbeat_topic`` from the calling thread, at most every ``command_watchdog / 4``
-        s. ``hw.Arm`` calls it from its watch loop, so a planner that hangs stops it while the
+        s. ``hw.executor.Executor`` calls it from its watch loop, so a planner that hangs stops it while the
         network thread goes on answering pings; ``miil bridge`` then stops the arm within
         ``command_watchdog``. Never raises (a link that is down is the watch loop's to see)."""
         c = self.config

@@ -2,7 +2,7 @@
 
     msg = encode(points, colors, valid, frame_id="camera_link", stamp=12.5)      # data as base64 (JSON)
     msg = encode(points, colors, valid, binary=True)                             # data as bytes (CBOR)
-    cloud = decode(msg)       # Cloud: points (N, 3), colors (N, 3) in [0, 1] or None, valid (N,), ...
+    cloud = decode(msg)       # DecodedCloud: points (N, 3), colors (N, 3) in [0, 1] or None, valid (N,), ...
 
 The layout written is the usual one of depth cameras: ``x, y, z`` FLOAT32 at offsets 0, 4, 8 and
 ``rgb`` at 12 as a FLOAT32 whose bits are the ``uint32`` ``0x00RRGGBB`` (PCL's packing),
@@ -28,7 +28,7 @@ import numpy as np
 
 __all__ = [
     "DATATYPES",
-    "Cloud",
+    "DecodedCloud",
     "decode",
     "encode",
     "make_header",
@@ -54,7 +54,7 @@ _XYZRGB_DTYPE = np.dtype(
 
 
 @dataclass(frozen=True)
-class Cloud:
+class DecodedCloud:
     """A decoded ``PointCloud2``: flat arrays in row-major order of the ``(height, width)`` grid."""
 
     points: np.ndarray  # (N, 3) float32, the message's frame; invalid rows may hold NaN
@@ -197,7 +197,7 @@ def _int_field(msg: dict, key: str) -> int:
     return v
 
 
-def decode(msg: dict) -> Cloud:
+def decode(msg: dict) -> DecodedCloud:
     """A ``PointCloud2`` dict (rosbridge JSON or CBOR form) as arrays; ``ValueError`` if malformed."""
     if not isinstance(msg, dict):
         raise ValueError(f"PointCloud2 must be an object, got {type(msg).__name__}")
@@ -266,7 +266,7 @@ def decode(msg: dict) -> Cloud:
         raise ValueError("PointCloud2 header must be an object")
     stamp = stamp_to_seconds(header["stamp"]) if "stamp" in header else 0.0
     frame_id = header.get("frame_id", "")
-    return Cloud(
+    return DecodedCloud(
         points=pts,
         colors=colors,
         valid=valid,

@@ -6,7 +6,7 @@
 ``hw.ros.server`` runs a ``Bridge`` behind a websocket server in its own thread (``serve``, the
 ``miil bridge`` command); this module is what the server says to each client.
 
-What it serves (names and types from ``hw.ros.config.RosConfig``):
+What it serves (names and types from ``hw.ros.settings.RosConfig``):
 
 - publishes ``/joint_states`` (sensor_msgs/JointState), ``/ft_sensor/wrench``
   (geometry_msgs/WrenchStamped) and ``/robot/protective_stop`` (std_msgs/Bool), each at
@@ -93,7 +93,7 @@ import numpy as np
 from hw.ros import actions, pointcloud2
 from hw.ros.actions import Goal
 from hw.ros.codec import HAS_CBOR, ProtocolError, decode_cbor, encode_cbor, encode_json, parse_trajectory
-from hw.ros.config import RosConfig
+from hw.ros.settings import RosConfig
 from hw.ros.tf import matrix_to_transform
 from robots.interface import Driver, StaleData
 
@@ -313,7 +313,7 @@ class Bridge:
 
     Args:
       driver: the ``robots.interface.Driver`` served.
-      config: a ``hw.ros.config.RosConfig``.
+      config: a ``hw.ros.settings.RosConfig``.
     """
 
     def __init__(self, driver: Driver, config: RosConfig, transforms: Callable | None = None,

@@ -17,7 +17,7 @@ import logging
 import threading
 from collections.abc import Callable
 
-from hw.ros.config import RosConfig
+from hw.ros.settings import RosConfig
 from hw.ros.protocol import FRAME_LIMIT_BYTES, Bridge
 from robots.interface import Driver
 

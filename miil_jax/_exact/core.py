@@ -2,7 +2,7 @@
 
 The modules import in one direction only: ``_exact.enum`` (the partitions, NumPy) <-
 ``_exact.core`` (this module: the traceable passes, input preparation and the checked
-``posterior_summary`` every other entry point builds on) <- ``_exact.em`` (exact EM) <-
+``posterior_summary`` every other entry point builds on) <- ``_exact.fit`` (exact EM) <-
 ``exact`` (the public face, the only one other modules import). Names ending in ``_traced`` take prepared
 arrays, do no value checks and run inside a caller's ``jit``/``vmap``/``lax.map``.
 

@@ -14,7 +14,7 @@ The table is cached (``int8``, read-only; 51 MB at k = 12). ``MAX_K = 12`` is th
 largest supported size; larger ``k`` raises ``ValueError`` naming the memory needed.
 
 NumPy only (plus the device copy of ``partition_chunks``); the bottom of the import order
-``_exact.enum <- _exact.core <- _exact.em <- exact``.
+``_exact.enum <- _exact.core <- _exact.fit <- exact``.
 """
 
 from __future__ import annotations
@@ -150,7 +150,7 @@ def same_edge_histogram(k: int) -> np.ndarray:
 
     The restricted edge prior ``p(G) ∝ pi^s (1 - pi)^(E - s)`` depends on a partition
     only through ``s = sum_b n_b (n_b - 1) / 2``, so its normaliser is a sum over ``E + 1``
-    values and the prior's ``pi`` can be fitted cheaply (``_exact.em``).
+    values and the prior's ``pi`` can be fitted cheaply (``_exact.fit``).
     """
     labels = set_partitions(k)
     sizes = np.stack([(labels == b).sum(1) for b in range(k)], axis=1).astype(np.int64)
@@ -165,7 +165,7 @@ def log_same_edge_histogram(k: int) -> np.ndarray:
     """``(E + 1,)`` float64 ``log same_edge_histogram(k)``, ``-inf`` where no partition has ``s`` edges.
 
     Read-only, cached; the table behind ``exact.log_edge_prior_normaliser`` and the ``pi``
-    update of ``_exact.em.fit_restricted_pi``.
+    update of ``_exact.fit.fit_restricted_pi``.
     """
     hist = same_edge_histogram(k)
     log_hist = np.where(hist > 0, np.log(np.maximum(hist, 1.0)), -np.inf)

@@ -11,7 +11,7 @@ that diverged: every divergence is detected, the last good state restored and th
 and a depth camera on the wrist, ray cast by the native engine with the study's noise model
 (`camera.image_from_hits`). Deterministic per seed for a given sequence of commands.
 
-``Arm(SimDriver(...))`` is the ``sim`` robot of ``miil live``; ``miil bridge`` serves the same
+``Executor(SimDriver(...))`` is the ``sim`` robot of ``miil live``; ``miil bridge`` serves the same
 driver over rosbridge. ``inject`` creates the faults the tests need (stale state, a force spike,
 a protective stop): a simulator's fault injection, not a mock of anything.
 """

@@ -102,7 +102,7 @@ class RosConfig:
     recover_timeout: float = 5.0  # s for the recovery (services and action) to answer
 
     # The camera's pose of each cloud: "kinematics" (the arm's forward kinematics at the joints,
-    # hw.arm) or "tf": the chain base_frame -> camera_frame composed from tf_topic and
+    # hw.executor) or "tf": the chain base_frame -> camera_frame composed from tf_topic and
     # tf_static_topic (tf2_msgs/TFMessage), each moving link the sample nearest the cloud's stamp
     # within tf_tolerance s; camera_transform (x, y, z m, qx, qy, qz, qw: base -> camera) if the
     # chain is not there; neither: an error that says which link is missing.
@@ -141,7 +141,7 @@ class RosConfig:
     # in about 0.2 s, well inside the keepalive (command_watchdog / 2); a 25,000-point trajectory.
     max_message_bytes: int = 4 * 1024 * 1024
     command_watchdog: float = 2.0  # s: the commanding client silent (no pong) this long -> arm stopped
-    # The commander's application-level heartbeat (RosDriver.heartbeat, sent by hw.Arm's watch loop
+    # The commander's application-level heartbeat (RosDriver.heartbeat, sent by hw.executor.Executor's watch loop
     # from the planner's own thread): once a client has sent one, the bridge stops the arm when that
     # client commands a motion and its last heartbeat (or trajectory) is command_watchdog old. "": none.
     heartbeat_topic: str = "/miil/heartbeat"

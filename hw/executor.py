@@ -1,4 +1,4 @@
-"""``Arm``: a ``Robot`` made of a controller (``Driver``), an arm's kinematics and the safety envelope.
+"""``Executor``: a ``Robot`` made of a controller (``Driver``), an arm's kinematics and the safety envelope.
 
 Every motion goes the same way, for the simulator and for a real arm over ROS:
 
@@ -44,14 +44,14 @@ from robots.interface import (
     StaleData,
 )
 
-__all__ = ["Arm", "LOOK_AT"]
+__all__ = ["LOOK_AT", "Executor"]
 
 LOOK_AT = (0.6, 0.0, 0.03)  # where the camera looks from every viewpoint (the table's centre)
 STALL_S = 2.0  # wall seconds without the driver's clock moving: the driver is gone
 ARRIVED_RAD = 0.02  # a motion is done when its time is up and every joint is this close to the end
 
 
-class Arm:
+class Executor:
     """The ``Robot`` of ``miil live`` (module docstring).
 
     ``arm``: the arm's description (``robots.description.Arm``, a known name such as ``"ur5e"``, or
@@ -118,7 +118,7 @@ class Arm:
         self.driver.close()
         self._connected = False
 
-    def __enter__(self) -> Arm:
+    def __enter__(self) -> Executor:
         self.connect()
         return self
 
