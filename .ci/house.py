@@ -7,7 +7,7 @@ Rules (library = every module of the five packages miil_jax, robots, sims, hw, s
   function    no function or method over 100 lines (decorators included, docstring included)
   class       no class name defined in two library modules
   module      no two library modules of one name (`a/config.py` and `b/config.py`)
-  probe       no `hasattr`/`getattr` on a driver (an argument or attribute named driver, robot,
+  probe       no `hasattr`/`getattr` on a driver (an argument or attribute named driver, drv, robot,
               `_driver` or `self.driver`): a driver's optional abilities are protocols in
               robots.interface, checked with isinstance
   contract    every library module named by some import-linter contract in pyproject.toml (as
@@ -27,7 +27,7 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 PACKAGES = ("miil_jax", "robots", "sims", "hw", "studies")
 MAX_FILE_LINES = 700
 MAX_FUNCTION_LINES = 100
-DRIVER_NAMES = re.compile(r"(^|_)(driver|robot)$")
+DRIVER_NAMES = re.compile(r"(^|_)(driver|robot|drv)$")
 
 
 def library_files() -> list[pathlib.Path]:
