@@ -11,6 +11,10 @@ the paper's bootstrapping problem when few actions have been seen. A denominator
 keeps the previous value. The label convention ``theta[1, 0] > theta[0, 0]`` is
 enforced by swapping ``h`` (and ``pi -> 1 - pi``) when an update violates it; under
 maximum likelihood the swap leaves the likelihood unchanged.
+
+This module is the EM map (the E- and M-steps on the dense counts or on the list of edges) and the
+fit's face (``fit``, ``fit_traced``, ``fit_info_traced``); the loops that run a map (plain EM,
+SQUAREM, a batch compacted as it converges) are ``miil_jax.em_loops``.
 """
 
 from __future__ import annotations
@@ -23,7 +27,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from miil_jax import _checks, model
+from miil_jax import _checks, em_loops, model
+from miil_jax.em_loops import FitInfo
 from miil_jax.model import Params
 
 __all__ = [
@@ -185,77 +190,14 @@ def em_step(
 
 METHODS = ("plain", "squarem")
 
-# SQUAREM's step length alpha starts bounded by 1 (alpha = 1 is two plain EM steps); the bound
-# grows by STEP_FACTOR each time alpha reaches it and shrinks by it after a rejected step.
-STEP_FACTOR = 4.0
-STEP_MAX = 4.0**10
-
-
-class FitInfo(NamedTuple):
-    """What a fit did (``fit(..., return_info=True)``, ``fit_info_traced``).
-
-    Attributes:
-      iterations: ``()`` int32 trips of the loop: plain EM steps (``"plain"``), or SQUAREM cycles
-        of three EM steps each (``"squarem"``).
-      em_steps: ``()`` int32 EM steps (an E-step and an M-step each) the fit took, at most
-        ``num_iters``. A SQUAREM cycle takes three (one, when its first step already meets ``tol``,
-        or one or two, when fewer remain of ``num_iters``).
-      converged: ``()`` bool, the fit's last EM step moved no parameter by more than ``tol``.
-    """
-
-    iterations: jax.Array
-    em_steps: jax.Array
-    converged: jax.Array
-
-
-def _max_change(new: Params, old: Params) -> jax.Array:
-    return jnp.maximum(jnp.max(jnp.abs(new.theta - old.theta)), jnp.abs(new.pi - old.pi))
-
-
-def _plain_init(params):
-    return jnp.asarray(0), params, jnp.asarray(jnp.inf, params.pi.dtype)
-
-
-def _plain_active(carry, num_iters, tol):
-    i, _, change = carry
-    return (i < num_iters) & (change > tol)
-
-
-def _plain_cycle(em_map, carry, num_iters, tol):
-    """One plain EM step of the loop's carry ``(i, params, change)``; ``em_map`` is ``Params -> (EM
-    step, objective)`` (the objective unused)."""
-    i, p, _ = carry
-    new, _ = em_map(p)
-    return i + 1, new, _max_change(new, p)
-
-
-def _plain_result(carry, tol):
-    i, p, change = carry
-    i = jnp.asarray(i, jnp.int32)
-    return p, FitInfo(i, i, change <= tol)
-
 
 def _plain_traced(counts, params, prior, num_iters, tol, pi_update="all", labels="relabel"):
-    """Plain EM: ``em_step`` until a step moves no parameter by more than ``tol``."""
+    """Plain EM on the dense counts: ``em_step`` until a step moves no parameter by more than ``tol``."""
 
     def step(p):
         return em_step(counts, p, prior, pi_update=pi_update, labels=labels), None
 
-    carry = jax.lax.while_loop(
-        partial(_plain_active, num_iters=num_iters, tol=tol),
-        partial(_plain_cycle, step, num_iters=num_iters, tol=tol),
-        _plain_init(params),
-    )
-    return _plain_result(carry, tol)
-
-
-def _as_vector(p: Params) -> jax.Array:
-    """``(5,)``: ``theta[0, 0], theta[0, 1], theta[1, 0], theta[1, 1], pi``."""
-    return jnp.concatenate([p.theta.reshape(4), p.pi.reshape(1)])
-
-
-def _as_params(x: jax.Array) -> Params:
-    return Params(x[:4].reshape(2, 2), x[4])
+    return em_loops.run(em_loops.PLAIN, step, params, num_iters, tol)
 
 
 def _objective_pieces(counts):
@@ -323,192 +265,30 @@ def _edge_map(edges: _Edges, params, prior, pi_update="all", labels="relabel"):
     return new, _objective_from(edges.total, c.shape[1], softplus_sum, params, prior)
 
 
-def _squarem_init(params):
-    dtype = params.pi.dtype
-    return (
-        jnp.zeros((), jnp.int32),
-        jnp.zeros((), jnp.int32),
-        params,
-        jnp.zeros((), bool),
-        jnp.ones((), dtype),
-    )
-
-
-def _squarem_active(carry, num_iters, tol):
-    _, steps, _, done, _ = carry
-    return ~done & (steps < num_iters)
-
-
-def _squarem_cycle(em_map, carry, num_iters, tol):
-    """One SQUAREM cycle (``_squarem_traced``) of the loop's carry ``(cycles, EM steps, params, done,
-    step_max)``; ``em_map`` is ``Params -> (EM step, objective)``."""
-    it, steps, x0, done, step_max = carry
-    dtype = x0.pi.dtype
-    bound = -jnp.log(jnp.finfo(dtype).eps).astype(dtype)  # sigmoid(bound) < 1 in the dtype
-    x1, _ = em_map(x0)
-    x2, f1 = em_map(x1)
-    v0, v1, v2 = _as_vector(x0), _as_vector(x1), _as_vector(x2)
-    inside = (v0 > 0) & (v0 < 1) & (v1 > 0) & (v1 < 1) & (v2 > 0) & (v2 < 1)
-    u0, u1, u2 = (jax.scipy.special.logit(jnp.where(inside, v, 0.5)) for v in (v0, v1, v2))
-    r = jnp.where(inside, u1 - u0, 0.0)
-    v = jnp.where(inside, (u2 - u1) - r, 0.0)
-    sr2, sv2 = jnp.sum(r * r), jnp.sum(v * v)
-    alpha = jnp.sqrt(sr2 / jnp.where(sv2 > 0, sv2, 1.0))
-    alpha = jnp.where(sv2 > 0, alpha, jnp.where(sr2 > 0, step_max, 1.0))
-    alpha = jnp.clip(jnp.where(jnp.isfinite(alpha), alpha, 1.0), 1.0, step_max)
-    u_ext = jnp.clip(u0 + 2 * alpha * r + alpha**2 * v, -bound, bound)
-    x_ext = _as_params(jnp.where(inside, jax.nn.sigmoid(u_ext), v2))
-    x3, f_ext = em_map(x_ext)
-    v3 = _as_vector(x3)
-    ok = jnp.isfinite(f_ext) & jnp.all(jnp.isfinite(v3)) & (f_ext >= f1)
-    at_max = alpha >= step_max
-    grown = jnp.where(ok, step_max * STEP_FACTOR, jnp.maximum(step_max / STEP_FACTOR, 1.0))
-    step_max = jnp.where(at_max, jnp.minimum(grown, STEP_MAX), step_max)
-    # The result: one EM step when it meets tol or is all that remains, two when two remain.
-    remaining = num_iters - steps
-    first = (_max_change(x1, x0) <= tol) | (remaining <= 1)
-    second = ~first & (remaining == 2)
-    cycle = _as_params(jnp.where(ok, v3, v2))
-    change = jnp.where(ok, jnp.max(jnp.abs(v3 - _as_vector(x_ext))), jnp.max(jnp.abs(v2 - v1)))
-    pick = lambda a, b, c: jnp.where(first, a, jnp.where(second, b, c))  # noqa: E731
-    new = jax.tree_util.tree_map(pick, x1, x2, cycle)
-    change = pick(_max_change(x1, x0), jnp.max(jnp.abs(v2 - v1)), change)
-    taken = pick(1, 2, 3)
-    out = (it + 1, steps + taken, new, change <= tol, step_max)
-    # A finished trial's carry stays as it is (under vmap, the loop runs for the slowest).
-    return jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), carry, out)
-
-
-def _squarem_result(carry, tol):
-    it, steps, p, done, _ = carry
-    return p, FitInfo(it, steps, done)
-
-
 def _squarem_traced(counts, params, prior, num_iters, tol, pi_update="all", labels="relabel"):
-    """SQUAREM (Varadhan and Roland 2008, scheme S3) on the EM map, in logit space.
-
-    A cycle from ``x0``: two EM steps ``x1 = F(x0)``, ``x2 = F(x1)``; with ``u = logit(x)``,
-    ``r = u1 - u0``, ``v = u2 - 2 u1 + u0`` and ``alpha = |r| / |v|`` clipped to ``[1, step_max]``
-    the extrapolation ``u0 + 2 alpha r + alpha^2 v`` (``alpha = 1`` gives ``u2``), mapped back into
-    ``(0, 1)`` and stabilised by a third EM step. Safeguards: a parameter at exactly 0 or 1 in
-    ``x0``, ``x1`` or ``x2`` is not extrapolated (it takes ``x2``'s value; ``theta[0, 0] = 0`` stays
-    a fixed point); the cycle falls back to ``x2``, the plain EM steps, unless the objective
-    (log-likelihood plus log-prior) at the extrapolation is finite and at least that at ``x1``,
-    so no cycle lowers it below plain EM's first step (the third EM step raises it further).
-    ``step_max`` grows by ``STEP_FACTOR`` when ``alpha`` reaches it and shrinks by it after a
-    fallback.
-
-    Per-trial stopping: the fit ends when its last EM step moved no parameter by more than
-    ``tol`` (checked after the first step of a cycle, and after its last), or after ``num_iters``
-    EM steps; a finished fit's carry stops changing. Under ``vmap`` the loop runs until every
-    trial of the batch has finished (``implementation="compact"`` avoids that).
-    """
+    """SQUAREM (``em_loops.SQUAREM``: Varadhan and Roland 2008, scheme S3, in logit space, with its
+    safeguards and per-trial stopping) on the dense EM map ``_em_map``. Under ``vmap`` the loop runs
+    until every trial of the batch has finished (``implementation="compact"`` avoids that)."""
     upper, upper_sum = _objective_pieces(counts)
     em_map = partial(_em_map, counts, upper, upper_sum, prior=prior, pi_update=pi_update, labels=labels)
-    carry = jax.lax.while_loop(
-        partial(_squarem_active, num_iters=num_iters, tol=tol),
-        partial(_squarem_cycle, em_map, num_iters=num_iters, tol=tol),
-        _squarem_init(params),
-    )
-    return _squarem_result(carry, tol)
+    return em_loops.run(em_loops.SQUAREM, em_map, params, num_iters, tol)
 
-
-class _Loop(NamedTuple):
-    """A fit method as a loop over a carry: ``init(params)``, ``active(carry, num_iters, tol)``,
-    ``cycle(em_map, carry, num_iters, tol)`` (one trip) and ``result(carry, tol) -> (Params,
-    FitInfo)``."""
-
-    init: object
-    active: object
-    cycle: object
-    result: object
-
-
-_LOOPS = {
-    "plain": _Loop(_plain_init, _plain_active, _plain_cycle, _plain_result),
-    "squarem": _Loop(_squarem_init, _squarem_active, _squarem_cycle, _squarem_result),
-}
 
 IMPLEMENTATIONS = ("compact", "edges", "dense")
 
 
 def _edge_fit(counts, params, prior, num_iters, tol, method, pi_update, labels):
     """One fit over the edge list (``implementation="edges"``; ``"compact"`` outside ``vmap``)."""
-    loop = _LOOPS[method]
     em_map = partial(_edge_map, _edges(counts), prior=prior, pi_update=pi_update, labels=labels)
-    carry = jax.lax.while_loop(
-        partial(loop.active, num_iters=num_iters, tol=tol),
-        partial(loop.cycle, em_map, num_iters=num_iters, tol=tol),
-        loop.init(params),
-    )
-    return loop.result(carry, tol)
-
-
-# Each loop of a compacted fit is its own program to compile (about 0.4 s on this 2-core CPU at K = 60):
-# widths 100, 10, 1 beat 100, 1 (the tail at 100 times the cost) and 100, 25, 6, 1 (one more loop to
-# compile for 0.1 s less run) in the default study (docs/benchmarks.md).
-COMPACTION_FACTOR = 10
-
-
-def _compaction_widths(size: int) -> tuple[int, ...]:
-    """The batch widths of a compacted fit: the whole batch, then ``1 / COMPACTION_FACTOR`` of the
-    width at each compaction, down to 1."""
-    widths = [size]
-    while widths[-1] > 1:
-        widths.append(max(1, widths[-1] // COMPACTION_FACTOR))
-    return tuple(widths)
-
-
-def _compacted(loop: _Loop, em_map, trials, shared, carry, widths):
-    """Runs ``loop`` on a batch at ``widths[0]`` until at most ``widths[1]`` of its trials are still
-    active, gathers those (and finished ones to fill the width) into a batch of ``widths[1]``, and so
-    on: the batch's time is the sum over the widths of each width times its trips, not the batch
-    times its slowest trial. ``trials`` (per-trial inputs: ``edges``, and what of ``num_iters``,
-    ``tol``, ``prior`` is batched) and ``carry`` have the batch's leading axis; ``shared`` holds the
-    unbatched rest."""
-
-    def unpack(inputs):
-        inputs = {**shared, **inputs}
-        return inputs["edges"], inputs["num_iters"], inputs["tol"], inputs["prior"]
-
-    def active(inputs, c):
-        _, num_iters, tol, _ = unpack(inputs)
-        return loop.active(c, num_iters, tol)
-
-    def cycle(inputs, c):
-        edges, num_iters, tol, prior = unpack(inputs)
-        return loop.cycle(partial(em_map, edges, prior=prior), c, num_iters, tol)
-
-    batch_active = jax.vmap(active)
-    batch_cycle = jax.vmap(cycle)
-    follow = widths[1] if len(widths) > 1 else 0
-
-    def cond(c):
-        return jnp.sum(batch_active(trials, c)) > follow
-
-    def body(c):
-        keep = batch_active(trials, c)
-        new = batch_cycle(trials, c)
-        return jax.tree_util.tree_map(
-            lambda a, b: jnp.where(keep.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), new, c
-        )
-
-    carry = jax.lax.while_loop(cond, body, carry)
-    if not follow:
-        return carry
-    # The active trials first (a stable sort keeps the batch's order among them).
-    rows = jnp.argsort(~batch_active(trials, carry), stable=True)[:follow]
-    take = partial(jax.tree_util.tree_map, lambda x: x[rows])
-    sub = _compacted(loop, em_map, take(trials), shared, take(carry), widths[1:])
-    return jax.tree_util.tree_map(lambda x, s: x.at[rows].set(s), carry, sub)
+    return em_loops.run(em_loops.LOOPS[method], em_map, params, num_iters, tol)
 
 
 @functools.cache
 def _compact_fit(method: str, pi_update: str, labels: str):
     """``_edge_fit`` for one trial, and under ``vmap`` the batch compacted as it converges
-    (``_compacted``): ``jax.custom_batching.custom_vmap``, so callers write the one-trial fit and
+    (``em_loops.compacted``): ``jax.custom_batching.custom_vmap``, so callers write the one-trial fit and
     batch it with ``vmap`` as before."""
-    loop = _LOOPS[method]
+    loop = em_loops.LOOPS[method]
     em_map = partial(_edge_map, pi_update=pi_update, labels=labels)
 
     def one(counts, params, prior, num_iters, tol):
@@ -534,7 +314,8 @@ def _compact_fit(method: str, pi_update: str, labels: str):
         else:
             shared["prior"] = prior
         carry = jax.vmap(loop.init)(params)
-        carry = _compacted(loop, em_map, trials, shared, carry, _compaction_widths(axis_size))
+        widths = em_loops.compaction_widths(axis_size)
+        carry = em_loops.compacted(loop, em_map, trials, shared, carry, widths)
         tol_all = trials.get("tol", shared.get("tol"))
         out = jax.vmap(loop.result, in_axes=(0, 0 if "tol" in trials else None))(carry, tol_all)
         return out, jax.tree_util.tree_map(lambda _: True, out)
@@ -558,7 +339,7 @@ def fit_info_traced(
 
     ``implementation`` says how, not what: ``"compact"`` (default) runs EM over the list of edges
     ``i < j`` and, under ``vmap``, compacts the batch as its trials converge, so that the batch does
-    not wait for its slowest trial (``_compacted``); ``"edges"`` the same steps batched by plain
+    not wait for its slowest trial (``em_loops.compacted``); ``"edges"`` the same steps batched by plain
     ``vmap`` (every trial's loop runs until the slowest is done); ``"dense"`` the code before
     issue 36, on the dense ``(K, K, 4)`` counts, plainly batched. All three take the same steps
     and agree to float rounding (docs/model.md, section 4)."""
@@ -636,7 +417,7 @@ def fit(
       num_iters: maximum number of EM steps, an integer >= 0.
       tol: stop once no parameter changes by more than ``tol`` (finite, >= 0) in one EM step.
       method: ``"plain"`` (default): one EM step after another, the reference. ``"squarem"``:
-        EM accelerated by SQUAREM (``_squarem_traced``), cycles of three EM steps with safeguards
+        EM accelerated by SQUAREM (``em_loops.SQUAREM``), cycles of three EM steps with safeguards
         that never let a cycle lower the objective below plain EM's; it reaches plain EM's fixed
         point in fewer steps, but where plain EM is stopped by ``num_iters`` far from it (often,
         on the study's counts) it returns another, better-fitting point (docs/model.md, section 4).

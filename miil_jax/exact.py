@@ -45,7 +45,6 @@ from miil_jax._exact.core import (
     posterior_summary_traced,
     prepare_inputs,
 )
-from miil_jax._exact.fit import em_step, fit, fit_restricted_pi
 from miil_jax._exact.enum import (
     MAX_K,
     bell_number,
@@ -56,6 +55,7 @@ from miil_jax._exact.enum import (
     same_edge_histogram,
     set_partitions,
 )
+from miil_jax._exact.fit import em_step, fit, fit_restricted_pi
 from miil_jax.model import Params
 
 __all__ = [

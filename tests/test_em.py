@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from oracles import random_counts, random_params
 
-from miil_jax import em, model, planner
+from miil_jax import em, em_loops, model, planner
 from miil_jax.learning import ML_RESTART, Learning
 from miil_jax.model import Params
 from sims import abstract
@@ -458,8 +458,8 @@ def test_compacted_batch_equals_each_trial_alone(x64):
 def test_compacted_fit_runs_in_shrinking_batches():
     """The compacted fit of a batch of 100 runs its loop at widths 100, 10 and 1 (three loops in the
     program), the plainly batched one in one loop of 100."""
-    assert em._compaction_widths(100) == (100, 10, 1)
-    assert em._compaction_widths(1) == (1,)
+    assert em_loops.compaction_widths(100) == (100, 10, 1)
+    assert em_loops.compaction_widths(1) == (1,)
     counts = jnp.zeros((100, 6, 6, 4))
     learning = Learning()
     prior, start = learning.beta_prior(), learning.start()
