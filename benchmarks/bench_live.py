@@ -4,7 +4,7 @@
 
 Takes one real observation of the simulated PA-10's table (three viewpoints, ``sims.physics.driver``), then
 times, after warm-up (compilation excluded), each stage of what ``miil live`` does between the
-camera and the arm: merge (``episode.observe``), track (``episode.track``), learn (count update
+camera and the arm: merge (``episode.prepare``), track (``episode.track``), learn (count update
 and EM), score and choose (candidates, expected gain, arg-max), and plan and check (IK of the
 push, ``hw.safety.check``). Medians over ``--repeats``; the machine is named in the output.
 """
@@ -54,11 +54,11 @@ def main(argv=None):
     steps = live.Steps(cfg)
     views = live.views_of(cloud)
     key = jax.random.key(0)
-    obs = steps.observe(views, key)
+    obs = steps.prepare(views, key)
     ep = steps.begin(obs, key)
     kin = robot.kinematics
     stages = {}
-    stages["merge"], obs = _median(lambda: steps.observe(views, key), args.repeats)
+    stages["merge"], obs = _median(lambda: steps.prepare(views, key), args.repeats)
     stages["track"], (seg, seen) = _median(lambda: steps.track(ep, obs), args.repeats)
     stages["learn"], ep = _median(lambda: steps.learn(ep, 0, seen.moved, seg), args.repeats)
 

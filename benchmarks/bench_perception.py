@@ -65,7 +65,7 @@ def main(argv=None) -> None:
     )  # fmt: skip
 
     def observe(p, c, key):
-        return perception.observe_scene(p, c, key=None if known else key, **options)
+        return perception.prepare_scene(p, c, key=None if known else key, **options)
 
     def first(p, c, key):
         obs = observe(p, c, key)

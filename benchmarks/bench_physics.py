@@ -88,7 +88,7 @@ def main(argv=None):
 
     def perceive(images, ep):
         views = episode.Views(images.points, images.colors, images.valid, poses)
-        obs = episode.observe(cfg.episode, views, jax.random.key(0))
+        obs = episode.prepare(cfg.episode, views, jax.random.key(0))
         return episode.track(cfg.episode, ep, obs)[1].moved
 
     t_perception, moved = _time(jax.jit(jax.vmap(perceive)), images, ep, repeats=args.repeats)

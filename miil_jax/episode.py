@@ -3,16 +3,16 @@
 ``planner`` knows segments and counts; a robot sees point clouds. This module is the step in
 between, as pure functions over arrays (jit- and vmap-able; the caller jits):
 
-    obs = episode.observe(cfg, views, key)              # merge the views, crop, drop the table
+    obs = episode.prepare(cfg, views, key)              # merge the views, crop, drop the table
     ep = episode.begin(cfg, obs, key)                   # over-segment, planner.init
     loop:
         push = episode.candidates(cfg, ep, length=L, approach=A)   # a push per segment
         feasible = push.feasible & reachable            # the caller's: IK (simulator), safety (robot)
         pushed = episode.select(cfg, ep, key, feasible, informed)  # Algorithm 1, line 4
         ... the caller executes push[pushed] and observes again ...
-        ep, seen = episode.update(cfg, ep, pushed, episode.observe(cfg, views, key))
+        ep, seen = episode.after_push(cfg, ep, pushed, episode.prepare(cfg, views, key))
 
-``update`` is ``track`` (the new cloud clustered from the old centres, docs/perception.md) then
+``after_push`` is ``track`` (the new cloud clustered from the old centres, docs/perception.md) then
 ``learn`` (the count update and EM, docs/model.md, sections 2 and 4). A caller that knows the
 movement by other means (the simulator's ground truth) calls ``learn`` directly.
 
@@ -42,8 +42,8 @@ from miil_jax.perception import (
     Segmentation,
     aim_pushes,
     movement_traced,
-    observe_scene_traced,
     oversegment_traced,
+    prepare_scene_traced,
     push_geometry,
     track_traced,
 )
@@ -52,14 +52,14 @@ __all__ = [
     "Episode",
     "EpisodeConfig",
     "Views",
+    "after_push",
     "begin",
     "candidates",
     "learn",
-    "observe",
+    "prepare",
     "select",
     "sparse_look",
     "track",
-    "update",
 ]
 
 UP = (0.0, 0.0, 1.0)  # the table normal in the robot base frame
@@ -105,10 +105,10 @@ class Episode(NamedTuple):
     planner: planner.PlannerState
 
 
-def observe(cfg: EpisodeConfig, views: Views, key: jax.Array) -> Observation:
+def prepare(cfg: EpisodeConfig, views: Views, key: jax.Array) -> Observation:
     """Merges the views into one table-free, downsampled cloud in the base frame (section III-A)."""
     dtype = views.points.dtype
-    return observe_scene_traced(
+    return prepare_scene_traced(
         points=views.points,
         colors=views.colors,
         valid=views.valid,
@@ -207,7 +207,7 @@ def learn(cfg: EpisodeConfig, ep: Episode, pushed, moved: jax.Array, segmentatio
     return Episode(segmentation, planner.update_traced(ep.planner, pushed, moved, learning=cfg.learning))
 
 
-def update(cfg: EpisodeConfig, ep: Episode, pushed, obs: Observation) -> tuple[Episode, Movement]:
+def after_push(cfg: EpisodeConfig, ep: Episode, pushed, obs: Observation) -> tuple[Episode, Movement]:
     """``track`` then ``learn``: the perception-level half of an action after the push."""
     seg, seen = track(cfg, ep, obs)
     return learn(cfg, ep, pushed, seen.moved, seg), seen

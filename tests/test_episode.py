@@ -1,7 +1,7 @@
 """The perception-level step of Algorithm 1 (``miil_jax.episode``) on a synthetic table.
 
 Two views of five boxes; between them the first box is shifted 5 cm. Every test reuses one
-compiled step (module-scoped fixtures): ``begin`` and ``update`` are jitted once each.
+compiled step (module-scoped fixtures): ``begin`` and ``after_push`` are jitted once each.
 """
 
 from __future__ import annotations
@@ -43,12 +43,14 @@ def run():
     moved_boxes = DEFAULT_BOXES.copy()
     moved_boxes[0, 1] += SHIFT
     before, after = _views(DEFAULT_BOXES, 0), _views(moved_boxes, 1)
-    begin = jax.jit(lambda v, k: (lambda o: (o, episode.begin(CFG, o, k)))(episode.observe(CFG, v, k)))
-    update = jax.jit(lambda ep, v, pushed, k: episode.update(CFG, ep, pushed, episode.observe(CFG, v, k)))
+    begin = jax.jit(lambda v, k: (lambda o: (o, episode.begin(CFG, o, k)))(episode.prepare(CFG, v, k)))
+    after_push = jax.jit(
+        lambda ep, v, pushed, k: episode.after_push(CFG, ep, pushed, episode.prepare(CFG, v, k))
+    )
     obs0, ep0 = begin(before, jax.random.key(0))
     push = episode.candidates(CFG, ep0, length=LENGTH, approach=APPROACH)
     pushed = int(episode.select(CFG, ep0, jax.random.key(1), push.feasible, True))
-    ep1, seen = update(ep0, after, pushed, jax.random.key(2))
+    ep1, seen = after_push(ep0, after, pushed, jax.random.key(2))
     return dict(before=before, after=after, obs0=obs0, ep0=ep0, push=push, pushed=pushed, ep1=ep1, seen=seen)
 
 
@@ -61,7 +63,7 @@ def _box_of_segments(seg, boxes):
     return np.where(np.asarray(seg.valid) & inside & (centers[:, 2] > 0.015), d.argmin(1), -1)
 
 
-def test_begin_is_observe_then_oversegment_then_planner_init(run):
+def test_begin_is_prepare_then_oversegment_then_planner_init(run):
     obs0 = run["obs0"]
     assert obs0.cloud.points.shape == (CFG.max_points, 3)
     np.testing.assert_allclose(obs0.viewpoint, [0.0, 0.0, 0.25], atol=1e-6)  # mean camera position
@@ -101,7 +103,7 @@ def test_select_is_the_planners_choice_for_either_policy(run):
         assert bool(feasible[int(informed)]) and bool(feasible[int(random)])
 
 
-def test_update_sees_the_shifted_box_move_and_counts_it(run):
+def test_after_push_sees_the_shifted_box_move_and_counts_it(run):
     ep0, ep1, seen = run["ep0"], run["ep1"], run["seen"]
     boxes = _box_of_segments(ep0.segmentation, DEFAULT_BOXES)
     moved = np.asarray(seen.moved)
@@ -116,9 +118,9 @@ def test_update_sees_the_shifted_box_move_and_counts_it(run):
     assert int(ep1.planner.num_actions) == 1
 
 
-def test_update_is_track_then_learn(run):
+def test_after_push_is_track_then_learn(run):
     ep0, after = run["ep0"], run["after"]
-    obs = jax.jit(lambda v, k: episode.observe(CFG, v, k))(after, jax.random.key(2))
+    obs = jax.jit(lambda v, k: episode.prepare(CFG, v, k))(after, jax.random.key(2))
     seg, seen = jax.jit(lambda e, o: episode.track(CFG, e, o))(ep0, obs)
     tracked = track_traced(
         obs.cloud, ep0.segmentation, CFG.min_points, jnp.asarray(episode.UP), obs.viewpoint,
@@ -137,8 +139,8 @@ def test_a_batch_of_episodes_is_a_vmap(run):
     """Two scenes at once: the vmapped step equals the step of each."""
     views = jax.tree.map(lambda a, b: jnp.stack([a, b]), run["before"], run["after"])
     keys = jax.random.split(jax.random.key(0), 2)
-    batched = jax.jit(jax.vmap(lambda v, k: episode.begin(CFG, episode.observe(CFG, v, k), k)))(views, keys)
-    single = jax.jit(lambda v, k: episode.begin(CFG, episode.observe(CFG, v, k), k))(run["after"], keys[1])
+    batched = jax.jit(jax.vmap(lambda v, k: episode.begin(CFG, episode.prepare(CFG, v, k), k)))(views, keys)
+    single = jax.jit(lambda v, k: episode.begin(CFG, episode.prepare(CFG, v, k), k))(run["after"], keys[1])
     np.testing.assert_array_equal(batched.segmentation.labels[1], single.segmentation.labels)
 
 

@@ -87,7 +87,7 @@ def _voxel_box(observation, box):
 @pytest.fixture(scope="module")
 def before():
     points, colors, box = _scene(0)
-    obs = perception.observe_scene(points, colors, key=jax.random.key(1), **OPTIONS)
+    obs = perception.prepare_scene(points, colors, key=jax.random.key(1), **OPTIONS)
     c = obs.cloud
     seg = perception.oversegment(c.points, c.colors, K, jax.random.key(2), valid=c.valid)
     return dict(points=points, colors=colors, box=box, obs=obs, seg=seg, owner=_voxel_box(obs, box))
@@ -98,7 +98,7 @@ def after(before):
     boxes = DEFAULT_BOXES.copy()
     boxes[MOVED_BOX, 1] += SHIFT
     points, colors, box = _scene(1, boxes)
-    obs = perception.observe_scene(points, colors, key=jax.random.key(3), **OPTIONS)
+    obs = perception.prepare_scene(points, colors, key=jax.random.key(3), **OPTIONS)
     c = obs.cloud
     seg = perception.track(c.points, c.colors, before["seg"], valid=c.valid)
     return dict(obs=obs, seg=seg, owner=_voxel_box(obs, box))
@@ -130,7 +130,7 @@ def test_table_plane_found_and_removed(before):
 
 
 def test_known_table_height_matches_fit(before):
-    obs = perception.observe_scene(before["points"], before["colors"], table_height=0.0, **OPTIONS)
+    obs = perception.prepare_scene(before["points"], before["colors"], table_height=0.0, **OPTIONS)
     n_fit = int(before["obs"].cloud.valid.sum())
     n_known = int(obs.cloud.valid.sum())
     assert abs(n_fit - n_known) <= 0.02 * n_fit
@@ -182,8 +182,8 @@ def test_oversegment_compiles_once(traced_at_most):
 
 def test_downsampling_is_order_free(before):
     perm = np.random.default_rng(8).permutation(NUM_POINTS)
-    a = perception.observe_scene(before["points"], before["colors"], table_height=0.0, **OPTIONS)
-    b = perception.observe_scene(before["points"][perm], before["colors"][perm], table_height=0.0, **OPTIONS)
+    a = perception.prepare_scene(before["points"], before["colors"], table_height=0.0, **OPTIONS)
+    b = perception.prepare_scene(before["points"][perm], before["colors"][perm], table_height=0.0, **OPTIONS)
     np.testing.assert_array_equal(np.asarray(a.cloud.valid), np.asarray(b.cloud.valid))
     np.testing.assert_allclose(np.asarray(a.cloud.points), np.asarray(b.cloud.points), atol=1e-6)
     np.testing.assert_array_equal(np.asarray(a.index)[perm], np.asarray(b.index))
@@ -206,8 +206,8 @@ def test_camera_pose_transform_and_merge(before):
         poses.append(perception.pose_matrix((rotation, translation)))
     points = np.stack(views).astype(np.float32)
     colors = np.stack([before["colors"][h] for h in halves])
-    obs = perception.observe_scene(points, colors, poses=jnp.stack(poses), table_height=0.0, **OPTIONS)
-    ref = perception.observe_scene(before["points"], before["colors"], table_height=0.0, **OPTIONS)
+    obs = perception.prepare_scene(points, colors, poses=jnp.stack(poses), table_height=0.0, **OPTIONS)
+    ref = perception.prepare_scene(before["points"], before["colors"], table_height=0.0, **OPTIONS)
     np.testing.assert_array_equal(np.asarray(obs.cloud.valid), np.asarray(ref.cloud.valid))
     np.testing.assert_allclose(np.asarray(obs.cloud.points), np.asarray(ref.cloud.points), atol=1e-5)
 
@@ -235,7 +235,7 @@ def test_tracking_reports_only_the_moved_box(before, after):
 
 def test_static_scene_does_not_move(before):
     points, colors, _ = _scene(2)  # same boxes, fresh noise
-    obs = perception.observe_scene(points, colors, key=jax.random.key(4), **OPTIONS)
+    obs = perception.prepare_scene(points, colors, key=jax.random.key(4), **OPTIONS)
     c = obs.cloud
     cur = perception.track(c.points, c.colors, before["seg"], valid=c.valid)
     motion = perception.movement(before["seg"], cur)
@@ -381,7 +381,7 @@ def test_all_points_invalid():
     points = np.zeros((10, 3), np.float32)
     seg = perception.oversegment(points, points, 4, jax.random.key(0), valid=np.zeros(10, bool))
     assert not np.asarray(seg.valid).any() and np.all(np.asarray(seg.labels) == -1)
-    obs = perception.observe_scene(points, points, valid=np.zeros(10, bool), key=jax.random.key(0), **OPTIONS)
+    obs = perception.prepare_scene(points, points, valid=np.zeros(10, bool), key=jax.random.key(0), **OPTIONS)
     assert not np.asarray(obs.cloud.valid).any() and int(obs.num_voxels) == 0
     assert np.all(np.isfinite(np.asarray(obs.plane.normal)))
 
@@ -416,11 +416,11 @@ def test_bad_arguments_raise(before):
     with pytest.raises(ValueError, match="threshold"):
         perception.moved(before["seg"], before["seg"], -1.0)
     with pytest.raises(ValueError, match="workspace box is empty"):
-        perception.observe_scene(c.points, c.colors, lower=UPPER, upper=LOWER, table_height=0.0)
+        perception.prepare_scene(c.points, c.colors, lower=UPPER, upper=LOWER, table_height=0.0)
     with pytest.raises(ValueError, match="key is required"):
-        perception.observe_scene(c.points, c.colors, lower=LOWER, upper=UPPER)
+        perception.prepare_scene(c.points, c.colors, lower=LOWER, upper=UPPER)
     with pytest.raises(ValueError, match="poses"):
-        perception.observe_scene(
+        perception.prepare_scene(
             c.points, c.colors, poses=np.eye(3), lower=LOWER, upper=UPPER, table_height=0.0
         )
 
@@ -451,7 +451,7 @@ def test_movement_checks_its_inputs():
 
 def test_voxel_overflow_warns(before):
     with pytest.warns(UserWarning, match="exceed max_points"):
-        obs = perception.observe_scene(
+        obs = perception.prepare_scene(
             before["points"], before["colors"], table_height=0.0, lower=LOWER, upper=UPPER, max_points=64
         )
     assert int(obs.cloud.valid.sum()) == 64
@@ -467,7 +467,7 @@ def test_large_push_moves_every_segment_of_the_box(before):
     boxes = DEFAULT_BOXES.copy()
     boxes[MOVED_BOX, 1] += 0.08
     points, colors, box = _scene(5, boxes)
-    obs = perception.observe_scene(points, colors, key=jax.random.key(6), **OPTIONS)
+    obs = perception.prepare_scene(points, colors, key=jax.random.key(6), **OPTIONS)
     cur = perception.track(obs.cloud.points, obs.cloud.colors, seg, valid=obs.cloud.valid)
     on_box = np.array([_majority(seg, before["owner"])[i][0] == MOVED_BOX for i in range(k)])
     assert on_box.sum() >= 3
@@ -542,7 +542,7 @@ def test_more_passes_follow_a_long_push_at_least_as_well(before):
     boxes = DEFAULT_BOXES.copy()
     boxes[MOVED_BOX, 1] += 0.12
     points, colors, _ = _scene(5, boxes)
-    obs = perception.observe_scene(points, colors, key=jax.random.key(6), **OPTIONS)
+    obs = perception.prepare_scene(points, colors, key=jax.random.key(6), **OPTIONS)
     on_box = np.array([_majority(seg, before["owner"])[i][0] == MOVED_BOX for i in range(30)])
 
     def seen(passes):
@@ -576,7 +576,7 @@ def test_valid_must_be_a_bool_mask(valid):
     with pytest.raises(ValueError, match="valid must be a bool mask"):
         perception.oversegment(points, colors, 2, jax.random.key(0), valid=valid)
     with pytest.raises(ValueError, match="valid must be a bool mask"):
-        perception.observe_scene(points, colors, valid, lower=LOWER, upper=UPPER, table_height=0.0)
+        perception.prepare_scene(points, colors, valid, lower=LOWER, upper=UPPER, table_height=0.0)
 
 
 @pytest.mark.parametrize(

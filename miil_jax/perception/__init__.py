@@ -2,14 +2,14 @@
 
 The pipeline, all on fixed-shape arrays with validity masks (jit- and vmap-able):
 
-1. :func:`observe_scene` (``observe``): camera frame to robot frame, merge viewpoints, crop
+1. :func:`prepare_scene` (``prepare``): camera frame to robot frame, merge viewpoints, crop
    to the workspace, remove the table plane, voxel-grid downsample to ``max_points`` rows.
 2. :func:`oversegment` (``segment``): k-means on CIELAB colour and position (SLIC-like weight).
 3. :func:`track` (``segment``): the next observation clustered from the previous centres.
 4. :func:`moved` / :func:`movement` (``motion``): which segments' centres moved more than a
    threshold.
-5. :func:`push_geometry` (``motion``): contact, direction, start and end of a push per
-   segment, and the planner's feasibility mask.
+5. :func:`push_geometry` (``aim``): contact, direction, start and end of a push per
+   segment, and the planner's feasibility mask; :func:`aim_pushes` (``aim``) aims them.
 
 Naming: a public function ``f`` is the checked entry point (shapes always, values when
 concrete; ``ValueError`` naming the argument); ``f_traced`` is its traceable core, with no
@@ -19,6 +19,16 @@ value checks and no ``jax.jit`` of its own, for callers that trace and jit thems
 
 from __future__ import annotations
 
+from miil_jax.perception.aim import (
+    DEFAULT_APPROACH,
+    DEFAULT_PUSH_LENGTH,
+    REJECTIONS,
+    SIDE_AIM,
+    Aim,
+    Push,
+    aim_pushes,
+    push_geometry,
+)
 from miil_jax.perception.cloud import (
     Cloud,
     Downsampled,
@@ -34,22 +44,8 @@ from miil_jax.perception.cloud import (
     voxel_downsample,
 )
 from miil_jax.perception.color import rgb_to_lab, rgb_to_lab_traced
-from miil_jax.perception.motion import (
-    DEFAULT_APPROACH,
-    DEFAULT_MOVE_THRESHOLD,
-    DEFAULT_PUSH_LENGTH,
-    REJECTIONS,
-    SIDE_AIM,
-    Aim,
-    Movement,
-    Push,
-    aim_pushes,
-    moved,
-    movement,
-    movement_traced,
-    push_geometry,
-)
-from miil_jax.perception.observe import Observation, observe_scene, observe_scene_traced
+from miil_jax.perception.motion import DEFAULT_MOVE_THRESHOLD, Movement, moved, movement, movement_traced
+from miil_jax.perception.prepare import Observation, prepare_scene, prepare_scene_traced
 from miil_jax.perception.segment import (
     DEFAULT_COMPACTNESS,
     DEFAULT_ITERATIONS,
@@ -98,8 +94,8 @@ __all__ = [
     "moved",
     "movement",
     "movement_traced",
-    "observe_scene",
-    "observe_scene_traced",
+    "prepare_scene",
+    "prepare_scene_traced",
     "oversegment",
     "oversegment_traced",
     "pose_matrix",

@@ -103,7 +103,7 @@ def _observe(env: PushEnv, cfg: LoopConfig, state: State, poses, key):
 def look(cfg: LoopConfig, images: camera.Image, poses, key) -> episode.Observation:
     """One table-free cloud of the images of every viewpoint (V, ...) taken at `poses` (V, 4, 4)."""
     views = episode.Views(images.points, images.colors, images.valid, poses)
-    return episode.observe(cfg.episode, views, key)
+    return episode.prepare(cfg.episode, views, key)
 
 
 def needs_look_after(cfg: LoopConfig) -> bool:
@@ -242,7 +242,7 @@ def learn(cfg: LoopConfig, carry: Carry, pushed, action, push: Push, keys: Keys,
         # The next pushes are aimed from a new view of the scene (not needed otherwise).
         cloud = carry.cloud if obs is None else obs.cloud
     else:
-        ep, seen = episode.update(cfg.episode, carry.episode, pushed, obs)
+        ep, seen = episode.after_push(cfg.episode, carry.episode, pushed, obs)
         moved, displacement, reliable = seen.moved, seen.displacement, seen.reliable
         cloud = obs.cloud
     carry = carry._replace(state=state, episode=ep, cloud=cloud, key=keys.carry)

@@ -189,7 +189,7 @@ class Scenes:
         self.unstable = np.asarray(unstable, bool).copy()
 
     # -- stepping -----------------------------------------------------------------------------
-    def step(self, i: int, ctrl) -> bool:
+    def advance(self, i: int, ctrl) -> bool:
         """One physics step of scene `i` with the arm's joint targets `ctrl` (J,). False once the
         scene is unstable (module docstring): it then no longer steps."""
         if self.unstable[i]:
@@ -234,7 +234,7 @@ class Scenes:
             ratio = np.maximum(ratio, r)
             force = np.zeros(n)
             for i, d in enumerate(self.datas):
-                if not self.step(i, target[i]):
+                if not self.advance(i, target[i]):
                     continue
                 q[i] = d.qpos[qadr]
                 f = d.sensordata[fa : fa + 3] - tare[i]

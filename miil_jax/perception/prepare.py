@@ -1,6 +1,6 @@
 """Camera clouds to one table-free, downsampled cloud in the robot frame (section III-A).
 
-:func:`observe_scene` checks its inputs and calls :func:`observe_scene_traced` through a
+:func:`prepare_scene` checks its inputs and calls :func:`prepare_scene_traced` through a
 ``jax.jit``: camera frame to robot frame, merge viewpoints, crop to the workspace, remove
 the table plane, voxel-grid downsample to ``max_points`` rows.
 """
@@ -39,7 +39,7 @@ from miil_jax.perception.cloud import (
     voxel_downsample,
 )
 
-__all__ = ["Observation", "observe_scene", "observe_scene_traced"]
+__all__ = ["Observation", "prepare_scene", "prepare_scene_traced"]
 
 
 class Observation(NamedTuple):
@@ -52,11 +52,11 @@ class Observation(NamedTuple):
     viewpoint: jax.Array  # (3,) mean camera position (origin when no poses are given)
 
 
-def observe_scene_traced(
+def prepare_scene_traced(
     points, colors, valid, poses, lower, upper, voxel_size, table_height, table_margin, key,
     *, max_points, num_hypotheses, sample_size, known_table,
 ):  # fmt: skip
-    """Traceable core of :func:`observe_scene` for ``(V, P, 3)`` views and ``(V, 4, 4)`` poses.
+    """Traceable core of :func:`prepare_scene` for ``(V, P, 3)`` views and ``(V, 4, 4)`` poses.
 
     ``max_points``, ``num_hypotheses``, ``sample_size`` and ``known_table`` must be static.
     """
@@ -78,12 +78,12 @@ def observe_scene_traced(
     )
 
 
-_observe_scene_jit = jitted(
-    observe_scene_traced, static_argnames=("max_points", "num_hypotheses", "sample_size", "known_table")
+_prepare_scene_jit = jitted(
+    prepare_scene_traced, static_argnames=("max_points", "num_hypotheses", "sample_size", "known_table")
 )
 
 
-def observe_scene(
+def prepare_scene(
     points,
     colors,
     valid=None,
@@ -155,7 +155,7 @@ def observe_scene(
     dtype = (
         jnp.asarray(points).dtype if jnp.issubdtype(jnp.asarray(points).dtype, jnp.floating) else jnp.float32
     )
-    result = _observe_scene_jit(
+    result = _prepare_scene_jit(
         points=points,
         colors=colors,
         valid=valid,
@@ -174,7 +174,7 @@ def observe_scene(
     n = concrete(result.num_voxels)
     if n is not None and int(n) > max_points:
         warnings.warn(
-            f"observe_scene: {int(n)} occupied voxels exceed max_points = {max_points}; "
+            f"prepare_scene: {int(n)} occupied voxels exceed max_points = {max_points}; "
             f"{int(n) - max_points} (the highest) were dropped; raise max_points or voxel_size",
             stacklevel=2,
         )
