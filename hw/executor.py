@@ -8,6 +8,8 @@ Every motion goes the same way, for the simulator and for a real arm over ROS:
    - no fresh joint state for ``watchdog_s`` (or the link drops): stop, ``comms_lost``;
    - the driver reports a protective stop: ``protective_stop`` (only ``recover()`` clears it);
    - the driver has a heartbeat (`robots.interface.Heartbeat`, over ROS): sent every poll;
+   - the driver knows its link (`LinkStatus`): a link that drops ends it ``comms_lost``;
+   - the controller refuses it after it was sent (`TrajectoryRefusal`, over ROS): stop, ``rejected``;
    - the force, tared when the rod is above the start and filtered over ``force_filter_s``,
      exceeds ``force_limit``: stop, lift the rod straight up, ``force_stop``;
    - the arm has not arrived (every joint within ``ARRIVED_RAD`` of the last waypoint) by the
@@ -30,8 +32,10 @@ from hw import safety
 from hw.arm_motion import Kinematics
 from robots import description
 from robots.interface import (
+    CameraPoseSource,
     Driver,
     Heartbeat,
+    LinkStatus,
     NotConnected,
     Plan,
     PointCloud,
@@ -42,6 +46,7 @@ from robots.interface import (
     RobotState,
     SafetyViolation,
     StaleData,
+    TrajectoryRefusal,
 )
 
 __all__ = ["LOOK_AT", "Executor"]
@@ -53,6 +58,12 @@ ARRIVED_RAD = 0.02  # a motion is done when its time is up and every joint is th
 
 class Executor:
     """The ``Robot`` of ``miil live`` (module docstring).
+
+    What the driver can do beyond ``Driver`` it declares (``robots.interface``'s optional
+    abilities), and the executor asks once, here, with ``isinstance``: ``Heartbeat``,
+    ``LinkStatus`` (without it: always linked), ``TrajectoryRefusal`` (without it: a controller
+    that refuses only by raising ``SafetyViolation`` from ``send_trajectory``) and
+    ``CameraPoseSource`` (without it: the camera pose from the kinematics).
 
     ``arm``: the arm's description (``robots.description.Arm``, a known name such as ``"ur5e"``, or
     a path to its MJCF; default the PA-10, or that of ``kinematics`` when given). The kinematics and
@@ -68,15 +79,18 @@ class Executor:
         self.driver = driver
         # A driver with a heartbeat (over ROS) is told from the watch loop that the planner is alive.
         self._beat = driver.heartbeat if isinstance(driver, Heartbeat) else (lambda: None)
+        self._link = driver if isinstance(driver, LinkStatus) else None
+        self._refusal = driver.trajectory_refused if isinstance(driver, TrajectoryRefusal) else (lambda: "")
+        self._camera_pose = driver.camera_pose if isinstance(driver, CameraPoseSource) else (lambda stamp: None)
         if arm is None:
             arm = kinematics.arm if kinematics is not None else "pa10"
-        self.arm = description.load(arm)
-        self.kinematics = kinematics or Kinematics(arm=self.arm)
-        self.limits = limits or safety.default_limits(arm=self.arm)
-        n = self.arm.num_joints
+        self.description = description.load(arm)  # the arm's (robots.description.Arm)
+        self.kinematics = kinematics or Kinematics(arm=self.description)
+        self.limits = limits or safety.default_limits(arm=self.description)
+        n = self.description.num_joints
         if self.kinematics.num_joints != n or self.limits.num_joints != n:
             raise ValueError(
-                f"the arm {self.arm.name!r} has {n} joints, but the kinematics have "
+                f"the arm {self.description.name!r} has {n} joints, but the kinematics have "
                 f"{self.kinematics.num_joints} and the safety limits {self.limits.num_joints}"
             )
         self.look_at = tuple(float(x) for x in look_at)
@@ -102,11 +116,12 @@ class Executor:
                 raise NotConnected(f"no joint state from the arm within {self.connect_timeout_s} s")
             time.sleep(0.01)
         joints = np.asarray(self.driver.joint_state()[0])
-        if joints.shape != (self.arm.num_joints,):
+        arm = self.description
+        if joints.shape != (arm.num_joints,):
             self.driver.close()
             raise RobotError(
-                f"the driver's joint state has shape {joints.shape}, but the arm {self.arm.name!r} has "
-                f"{self.arm.num_joints} joints ({', '.join(self.arm.joint_names)}): is `arm` the arm the "
+                f"the driver's joint state has shape {joints.shape}, but the arm {arm.name!r} has "
+                f"{arm.num_joints} joints ({', '.join(arm.joint_names)}): is `arm` the arm the "
                 "driver drives?"
             )
         self._connected = True
@@ -129,7 +144,7 @@ class Executor:
 
     # -- state -------------------------------------------------------------------------------
     def _linked(self) -> bool:
-        return bool(getattr(self.driver, "connected", True))
+        return self._link is None or bool(self._link.connected)
 
     def state(self) -> RobotState:
         """The arm now: ``RobotState`` with the joints (J,) rad, the wrench (6,) N and N m, and
@@ -206,7 +221,7 @@ class Executor:
         """A checked joint-space move (camera viewpoints); raises ``SafetyViolation`` if refused and
         ``ValueError`` for a target that is not J finite joint angles (J: the arm's joints)."""
         target = np.asarray(joints, float)
-        n = self.arm.num_joints
+        n = self.description.num_joints
         if target.shape != (n,) or not np.all(np.isfinite(target)):
             raise ValueError(
                 f"move_to needs {n} finite joint angles (rad); got shape {target.shape}"
@@ -236,8 +251,7 @@ class Executor:
             points, colors, valid, stamp = self.driver.cloud(after=self.driver.now())
             joints, _ = self.driver.joint_state()
             # A driver that knows where its camera was (RosDriver from /tf) says so; else the kinematics.
-            pose_at = getattr(self.driver, "camera_pose", None)
-            pose = pose_at(stamp) if pose_at is not None else None
+            pose = self._camera_pose(stamp)
             pose = self.kinematics.camera_pose(joints) if pose is None else np.asarray(pose, float)
             out.append((np.asarray(points, float) @ pose[:3, :3].T + pose[:3, 3], colors, valid, pose, stamp))
         points, colors, valid, poses, stamps = zip(*out, strict=True)
@@ -270,7 +284,7 @@ class Executor:
                 reason=reason,
                 peak_force=peak,
                 duration=time.monotonic() - wall,
-                trajectory=np.asarray(joints).reshape(-1, self.arm.num_joints),
+                trajectory=np.asarray(joints).reshape(-1, self.description.num_joints),
                 times=np.asarray(times),
                 forces=np.asarray(forces),
             )
@@ -312,8 +326,7 @@ class Executor:
                     joints.append(q)
                     times.append(stamp - start)
                     forces.append(force_now)
-                refused = getattr(drv, "trajectory_refused", None)
-                why = refused() if refused is not None else ""
+                why = self._refusal()
                 if why:  # refused on the controller's side after it was sent (over ROS: a status)
                     self.stop()
                     return report(PushStatus.REJECTED, f"controller: {why}")

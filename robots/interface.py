@@ -21,20 +21,27 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 __all__ = [
+    "CameraPoseSource",
     "CommandTimeout",
     "Driver",
+    "GroundTruth",
     "Heartbeat",
+    "LinkStatus",
+    "NamedJoints",
     "NotConnected",
     "Plan",
     "PointCloud",
     "PushCommand",
     "PushReport",
     "PushStatus",
+    "Reconnecting",
     "Robot",
     "RobotError",
     "RobotState",
     "SafetyViolation",
     "StaleData",
+    "TrajectoryRefusal",
+    "WorldSnapshot",
 ]
 
 
@@ -144,9 +151,12 @@ class Plan:
 class Driver(Protocol):
     """What an arm's controller offers: the simulator (``sims.physics.driver``) or ROS (``hw.ros.client``).
 
-    ``Arm`` (``hw.executor``) turns a driver into a ``Robot``: it checks, plans, sends and watches.
-    Times are the driver's clock (``now()``): wall time for a real arm, simulated time for the
-    simulator.
+    ``Executor`` (``hw.executor``) turns a driver into a ``Robot``: it checks, plans, sends and
+    watches. Times are the driver's clock (``now()``): wall time for a real arm, simulated time for
+    the simulator. What only some drivers can do is not here but in the small protocols below it
+    (``Heartbeat``, ``LinkStatus``, ``TrajectoryRefusal``, ``CameraPoseSource``, ``NamedJoints``,
+    ``Reconnecting``, ``WorldSnapshot``, ``GroundTruth``): a driver declares one by subclassing it,
+    a caller asks with ``isinstance(driver, Ability)``, never with ``hasattr``.
     """
 
     def connect(self) -> None:
@@ -205,6 +215,94 @@ class Heartbeat(Protocol):
 
     def heartbeat(self) -> None:
         """Says "the planner is alive" (rate-limited by the driver; never raises)."""
+        ...
+
+
+@runtime_checkable
+class LinkStatus(Protocol):
+    """An optional ability of a ``Driver`` (``RosDriver``): it knows whether its link is up. The
+    executor treats a driver without it (the simulator, in process) as always linked."""
+
+    @property
+    def connected(self) -> bool:
+        """The link is up and the joint state fresh (``RosDriver``: the websocket is open and the
+        last joint state younger than ``stale_after``)."""
+        ...
+
+
+@runtime_checkable
+class TrajectoryRefusal(Protocol):
+    """An optional ability of a ``Driver`` (``RosDriver``): the controller may refuse a trajectory
+    after ``send_trajectory`` returned (over ROS: an action's status or a ``status`` reply), and the
+    driver says so; the executor asks at every poll and ends the motion ``rejected``."""
+
+    def trajectory_refused(self) -> str:
+        """Why the controller refused (or aborted) the last trajectory, in words; ``""`` while it runs
+        or once it succeeded."""
+        ...
+
+
+@runtime_checkable
+class CameraPoseSource(Protocol):
+    """An optional ability of a ``Driver`` (``RosDriver``, from /tf): where its camera was when a
+    frame was taken. The executor uses it for every ``cloud``; without it (or where it returns
+    ``None``) the pose comes from the arm's kinematics at the joints read."""
+
+    def camera_pose(self, stamp: float | None = None) -> np.ndarray | None:
+        """(4, 4) camera-to-base transform of a frame stamped ``stamp`` (the driver's clock; None: the
+        newest), or ``None``: let the kinematics decide. Raises ``StaleData`` when it cannot know."""
+        ...
+
+
+@runtime_checkable
+class NamedJoints(Protocol):
+    """An optional ability of a ``Driver`` (``SimDriver``): the names of its joints, in the order of
+    every joint array (``miil bridge`` publishes them unless ``[ros] joint_names`` names them)."""
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        """The arm's joints, in the order of ``joint_state``'s and ``send_trajectory``'s arrays."""
+        ...
+
+
+@runtime_checkable
+class Reconnecting(Protocol):
+    """An optional ability of a ``Driver`` (``RosDriver``): it can rebuild its link from scratch
+    (``miil live`` calls it while it waits for a dropped link to come back)."""
+
+    def reconnect(self) -> None:
+        """Closes the link and opens a new one; raises ``NotConnected`` if it does not come up."""
+        ...
+
+
+@runtime_checkable
+class WorldSnapshot(Protocol):
+    """An optional ability of a ``Driver`` (``SimDriver``): the whole world's state, exactly, as plain
+    JSON values, and a way back to it (``miil live --resume`` continues in the world it left)."""
+
+    def world_state(self) -> dict:
+        """The world now (plain JSON values)."""
+        ...
+
+    def restore_world(self, saved: dict) -> None:
+        """Sets the world back to ``saved`` (from ``world_state`` of a driver of the same scene);
+        ``ValueError`` for another scene's state."""
+        ...
+
+
+@runtime_checkable
+class GroundTruth(Protocol):
+    """An optional ability of a ``Driver`` (``SimDriver``): the simulator's truth, which no real arm
+    knows. ``miil live`` logs and scores it where the driver has it."""
+
+    def object_positions(self) -> np.ndarray:
+        """(objects, 3) where every object is now (its first part), base frame."""
+        ...
+
+    def segment_truth(self, obs, labels, cfg) -> tuple[np.ndarray, np.ndarray]:
+        """The object under every segment of the latest look (``obs``: an ``episode.Observation``,
+        ``labels`` (N,) its points' segments, ``cfg`` the ``episode.EpisodeConfig``): ``(g (K,) int,
+        0 for the table; evaluated (K,) bool)``."""
         ...
 
 

@@ -366,7 +366,7 @@ def ur5e_arm(ur5e_kinematics):
 
 def test_the_simulated_ur5e_pushes_an_object(ur5e_arm):
     arm, driver = ur5e_arm, ur5e_arm.driver
-    assert arm.arm.name == "ur5e" and driver.joint_names == UR5E_NAMES and arm.limits.num_joints == 6
+    assert arm.description.name == "ur5e" and driver.joint_names == UR5E_NAMES and arm.limits.num_joints == 6
     assert arm.state().joints.shape == (6,)
     lower, upper = driver.object_boxes()[3]
     before = driver.object_positions()

@@ -27,7 +27,7 @@ import mujoco
 import numpy as np
 
 from robots import description, kinematics
-from robots.interface import SafetyViolation, StaleData
+from robots.interface import Driver, GroundTruth, NamedJoints, SafetyViolation, StaleData, WorldSnapshot
 from robots.wrench import WrenchHistory
 from sims.physics import camera, env, loop, native, scene
 
@@ -43,8 +43,12 @@ START_TOLERANCE = 0.05  # rad: a trajectory starting now must start this close t
 RECOVER_INSIDE = 0.02  # rad: recover() moves a joint at its limit this far back inside
 
 
-class SimDriver:
+class SimDriver(Driver, NamedJoints, WorldSnapshot, GroundTruth):
     """CPU MuJoCo arm with objects on a table, stepped in real time (see the module docstring).
+
+    A ``robots.interface.Driver`` with three of its optional abilities, declared: ``NamedJoints``
+    (``joint_names``), ``WorldSnapshot`` (``world_state``, ``restore_world``) and ``GroundTruth``
+    (``object_positions``, ``segment_truth``: the simulator's truth).
 
     Args:
       seed: the scene (``sims.physics.scene.randomize`` of ``jax.random.key(seed)``) and the
