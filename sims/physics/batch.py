@@ -147,10 +147,8 @@ def run_batches(
     timings = {} if timings is None else timings
     timings.setdefault("init_s", [])
     timings.setdefault("action_s", [])
-    timings["chunk_scenes"] = size
-    timings["devices"] = n_dev
-    chunks = []
-    frames = []
+    timings.update(chunk_scenes=size, devices=n_dev)
+    chunks, frames = [], []
     start, restored = 0, None
     if resume is not None:
         if keep_carry:
@@ -170,20 +168,10 @@ def run_batches(
 
     def checkpoint(lo, carry=None, errors=None, records=None):
         if save is not None:
-            save(
-                *_progress(
-                    chunks=chunks,
-                    frames=frames,
-                    lo=lo,
-                    actions=actions,
-                    size=size,
-                    total=total,
-                    timings=timings,
-                    carry=carry,
-                    errors=errors,
-                    records=records,
-                )
-            )
+            save(*_progress(
+                chunks=chunks, frames=frames, lo=lo, actions=actions, size=size, total=total,
+                timings=timings, carry=carry, errors=errors, records=records,
+            ))  # fmt: skip
 
     for lo in range(start, total, size):
         n = min(size, total - lo)
@@ -192,27 +180,13 @@ def run_batches(
             carry, errors, records = restored
             restored = None
         else:
-            k = jax.device_put(pad_batch(keys[lo : lo + n], size), sharding)
-            t0 = time.perf_counter()
-            carry = jax.block_until_ready(init_b(k))
-            timings["init_s"].append(time.perf_counter() - t0)
-            errors = [np.asarray(err_b(carry))]
-            records = []
+            carry, errors, records = _start_chunk(init_b, err_b, keys[lo : lo + n], size, sharding, timings)
             if lo == 0:
                 frames.append(_frame(carry, None, 0))
         if lo == 0:
             first = carry
         while len(records) < actions:
-            # the next action takes about as long as the last one that did not compile (the run's
-            # first action compiles the step: on the H200 98 s against 1.4 s for the others)
-            last = timings["action_s"][-1] if len(timings["action_s"]) > 1 else 0.0
-            if deadline is not None and time.perf_counter() + last > deadline:
-                if not records:  # nothing to keep: no trial ran an action
-                    raise ValueError(
-                        f"time_limit (--time-limit) of {time_limit:g} s passed before the first action "
-                        f"began (starting the scenes took {sum(timings['init_s']):.1f} s, compiling "
-                        "included): allow more time"
-                    )
+            if _out_of_time(deadline, time_limit, timings, records):
                 actions = len(records)  # later chunks run only as many
                 print(f"physics study: time_limit reached after {actions} actions", file=sys.stderr)
                 break
@@ -228,23 +202,7 @@ def run_batches(
             bar.update(1)
             if checkpoint_every and len(records) % checkpoint_every == 0 and len(records) < actions:
                 checkpoint(lo, carry, errors, records)
-        stack = functools.partial(_stack, records, n)
-        chunks.append(
-            {
-                "errors": np.stack(errors, 1)[:n],
-                "unstable": stack("unstable").any(1),
-                "stopped": stack("stopped"),
-                "pushed": stack("pushed"),
-                "feasible": stack("feasible").sum(-1),
-                "moved": stack("moved"),
-                "moved_truth": stack("moved_truth"),
-                "reliable": stack("reliable"),
-                "displacement": stack("displacement"),
-                "displacement_truth": stack("displacement_truth"),
-                "evaluated": np.asarray(carry.evaluated)[:n],
-                "objects": np.asarray(carry.g)[:n],
-            }
-        )
+        chunks.append(_chunk(records, errors, carry, n))
         checkpoint(lo + size)
     bar.close()
     engine = getattr(act_b, "__self__", None)  # the native engine says where its time went
@@ -257,6 +215,50 @@ def run_batches(
         result["carry"] = first
     result["segments_evaluated"] = result["evaluated"].sum(-1)
     return result
+
+
+def _start_chunk(init_b, err_b, keys, size, sharding, timings):
+    """A chunk's first loop state (its `keys` padded to `size`), its errors before any action and
+    no records yet; the time it took in `timings["init_s"]`."""
+    t0 = time.perf_counter()
+    carry = jax.block_until_ready(init_b(jax.device_put(pad_batch(keys, size), sharding)))
+    timings["init_s"].append(time.perf_counter() - t0)
+    return carry, [np.asarray(err_b(carry))], []
+
+
+def _out_of_time(deadline, time_limit, timings, records) -> bool:
+    """Whether the next action would take the run past `deadline` (None: never): it takes about as
+    long as the last one that did not compile (the run's first action compiles the step: on the
+    H200 98 s against 1.4 s for the others). Raises `ValueError` when no action ran yet."""
+    last = timings["action_s"][-1] if len(timings["action_s"]) > 1 else 0.0
+    if deadline is None or time.perf_counter() + last <= deadline:
+        return False
+    if not records:  # nothing to keep: no trial ran an action
+        raise ValueError(
+            f"time_limit (--time-limit) of {time_limit:g} s passed before the first action "
+            f"began (starting the scenes took {sum(timings['init_s']):.1f} s, compiling "
+            "included): allow more time"
+        )
+    return True
+
+
+def _chunk(records, errors, carry, n) -> dict:
+    """The arrays of one chunk's first `n` trials (`run_batches`' result, before `combine_chunks`)."""
+    stack = functools.partial(_stack, records, n)
+    return {
+        "errors": np.stack(errors, 1)[:n],
+        "unstable": stack("unstable").any(1),
+        "stopped": stack("stopped"),
+        "pushed": stack("pushed"),
+        "feasible": stack("feasible").sum(-1),
+        "moved": stack("moved"),
+        "moved_truth": stack("moved_truth"),
+        "reliable": stack("reliable"),
+        "displacement": stack("displacement"),
+        "displacement_truth": stack("displacement_truth"),
+        "evaluated": np.asarray(carry.evaluated)[:n],
+        "objects": np.asarray(carry.g)[:n],
+    }
 
 
 def _progress(chunks, frames, lo, actions, size, total, timings, carry, errors, records):

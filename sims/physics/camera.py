@@ -30,6 +30,7 @@ __all__ = [
     "pixel_rays",
     "render",
     "render_views",
+    "views_from_hits",
     "world_rays",
 ]
 
@@ -134,3 +135,14 @@ def render_views(model, data, poses, key, geom_object, config: CameraConfig) -> 
     return jax.vmap(
         lambda p, k: render(model=model, data=data, pose=p, key=k, geom_object=geom_object, config=config)
     )(poses, keys)
+
+
+def views_from_hits(dist, geom, geom_rgba, key, geom_object, config: CameraConfig) -> Image:
+    """`image_from_hits` for each of V views' hits `dist`, `geom` (V, P), the key split per view as
+    `render_views` splits it; every field gets a leading V axis."""
+    keys = jax.random.split(key, dist.shape[0])
+    return jax.vmap(
+        lambda d, g, k: image_from_hits(
+            dist=d, geom=g, geom_rgba=geom_rgba, key=k, geom_object=geom_object, config=config
+        )
+    )(dist, geom, keys)

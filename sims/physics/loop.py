@@ -20,6 +20,11 @@ The perception-level step (observe, segment, candidate pushes, select, track, le
 scene and the arm (`PushEnv`), the camera, the ground truth, and the IK reachability of each push.
 `make_loop` returns `init(key) -> Carry` and `act(carry, informed) -> (Carry, Record)` for one trial;
 the study vmaps them over trials and jits them.
+
+The stages know no engine, and both engines call the same ones: `start` (the first look, the
+segments and their truth), `choose` (the candidates, the planner's push) and `after_push` (the
+look after the push, then `learn`). An engine brings its camera as `render(key) -> camera.Image`
+of every view and its body frames as `frames(state) -> (xpos, xmat)`.
 """
 
 from __future__ import annotations
@@ -36,8 +41,9 @@ from sims.physics import camera
 from sims.physics.env import PushEnv, PushSetup, State
 
 __all__ = [
-    "REJECTIONS", "Carry", "Keys", "LoopConfig", "Record", "candidate_pushes", "check_config", "choose",
-    "error", "learn", "look", "make_loop", "needs_look_after", "segment_truth", "start",
+    "REJECTIONS", "Carry", "Chosen", "Keys", "LoopConfig", "Record", "after_push", "candidate_pushes",
+    "check_config", "choose", "error", "learn", "look", "make_loop", "needs_look_after", "observe",
+    "segment_truth", "start",
 ]  # fmt: skip
 
 # Why a candidate push was rejected (`Record.reason`): perception's reasons, then the arm's.
@@ -93,10 +99,11 @@ class Record(NamedTuple):
     max_force: jax.Array  # ()
 
 
-def _observe(env: PushEnv, cfg: LoopConfig, state: State, poses, key):
-    """Renders every viewpoint and reduces them to one table-free cloud."""
+def observe(cfg: LoopConfig, render, poses, key) -> tuple[camera.Image, episode.Observation]:
+    """A look at the scene: `render(key) -> camera.Image` of every viewpoint at `poses` (V, 4, 4)
+    (the engine's camera), then `look` of the images; `(images, obs)`."""
     k_cam, k_obs = jax.random.split(key)
-    images = env.render(state, poses, k_cam, cfg.camera)
+    images = render(k_cam)
     return images, look(cfg, images, poses, k_obs)
 
 
@@ -167,22 +174,33 @@ class Keys(NamedTuple):
     flip: jax.Array  # truth mode's flipped bits
 
 
-def start(env: PushSetup, cfg: LoopConfig, state, frames, images, obs, k_seg, k_loop) -> Carry:
-    """The trial's first loop state from its first observation (any engine).
+class Chosen(NamedTuple):
+    """The push `choose` picked for one action, and what the stage after it needs."""
+
+    pushed: jax.Array  # () int32 the pushed segment
+    action: jax.Array  # (6,) its contact and direction
+    push: Push  # every candidate (feasible as the planner saw it, the reasons)
+    keys: Keys
+
+
+def start(env: PushSetup, cfg: LoopConfig, state, frames, render, poses, k_obs, k_seg, k_loop):
+    """The trial's first loop state from its first look (any engine): `(carry, images, obs)`.
 
     Args:
-      state: the engine's state of the scene (kept in the carry); frames: `(xpos (nbody, 3),
-        xmat (nbody, 3, 3))` of its bodies; images: the first `camera.Image` of every view;
-      obs: `look` of them.
+      state: the engine's state of the scene (kept in the carry); frames: the engine's
+        `frames(state) -> (xpos (nbody, 3), xmat (nbody, 3, 3))` of its bodies; render, poses: the
+        engine's camera (`observe`); k_obs, k_seg, k_loop: the keys of the look, the segmentation
+        and the loop.
     """
+    images, obs = observe(cfg, render, poses, k_obs)
     ep = episode.begin(cfg.episode, obs, k_seg)
     seg = ep.segmentation
     g, evaluated, part = segment_truth(env=env, cfg=cfg, images=images, obs=obs, labels=seg.labels)
     body = env.part_body(part)
-    xpos, xmat = frames
+    xpos, xmat = frames(state)
     local = jnp.einsum("kji,kj->ki", xmat[body], seg.centers - xpos[body])
     normal_local = jnp.einsum("kji,kj->ki", xmat[body], seg.normals)
-    return Carry(
+    carry = Carry(
         state=state,
         episode=ep,
         g=g,
@@ -193,12 +211,11 @@ def start(env: PushSetup, cfg: LoopConfig, state, frames, images, obs, k_seg, k_
         cloud=obs.cloud,
         key=k_loop,
     )
+    return carry, images, obs
 
 
-def choose(env: PushSetup, cfg: LoopConfig, carry: Carry, informed):
-    """The planner's push of this action (any engine).
-
-    Returns (pushed () int32, action (6,) contact and direction, push: every candidate, Keys)."""
+def choose(env: PushSetup, cfg: LoopConfig, carry: Carry, informed) -> Chosen:
+    """The planner's push of this action (any engine)."""
     key, k_choose, k_obs, k_flip = jax.random.split(carry.key, 4)
     push = candidate_pushes(env, cfg, carry.episode, carry.cloud)
     feasible = push.feasible
@@ -210,18 +227,30 @@ def choose(env: PushSetup, cfg: LoopConfig, carry: Carry, informed):
         cfg=cfg.episode, ep=carry.episode, key=k_choose, feasible=feasible, informed=informed
     )
     action = jnp.concatenate([push.contact[pushed], push.direction[pushed]])
-    return pushed, action, push, Keys(key, k_obs, k_flip)
+    return Chosen(pushed=pushed, action=action, push=push, keys=Keys(key, k_obs, k_flip))
 
 
-def learn(cfg: LoopConfig, carry: Carry, pushed, action, push: Push, keys: Keys, state, before, after,
-          metrics, obs) -> tuple[Carry, Record]:  # fmt: skip
-    """The loop state and record after the push (any engine).
+def after_push(cfg: LoopConfig, carry: Carry, choice: Chosen, state, frames, metrics, render, poses):
+    """The stage after the push, the same on every engine: a look at the scene when
+    `needs_look_after` (`observe` with the engine's `render` and `poses`), then `learn` from the body
+    frames before and after the push (the engine's `frames(state)`). `(Carry, Record)`."""
+    obs = observe(cfg, render, poses, choice.keys.look)[1] if needs_look_after(cfg) else None
+    return learn(cfg, carry, choice, state, frames(carry.state), frames(state), metrics, obs)
+
+
+def learn(cfg: LoopConfig, carry: Carry, choice: Chosen, state, before, after, metrics, obs):
+    """The loop state and record after the push (any engine; `after_push` looks, then calls it).
 
     Args:
-      state: the engine's state after the push; before, after: body frames `(xpos, xmat)` before
-        and after it; metrics: the push's `stopped`, `unstable` (so far in the trial) and
-        `max_force`; obs: `look` after the push (None when `needs_look_after` is False).
+      choice: the push (`choose`); state: the engine's state after the push; before, after: body
+        frames `(xpos, xmat)` before and after it; metrics: the push's `stopped`, `unstable` (so
+        far in the trial) and `max_force`; obs: `look` after the push (None when
+        `needs_look_after` is False).
+
+    Returns:
+      `(Carry, Record)`.
     """
+    pushed, action, push, keys = choice
     threshold = cfg.episode.move_threshold
 
     def anchors(frames):
@@ -276,46 +305,21 @@ def make_loop(env: PushEnv, cfg: LoopConfig):
     check_config(cfg)
     poses = env.camera_poses(cfg.views, cfg.look_at)
 
+    def render(state: State):  # MJX's camera: ray casting in the scene of `state`
+        return lambda key: env.render(state, poses, key, cfg.camera)
+
     def init(key, with_observation: bool = False):
         """The trial's first state; `with_observation` also returns the camera images and the
         merged cloud it was segmented from, `(carry, images, obs)`."""
         k_scene, k_obs, k_seg, k_loop = jax.random.split(key, 4)
         state = env.reset(k_scene)
-        images, obs = _observe(env=env, cfg=cfg, state=state, poses=poses, key=k_obs)
-        carry = start(
-            env=env,
-            cfg=cfg,
-            state=state,
-            frames=env.frames(state),
-            images=images,
-            obs=obs,
-            k_seg=k_seg,
-            k_loop=k_loop,
-        )
+        carry, images, obs = start(env, cfg, state, env.frames, render(state), poses, k_obs, k_seg, k_loop)
         return (carry, images, obs) if with_observation else carry
 
     def act(carry: Carry, informed):
-        pushed, action, push, keys = choose(env, cfg, carry, informed)
-        state = env.step(carry.state, action)
-        obs = (
-            _observe(env=env, cfg=cfg, state=state, poses=poses, key=keys.look)[1]
-            if needs_look_after(cfg)
-            else None
-        )
-        before, after = env.frames(carry.state), env.frames(state)
-        return learn(
-            cfg=cfg,
-            carry=carry,
-            pushed=pushed,
-            action=action,
-            push=push,
-            keys=keys,
-            state=state,
-            before=before,
-            after=after,
-            metrics=state.metrics,
-            obs=obs,
-        )
+        choice = choose(env, cfg, carry, informed)
+        state = env.step(carry.state, choice.action)
+        return after_push(cfg, carry, choice, state, env.frames, state.metrics, render(state), poses)
 
     full = kinematics.full_precision
     return full(init), full(act), full(error)

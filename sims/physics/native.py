@@ -433,6 +433,11 @@ class Snapshot(NamedTuple):
     unstable: jax.Array  # () bool, in this trial so far
     physics: np.ndarray | None  # (S,) float64
 
+    def frames(self):
+        """World positions (nbody, 3) and rotation matrices (nbody, 3, 3) of every body (as
+        `env.PushEnv.frames` of an MJX state)."""
+        return self.xpos, self.xmat
+
 
 class NativeEnv(PushSetup):
     """The push environment in CPU MuJoCo: `PushSetup` plus `workers` processes (None: every
@@ -481,63 +486,32 @@ class NativeLoop:
         # Where the time goes: seconds of each part, summed over the calls (JAX stages include
         # their compilation on first use).
         self.seconds = dict.fromkeys(("world", "choose", "plan", "physics", "cast", "learn", "state"), 0.0)
-        info, geom_object = env.info, env.info.geom_object
+        info, geom_object, poses = env.info, env.info.geom_object, self.poses
         full = kinematics.full_precision
 
-        def images_of(dist, geom, rgba, key):
-            keys = jax.random.split(key, dist.shape[0])  # as camera.render_views
-            hits = jax.vmap(
-                lambda d, g, k: camera.image_from_hits(
-                    dist=d, geom=g, geom_rgba=rgba, key=k, geom_object=geom_object, config=cfg.camera
-                )
-            )
-            return hits(dist, geom, keys)
-
-        def observe(dist, geom, rgba, key):  # as loop._observe
-            k_cam, k_obs = jax.random.split(key)
-            images = images_of(dist, geom, rgba, k_cam)
-            return images, loop.look(cfg, images, self.poses, k_obs)
+        def render(dist, geom, state):  # the native camera: the world's ray hits, as images
+            return lambda key: camera.views_from_hits(
+                dist=dist, geom=geom, geom_rgba=state.params.geom_rgba, key=key, geom_object=geom_object,
+                config=cfg.camera,
+            )  # fmt: skip
 
         def split(key):
             return tuple(jax.random.split(key, 4))
 
         def begin(state, dist, geom, k_obs, k_seg, k_loop):
-            images, obs = observe(dist, geom, state.params.geom_rgba, k_obs)
-            frames = (state.xpos, state.xmat)
-            return loop.start(
-                env=env,
-                cfg=cfg,
-                state=state,
-                frames=frames,
-                images=images,
-                obs=obs,
-                k_seg=k_seg,
-                k_loop=k_loop,
-            )
+            look = render(dist, geom, state)
+            return loop.start(env, cfg, state, Snapshot.frames, look, poses, k_obs, k_seg, k_loop)[0]
 
-        def learn(carry, pushed, action, push, keys, state, metrics, dist, geom):
-            obs = None if dist is None else observe(dist, geom, state.params.geom_rgba, keys.look)[1]
-            before, after = (carry.state.xpos, carry.state.xmat), (state.xpos, state.xmat)
-            return loop.learn(
-                cfg=cfg,
-                carry=carry,
-                pushed=pushed,
-                action=action,
-                push=push,
-                keys=keys,
-                state=state,
-                before=before,
-                after=after,
-                metrics=metrics,
-                obs=obs,
-            )
+        def after_push(carry, choice, state, metrics, dist, geom):  # dist, geom None: no look
+            look = render(dist, geom, state)
+            return loop.after_push(cfg, carry, choice, state, Snapshot.frames, metrics, look, poses)
 
         self._split = jax.jit(jax.vmap(split))
         self._randomize = jax.jit(jax.vmap(lambda k: scene.randomize(k, env.mj_model, info)))
         self._begin = _over_scenes(full(begin))
         self._choose = _over_scenes(full(lambda c, i: loop.choose(env, cfg, c, i)))
         self._plan = _over_scenes(full(lambda a: env.plan(a[:3], a[3:6]).waypoints))
-        self._learn = _over_scenes(full(learn))
+        self._after_push = _over_scenes(full(after_push))
         self.error = jax.jit(jax.vmap(loop.error))
 
     # -- the world of a batch -------------------------------------------------------------------
@@ -595,8 +569,8 @@ class NativeLoop:
         world = self._timed("world", self._world_for, carry.state.params)
         self._timed("state", world.restore, carry.state.physics, np.asarray(carry.state.unstable))
         jc = _without_physics(carry)
-        pushed, action, push, keys = self._timed("choose", self._choose, jc, informed)
-        waypoints = np.asarray(self._timed("plan", self._plan, action))
+        choice = self._timed("choose", self._choose, jc, informed)
+        waypoints = np.asarray(self._timed("plan", self._plan, choice.action))
         metrics = self._timed("physics", world.push, waypoints)
         xpos, xmat = world.frames()
         dist, geom = self._timed("cast", self._look, world)
@@ -608,8 +582,7 @@ class NativeLoop:
             physics=None,
         )
         report = {k: jnp.asarray(metrics[k]) for k in ("stopped", "unstable", "max_force")}
-        args = (jc, pushed, action, push, keys, state, report, dist, geom)
-        new, record = self._timed("learn", self._learn, *args)
+        new, record = self._timed("learn", self._after_push, jc, choice, state, report, dist, geom)
         physics = self._timed("state", world.state)
         return new._replace(state=new.state._replace(physics=physics)), record
 

@@ -266,30 +266,8 @@ def randomize(
         if not 0 < lo <= hi:
             raise ValueError(f"{name} must satisfy 0 < low <= high, got {(lo, hi)}")
     k_perm, k_xy, k_yaw, k_hue, k_sv, k_fric, k_mass, k_size = jax.random.split(key, 8)
-    slots = jnp.asarray(info.slots, jnp.float32)[jax.random.permutation(k_perm, n)]
-    xy = slots + jax.random.uniform(k_xy, (n, 2), minval=-jitter, maxval=jitter)
-    yaw = jax.random.uniform(k_yaw, (n,), minval=-yaw_range, maxval=yaw_range)
-    qpos = (
-        jnp.asarray(model.qpos0, jnp.float32)
-        .at[info.arm.qpos]
-        .set(jnp.asarray(info.arm.rest, jnp.float32))
-    )
-    for o in range(n):
-        a = int(info.object_qpos[o])
-        qpos = qpos.at[a : a + 3].set(jnp.array([xy[o, 0], xy[o, 1], 5e-4]))
-        qpos = qpos.at[a + 3 : a + 7].set(_yaw_quat(yaw[o]))
-
-    parts = len(info.part_body)
-    base_hue = jax.random.uniform(k_hue, (n,))
-    slot = np.array(
-        [KINDS[info.kinds[info.part_object[p] - 1]][p - _first_part(info, p)][3] for p in range(parts)]
-    )
-    hue = (base_hue[info.part_object - 1] + slot / 3.0) % 1.0
-    sv = jax.random.uniform(k_sv, (parts, 2), minval=0.65, maxval=0.95)
-    rgb = jax.vmap(_hsv_to_rgb)(hue, sv[:, 0], sv[:, 1])
-    rgba = jnp.asarray(model.geom_rgba, jnp.float32)
-    rgba = rgba.at[info.object_geoms].set(jnp.concatenate([rgb, jnp.ones((parts, 1))], axis=1))
-    rgba = rgba.at[info.table_geom].set(jnp.asarray(TABLE_COLOR))
+    qpos = _placement(k_perm, k_xy, k_yaw, model, info, jitter=jitter, yaw_range=yaw_range)
+    rgba = _colors(k_hue, k_sv, model, info)
 
     friction = jnp.asarray(model.geom_friction, jnp.float32)
     mu = jax.random.uniform(k_fric, (n,), minval=friction_range[0], maxval=friction_range[1])
@@ -339,6 +317,41 @@ def randomize(
         scale=size,
         qpos=qpos,
     )
+
+
+def _placement(k_perm, k_xy, k_yaw, model, info: SceneInfo, *, jitter, yaw_range):
+    """(nq,) the initial configuration of `randomize`: the arm at its rest posture, the objects
+    in permuted slots, jittered by up to `jitter` (m) and turned by up to `yaw_range` (rad)."""
+    n = info.num_objects
+    slots = jnp.asarray(info.slots, jnp.float32)[jax.random.permutation(k_perm, n)]
+    xy = slots + jax.random.uniform(k_xy, (n, 2), minval=-jitter, maxval=jitter)
+    yaw = jax.random.uniform(k_yaw, (n,), minval=-yaw_range, maxval=yaw_range)
+    qpos = (
+        jnp.asarray(model.qpos0, jnp.float32)
+        .at[info.arm.qpos]
+        .set(jnp.asarray(info.arm.rest, jnp.float32))
+    )
+    for o in range(n):
+        a = int(info.object_qpos[o])
+        qpos = qpos.at[a : a + 3].set(jnp.array([xy[o, 0], xy[o, 1], 5e-4]))
+        qpos = qpos.at[a + 3 : a + 7].set(_yaw_quat(yaw[o]))
+    return qpos
+
+
+def _colors(k_hue, k_sv, model, info: SceneInfo):
+    """(ngeom, 4) the geoms' colours of `randomize`: every part a hue of its own, offset from its
+    object's base hue by its slot in the object's kind, and the table's colour."""
+    parts = len(info.part_body)
+    base_hue = jax.random.uniform(k_hue, (info.num_objects,))
+    slot = np.array(
+        [KINDS[info.kinds[info.part_object[p] - 1]][p - _first_part(info, p)][3] for p in range(parts)]
+    )
+    hue = (base_hue[info.part_object - 1] + slot / 3.0) % 1.0
+    sv = jax.random.uniform(k_sv, (parts, 2), minval=0.65, maxval=0.95)
+    rgb = jax.vmap(_hsv_to_rgb)(hue, sv[:, 0], sv[:, 1])
+    rgba = jnp.asarray(model.geom_rgba, jnp.float32)
+    rgba = rgba.at[info.object_geoms].set(jnp.concatenate([rgb, jnp.ones((parts, 1))], axis=1))
+    return rgba.at[info.table_geom].set(jnp.asarray(TABLE_COLOR))
 
 
 def _dof_scale(info: SceneInfo, nv: int, factor, size):
