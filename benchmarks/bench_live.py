@@ -27,7 +27,7 @@ from miil_jax import episode
 from miil_jax.perception import Aim
 from robots.interface import PushCommand
 from sims.physics.driver import SimDriver
-from studies import live
+from studies import live_session
 
 
 def _median(fn, repeats):
@@ -48,11 +48,11 @@ def main(argv=None):
     parser.add_argument("--out", default="results/bench_live.json", help="JSON output")
     args = parser.parse_args(argv)
     with jax.numpy_rank_promotion("allow"), Executor(SimDriver(args.seed, speed=8.0)) as robot:
-        cloud = robot.observe(live.VIEWS)
+        cloud = robot.observe(live_session.VIEWS)
         q0, _ = robot.driver.joint_state()
     cfg = episode.EpisodeConfig(segments=args.segments, aim=Aim())  # aimed, as miil live's
-    steps = live.Steps(cfg)
-    views = live.views_of(cloud)
+    steps = live_session.Steps(cfg)
+    views = live_session.views_of(cloud)
     key = jax.random.key(0)
     obs = steps.prepare(views, key)
     ep = steps.begin(obs, key)

@@ -131,7 +131,7 @@ def config_from_args(args: argparse.Namespace):
     from hw.ros.settings import RosConfig
 
     table = load_config(args.config)["ros"] if args.config else {}
-    if getattr(args, "profile", None):
+    if args.profile:
         return RosConfig.from_profile(args.profile, overrides=table)
     return RosConfig.from_table(table)
 
@@ -175,8 +175,9 @@ def main(argv: list[str] | None = None, make_driver=_make_driver, make_transform
     ``/tf_static``, or is None for none. The driver is connected before serving and closed after.
     """
     from hw.config import load_config
-    from hw.ros.settings import profile_table
     from hw.ros.server import serve
+    from hw.ros.settings import profile_table
+    from robots.interface import NamedJoints
 
     parser = build_parser(add_arguments)
     args = parser.parse_args(argv)
@@ -210,7 +211,8 @@ def main(argv: list[str] | None = None, make_driver=_make_driver, make_transform
         for sig, old in previous.items():
             signal.signal(sig, old)
         parser.error(" ".join(str(e).split()))
-    names = getattr(driver, "joint_names", None)  # the served arm's joints, unless [ros] names them
+    # The served arm's joints (a driver that names them: robots.interface.NamedJoints), unless [ros] does.
+    names = driver.joint_names if isinstance(driver, NamedJoints) else None
     named = (args.config and "joint_names" in load_config(args.config)["ros"]) or (
         args.profile and "joint_names" in profile_table(args.profile)
     )  # a profile's names are the vendor driver's: served as such, for an arm of as many joints

@@ -1,5 +1,6 @@
-"""The live planner on the simulated PA-10: the arm (``hw.executor.Executor`` over ``sims.physics.driver.SimDriver``), its
-faults, and ``miil live`` as a real subprocess (log, resume, Ctrl-C).
+"""The live planner on the simulated PA-10: the arm (``hw.executor.Executor`` over
+``sims.physics.driver.SimDriver``), its faults, and ``miil live`` as a real subprocess (log, resume,
+Ctrl-C).
 
 The simulator runs ``SPEED`` times faster than real time; one module-scoped arm serves the fault
 tests (the kinematics compile once).
@@ -25,9 +26,12 @@ pytest.importorskip("mujoco")
 
 from hw import safety  # noqa: E402
 from hw.executor import Executor  # noqa: E402
+from miil_jax.perception import SIDE_AIM  # noqa: E402
 from robots.interface import Driver, PushCommand, PushStatus, Robot, SafetyViolation, StaleData  # noqa: E402
 from sims.physics.driver import SimDriver  # noqa: E402
 from studies import live  # noqa: E402
+from studies.live_options import LiveOptions, check_options, ros_table  # noqa: E402
+from studies.live_session import VIEWS, passed_over  # noqa: E402
 
 pytestmark = pytest.mark.usefixtures("mjx_rank_promotion")
 SPEED = 8.0
@@ -54,6 +58,11 @@ def _args(out, *extra):
     )
 
 
+def _options(out, *extra):
+    """The same options, frozen as the command freezes them."""
+    return LiveOptions.from_args(_args(out, *extra))
+
+
 AIMED = {"friction cone", "start blocked", "neighbour"}  # the reasons only an aimed push has
 
 
@@ -71,7 +80,7 @@ def test_resume_continues_in_the_world_the_last_step_left_with_aimed_pushes(tmp_
     feasible = r"step 1/1: .* \d+ of 30 pushes feasible \(rejected: .*(friction cone|neighbour)"
     assert re.search(feasible, first.stdout), first.stdout
     records = _records(out)
-    aim = json.loads(json.dumps(live.SIDE_AIM._asdict()))
+    aim = json.loads(json.dumps(SIDE_AIM._asdict()))
     assert records[0]["episode_config"]["aim"] == aim  # the study's
     step1 = records[2]
     assert records[1] == {**records[1], "kind": "push", "step": 1, "pushed": step1["pushed"]}  # before it ran
@@ -100,7 +109,7 @@ def test_a_push_whose_look_fails_is_logged_unknown_and_observed_again(tmp_path, 
 
     def make_driver(args):
         driver = SimDriver(args.seed, objects=args.objects, speed=args.speed)
-        driver.inject("drop_frames", skip=len(live.VIEWS), frames=1)  # the look after push 1 fails
+        driver.inject("drop_frames", skip=len(VIEWS), frames=1)  # the look after push 1 fails
         drivers.append(driver)
         return driver
 
@@ -169,11 +178,11 @@ def test_every_candidate_is_checked_by_the_arm_and_the_next_most_informative_is_
 )
 def test_every_live_option_is_checked_before_anything_starts(tmp_path, option, value, words):
     with pytest.raises(ValueError, match=re.escape(words)):
-        live.check_options(_args(tmp_path / "x", option, value), {})
+        check_options(_options(tmp_path / "x", option, value), {})
     with pytest.raises(ValueError, match="ws://"):
-        live.check_options(_args(tmp_path, "--robot", "ros", "--url", "http://127.0.0.1:9090"), {})
+        check_options(_options(tmp_path, "--robot", "ros", "--url", "http://127.0.0.1:9090"), {})
     with pytest.raises(ValueError, match="unknown keys"):
-        live.check_options(_args(tmp_path), {"live": {"episode": {"aim": {"reach2": 1.0}}}})
+        check_options(_options(tmp_path), {"live": {"episode": {"aim": {"reach2": 1.0}}}})
 
 
 def test_a_driver_profile_sets_the_ros_table_under_the_config_and_is_checked_first(tmp_path):
@@ -182,15 +191,15 @@ def test_a_driver_profile_sets_the_ros_table_under_the_config_and_is_checked_fir
     from hw.ros.settings import RosConfig
     from robots import description
 
-    table = live.ros_table({"ros": {"wrench_topic": "/mine"}}, "ur5e", "ur_robot_driver")
+    table = ros_table({"ros": {"wrench_topic": "/mine"}}, "ur5e", "ur_robot_driver")
     cfg = RosConfig.from_table(table)
     assert cfg.trajectory_interface == "action" and cfg.camera_pose == "tf" and cfg.wrench_topic == "/mine"
     assert cfg.joint_names[0] == "shoulder_pan_joint"
-    assert live.ros_table({}, "pa10")["joint_names"] == list(description.load("pa10").joint_names)
+    assert ros_table({}, "pa10")["joint_names"] == list(description.load("pa10").joint_names)
     with pytest.raises(ValueError, match="unknown ROS driver profile 'kuka'"):
-        live.check_options(_args(tmp_path, "--robot", "ros", "--profile", "kuka"), {})
+        check_options(_options(tmp_path, "--robot", "ros", "--profile", "kuka"), {})
     with pytest.raises(ValueError, match="needs --robot ros"):
-        live.check_options(_args(tmp_path, "--profile", "ur_robot_driver"), {})
+        check_options(_options(tmp_path, "--profile", "ur_robot_driver"), {})
 
 
 def test_miil_live_refuses_a_nan_push_speed_before_anything_starts(tmp_path):
@@ -282,7 +291,7 @@ def test_passed_over_names_every_more_informative_push_and_why():
     feasible = np.array([True, False, True, False, True])
     reasons = ["ok", "unreachable", "ok", "friction cone", "ok"]
     refusals = ["", "ik: waypoint 3 not reached", "", None, ""]
-    passed = live.passed_over(2, scores, feasible, reasons, refusals, np.zeros(5, bool))
+    passed = passed_over(2, scores, feasible, reasons, refusals, np.zeros(5, bool))
     assert [p["segment"] for p in passed] == [1, 3]  # most informative first; 4 ties with 2: not passed
     assert (
         passed[0]["why"] == "unreachable: ik: waypoint 3 not reached" and passed[1]["why"] == "friction cone"

@@ -23,9 +23,20 @@ import numpy as np
 from miil_jax.perception import Segmentation
 
 __all__ = [
-    "SessionLog", "counts_digest", "invocation_seconds", "jsonable", "push_record", "report_record",
-    "segmentation_from", "segmentation_record", "settle_dangling_push", "step_record", "steps_of",
+    "ARM_REJECTIONS", "OUTCOMES", "SessionLog", "counts_digest", "invocation_seconds", "jsonable",
+    "push_record", "report_record", "segmentation_from", "segmentation_record", "settle_dangling_push",
+    "step_record", "steps_of",
 ]  # fmt: skip
+
+# How a step's push ended for the planner: its outcome was seen ("observed"), the envelope refused
+# it and nothing moved ("rejected"), it ran but the look afterwards failed ("unknown": observed
+# again before the next push, learnt from never), or the session was interrupted while it ran or
+# while the camera looked ("interrupted": likewise).
+OUTCOMES = ("observed", "rejected", "unknown", "interrupted")
+# What the arm adds to the aim's reasons (`perception.REJECTIONS`) in a step's ``reasons``: IK cannot
+# reach a waypoint (the physics study's word), or another rule of the safety envelope refuses the
+# plan (``arm_refusals`` says which).
+ARM_REJECTIONS = ("unreachable", "envelope")
 
 
 def jsonable(x):
