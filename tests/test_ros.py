@@ -25,8 +25,9 @@ from hw.config import load_config  # noqa: E402
 from hw.ros import codec  # noqa: E402
 from hw.ros import pointcloud2 as pc2  # noqa: E402
 from hw.ros import server as hb  # noqa: E402
-from hw.ros.client import RosDriver, StampClock  # noqa: E402
+from hw.ros.client import RosDriver  # noqa: E402
 from hw.ros.settings import RosConfig  # noqa: E402
+from hw.ros.stamp_clock import StampClock  # noqa: E402
 from robots.interface import CommandTimeout, Driver, NotConnected, RobotError, SafetyViolation, StaleData  # noqa: E402
 
 HOST = "127.0.0.1"
@@ -317,9 +318,9 @@ def test_pointcloud2_organised_padding_endianness_and_rgb_packing():
 def test_stamp_clock_maps_to_local_and_restarts_on_jumps():
     clock = StampClock(window=1.0, jump=1.0)
     for i, delay in enumerate([0.02, 0.005, 0.03]):
-        clock.observe(500.0 + i * 0.1, 10.0 + i * 0.1 + delay)  # sender 490 s ahead, 5 ms best delay
+        clock.sample(500.0 + i * 0.1, 10.0 + i * 0.1 + delay)  # sender 490 s ahead, 5 ms best delay
     assert clock.to_local(500.3, 99.0) == pytest.approx(10.305)
-    clock.observe(1.0, 10.5)  # the sender restarted its clock
+    clock.sample(1.0, 10.5)  # the sender restarted its clock
     assert clock.to_local(1.1, 99.0) == pytest.approx(10.6)
     assert clock.to_local(0.0, 42.0) == 42.0  # unset stamp: the arrival time
 

@@ -1,10 +1,10 @@
 """The bridge's action servers: ``control_msgs/FollowJointTrajectory`` on the driver, and a recovery action.
 
-Used by ``hw.ros.protocol.Bridge`` (which owns the loop, the clients and the arm thread); this module
-holds the goal state machine and the messages, for ROS 1 (actionlib over topics:
-``<action>/goal`` and ``/cancel`` in, ``/status``, ``/feedback`` and ``/result`` out) and ROS 2
-(rosbridge's ``send_action_goal`` and ``cancel_action_goal`` in, ``action_feedback`` and
-``action_result`` out). ``RosConfig.ros_version`` picks one.
+Used by ``hw.ros.action_server`` (which serves the goals on the bridge's loop and arm thread, for
+ROS 1 as actionlib over topics: ``<action>/goal`` and ``/cancel`` in, ``/status``, ``/feedback``
+and ``/result`` out; for ROS 2 as rosbridge's ``send_action_goal`` and ``cancel_action_goal`` in,
+``action_feedback`` and ``action_result`` out); this module holds the goal state machine and the
+message bodies, the same for both versions (the spelling is ``hw.ros.dialect``'s).
 
 FollowJointTrajectory, as a joint trajectory controller does it:
 
@@ -35,19 +35,12 @@ from typing import Any
 
 import numpy as np
 
-from hw.ros import pointcloud2
-from hw.ros.codec import (
-    GOAL_STATUS_ROS1,
-    GOAL_STATUS_ROS2,
-    JointNamesError,
-    error_name,
-    parse_goal,
-)
+from hw.ros.codec import TERMINAL_STATES, JointNamesError, error_name, parse_goal
+from hw.ros.dialect import Dialect
 from hw.ros.settings import RosConfig
 
 __all__ = [
     "Goal",
-    "action_topics",
     "check_progress",
     "end",
     "feedback_values",
@@ -55,34 +48,9 @@ __all__ = [
     "parse_trajectory_goal",
     "rejection_code",
     "result_values",
-    "ros1_types",
-    "ros2_type",
-    "status_code",
 ]
 
 TERMINAL_KEEP_S = 5.0  # a finished goal stays in the ROS 1 status list this long (actionlib's default)
-
-
-def ros1_types(action_type: str) -> dict[str, str]:
-    """The ROS 1 topic types of an action (``control_msgs/FollowJointTrajectory`` -> ``...ActionGoal``)."""
-    return {
-        "goal": f"{action_type}ActionGoal",
-        "cancel": "actionlib_msgs/GoalID",
-        "status": "actionlib_msgs/GoalStatusArray",
-        "feedback": f"{action_type}ActionFeedback",
-        "result": f"{action_type}ActionResult",
-    }
-
-
-def ros2_type(action_type: str) -> str:
-    """``control_msgs/FollowJointTrajectory`` -> ``control_msgs/action/FollowJointTrajectory``."""
-    pkg, _, name = action_type.rpartition("/")
-    return action_type if "/action/" in action_type else f"{pkg}/action/{name}"
-
-
-def action_topics(action: str, action_type: str) -> dict[str, tuple[str, str]]:
-    """``{"goal": (topic, type), ...}``: the five actionlib topics of ``action``."""
-    return {k: (f"{action}/{k}", t) for k, t in ros1_types(action_type).items()}
 
 
 @dataclasses.dataclass
@@ -111,7 +79,7 @@ class Goal:
     @property
     def done(self) -> bool:
         """The goal reached a terminal state (preempted, succeeded, aborted, rejected, recalled, lost)."""
-        return self.status in ("PREEMPTED", "SUCCEEDED", "ABORTED", "REJECTED", "RECALLED", "LOST")
+        return self.status in TERMINAL_STATES
 
     def desired(self, t: float) -> np.ndarray:
         """The trajectory's joints at ``t`` s since the start, linear between waypoints."""
@@ -168,22 +136,11 @@ def check_progress(goal: Goal, q: np.ndarray, now: float, stopped: bool) -> tupl
     return None
 
 
-def status_code(goal: Goal, ros_version: int) -> int:
-    """The goal's status as a ROS 1 or ROS 2 code."""
-    if ros_version == 1:
-        return GOAL_STATUS_ROS1[goal.status]
-    return GOAL_STATUS_ROS2[
-        {"PENDING": "ACCEPTED", "ACTIVE": "EXECUTING", "PREEMPTING": "CANCELING", "PREEMPTED": "CANCELED",
-         "SUCCEEDED": "SUCCEEDED", "ABORTED": "ABORTED", "REJECTED": "ABORTED", "RECALLED": "CANCELED",
-         "RECALLING": "CANCELING", "LOST": "UNKNOWN"}[goal.status]
-    ]  # fmt: skip
-
-
-def goal_status_msg(goal: Goal) -> dict:
+def goal_status_msg(goal: Goal, dialect: Dialect) -> dict:
     """An ``actionlib_msgs/GoalStatus`` dict of ``goal``."""
     return {
         "goal_id": {"stamp": goal.stamp, "id": goal.goal_id},
-        "status": status_code(goal, 1),
+        "status": dialect.status_code(goal.status),
         "text": goal.text,
     }
 
@@ -195,14 +152,14 @@ def result_values(goal: Goal) -> dict:
     return {}
 
 
-def feedback_values(goal: Goal, q: np.ndarray, now: float, config: RosConfig, header: dict) -> dict:
+def feedback_values(goal: Goal, q: np.ndarray, now: float, config: RosConfig, header: dict,
+                    dialect: Dialect) -> dict:  # fmt: skip
     """A FollowJointTrajectoryFeedback body at joints ``q``."""
     d = goal.desired(now - goal.start)
 
     def point(v):
         return {"positions": [float(x) for x in v], "velocities": [], "accelerations": [], "effort": [],
-                "time_from_start": pointcloud2.stamp_from_seconds(max(0.0, now - goal.start),
-                                                                   config.ros_version)}  # fmt: skip
+                "time_from_start": dialect.stamp(max(0.0, now - goal.start))}  # fmt: skip
 
     return {
         "header": header,

@@ -35,6 +35,9 @@ __all__ = [
     "GOAL_STATUS_ROS1",
     "GOAL_STATUS_ROS2",
     "HAS_CBOR",
+    "ROS1_AS_ROS2",
+    "ROS2_AS_ROS1",
+    "TERMINAL_STATES",
     "JointNamesError",
     "ProtocolError",
     "decode_cbor",
@@ -63,6 +66,15 @@ GOAL_STATUS_ROS1 = {
 }  # fmt: skip
 GOAL_STATUS_ROS2 = {"UNKNOWN": 0, "ACCEPTED": 1, "EXECUTING": 2, "CANCELING": 3, "SUCCEEDED": 4,
                     "CANCELED": 5, "ABORTED": 6}  # fmt: skip
+# Goal states are named as in ROS 1 on both ends; a ROS 2 status is written and read through these.
+ROS1_AS_ROS2 = {
+    "PENDING": "ACCEPTED", "ACTIVE": "EXECUTING", "PREEMPTING": "CANCELING", "PREEMPTED": "CANCELED",
+    "SUCCEEDED": "SUCCEEDED", "ABORTED": "ABORTED", "REJECTED": "ABORTED", "RECALLED": "CANCELED",
+    "RECALLING": "CANCELING", "LOST": "UNKNOWN",
+}  # fmt: skip
+ROS2_AS_ROS1 = {"UNKNOWN": "PENDING", "ACCEPTED": "PENDING", "EXECUTING": "ACTIVE", "CANCELING": "PREEMPTING",
+                "SUCCEEDED": "SUCCEEDED", "CANCELED": "PREEMPTED", "ABORTED": "ABORTED"}  # fmt: skip
+TERMINAL_STATES = frozenset(("PREEMPTED", "SUCCEEDED", "ABORTED", "REJECTED", "RECALLED", "LOST"))
 
 
 def error_name(code: int) -> str:

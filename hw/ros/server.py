@@ -17,8 +17,8 @@ import logging
 import threading
 from collections.abc import Callable
 
-from hw.ros.settings import RosConfig
 from hw.ros.protocol import FRAME_LIMIT_BYTES, Bridge
+from hw.ros.settings import RosConfig
 from robots.interface import Driver
 
 __all__ = ["BridgeHandle", "serve"]
@@ -95,8 +95,7 @@ class BridgeHandle:
             ping_timeout=b.config.command_watchdog / 2,
             close_timeout=b.config.command_watchdog / 2,  # a frozen client never answers the close either
         )
-        loops = (b.state_loop(), b.cloud_loop(), b.action_loop(), b.tf_loop(), b.heartbeat_loop())
-        tasks = [b.loop.create_task(coro) for coro in loops]
+        tasks = [b.loop.create_task(coro) for coro in b.loops()]
         try:
             self.port = server.sockets[0].getsockname()[1]
             self._started.set()
@@ -128,8 +127,7 @@ class BridgeHandle:
             self._thread.join(timeout)
             if self._thread.is_alive():
                 LOGGER.warning("bridge thread still running %s s after stop()", timeout)
-        self._bridge.arm.shutdown(wait=False, cancel_futures=True)
-        self._bridge.camera.shutdown(wait=False, cancel_futures=True)
+        self._bridge.shutdown()
 
     def abort_goal(self, error_code: int = -4, error_string: str = "aborted by the controller") -> bool:
         """Test hook: the simulated controller aborts the active FollowJointTrajectory goal with

@@ -141,9 +141,10 @@ class RosConfig:
     # in about 0.2 s, well inside the keepalive (command_watchdog / 2); a 25,000-point trajectory.
     max_message_bytes: int = 4 * 1024 * 1024
     command_watchdog: float = 2.0  # s: the commanding client silent (no pong) this long -> arm stopped
-    # The commander's application-level heartbeat (RosDriver.heartbeat, sent by hw.executor.Executor's watch loop
-    # from the planner's own thread): once a client has sent one, the bridge stops the arm when that
-    # client commands a motion and its last heartbeat (or trajectory) is command_watchdog old. "": none.
+    # The commander's application-level heartbeat (RosDriver.heartbeat, sent by hw.executor.Executor's
+    # watch loop from the planner's own thread): once a client has sent one, the bridge stops the arm
+    # when that client commands a motion and its last heartbeat (or trajectory) is command_watchdog
+    # old. "": none.
     heartbeat_topic: str = "/miil/heartbeat"
     heartbeat_type: str = "std_msgs/UInt64"
     action_status_rate: float = 5.0  # Hz: <action>/status (ROS 1) and goal feedback, as actionlib's default
