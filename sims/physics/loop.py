@@ -230,19 +230,19 @@ def choose(env: PushSetup, cfg: LoopConfig, carry: Carry, informed) -> Chosen:
     return Chosen(pushed=pushed, action=action, push=push, keys=Keys(key, k_obs, k_flip))
 
 
-def after_push(cfg: LoopConfig, carry: Carry, choice: Chosen, state, frames, metrics, render, poses):
+def after_push(cfg: LoopConfig, carry: Carry, chosen: Chosen, state, frames, metrics, render, poses):
     """The stage after the push, the same on every engine: a look at the scene when
     `needs_look_after` (`observe` with the engine's `render` and `poses`), then `learn` from the body
     frames before and after the push (the engine's `frames(state)`). `(Carry, Record)`."""
-    obs = observe(cfg, render, poses, choice.keys.look)[1] if needs_look_after(cfg) else None
-    return learn(cfg, carry, choice, state, frames(carry.state), frames(state), metrics, obs)
+    obs = observe(cfg, render, poses, chosen.keys.look)[1] if needs_look_after(cfg) else None
+    return learn(cfg, carry, chosen, state, frames(carry.state), frames(state), metrics, obs)
 
 
-def learn(cfg: LoopConfig, carry: Carry, choice: Chosen, state, before, after, metrics, obs):
+def learn(cfg: LoopConfig, carry: Carry, chosen: Chosen, state, before, after, metrics, obs):
     """The loop state and record after the push (any engine; `after_push` looks, then calls it).
 
     Args:
-      choice: the push (`choose`); state: the engine's state after the push; before, after: body
+      chosen: the push (`choose`); state: the engine's state after the push; before, after: body
         frames `(xpos, xmat)` before and after it; metrics: the push's `stopped`, `unstable` (so
         far in the trial) and `max_force`; obs: `look` after the push (None when
         `needs_look_after` is False).
@@ -250,7 +250,7 @@ def learn(cfg: LoopConfig, carry: Carry, choice: Chosen, state, before, after, m
     Returns:
       `(Carry, Record)`.
     """
-    pushed, action, push, keys = choice
+    pushed, action, push, keys = chosen
     threshold = cfg.episode.move_threshold
 
     def anchors(frames):
@@ -317,9 +317,9 @@ def make_loop(env: PushEnv, cfg: LoopConfig):
         return (carry, images, obs) if with_observation else carry
 
     def act(carry: Carry, informed):
-        choice = choose(env, cfg, carry, informed)
-        state = env.step(carry.state, choice.action)
-        return after_push(cfg, carry, choice, state, env.frames, state.metrics, render(state), poses)
+        chosen = choose(env, cfg, carry, informed)
+        state = env.step(carry.state, chosen.action)
+        return after_push(cfg, carry, chosen, state, env.frames, state.metrics, render(state), poses)
 
     full = kinematics.full_precision
     return full(init), full(act), full(error)

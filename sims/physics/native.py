@@ -502,9 +502,9 @@ class NativeLoop:
             look = render(dist, geom, state)
             return loop.start(env, cfg, state, Snapshot.frames, look, poses, k_obs, k_seg, k_loop)[0]
 
-        def after_push(carry, choice, state, metrics, dist, geom):  # dist, geom None: no look
+        def after_push(carry, chosen, state, metrics, dist, geom):  # dist, geom None: no look
             look = render(dist, geom, state)
-            return loop.after_push(cfg, carry, choice, state, Snapshot.frames, metrics, look, poses)
+            return loop.after_push(cfg, carry, chosen, state, Snapshot.frames, metrics, look, poses)
 
         self._split = jax.jit(jax.vmap(split))
         self._randomize = jax.jit(jax.vmap(lambda k: scene.randomize(k, env.mj_model, info)))
@@ -569,8 +569,8 @@ class NativeLoop:
         world = self._timed("world", self._world_for, carry.state.params)
         self._timed("state", world.restore, carry.state.physics, np.asarray(carry.state.unstable))
         jc = _without_physics(carry)
-        choice = self._timed("choose", self._choose, jc, informed)
-        waypoints = np.asarray(self._timed("plan", self._plan, choice.action))
+        chosen = self._timed("choose", self._choose, jc, informed)
+        waypoints = np.asarray(self._timed("plan", self._plan, chosen.action))
         metrics = self._timed("physics", world.push, waypoints)
         xpos, xmat = world.frames()
         dist, geom = self._timed("cast", self._look, world)
@@ -582,7 +582,7 @@ class NativeLoop:
             physics=None,
         )
         report = {k: jnp.asarray(metrics[k]) for k in ("stopped", "unstable", "max_force")}
-        new, record = self._timed("learn", self._after_push, jc, choice, state, report, dist, geom)
+        new, record = self._timed("learn", self._after_push, jc, chosen, state, report, dist, geom)
         physics = self._timed("state", world.state)
         return new._replace(state=new.state._replace(physics=physics)), record
 
