@@ -123,6 +123,25 @@ def test_a_time_option_that_is_no_number_of_seconds_is_refused_in_one_line(tmp_p
     assert not out.exists()
 
 
+def test_the_options_are_frozen_whole_with_the_commands_defaults():
+    """``miil study --sim physics`` freezes its options once (``PhysicsOptions.from_args``): with no
+    options they are ``PhysicsOptions()``; a namespace missing one is refused, not filled in."""
+    import argparse
+    import dataclasses
+
+    from studies import cli
+    from studies.physics_study import PhysicsOptions
+
+    parser = cli._study_parser("physics")
+    parsed = PhysicsOptions.from_args(parser.parse_args(["--sim=physics"]))
+    assert parsed == PhysicsOptions()
+    assert {f.name for f in dataclasses.fields(PhysicsOptions)} == set(vars(parser.parse_args([])))
+    opts = PhysicsOptions.from_args(parser.parse_args("--sim=physics --ttest 3 2 --push legacy".split()))
+    assert opts.ttest == (3, 2) and opts.push == "legacy" and hash(opts)
+    with pytest.raises(TypeError, match="missing"):
+        PhysicsOptions.from_args(argparse.Namespace(trials=2, actions=2))
+
+
 def test_trial_batch_is_padded_and_sharded_over_two_devices():
     import subprocess
     import sys

@@ -309,7 +309,8 @@ def test_replicated_physics_cells_and_the_dry_run(tmp_path, capsys):
     )
     config = sweep.load_config(path, cli._study_parser)
     cells = [
-        (c.cell_id, c.setting_id, c.replicate, c.config.args.seed, c.config.args.push) for c in config.cells
+        (c.cell_id, c.setting_id, c.replicate, c.config.options.seed, c.config.options.push)
+        for c in config.cells
     ]
     assert cells == [
         (0, 0, 0, 4, "side"), (1, 0, 1, 1, "side"), (2, 1, 0, 4, "careful"), (3, 1, 1, 1, "careful"),

@@ -38,6 +38,7 @@ import duckdb
 
 from studies.results import outputs, sweep_db
 from studies.results.sweep_db import SweepError
+from studies.sweep.plan import SweepPlan, plan_sweep
 from studies.sweep.run import run_sweep
 
 __all__ = ["add_arguments", "main"]
@@ -78,6 +79,8 @@ def main(argv: list[str], study_parser) -> int:
     if args.out is None and not args.dry_run:
         parser.error("--out DIR is required (the folder of sweep.duckdb)")
     try:
+        if args.dry_run:
+            return _print_plan(args.config, plan_sweep(args.config, study_parser, ray=args.ray))
         done = run_sweep(
             args.config,
             args.out,
@@ -88,7 +91,6 @@ def main(argv: list[str], study_parser) -> int:
             export=args.export,
             progress=not args.no_progress,
             figures=not args.no_figures,
-            dry_run=args.dry_run,
         )
     except (SweepError, sweep_db.SweepDBError) as e:
         parser.error(str(e))
@@ -114,15 +116,11 @@ def main(argv: list[str], study_parser) -> int:
         )
         print(f"\nmiil sweep: {word}; {where}", file=sys.stderr)
         return 128 + signum
-    if args.dry_run:
-        print(f"{args.config}: {done['cells']} cells over axes {', '.join(done['axes']) or '(none)'}")
-        if done["seeds"]:
-            seeds = done["seeds"]
-            listed = ", ".join(map(str, seeds)) if len(seeds) <= 10 else f"{seeds[0]}, ..., {seeds[-1]}"
-            print(f"  {done['settings']} settings, each on {len(seeds)} seeds ({listed})")
-        for shape, count in done["shapes"].items():
-            print(f"  {shape}: {count} cells")
-        return 0
+    return _print_done(done, args.ray)
+
+
+def _print_done(done: dict, ray: str | None) -> int:
+    """The run's lines: the DB and its cells, the time by phase, the files written."""
     t = done["timings"]
     print(
         f"wrote {done['db']}: {done['cells']} cells ({done['computed']} computed, {done['skipped']} already "
@@ -135,8 +133,20 @@ def main(argv: list[str], study_parser) -> int:
                 f"{k} {t[k]:.1f} s" if t[k] is not None else f"{k} (in setup and run)"
                 for k in ("setup", "compile", "run", "statistics", "write")
             )
-            + (" (summed over workers)" if args.ray else "")
+            + (" (summed over workers)" if ray else "")
         )
     for path in done["figures"] + done["exports"]:
         print(f"wrote {path}")
+    return 0
+
+
+def _print_plan(config, plan: SweepPlan) -> int:
+    """``--dry-run``'s lines: the cells and axes, the settings and seeds, the cells per shape."""
+    print(f"{config}: {plan.cells} cells over axes {', '.join(plan.axes) or '(none)'}")
+    if plan.seeds:
+        seeds = plan.seeds
+        listed = ", ".join(map(str, seeds)) if len(seeds) <= 10 else f"{seeds[0]}, ..., {seeds[-1]}"
+        print(f"  {plan.settings} settings, each on {len(seeds)} seeds ({listed})")
+    for shape, count in plan.shapes.items():
+        print(f"  {shape}: {count} cells")
     return 0

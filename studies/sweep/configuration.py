@@ -9,6 +9,7 @@ setting. Raises ``SweepError`` naming what is wrong, before anything runs.
 
 from __future__ import annotations
 
+import argparse
 import itertools
 import math
 import shlex
@@ -16,6 +17,7 @@ import tomllib
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 from miil_jax.learning import Learning
 from sims import abstract
@@ -206,8 +208,33 @@ def load_config(path, study_parser, *, ray: str | None = None) -> SweepConfig:
     ``study_parser(sim)`` builds ``miil study``'s parser (``studies.cli`` passes its own): each
     cell's arguments are parsed by it and checked by ``sims.abstract.validate_config`` (abstract)
     or by ``studies.physics_study.configs`` (physics, ``studies.sweep.physics_cells.make_cell``; ``ray``, the
-    sweep's ``--ray``, refuses what the Ray path cannot run)."""
-    path = Path(path)
+    sweep's ``--ray``, refuses what the Ray path cannot run). The checks, in order: the file and its
+    study (``_read``), the option tables (``_tables``), ``[sweep]`` (``_runner``), the number of
+    cells (``_check_size``), every cell (``_cells``), no two the same (``_check_distinct``), the
+    replicates (``_replicated``), ``[figures]`` (``_figures``)."""
+    raw, where = _read(Path(path))
+    study = _study(raw["study"], study_parser, ray, where)
+    base, axes, explicit = _tables(raw, where, study)
+    runner = _runner(raw, where, study.physical)
+    if runner.seeds is not None:
+        _check_no_seed(
+            base, axes, explicit, "replicates" if isinstance(runner.seeds, range) else "seeds", where
+        )
+    _check_size(axes, explicit, runner.seeds, runner.max_cells, where)
+    seeds = None if runner.seeds is None else list(runner.seeds)
+    cells = _cells(study, base, axes, explicit, where)
+    _check_distinct(cells, where, study.physical)
+    if seeds is not None:
+        cells = _replicated(cells, seeds, study.make, where)
+    columns = list(axes) + [name for c in explicit for name in c if name not in axes]
+    columns = list(dict.fromkeys(columns)) + ([] if seeds is None else ["seed"])
+    figures = _figures(raw, where, columns)
+    return SweepConfig(study.name, raw, columns, cells, runner.batch_trials, figures, runner.shard, seeds)
+
+
+def _read(path: Path) -> tuple[dict, str]:
+    """The TOML as read and where it came from (for messages); its top-level keys and its study
+    checked."""
     try:
         raw = tomllib.loads(path.read_text())
     except FileNotFoundError:
@@ -225,44 +252,86 @@ def load_config(path, study_parser, *, ray: str | None = None) -> SweepConfig:
         _fail(where, f'study = "{study_name}" is not yet supported by miil sweep; only "abstract" is')
     if study_name not in STUDIES:
         _fail(where, f"study = {study_name!r} is not a study; one of {STUDIES}")
+    return raw, where
 
-    parser = study_parser(study_name)
+
+@dataclass(frozen=True)
+class _Study:
+    """The swept study as its own parser has it: the parser (its errors raised, not exiting), its
+    defaults and ``nargs`` by option, the options a cell may set (and why the others not), and the
+    sweep's ``--ray``. ``argv`` makes a cell's ``miil study`` arguments, ``make`` its configuration."""
+
+    name: str
+    parser: argparse.ArgumentParser
+    defaults: dict
+    nargs: dict
+    settable: list[str]
+    why_not: dict
+    ray: str | None
+
+    @property
+    def physical(self) -> bool:
+        return self.name == "physics"
+
+    def check_names(self, table: dict, where: str) -> None:
+        """Refuses an option a cell cannot set, saying why (not an option, or set elsewhere)."""
+        for name in table:
+            if name not in self.settable:
+                hint = "" if name in self.defaults else " (not an option of miil study)"
+                hint = f" ({self.why_not[name]})" if name in self.why_not else hint
+                options = ", ".join(self.settable)
+                _fail(where, f"{name!r} is not a study option a sweep can set{hint}; options: {options}")
+
+    def argv(self, options: dict, where: str) -> list[str]:
+        return _cell_argv(options, self.defaults, where, self.name, self.nargs)
+
+    def make(self, argv: list[str], label: str):
+        """The cell's configuration from its arguments, by the study's own parser and checks."""
+        try:
+            args = self.parser.parse_args(argv)
+            if self.physical:
+                from studies.sweep import physics_cells
+
+                return physics_cells.make_cell(args, self.ray)
+            cfg = abstract_study.config_from_args(args)
+            abstract.validate_config(cfg)
+            return cfg
+        except (_ParseError, ValueError) as e:
+            raise SweepError(f"{label}: {e}") from None
+
+
+def _study(name: str, study_parser, ray: str | None, where: str) -> _Study:
+    """``study_parser(name)`` read into a ``_Study`` (a physics study's cells need MuJoCo)."""
+    parser = study_parser(name)
     parser.error = _raise  # the parser's messages, as exceptions instead of an exit
-    defaults = vars(parser.parse_args([f"--sim={study_name}"]))
+    defaults = vars(parser.parse_args([f"--sim={name}"]))
     nargs = {action.dest: action.nargs for action in parser._actions}
-    physical = study_name == "physics"
-    if physical:  # imported only here: the physics study needs MuJoCo
+    if name == "physics":  # imported only here: the physics study needs MuJoCo
         try:
             from studies.sweep import physics_cells
         except ImportError as e:
             _fail(where, f"study = \"physics\" needs MuJoCo: pip install 'miil-jax[physics]' ({e})")
-
-        settable = physics_cells.settable(defaults)
-        why_not = physics_cells.NOT_SETTABLE
+        settable, why_not = physics_cells.settable(defaults), physics_cells.NOT_SETTABLE
     else:
         settable = [name for name in defaults if name in (*abstract.StudyConfig._fields, *LEARNING_OPTIONS)]
         why_not = {}
+    return _Study(name, parser, defaults, nargs, settable, why_not, ray)
+
+
+def _tables(raw: dict, where: str, study: _Study) -> tuple[dict, dict, list[dict]]:
+    """``[base]``, ``[axes]`` and ``[[cells]]``, their keys normalised (dashes as underscores) and
+    checked: options a cell can set; every axis a non-empty list, not also in ``[base]``; a list in
+    ``[base]`` only for an option whose one value is a list."""
     base = _normalise(raw.get("base", {}), f"{where} [base]")
     axes = _normalise(raw.get("axes", {}), f"{where} [axes]")
     explicit = raw.get("cells", [])
     if not isinstance(explicit, list):
         _fail(where, "cells must be an array of tables ([[cells]])")
     explicit = [_normalise(c, f"{where} [[cells]] #{i + 1}") for i, c in enumerate(explicit)]
-
-    def check_names(table: dict, what: str):
-        for name in table:
-            if name not in settable:
-                hint = "" if name in defaults else " (not an option of miil study)"
-                hint = f" ({why_not[name]})" if name in why_not else hint
-                _fail(
-                    f"{where} {what}",
-                    f"{name!r} is not a study option a sweep can set{hint}; options: {', '.join(settable)}",
-                )
-
-    check_names(base, "[base]")
-    check_names(axes, "[axes]")
+    study.check_names(base, f"{where} [base]")
+    study.check_names(axes, f"{where} [axes]")
     for i, c in enumerate(explicit):
-        check_names(c, f"[[cells]] #{i + 1}")
+        study.check_names(c, f"{where} [[cells]] #{i + 1}")
     for name, values in axes.items():
         if not isinstance(values, list) or not values:
             _fail(f"{where} [axes]", f"{name} must be a non-empty list of values; got {values!r}")
@@ -271,40 +340,63 @@ def load_config(path, study_parser, *, ray: str | None = None) -> SweepConfig:
     for name, value in base.items():
         if isinstance(value, list) and name not in LIST_OPTIONS:
             _fail(f"{where} [base]", f"{name} = {value!r} is a list: put the values to sweep in [axes]")
+    return base, axes, explicit
 
-    runner = _normalise(raw.get("sweep", {}), f"{where} [sweep]")
+
+class _Runner(NamedTuple):
+    """``[sweep]``, checked: trials per batch (None: ``plan.batch_limit``'s), sharding, the cell
+    limit and the replicate seeds (None: not replicated; a ``range`` for ``replicates = N``)."""
+
+    batch_trials: int | None
+    shard: bool
+    max_cells: int
+    seeds: list[int] | range | None
+
+
+def _runner(raw: dict, where: str, physical: bool) -> _Runner:
+    where = f"{where} [sweep]"
+    runner = _normalise(raw.get("sweep", {}), where)
     for key in runner:
         if key not in SWEEP_KEYS:
-            _fail(f"{where} [sweep]", f"unknown key {key!r}; expected some of {list(SWEEP_KEYS)}")
+            _fail(where, f"unknown key {key!r}; expected some of {list(SWEEP_KEYS)}")
         if physical and key in ABSTRACT_ONLY:
             _fail(
-                f"{where} [sweep]",
+                where,
                 f"{key} is of abstract sweeps (their batches of cells); a physics cell runs on its own "
                 "(its scenes per chunk are the cell option batch)",
             )
     batch_trials = runner.get("batch_trials")
     if batch_trials is not None and (isinstance(batch_trials, bool) or not isinstance(batch_trials, int)):
-        _fail(f"{where} [sweep]", f"batch_trials must be a positive integer; got {batch_trials!r}")
+        _fail(where, f"batch_trials must be a positive integer; got {batch_trials!r}")
     if batch_trials is not None and batch_trials < 1:
-        _fail(f"{where} [sweep]", f"batch_trials must be a positive integer; got {batch_trials!r}")
+        _fail(where, f"batch_trials must be a positive integer; got {batch_trials!r}")
     shard = runner.get("shard", False)
     if not isinstance(shard, bool):
-        _fail(f"{where} [sweep]", f"shard must be true or false; got {shard!r}")
+        _fail(where, f"shard must be true or false; got {shard!r}")
     max_cells = runner.get("max_cells", MAX_CELLS)
     if isinstance(max_cells, bool) or not isinstance(max_cells, int) or max_cells < 1:
-        _fail(f"{where} [sweep]", f"max_cells must be a positive integer; got {max_cells!r}")
-    seeds = _replicate_seeds(runner, f"{where} [sweep]")
-    if seeds is not None:
-        tables = [("[base]", base), ("[axes]", axes)]
-        tables += [(f"[[cells]] #{i + 1}", c) for i, c in enumerate(explicit)]
-        for what, table in tables:
-            if "seed" in table:
-                key = "seeds" if "seeds" in runner else "replicates"
-                _fail(
-                    f"{where} {what}",
-                    f"seed is set here and [sweep] {key} runs every cell once per seed: keep one "
-                    "([sweep] seeds are pooled in the summaries; a seed axis is not)",
-                )
+        _fail(where, f"max_cells must be a positive integer; got {max_cells!r}")
+    return _Runner(batch_trials, shard, max_cells, _replicate_seeds(runner, where))
+
+
+def _check_no_seed(base: dict, axes: dict, explicit: list[dict], key: str, where: str) -> None:
+    """A replicated sweep (``[sweep] seeds`` or ``replicates``, named by ``key``) sets no seed itself."""
+    tables = [
+        ("[base]", base),
+        ("[axes]", axes),
+        *((f"[[cells]] #{i + 1}", c) for i, c in enumerate(explicit)),
+    ]
+    for what, table in tables:
+        if "seed" in table:
+            _fail(
+                f"{where} {what}",
+                f"seed is set here and [sweep] {key} runs every cell once per seed: keep one "
+                "([sweep] seeds are pooled in the summaries; a seed axis is not)",
+            )
+
+
+def _check_size(axes: dict, explicit: list[dict], seeds, max_cells: int, where: str) -> None:
+    """Refuses more than ``max_cells`` cells, counted from the axes' lengths before any is built."""
     size = math.prod(len(v) for v in axes.values()) if axes else (0 if explicit else 1)
     replicas = 1 if seeds is None else len(seeds)
     total = (size + len(explicit)) * replicas
@@ -317,35 +409,30 @@ def load_config(path, study_parser, *, ray: str | None = None) -> SweepConfig:
             f"[[cells]]{each}), more than the limit of {max_cells:,}: shorten an axis, or raise the "
             f"limit with max_cells = {total} in [sweep]",
         )
-    seeds = None if seeds is None else list(seeds)
+
+
+def _cells(study: _Study, base: dict, axes: dict, explicit: list[dict], where: str) -> list[Cell]:
+    """The grid of ``[axes]`` (the last axis varying fastest), then ``[[cells]]``, each over
+    ``[base]``; without axes the explicit cells alone, or the base as the one cell. A physics cell
+    of ``engine = "auto"`` gets the engine it resolved to in its arguments."""
     combos = [dict(zip(axes, values, strict=True)) for values in itertools.product(*axes.values())]
-    if not axes:  # no grid: the explicit cells alone, or the base as the one cell
+    if not axes:
         combos = [] if explicit else [{}]
-
-    def make(argv: list[str], label: str):
-        """The cell's configuration from its arguments, by the study's own parser and checks."""
-        try:
-            args = parser.parse_args(argv)
-            if physical:
-                return physics_cells.make_cell(args, ray)
-            cfg = abstract_study.config_from_args(args)
-            abstract.validate_config(cfg)
-            return cfg
-        except (_ParseError, ValueError) as e:
-            raise SweepError(f"{label}: {e}") from None
-
     cells = []
     for i, own in enumerate(combos + explicit):
         options = {**base, **own}
-        label = f"cell {i} ({_describe(own)})" if own else f"cell {i}"
-        argv = _cell_argv(options, defaults, f"{where} {label}", study_name, nargs)
-        cfg = make(argv, f"{where} {label}")
-        if physical and cfg.args.engine == "auto":  # the command names the engine it ran on
-            argv = _cell_argv(
-                {**options, "engine": cfg.engine}, defaults, f"{where} {label}", study_name, nargs
-            )
-            cfg = make(argv, f"{where} {label}")
+        label = f"{where} cell {i} ({_describe(own)})" if own else f"{where} cell {i}"
+        argv = study.argv(options, label)
+        cfg = study.make(argv, label)
+        if study.physical and cfg.options.engine == "auto":  # the command names the engine it ran on
+            argv = study.argv({**options, "engine": cfg.engine}, label)
+            cfg = study.make(argv, label)
         cells.append(Cell(i, own, argv, cfg))
+    return cells
+
+
+def _check_distinct(cells: list[Cell], where: str, physical: bool) -> None:
+    """Refuses two cells of the same study, naming the options they differ in (to no effect)."""
     seen = {}
     for cell in cells:
         other = seen.setdefault(_identity(cell.config), cell.cell_id)
@@ -358,19 +445,18 @@ def load_config(path, study_parser, *, ray: str | None = None) -> SweepConfig:
             _fail(
                 where, f"cells {other} and {cell.cell_id} are the same study ({shlex.join(cell.argv)}){hint}"
             )
-    if seeds is not None:
-        cells = _replicated(cells, seeds, make, where)
 
+
+def _figures(raw: dict, where: str, columns: list[str]) -> dict:
+    """``[figures]``, checked: its keys, and ``x`` and ``y`` among the sweep's columns."""
     figures = _normalise(raw.get("figures", {}), f"{where} [figures]")
     for key in figures:
         if key not in FIGURE_KEYS:
             _fail(f"{where} [figures]", f"unknown key {key!r}; expected some of {list(FIGURE_KEYS)}")
-    columns = list(axes) + [name for c in explicit for name in c if name not in axes]
-    columns = list(dict.fromkeys(columns)) + ([] if seeds is None else ["seed"])
     for key in ("x", "y"):
         if key in figures and figures[key] not in columns:
             _fail(f"{where} [figures]", f"{key} = {figures[key]!r} is not an axis; axes: {columns}")
-    return SweepConfig(study_name, raw, columns, cells, batch_trials, figures, shard, seeds)
+    return figures
 
 
 def _identity(cfg):

@@ -57,12 +57,13 @@ NOT_SETTABLE = {
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class PhysicsCell:
-    """A parsed physics cell: its ``miil study`` arguments as parsed, the environment and loop
-    configurations (``physics_study.configs``), the engine (``auto`` resolved), the headline t-test's
-    action counts (random, informed), and ``config``: everything its numbers depend on, as JSON
-    (``cells.config``; compared on ``--resume`` and between cells: equal means the same study)."""
+    """A parsed physics cell: its ``miil study`` options (``physics_study.PhysicsOptions``), the
+    environment and loop configurations (``physics_study.configs``), the engine (``auto``
+    resolved), the headline t-test's action counts (random, informed), and ``config``: everything
+    its numbers depend on, as JSON (``cells.config``; compared on ``--resume`` and between cells:
+    equal means the same study)."""
 
-    args: argparse.Namespace
+    options: physics_study.PhysicsOptions
     env: object
     loop: object
     engine: str
@@ -83,18 +84,18 @@ class PhysicsCell:
             return float(self.loop.flip)
         if name == "ttest":
             return tuple(self.ttest)
-        return getattr(self.args, name)
+        return getattr(self.options, name)
 
     @property
     def compile_key(self) -> tuple:
         """What the compiled loop depends on: cells of one key reuse it."""
-        a = self.args
+        a = self.options
         return (self.engine, self.env, self.loop, a.trials, a.batch, a.workers)
 
     @property
     def shape_key(self) -> str:
         """The compiled shape the cell needs (trials, segments, actions, engine, push, movement, ...)."""
-        a, defaults = self.args, env.EnvConfig()
+        a, defaults = self.options, env.EnvConfig()
         parts = [f"T{a.trials}", f"K{a.segments}", f"A{a.actions}", self.engine, a.push, a.movement]
         if a.movement == "truth":
             parts.append(f"flip{self.loop.flip:g}")
@@ -115,49 +116,51 @@ def settable(defaults: dict) -> list[str]:
 
 
 def make_cell(args: argparse.Namespace, ray: str | None = None) -> PhysicsCell:
-    """A cell from its parsed arguments, checked as ``miil study --sim physics`` checks them;
-    ``ray``: the sweep's ``--ray`` (refuses the MJX engine and ``batch``). Raises ``ValueError``."""
-    env_cfg, loop_cfg = physics_study.configs(args)
-    ttest = physics_study.ttest_pair(args.ttest, args.actions)
-    engine = options.engine_of(args)
+    """A cell from its parsed arguments (frozen as ``miil study --sim physics`` freezes them,
+    ``PhysicsOptions.from_args``), checked as that command checks them; ``ray``: the sweep's
+    ``--ray`` (refuses the MJX engine and ``batch``). Raises ``ValueError``."""
+    opts = physics_study.PhysicsOptions.from_args(args)
+    env_cfg, loop_cfg = physics_study.configs(opts)
+    ttest = physics_study.ttest_pair(opts.ttest, opts.actions)
+    engine = options.engine_of(opts)
     if ray is not None:
         if engine != "mujoco":
-            why = " (engine auto: JAX has a GPU here)" if args.engine == "auto" else ""
+            why = " (engine auto: JAX has a GPU here)" if opts.engine == "auto" else ""
             raise ValueError(
                 f"miil sweep --ray runs physics cells on the native engine, each cell's trial pairs as Ray "
                 f"chunks (studies/physics_ray.py); this cell's engine is {engine}{why}: set engine = "
                 '"mujoco", or run the sweep without --ray'
             )
-        if args.batch:
+        if opts.batch:
             raise ValueError(
                 "batch is the in-process chunk of scenes; with miil sweep --ray a cell's pairs go out one "
                 "chunk per task slot: drop batch"
             )
-    config = physics_study.checkpoint_config(args, env_cfg, loop_cfg)  # what a resume of the study checks
+    config = physics_study.checkpoint_config(opts, env_cfg, loop_cfg)  # what a resume of the study checks
     config.update(
-        sim="physics", push=args.push, flip=float(loop_cfg.flip),
-        success_weighted=bool(args.success_weighted), settle_time=env_cfg.settle_time,
+        sim="physics", push=opts.push, flip=float(loop_cfg.flip),
+        success_weighted=bool(opts.success_weighted), settle_time=env_cfg.settle_time,
         retract_time=env_cfg.retract_time, ttest=list(ttest),
     )  # fmt: skip
-    return PhysicsCell(args, env_cfg, loop_cfg, engine, ttest, json.loads(json.dumps(config)))
+    return PhysicsCell(opts, env_cfg, loop_cfg, engine, ttest, json.loads(json.dumps(config)))
 
 
 def run_cell(cell: PhysicsCell, ray: str | None = None) -> tuple[dict, dict]:
     """Runs the cell's trial pairs as ``miil study --sim physics`` runs them (``studies.physics_study``:
     the same keys, the same scenes for both policies); returns ``run_batches``' records and the
     timings. ``ray``: through ``physics_ray.run`` (one chunk per task slot of the cluster)."""
-    args = cell.args
-    keys = jax.random.split(jax.random.key(args.seed), args.trials)
+    opts = cell.options
+    keys = jax.random.split(jax.random.key(opts.seed), opts.trials)
     if ray is not None:
-        return physics_ray.run(cell.env, cell.loop, keys, args.actions, address=ray, pairs=0, progress=False)
-    env_obj = physics_study.push_env(cell.env, cell.engine, args.workers)
+        return physics_ray.run(cell.env, cell.loop, keys, opts.actions, address=ray, pairs=0, progress=False)
+    env_obj = physics_study.push_env(cell.env, cell.engine, opts.workers)
     keys = jnp.concatenate([keys, keys])  # paired: the same scenes for both policies
-    informed = jnp.arange(2 * args.trials) < args.trials
+    informed = jnp.arange(2 * opts.trials) < opts.trials
     timings: dict = {}
     result = batch.run_batches(
-        env_obj, cell.loop, keys, informed, args.actions, batch=args.batch, progress=False, timings=timings
+        env_obj, cell.loop, keys, informed, opts.actions, batch=opts.batch, progress=False, timings=timings
     )
-    timings["workers"] = getattr(env_obj, "workers", None)
+    timings["workers"] = physics_study.engine_workers(env_obj)
     return result, timings
 
 
@@ -169,7 +172,7 @@ def cell_tables(cell: PhysicsCell, result: dict, timings: dict) -> tuple[dict, d
     """The cell's rows: ``cell_rows``' curves, tests and trials of the pairs kept (a pair whose
     physics went unstable in either policy is dropped, as the study drops it; ``trials.trial`` is
     the trial's index in the study), and the rows of ``push_outcomes`` and ``physics``."""
-    n = cell.args.trials
+    n = cell.options.trials
     bad = result["unstable"][:n] | result["unstable"][n:]
     keep = ~bad
     if not keep.any():

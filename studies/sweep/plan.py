@@ -1,9 +1,13 @@
-"""Planning an abstract sweep's cells into batches: cells of one ``sims.abstract.batch_key`` run
-side by side, cut into chunks of at most ``batch_limit`` trials (one compiled shape a group)."""
+"""A sweep's plan: ``plan_sweep`` (``miil sweep --dry-run``) checks the configuration and counts
+its cells per compiled shape, running nothing; an abstract sweep's cells cut into batches: cells of
+one ``sims.abstract.batch_key`` run side by side, cut into chunks of at most ``batch_limit`` trials
+(one compiled shape a group)."""
 
 from __future__ import annotations
 
 import math
+from collections import Counter
+from dataclasses import dataclass
 
 import jax
 import numpy as np
@@ -11,9 +15,32 @@ import numpy as np
 from sims import abstract
 from studies import abstract_study
 from studies.results.sweep_db import SweepError
+from studies.sweep import configuration
 from studies.sweep.configuration import Cell, SweepConfig
 
-__all__ = ["batch_limit", "check_memory", "plan_batches"]
+__all__ = ["SweepPlan", "batch_limit", "check_memory", "plan_batches", "plan_sweep"]
+
+
+@dataclass(frozen=True)
+class SweepPlan:
+    """What a sweep would run: its cells, its axes (the ``cells`` table's columns beyond the fixed
+    ones), the cells per compiled shape (in order of first appearance), its settings and the
+    replicate seeds (None: not replicated)."""
+
+    cells: int
+    axes: list[str]
+    shapes: dict[str, int]
+    settings: int
+    seeds: list[int] | None
+
+
+def plan_sweep(config_path, study_parser, *, ray: str | None = None) -> SweepPlan:
+    """The configuration read and checked (``configuration.load_config``) and its largest batches
+    checked against this machine's memory (``check_memory``); nothing runs, nothing is written."""
+    config = configuration.load_config(config_path, study_parser, ray=ray)
+    check_memory(config, ray is not None)
+    shapes = Counter(cell.shape_key for cell in config.cells)
+    return SweepPlan(len(config.cells), config.axes, dict(shapes), config.settings, config.seeds)
 
 
 def batch_limit(segments: int, trials: int, batch_trials: int | None, accelerator: bool) -> int:
