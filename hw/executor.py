@@ -80,8 +80,11 @@ class Executor:
         # A driver with a heartbeat (over ROS) is told from the watch loop that the planner is alive.
         self._beat = driver.heartbeat if isinstance(driver, Heartbeat) else (lambda: None)
         self._link = driver if isinstance(driver, LinkStatus) else None
-        self._refusal = driver.trajectory_refused if isinstance(driver, TrajectoryRefusal) else (lambda: "")
-        self._camera_pose = driver.camera_pose if isinstance(driver, CameraPoseSource) else (lambda stamp: None)
+        refusal = driver.trajectory_refused if isinstance(driver, TrajectoryRefusal) else None
+        self._refusal = refusal or (lambda: "")
+        self._camera_pose = (
+            driver.camera_pose if isinstance(driver, CameraPoseSource) else (lambda stamp: None)
+        )
         if arm is None:
             arm = kinematics.arm if kinematics is not None else "pa10"
         self.description = description.load(arm)  # the arm's (robots.description.Arm)

@@ -246,6 +246,10 @@ def _check_numbers(path: str, root, seen: set) -> None:
             except ValueError:
                 continue  # a word (type="hinge", ...): no number
             if not all(math.isfinite(v) for v in values):
+                if node.tag == "joint" and attr == "range":  # in the words of joint_range's rules
+                    joint = node.get("name")
+                    _fail(path, f"joint {joint!r} range: not finite (range={text!r} is not finite; a hinge "
+                                "needs finite limits)")  # fmt: skip
                 _fail(path, f"{_element(node)} {attr}={text!r} is not finite")
             if attr in ("forcerange", "actuatorfrcrange") and any(abs(v) > MAX_JOINT_EFFORT for v in values):
                 _fail(path, f"{_element(node)} {attr}={text!r} is past MAX_JOINT_EFFORT = "

@@ -209,9 +209,10 @@ class Driver(Protocol):
 @runtime_checkable
 class Heartbeat(Protocol):
     """An optional ability of a ``Driver`` (``hw.ros.client.RosDriver`` has it): the commander's
-    application-level heartbeat, sent from the planner's own thread (``hw.executor.Executor``'s watch loop), which
-    the far end watches beside its transport's keepalive, so that a planner that hangs while its
-    network thread still answers stops the arm (``miil bridge``: within ``command_watchdog``)."""
+    application-level heartbeat, sent from the planner's own thread (``hw.executor.Executor``'s
+    watch loop), which the far end watches beside its transport's keepalive, so that a planner that
+    hangs while its network thread still answers stops the arm (``miil bridge``: within
+    ``command_watchdog``)."""
 
     def heartbeat(self) -> None:
         """Says "the planner is alive" (rate-limited by the driver; never raises)."""

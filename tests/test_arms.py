@@ -1,8 +1,8 @@
 """Arm descriptions with any number of joints (issue 26 item 1): ``robots.description.load`` of the
 PA-10, the UR5e and a path, with its errors; the UR5e against UR's published DH table; IK reach of
 the arms over the table; every joint array sized from the description (the safety envelope,
-``hw.arm_motion``, ``hw.executor.Executor``, ``SimDriver``); ``miil live --robot sim --arm ur5e`` (slow), and ``miil
-live --robot ros --arm ur5e`` against ``miil bridge --arm ur5e`` through FollowJointTrajectory with
+``hw.arm_motion``, ``hw.executor.Executor``, ``SimDriver``); ``miil live --robot sim --arm ur5e``
+(slow), and ``miil live --robot ros --arm ur5e`` against ``miil bridge --arm ur5e`` through FollowJointTrajectory with
 the camera from /tf (issue 26's "done when"), as real subprocesses. The Franka Panda (issue 38 item
 2) against Franka's published (modified) DH table and limits, and its session through ``miil bridge
 --arm panda --profile franka_ros``."""

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import pathlib
+import re
 import tomllib
 import xml.etree.ElementTree as ET
 
@@ -476,11 +478,17 @@ def test_default_limits_read_pa10_joint_ranges():
 
 
 def test_default_limits_from_another_model(tmp_path):
+    # An arm file (robots.description's rules: the hinges from base to tool) whose joint i has the
+    # range +-i/2 rad: pa10.xml with its seven ranges replaced (in its degrees).
     path = tmp_path / "arm.xml"
-    joints = "".join(f'<joint name="joint{i}" range="-{i / 2} {i / 2}"/>' for i in range(1, 8))
-    path.write_text(
-        f'<mujoco><compiler angle="radian"/><worldbody><body>{joints}</body></worldbody></mujoco>'
-    )
+    text = pathlib.Path(MJCF).read_text()
+    for i in range(1, 8):
+        degrees = math.degrees(i / 2)
+        text, n = re.subn(
+            rf'(<joint name="joint{i}"[^>]*range=)"[^"]*"', rf'\1"-{degrees!r} {degrees!r}"', text
+        )
+        assert n == 1
+    path.write_text(text)
     limits = safety.default_limits(str(path), joint_margin=0.0)
     np.testing.assert_allclose(limits.joint_upper, np.arange(1, 8) / 2)
 
