@@ -12,7 +12,7 @@ refit after a push and the choice of the next one (count update, ``em.fit``, the
 candidate, the arg-max) on the states of a short informed study, once per action, in three
 versions: ``baseline`` (plain EM and the reference gain: the code before issue 24), ``fused_gain``
 (plain EM and the fused gain: today's default) and ``squarem`` (SQUAREM and the fused gain).
-The gain alone at ``--gain-K`` segments: the reference and the fused form. Ratios are new over
+The gain alone at ``--gain-sizes`` segments: the reference and the fused form. Ratios are new over
 baseline (below 1 is faster).
 
 Times are medians over repeats after compilation, each call ended by

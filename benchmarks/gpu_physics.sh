@@ -95,7 +95,8 @@ for part in ${parts//,/ }; do
     core)
       step core python benchmarks/bench_core.py --sizes 1024 4096 16384 \
         --out "$work/core/bench_core.json"
-      step core-10000 python benchmarks/bench_core.py --step-trials 10000 --gain-K 0 --skip-study \
+      step core-10000 python benchmarks/bench_core.py --step-sizes 60 --step-trials 10000 --step-actions 30 --step-single 1 \
+        --gain-sizes 60 --gain-trials 10000 --skip-study \
         --out "$work/core-10000/bench_core_step10000.json" ;;
     large)
       study physics-1000 --trials 1000 --batch "${LARGE_BATCH:-2000}" --time-limit "$(left 90)" ;;
