@@ -534,6 +534,39 @@ def test_reseed_segments_splits_the_one_that_gained_where_it_reaches_furthest():
     np.testing.assert_array_equal(same, centers)
 
 
+def test_regain_segments_reseeds_a_merged_segment_where_it_would_have_moved():
+    """Segments 0 and 1 sat side by side; a push moved both by +1 and segment 0 took all their
+    points (segment 1 emptied). Regaining puts segment 1 back among its own points (blob b, where
+    it would be had it moved with segment 0), and Lloyd steps give each blob its segment back;
+    segment 2, far away and unchanged, is never the neighbour. When the emptied segment's points
+    are gone (occluded: only blob a seen), nothing is re-seeded: no point of the neighbour is nearer
+    to where it would be than to the neighbour's own centre."""
+    rng = np.random.default_rng(0)
+    a = rng.normal(0.0, 0.05, (20, 2)) + [1.0, 0.0]
+    b = rng.normal(0.0, 0.05, (20, 2)) + [2.5, 0.0]
+    c = rng.normal(0.0, 0.05, (20, 2)) + [0.0, 5.0]
+    previous = jnp.asarray([[0.0, 0.0], [1.5, 0.0], [0.0, 5.0]], jnp.float32)
+    features = jnp.asarray(np.concatenate([a, b, c]), jnp.float32)
+    valid = jnp.ones(60, bool)
+    labels = jnp.asarray([0] * 40 + [2] * 20, jnp.int32)
+    centers = jnp.asarray([features[:40].mean(0), previous[1], features[40:].mean(0)], jnp.float32)
+    lost = jnp.asarray([False, True, False])
+    gained = jnp.asarray([True, False, False])
+    new = segment.regain_segments(features, valid, centers, labels, lost, gained, previous)
+    assert float(new[1, 0]) > 2.0  # in blob b
+    np.testing.assert_array_equal(np.asarray(new)[[0, 2]], np.asarray(centers)[[0, 2]])
+    _, labels_after = segment.lloyd(features, valid, new, jnp.ones(3, bool), iterations=5)
+    np.testing.assert_array_equal(np.asarray(labels_after), [0] * 20 + [1] * 20 + [2] * 20)
+    # Occluded: only blob a (moved by +1) and blob c are seen; segment 0 kept blob a alone.
+    seen = jnp.asarray(np.concatenate([a, c]), jnp.float32)
+    labels_seen = jnp.asarray([0] * 20 + [2] * 20, jnp.int32)
+    centers_seen = jnp.asarray([seen[:20].mean(0), previous[1], seen[20:].mean(0)], jnp.float32)
+    same = segment.regain_segments(
+        seen, jnp.ones(40, bool), centers_seen, labels_seen, lost, gained, previous
+    )
+    np.testing.assert_array_equal(same, centers_seen)
+
+
 def test_more_passes_follow_a_long_push_at_least_as_well(before):
     """A 12 cm push (three segments' size): each propagated pass closes part of the lag the one
     before left, so the default's passes leave no segment of the box behind that one pass kept."""

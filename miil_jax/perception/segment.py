@@ -51,6 +51,7 @@ __all__ = [
     "lloyd",
     "oversegment",
     "oversegment_traced",
+    "regain_segments",
     "reseed_segments",
     "segment_statistics",
     "track",
@@ -248,8 +249,8 @@ def reseed_segments(features, valid, centers, labels, small, score):
     split at most once a call.
 
     Over-segmentation re-seeds segments too small to be seen moving into the widest segment
-    (``score``: the spread); tracking re-seeds a segment that lost its points into the one that
-    gained the most (``score``: points gained), where a merge put them
+    (``score``: the spread); tracking re-seeds a segment a merge emptied with
+    :func:`regain_segments` instead, which keeps it on its own part
     (docs/perception.md, "Where missed movement came from").
 
     Returns:
@@ -269,6 +270,40 @@ def reseed_segments(features, valid, centers, labels, small, score):
         return centers, score.at[target].set(jnp.where(split, -jnp.inf, score[target]))
 
     return lax.fori_loop(0, k, body, (centers, score))[0]
+
+
+def regain_segments(features, valid, centers, labels, lost, gained, previous):
+    """Re-seeds every ``lost`` segment (emptied by a merge) where it would be had it moved with
+    its nearest neighbour, if the points there look more like it than like that neighbour.
+
+    For a lost segment ``j``: among the segments that ``gained`` points, the one whose centre was
+    nearest to ``j``'s at the previous look (colour and position, ``previous``) is where its points
+    most likely went; ``j``'s predicted feature is its previous centre shifted by that neighbour's
+    displacement since then. ``j`` is re-seeded at the neighbour's point nearest to the prediction,
+    only when that point is nearer to the prediction than to the neighbour's own centre: the
+    neighbour's points there are ``j``'s, and ``j`` keeps its part (re-seeding at the neighbour's
+    farthest point instead, :func:`reseed_segments`'s rule, moved a segment onto another object
+    and its identity with it; docs/perception.md).
+
+    Returns:
+      ``centers (K, F)``, with the regained segments' centres moved.
+    """
+    k = centers.shape[0]
+    inside = valid & (labels < k)
+    shift = centers - previous
+
+    def body(j, centers):
+        near = jnp.sum((previous - previous[j][None]) ** 2, -1)
+        near = jnp.where(gained & (jnp.arange(k) != j), near, jnp.inf)
+        target = jnp.argmin(near)
+        predicted = previous[j] + shift[target]
+        d2 = jnp.where(inside & (labels == target), jnp.sum((features - predicted[None]) ** 2, -1), jnp.inf)
+        point = jnp.argmin(d2)
+        closer = d2[point] < jnp.sum((features[point] - centers[target]) ** 2)
+        split = lost[j] & jnp.isfinite(near[target]) & closer
+        return centers.at[j].set(jnp.where(split, features[point], centers[j]))
+
+    return lax.fori_loop(0, k, body, centers)
 
 
 def oversegment_traced(
@@ -342,9 +377,9 @@ def track_traced(
     Then ``passes`` times (static) Lloyd steps again, from the previous centres shifted by their
     neighbours' smoothed displacement in the pass before (:func:`_propagated_motion`). Then
     ``regain`` times (static): every segment that was reliable and has fewer than ``min_points``
-    points now is re-seeded into the segment that gained the most points (at least
-    ``min_points``; :func:`reseed_segments`), and Lloyd steps again (only when one was: more
-    steps alone let unmoved centres drift).
+    points now is re-seeded where it would be had it moved with its nearest neighbour among those
+    that gained at least ``min_points`` (:func:`regain_segments`), and Lloyd steps again (only
+    when one was: more steps alone let unmoved centres drift).
     """
     dtype = cloud.points.dtype
     weight = previous.spatial_weight.astype(dtype)
@@ -373,9 +408,8 @@ def track_traced(
     for _ in range(regain):
         _, _, counts, _ = _fit(feats, cloud.valid, centers, labels)
         lost = previous.active & previous.reliable & (counts < min_points)
-        gain = counts - previous.counts
-        gain = jnp.where(gain >= min_points, gain, 0)
-        split = reseed_segments(feats, cloud.valid, centers, labels, lost, gain)
+        gained = counts - previous.counts >= min_points
+        split = regain_segments(feats, cloud.valid, centers, labels, lost, gained, start)
         split_centers, split_labels = lloyd(
             features=feats, valid=cloud.valid, centers=split, active=previous.active, iterations=iterations
         )
@@ -504,7 +538,8 @@ def track(
     of ``D``), so the segments of a pushed object move together; each pass closes part of the
     lag the one before left. Two segments of a pushed object can still merge (one takes the
     other's points, which is left empty and never seen moving); ``regain`` rounds re-seed such a
-    segment into the one that gained the points. Cost: ``1 + passes + regain`` times the Lloyd
+    segment where it would be had it moved with its nearest gaining neighbour, when the points
+    there look more like it (:func:`regain_segments`). Cost: ``1 + passes + regain`` times the Lloyd
     steps.
 
     Args:
