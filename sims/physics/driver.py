@@ -444,7 +444,7 @@ class SimDriver(Driver, NamedJoints, WorldSnapshot, GroundTruth):
         """One physics step under the lock (the controller, the protective stop, the readings)."""
         d, idx = self.data, self.index
         target = self._hold if self._protective else self._target(d.time)
-        if not self._world.step(0, target):
+        if not self._world.advance(0, target):
             self._diverged()
             return
         if int(round(d.time / self.model.opt.timestep)) % 50 == 0:
