@@ -9,7 +9,7 @@
 - ``physics_cells``: a physics cell, parsed, run and tabulated (imported only for physics sweeps:
   it needs MuJoCo);
 - ``run``: ``run_sweep``, which fills ``sweep.duckdb`` (``studies.results.sweep_db``) cell by cell
-  (each through ``write_cell``).
+  (each through ``commit_cell``).
 
 This face re-exports what callers use.
 """

@@ -21,7 +21,7 @@ from studies.results.sweep_db import SweepError, cell_rows
 from studies.sweep import abstract_cells, configuration, plan, ray_tasks
 from studies.sweep.configuration import Cell, SweepConfig
 
-__all__ = ["FAULT_ENV", "check_out", "run_sweep", "write_cell"]
+__all__ = ["FAULT_ENV", "check_out", "commit_cell", "run_sweep"]
 
 
 # Test hooks (docs/sweeps.md): "exit-worker-once:PATH" makes the first batch to start os._exit(1)
@@ -173,7 +173,7 @@ def _bar(todo: list[Cell], progress: bool):
     return tqdm(total=len(todo), desc="sweep", unit="cell", disable=not progress)
 
 
-def write_cell(
+def commit_cell(
     db: sweep_db.SweepDB, config: SweepConfig, cell: Cell, batch_id: int, ran: dict, rows: dict, extra=None
 ) -> float:
     """Commits one cell (``SweepDB.write_cell``, one transaction): its rows (``cell_rows``), a physics
@@ -247,7 +247,7 @@ def _commit_batch(db, config: SweepConfig, batch: list[Cell], result: dict, tall
         clock = time.perf_counter()
         rows = cell_rows(arrays)
         stats_seconds += time.perf_counter() - clock
-        write_seconds += write_cell(db, config, cells[cell_id], batch_id, ran, rows)
+        write_seconds += commit_cell(db, config, cells[cell_id], batch_id, ran, rows)
         bar.update(1)
         tally.committed()
     tally.timings["statistics"] += stats_seconds
@@ -285,7 +285,7 @@ def _run_physics(todo: list[Cell], db, config: SweepConfig, ray, progress: bool,
                     tally.timings[k] += done["timings"][k]
                 tally.timings["statistics"] += done["statistics_seconds"]
                 batch_id = db.next_batch_id()
-                write_seconds = write_cell(db, config, cell, batch_id, done, done["rows"], done["extra"])
+                write_seconds = commit_cell(db, config, cell, batch_id, done, done["rows"], done["extra"])
                 tally.timings["write"] += write_seconds
                 bar.update(1)
                 tally.committed()
