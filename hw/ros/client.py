@@ -90,7 +90,18 @@ from hw.ros.goal_client import TrajectoryResult, goal_client
 from hw.ros.settings import RosConfig
 from hw.ros.stamp_clock import StampClock
 from hw.ros.tf import TfBuffer, TfLookupError, pose7_to_matrix, transform_to_matrix
-from robots.interface import CommandTimeout, NotConnected, RobotError, StaleData
+from robots.interface import (
+    CameraPoseSource,
+    CommandTimeout,
+    Driver,
+    Heartbeat,
+    LinkStatus,
+    NotConnected,
+    Reconnecting,
+    RobotError,
+    StaleData,
+    TrajectoryRefusal,
+)
 from robots.wrench import WrenchHistory
 
 __all__ = ["RosDriver"]
@@ -104,8 +115,10 @@ def _field_path(msg: dict, path: str):
     return msg
 
 
-class RosDriver:
-    """``robots.interface.Driver`` over rosbridge (see the module docstring for the clock and the link).
+class RosDriver(Driver, Heartbeat, LinkStatus, TrajectoryRefusal, CameraPoseSource, Reconnecting):
+    """``robots.interface.Driver`` over rosbridge (see the module docstring for the clock and the link),
+    with the optional abilities it declares: ``Heartbeat``, ``LinkStatus`` (``connected``),
+    ``TrajectoryRefusal``, ``CameraPoseSource`` (``camera_pose``) and ``Reconnecting``.
 
     Args:
       url: ``ws://host:port`` of the rosbridge server (default: ``config.host`` and ``config.port``).
