@@ -24,10 +24,14 @@ import signal
 import socket
 import sys
 import threading
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-__all__ = ["TOOL_FRAME", "add_sim_arguments", "build_parser", "check_address", "config_from_args", "main"]
+if TYPE_CHECKING:
+    from hw.ros.settings import RosConfig
+
+__all__ = ["TOOL_FRAME", "BridgeOptions", "add_sim_arguments", "build_parser", "check_address", "main"]
 
 TOOL_FRAME = "tool0"  # the tool link's tf frame (ur_robot_driver's name for the flange)
 
@@ -59,15 +63,16 @@ def _make_driver(args):
     return SimDriver(args.seed, objects=args.objects, speed=args.speed, arm=arm)
 
 
-def _make_transforms(args, driver):
-    """``(transforms, static_transforms)`` of the simulated arm for ``/tf`` and ``/tf_static``."""
+def _make_transforms(ros, driver):
+    """``(transforms, static_transforms)`` of the simulated arm for ``/tf`` and ``/tf_static``, in
+    the frames of ``ros`` (the ``RosConfig``)."""
     import jax
 
     from robots import description, kinematics
 
     chain = description.arm_chain(driver.model)
     tool = jax.jit(lambda q: kinematics.tool_pose(chain, q))
-    base, camera = args.ros_config.base_frame, args.ros_config.camera_frame
+    base, camera = ros.base_frame, ros.camera_frame
 
     def transforms(joints):  # (J,) -> the moving link at this joint state
         pos, rot = (np.asarray(a, np.float64) for a in tool(np.asarray(joints, np.float32)))
@@ -120,20 +125,38 @@ def build_parser(add_arguments=add_sim_arguments) -> argparse.ArgumentParser:
     return p
 
 
-def config_from_args(args: argparse.Namespace):
-    """The ``hw.ros.settings.RosConfig`` of ``--profile`` and ``--config`` (its ``[ros]`` over the
-    profile's).
+@dataclasses.dataclass(frozen=True)
+class BridgeOptions:
+    """``miil bridge``'s options, frozen once in ``main`` from the parsed namespace."""
 
-    Raises:
-      OSError, ValueError: a missing or bad file, an unknown profile or key.
-    """
-    from hw.config import load_config
-    from hw.ros.settings import RosConfig
+    host: str
+    port: int  # --port, else [ros] port of --config (0: any free port)
+    duration: float | None  # s, or None: until interrupted
+    ros: RosConfig  # of --profile and --config (its [ros] over the profile's)
+    joints_named: bool  # --profile or --config name the joints (a vendor driver's: served as such)
+    parsed: argparse.Namespace  # every parsed option, the driver's own (add_arguments) among them
 
-    table = load_config(args.config)["ros"] if args.config else {}
-    if args.profile:
-        return RosConfig.from_profile(args.profile, overrides=table)
-    return RosConfig.from_table(table)
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> BridgeOptions:
+        """The options of ``build_parser``'s namespace.
+
+        Raises:
+          OSError, ValueError: a missing or bad file, an unknown profile or key, a bad --duration.
+        """
+        from hw.config import load_config
+        from hw.ros.settings import RosConfig, profile_table
+
+        table = load_config(args.config)["ros"] if args.config else {}
+        if args.profile:
+            ros = RosConfig.from_profile(args.profile, overrides=table)
+        else:
+            ros = RosConfig.from_table(table)
+        if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+            raise ValueError(f"--duration must be a finite number of seconds > 0; got {args.duration}")
+        # A profile's names are the vendor driver's: served as such, for an arm of as many joints.
+        named = "joint_names" in table or bool(args.profile and "joint_names" in profile_table(args.profile))
+        port = ros.port if args.port is None else args.port
+        return cls(args.host, port, args.duration, ros, named, args)
 
 
 def check_address(host: str, port: int) -> None:
@@ -170,28 +193,19 @@ def main(argv: list[str] | None = None, make_driver=_make_driver, make_transform
 
     By default the simulated arm of ``--arm``, ``--seed``, ``--objects`` and ``--speed`` with its /tf
     (module docstring). ``make_driver(args)`` builds another driver from the parsed arguments
-    (``add_arguments`` may add its options; ``args.ros_config`` is the ``RosConfig`` by then);
-    ``make_transforms(args, driver)`` returns ``(transforms, static_transforms)`` for ``/tf`` and
-    ``/tf_static``, or is None for none. The driver is connected before serving and closed after.
+    (``add_arguments`` may add its options); ``make_transforms(ros, driver)`` returns
+    ``(transforms, static_transforms)`` for ``/tf`` and ``/tf_static`` in the frames of ``ros`` (the
+    ``RosConfig`` of ``--profile`` and ``--config``), or is None for none. The options are frozen
+    once (``BridgeOptions``). The driver is connected before serving and closed after.
     """
-    from hw.config import load_config
     from hw.ros.server import serve
-    from hw.ros.settings import profile_table
     from robots.interface import NamedJoints
 
     parser = build_parser(add_arguments)
-    args = parser.parse_args(argv)
     try:
-        config = config_from_args(args)
+        o = BridgeOptions.from_args(parser.parse_args(argv))
+        check_address(o.host, o.port)
     except (OSError, ValueError) as e:
-        parser.error(str(e))
-    args.ros_config = config
-    port = config.port if args.port is None else args.port
-    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
-        parser.error(f"--duration must be a finite number of seconds > 0; got {args.duration}")
-    try:
-        check_address(args.host, port)
-    except ValueError as e:
         parser.error(str(e))
     done = threading.Event()
     received = []  # the signal that ended the bridge, if one did
@@ -206,35 +220,33 @@ def main(argv: list[str] | None = None, make_driver=_make_driver, make_transform
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, on_signal)
     try:
-        driver = make_driver(args)
+        driver = make_driver(o.parsed)
     except ValueError as e:  # a bad --arm (any rule of robots.description), --speed, --objects
         for sig, old in previous.items():
             signal.signal(sig, old)
         parser.error(" ".join(str(e).split()))
+    config = o.ros
     # The served arm's joints (a driver that names them: robots.interface.NamedJoints), unless [ros] does.
     names = driver.joint_names if isinstance(driver, NamedJoints) else None
-    named = (args.config and "joint_names" in load_config(args.config)["ros"]) or (
-        args.profile and "joint_names" in profile_table(args.profile)
-    )  # a profile's names are the vendor driver's: served as such, for an arm of as many joints
-    if names is not None and named and len(names) != len(config.joint_names):
+    if names is not None and o.joints_named and len(names) != len(config.joint_names):
         driver.close()
         parser.error(
             f"the served arm has {len(names)} joints ({', '.join(names)}); [ros] joint_names (of "
             f"--profile or --config) name {len(config.joint_names)}: pick the arm that fits (--arm)"
         )
-    if names is not None and not named:
+    if names is not None and not o.joints_named:
         config = dataclasses.replace(config, joint_names=tuple(names))
     driver.connect()
     try:
-        tf, static = make_transforms(args, driver) if make_transforms is not None else (None, ())
+        tf, static = make_transforms(o.ros, driver) if make_transforms is not None else (None, ())
         try:
-            handle = serve(driver, args.host, port, config, transforms=tf, static_transforms=static)
+            handle = serve(driver, o.host, o.port, config, transforms=tf, static_transforms=static)
         except (OSError, OverflowError) as e:  # taken since check_address asked
-            print(f"{parser.prog}: error: cannot listen on {args.host}:{port}: {_reason(e)}", file=sys.stderr)
+            print(f"{parser.prog}: error: cannot listen on {o.host}:{o.port}: {_reason(e)}", file=sys.stderr)
             return 1
         with handle:
             print(f"rosbridge v2 serving {type(driver).__name__} on {handle.url}", flush=True)
-            done.wait(args.duration)
+            done.wait(o.duration)
             stopped = _stop_arm(driver)  # before the clients go: the arm holds, whoever commanded it
     finally:
         driver.close()
