@@ -58,8 +58,8 @@ Camera pose. With ``camera_pose = "tf"`` the driver subscribes to ``tf_topic`` a
 ``tf_static_topic`` and ``camera_pose(stamp)`` composes ``base_frame -> camera_frame``, every
 moving link at its sample nearest the cloud's stamp within ``tf_tolerance`` (``hw.ros.tf``); if the
 chain is not there it falls back on ``camera_transform``, and without one it raises ``StaleData``
-naming the missing link. With ``"kinematics"`` ``camera_pose`` returns None and ``hw.executor.Executor`` uses
-the arm's forward kinematics.
+naming the missing link. With ``"kinematics"`` ``camera_pose`` returns None and
+``hw.executor.Executor`` uses the arm's forward kinematics.
 
 Camera. The driver subscribes to the camera topic on the first ``cloud()`` call and unsubscribes
 once no ``cloud()`` call has been made for ``cloud_idle`` seconds, so a bridge that renders frames
@@ -67,8 +67,8 @@ on demand (``hw.ros.server`` serving the simulator) renders only while someone l
 (``hw.ros.camera_feed``).
 
 Threads: roslibpy's callbacks run on its transport thread (the Twisted reactor by default); they
-only parse small messages and store the newest one. Clouds are decoded in ``cloud()``, on the
-caller's thread.
+only parse small messages and store the newest one (the arm's topics in ``hw.ros.arm_feed``).
+Clouds are decoded in ``cloud()``, on the caller's thread.
 """
 
 from __future__ import annotations
@@ -82,14 +82,14 @@ import time
 
 import numpy as np
 
-from hw.ros import pointcloud2, roslibpy_shims
+from hw.ros import roslibpy_shims
+from hw.ros.arm_feed import ArmFeed
 from hw.ros.camera_feed import CameraFeed
 from hw.ros.codec import HAS_CBOR
 from hw.ros.dialect import dialect_for
 from hw.ros.goal_client import TrajectoryResult, goal_client
 from hw.ros.settings import RosConfig
-from hw.ros.stamp_clock import StampClock
-from hw.ros.tf import TfBuffer, TfLookupError, pose7_to_matrix, transform_to_matrix
+from hw.ros.tf import TfLookupError, pose7_to_matrix
 from robots.interface import (
     CameraPoseSource,
     CommandTimeout,
@@ -102,17 +102,10 @@ from robots.interface import (
     StaleData,
     TrajectoryRefusal,
 )
-from robots.wrench import WrenchHistory
 
 __all__ = ["RosDriver"]
 
 LOGGER = logging.getLogger(__name__)
-
-
-def _field_path(msg: dict, path: str):
-    for key in path.split("."):
-        msg = msg[key]
-    return msg
 
 
 class RosDriver(Driver, Heartbeat, LinkStatus, TrajectoryRefusal, CameraPoseSource, Reconnecting):
@@ -148,14 +141,7 @@ class RosDriver(Driver, Heartbeat, LinkStatus, TrajectoryRefusal, CameraPoseSour
         self._ros = None
         self._topics: list = []
         self._trajectory = None
-        self._clock = StampClock()
-        self._lock = threading.Lock()
-        self._changed = threading.Condition(self._lock)
-        self._joints: tuple[np.ndarray, float] | None = None
-        self._joints_arrival = -math.inf
-        self._wrench: tuple[np.ndarray, float] | None = None
-        self._wrench_history = WrenchHistory()  # every reading, for wrenches(after) (the force filter)
-        self._pstop = False
+        self.arm_feed = ArmFeed(config, self._bad)  # joint state, wrench, protective stop, tf
         self._link_up = False
         self._pending: dict[str, tuple[threading.Event, dict]] = {}  # service calls waiting for an answer
         self._ids = itertools.count(1)
@@ -163,11 +149,10 @@ class RosDriver(Driver, Heartbeat, LinkStatus, TrajectoryRefusal, CameraPoseSour
         self._last_trajectory, self._refused = None, ""  # the last trajectory's publish id; its refusal
         self._beats, self._last_beat = 0, -math.inf  # heartbeats sent, and when the last went
         self.goals = goal_client(config, self.dialect, self._bad)  # trajectory (and recovery) goals
-        self.tf = TfBuffer()
         self.bad_messages = 0  # messages that did not fit their type (logged once)
         self._readies = 0
-        self.camera = CameraFeed(
-            config, subscribe=self._subscribe_cloud, stamp=lambda m, a: self._stamp(m, a, sample=False),
+        self.camera_feed = CameraFeed(
+            config, subscribe=self._subscribe_cloud, stamp=lambda m, a: self.arm_feed.stamp(m, a, False),
             call_later=self._call_later, connected=lambda: self.connected, on_bad=self._bad,
         )  # fmt: skip
 
@@ -181,10 +166,8 @@ class RosDriver(Driver, Heartbeat, LinkStatus, TrajectoryRefusal, CameraPoseSour
 
         c = self.config
         deadline = time.monotonic() + c.connect_timeout
-        with self._lock:  # nothing of an earlier connection counts
-            self._joints = self._wrench = None
-            self._joints_arrival = -math.inf
-        self.camera.forget()
+        self.arm_feed.forget()  # nothing of an earlier connection counts
+        self.camera_feed.forget()
         factory_cls = roslibpy_shims.factory_class(c.transport, c)
         ros = self._ros = roslibpy_shims.make_ros(self.host, self.port, factory_cls)
         ros.on("ready", lambda proto: self._on_ready(ros, proto))
@@ -199,14 +182,7 @@ class RosDriver(Driver, Heartbeat, LinkStatus, TrajectoryRefusal, CameraPoseSour
                 f"no rosbridge at ws://{self.host}:{self.port} within {c.connect_timeout} s"
             ) from None
         self._subscribe()
-        with self._lock:
-            while self._joints is None:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    break
-                self._changed.wait(min(left, 0.05))
-            got = self._joints is not None
-        if not got:
+        if not self.arm_feed.wait_joints(deadline):
             self.close()
             url = f"ws://{self.host}:{self.port}"
             raise NotConnected(
@@ -219,9 +195,9 @@ class RosDriver(Driver, Heartbeat, LinkStatus, TrajectoryRefusal, CameraPoseSour
     def _subscribe(self) -> None:
         c = self.config
         subs = [
-            (c.joint_states_topic, c.joint_states_type, self._on_joint_state),
-            (c.wrench_topic, c.wrench_type, self._on_wrench),
-            (c.protective_stop_topic, c.protective_stop_type, self._on_protective_stop),
+            (c.joint_states_topic, c.joint_states_type, self.arm_feed.on_joint_state),
+            (c.wrench_topic, c.wrench_type, self.arm_feed.on_wrench),
+            (c.protective_stop_topic, c.protective_stop_type, self.arm_feed.on_protective_stop),
         ]
         for name, type_, cb in subs:
             t = self._topic(name, type_, queue_length=1)
@@ -230,8 +206,8 @@ class RosDriver(Driver, Heartbeat, LinkStatus, TrajectoryRefusal, CameraPoseSour
         more = self.goals.subscriptions()  # statuses, results, tf: none may be dropped
         if c.camera_pose == "tf":
             more += [
-                (c.tf_topic, c.tf_type, lambda m: self._on_tf(m, False)),
-                (c.tf_static_topic, c.tf_type, lambda m: self._on_tf(m, True)),
+                (c.tf_topic, c.tf_type, lambda m: self.arm_feed.on_tf(m, False)),
+                (c.tf_static_topic, c.tf_type, lambda m: self.arm_feed.on_tf(m, True)),
             ]
         for name, type_, cb in more:
             t = self._topic(name, type_, queue_length=10)
@@ -278,7 +254,7 @@ class RosDriver(Driver, Heartbeat, LinkStatus, TrajectoryRefusal, CameraPoseSour
         roslibpy_shims.close_ros(ros)
         self._topics.clear()
         self._trajectory = None
-        self.camera.unsubscribed()
+        self.camera_feed.unsubscribed()
 
     def now(self) -> float:
         """The driver's clock: this process's ``time.monotonic()``, s; every stamp it returns is on it."""
@@ -290,7 +266,7 @@ class RosDriver(Driver, Heartbeat, LinkStatus, TrajectoryRefusal, CameraPoseSour
         ros = self._ros
         if ros is None or not self._link_up or not ros.is_connected:
             return False
-        return time.monotonic() - self._joints_arrival < self.config.stale_after
+        return time.monotonic() - self.arm_feed.joints_arrival < self.config.stale_after
 
     def joint_state(self) -> tuple[np.ndarray, float]:
         """The newest joint state ``(joints, stamp)``: joints (J,) rad in ``joint_names`` order, stamp
@@ -299,11 +275,7 @@ class RosDriver(Driver, Heartbeat, LinkStatus, TrajectoryRefusal, CameraPoseSour
         Raises:
           NotConnected: no joint state received since the last ``connect()``.
         """
-        with self._lock:
-            got = self._joints
-        if got is None:
-            raise NotConnected("no joint state received yet")
-        return got[0].copy(), got[1]
+        return self.arm_feed.joint_state()
 
     def wrench(self) -> tuple[np.ndarray, float]:
         """The newest flange wrench ``(wrench, stamp)``: wrench (6,) force x, y, z N and torque x, y,
@@ -312,21 +284,17 @@ class RosDriver(Driver, Heartbeat, LinkStatus, TrajectoryRefusal, CameraPoseSour
         Raises:
           NotConnected: no wrench received since the last ``connect()``.
         """
-        with self._lock:
-            got = self._wrench
-        if got is None:
-            raise NotConnected("no wrench received yet")
-        return got[0].copy(), got[1]
+        return self.arm_feed.wrench()
 
     def wrenches(self, after: float) -> tuple[np.ndarray, np.ndarray]:
         """Every wrench reading stamped after ``after`` (of the last 1024): ``(W (N, 6), stamps (N,))``."""
-        return self._wrench_history.after(after)
+        return self.arm_feed.wrench_history.after(after)
 
     def protective_stop(self) -> bool:
         """Whether the arm's last ``protective_stop_topic`` message said it stopped itself (False
         before the first one).
         """
-        return self._pstop
+        return self.arm_feed.protective_stop
 
     def heartbeat(self) -> None:
         """The commander's application-level heartbeat (``robots.interface.Heartbeat``): publishes a
@@ -391,6 +359,11 @@ class RosDriver(Driver, Heartbeat, LinkStatus, TrajectoryRefusal, CameraPoseSour
         self._refused, self._last_trajectory = "", None
 
     @property
+    def tf(self):
+        """The ``hw.ros.tf.TfBuffer`` of what ``tf_topic`` and ``tf_static_topic`` brought."""
+        return self.arm_feed.tf
+
+    @property
     def feedback(self) -> dict | None:
         """The last feedback of the trajectory goal (desired, actual, error), or None."""
         return self.goals.feedback
@@ -423,7 +396,7 @@ class RosDriver(Driver, Heartbeat, LinkStatus, TrajectoryRefusal, CameraPoseSour
         track = self.goals.current
         if self.config.trajectory_interface == "action" and track is not None:
             why = track.refusal()
-            return "" if why and self._pstop else why
+            return "" if why and self.arm_feed.protective_stop else why
         return self._refused
 
     def stop(self) -> None:
@@ -481,7 +454,7 @@ class RosDriver(Driver, Heartbeat, LinkStatus, TrajectoryRefusal, CameraPoseSour
         Raises:
           StaleData: no such frame in time, or one that does not decode as ``PointCloud2``.
         """
-        return self.camera.cloud(after, self.config.cloud_timeout if timeout is None else timeout)
+        return self.camera_feed.cloud(after, self.config.cloud_timeout if timeout is None else timeout)
 
     def camera_pose(self, stamp: float | None = None) -> np.ndarray | None:
         """(4, 4) camera-to-base transform of a cloud stamped ``stamp`` (local clock; None: the
@@ -496,7 +469,7 @@ class RosDriver(Driver, Heartbeat, LinkStatus, TrajectoryRefusal, CameraPoseSour
         if c.camera_pose == "kinematics":
             return None
         try:
-            return self.tf.lookup(c.base_frame, c.camera_frame, stamp, c.tf_tolerance)
+            return self.arm_feed.tf.lookup(c.base_frame, c.camera_frame, stamp, c.tf_tolerance)
         except TfLookupError as e:
             if c.camera_transform:
                 LOGGER.debug("camera pose from [ros] camera_transform: %s", e)
@@ -581,8 +554,7 @@ class RosDriver(Driver, Heartbeat, LinkStatus, TrajectoryRefusal, CameraPoseSour
             except Exception:
                 pass
             return
-        self._clock.reset()
-        self._joints_arrival = -math.inf  # fresh means: received on this connection
+        self.arm_feed.new_link()  # fresh means: received on this connection
         self._link_up = True
         self._readies += 1
         LOGGER.info("rosbridge link to ws://%s:%s is up", self.host, self.port)
@@ -591,8 +563,7 @@ class RosDriver(Driver, Heartbeat, LinkStatus, TrajectoryRefusal, CameraPoseSour
         if ros is not self._ros:
             return
         self._link_up = False
-        self._joints_arrival = -math.inf
-        self._clock.reset()
+        self.arm_feed.new_link()
         self._fail_pending()
         LOGGER.info("rosbridge link to ws://%s:%s dropped", self.host, self.port)
 
@@ -609,73 +580,6 @@ class RosDriver(Driver, Heartbeat, LinkStatus, TrajectoryRefusal, CameraPoseSour
             LOGGER.warning(
                 "dropped a %s message that does not fit its type: %s (further ones are counted)", what, e
             )
-
-    def _stamp(self, msg: dict, arrival: float, sample: bool) -> float:
-        """``msg``'s header stamp on the local clock (``sample``: it also samples the clock)."""
-        stamp = pointcloud2.stamp_to_seconds(msg["header"]["stamp"])
-        if sample:
-            self._clock.sample(stamp, arrival)
-        return self._clock.to_local(stamp, arrival)
-
-    def _on_joint_state(self, msg: dict) -> None:
-        arrival = time.monotonic()
-        try:
-            names = list(self.config.joint_names)
-            got = msg.get("name") or names
-            pos = np.asarray(msg["position"], np.float64)
-            if pos.shape != (len(got),) or sorted(got) != sorted(names):
-                raise ValueError(f"joints {got} with {pos.shape[0] if pos.ndim else 0} positions")
-            joints = pos[[got.index(n) for n in names]] if got != names else pos
-            stamp = self._stamp(msg, arrival, sample=True)
-        except (KeyError, TypeError, ValueError) as e:
-            self._bad("joint state", e)
-            return
-        with self._lock:
-            self._joints = (joints, stamp)
-            self._joints_arrival = arrival
-            self._changed.notify_all()
-
-    def _on_wrench(self, msg: dict) -> None:
-        arrival = time.monotonic()
-        try:
-            f, tq = msg["wrench"]["force"], msg["wrench"]["torque"]
-            w = np.array([f["x"], f["y"], f["z"], tq["x"], tq["y"], tq["z"]], np.float64)
-            stamp = self._stamp(msg, arrival, sample=True)
-        except (KeyError, TypeError, ValueError) as e:
-            self._bad("wrench", e)
-            return
-        with self._lock:
-            self._wrench = (w, stamp)
-            self._wrench_history.append(w, stamp)
-
-    def _on_protective_stop(self, msg: dict) -> None:
-        c = self.config
-        try:
-            data = _field_path(msg, c.protective_stop_field)
-        except (KeyError, TypeError):
-            data = None
-        if c.protective_stop_ok:  # an integer mode: anything but the ok values is a stop
-            if not isinstance(data, int) or isinstance(data, bool):
-                self._bad("protective stop", ValueError(f"{c.protective_stop_field} {data!r}"))
-                return
-            self._pstop = data not in c.protective_stop_ok
-            return
-        if not isinstance(data, bool):
-            self._bad("protective stop", ValueError(f"{c.protective_stop_field} {data!r}"))
-            return
-        self._pstop = data
-
-    def _on_tf(self, msg: dict, static: bool) -> None:
-        arrival = time.monotonic()
-        try:
-            for t in msg["transforms"]:
-                parent = t["header"]["frame_id"].lstrip("/")
-                child = t["child_frame_id"].lstrip("/")
-                stamp = self._stamp(t, arrival, sample=False)
-                matrix = transform_to_matrix(t["transform"])
-                self.tf.add(parent=parent, child=child, matrix=matrix, stamp=stamp, static=static)
-        except (KeyError, TypeError, ValueError, AttributeError) as e:
-            self._bad("tf", e)
 
     def __repr__(self) -> str:
         return f"RosDriver(ws://{self.host}:{self.port}, connected={self.connected})"
