@@ -1,6 +1,7 @@
 """The house rules of docs/architecture.md, checked from the source alone (no imports of the project).
 
     python .ci/house.py            # prints every breach, exits 1 if there is one
+    python .ci/house.py --root DIR # the same for another checkout (tests/test_architecture.py)
 
 Rules (library = every module of the five packages miil_jax, robots, sims, hw, studies):
   lines       no library file over 700 lines
@@ -16,6 +17,7 @@ Rules (library = every module of the five packages miil_jax, robots, sims, hw, s
 
 from __future__ import annotations
 
+import argparse
 import ast
 import collections
 import pathlib
@@ -114,7 +116,11 @@ def covered(module: str, named: set[str], containers: set[str]) -> bool:
     return False
 
 
-def main() -> int:
+def main(argv=None) -> int:
+    global ROOT
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--root", type=pathlib.Path, default=ROOT, help="the checkout to check")
+    ROOT = parser.parse_args(argv).root.resolve()
     files = library_files()
     breaches = [b for path in files for b in check_file(path)]
 

@@ -21,7 +21,7 @@ __all__ = [
 # own count (``memory_analysis`` of the compiled step) was 93-97 bytes on CPU for K = 64..512 with plain
 # EM, 106-108 for K = 48 and 96 with the default learning (SQUAREM keeps more iterates), 124-128
 # with the edge-list refit of issue 36 (571,528 and 3,533,772 bytes for 2 x 48 and 3 x 96);
-# tests/test_study.py checks the estimate against it.
+# tests/test_abstract_study.py checks the estimate against it.
 BYTES_PER_TRIAL_EDGE = 132
 
 

@@ -12,7 +12,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-PACKAGES = ("miil_jax", "sims", "hw", "studies")
+PACKAGES = ("miil_jax", "robots", "sims", "hw", "studies")
+HOUSE = ROOT / ".ci" / "house.py"
 LINT_IMPORTS = Path(sys.executable).with_name("lint-imports")
 
 
@@ -148,3 +149,54 @@ def test_import_contract_holds_and_catches_a_core_module_importing_sims(tmp_path
     broken = _run_lint_imports(tmp_path, tmp_path)
     assert broken.returncode != 0
     assert "miil_jax.model -> sims.abstract" in broken.stdout
+
+
+def _run_house(root: Path) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, str(HOUSE), "--root", str(root)], capture_output=True, text=True, timeout=120
+    )
+
+
+def test_house_rules_hold_and_catch_a_long_function_and_a_driver_probe(tmp_path):
+    """``.ci/house.py`` (docs/architecture.md, "The house rules") passes on the repository, and
+    fails on a copy with a 101-line function, a ``hasattr`` probe of a driver and a second class
+    ``Arm``, naming each."""
+    kept = _run_house(ROOT)
+    assert kept.returncode == 0, kept.stdout[-3000:]
+    for package in PACKAGES:
+        shutil.copytree(ROOT / package, tmp_path / package, ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copy(ROOT / "pyproject.toml", tmp_path / "pyproject.toml")
+    body = "".join(f"    x{i} = {i}\n" for i in range(99))
+    probe = "def ready(driver):\n    return hasattr(driver, 'reconnect')\n"
+    with open(tmp_path / "hw" / "executor.py", "a") as f:
+        f.write(f"\n\ndef too_long():\n{body}    return x0\n\n\n{probe}\n\nclass Arm:\n    pass\n")
+    broken = _run_house(tmp_path)
+    assert broken.returncode == 1
+    assert "too_long: 101 lines" in broken.stdout
+    assert "hasattr(driver, ...)" in broken.stdout
+    assert "class     Arm defined in hw.executor, robots.description" in broken.stdout
+
+
+# Test files that test no one module: the structure itself, arms of any number of joints through
+# every layer, and the engine's public API under hypothesis.
+CROSS_CUTTING = {"test_architecture.py", "test_arms.py", "test_properties.py"}
+
+
+def test_every_test_file_is_named_after_what_it_tests():
+    """``tests/test_<name>[_<aspect>].py``: ``<name>`` a module or package of the library (a leading
+    underscore dropped: ``test_checks`` for ``miil_jax._checks``) or the root's ``run.py``, so a
+    module's tests are found by its name or its package's; the few that test across modules are
+    listed in ``CROSS_CUTTING``."""
+    names = {"run"}
+    for path in _modules().values():
+        names.update(part.lstrip("_") for part in path.relative_to(ROOT).with_suffix("").parts)
+    names.discard("init")
+    misnamed = []
+    for path in sorted((ROOT / "tests").glob("test_*.py")):
+        pieces = path.stem.removeprefix("test_").split("_")
+        named = any("_".join(pieces[:i]) in names for i in range(len(pieces), 0, -1))
+        if not named and path.name not in CROSS_CUTTING:
+            misnamed.append(path.name)
+    assert not misnamed, f"test files named after no module or package: {misnamed}"
+    assert all((ROOT / "tests" / name).exists() for name in CROSS_CUTTING)
+
