@@ -84,6 +84,19 @@ def pushed(setup):
     return results, hinged
 
 
+def test_a_world_dropped_without_close_stops_its_workers(setup):
+    """A world no one closes (e.g. a cached environment evicted) stops its worker processes and
+    closes their pipes when it is collected, as ``close`` does: none is left running."""
+    import gc
+
+    world = native.World(setup.config, _params(setup, 4, 2), workers=2)
+    procs = list(world._procs)
+    assert [p.poll() for p in procs] == [None, None]
+    del world
+    gc.collect()
+    assert all(p.poll() is not None for p in procs)
+
+
 def test_any_number_of_workers_gives_the_same_numbers(pushed):
     results, _ = pushed
     one, two = results[1], results[2]

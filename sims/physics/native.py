@@ -33,6 +33,7 @@ import subprocess
 import sys
 import time
 import traceback
+import weakref
 from typing import NamedTuple
 
 import jax
@@ -288,6 +289,27 @@ def _serve(inbox, outbox) -> None:
             reply("error", traceback.format_exc())
 
 
+def _stop_workers(pipes, procs) -> None:
+    """Asks every worker to stop, closes its pipes and waits for it (killed after 5 s)."""
+    for out, _ in pipes:
+        try:
+            pickle.dump(("close", ()), out, protocol=pickle.HIGHEST_PROTOCOL)
+            out.flush()
+        except (BrokenPipeError, OSError, ValueError):
+            pass
+    for (out, inbox), proc in zip(pipes, procs, strict=True):
+        for f in (out, inbox):
+            try:
+                f.close()
+            except OSError:
+                pass
+        try:
+            proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
 class World:
     """A batch of scenes over `workers` processes (1: in this process); the `Scenes` calls,
     batched along the scene axis in the order of `params`.
@@ -303,6 +325,7 @@ class World:
             raise ValueError(f"workers must be >= 1, got {workers}")
         workers = min(workers, n)
         self._local, self._pipes, self._procs = None, [], []
+        self._stop = weakref.finalize(self, _stop_workers, self._pipes, self._procs)
         if workers == 1:
             self._local = Scenes(cfg, rows)
             return
@@ -394,23 +417,9 @@ class World:
         self._call("restore", self._split(np.asarray(states)), self._split(np.asarray(unstable)))
 
     def close(self) -> None:
-        """Stops the worker processes (killed after 5 s); the world is unusable after it."""
-        for b in range(len(self._pipes)):
-            try:
-                self._send(b, ("close", ()))
-            except (BrokenPipeError, OSError, ValueError):
-                pass
-        for (out, inbox), proc in zip(self._pipes, self._procs, strict=True):
-            for f in (out, inbox):
-                try:
-                    f.close()
-                except OSError:
-                    pass
-            try:
-                proc.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        """Stops the worker processes (killed after 5 s); the world is unusable after it. A world
+        still open when the interpreter exits is closed then (``weakref.finalize``)."""
+        self._stop()
         self._pipes, self._procs = [], []
 
     def __enter__(self):
