@@ -61,6 +61,7 @@ VARIANTS = {
                "max_points": 4096},  # fmt: skip
     "regain": {**_OLD, "reseed": 4, "track_passes": 3, "camera": (160, 120), "voxel_size": 0.005,
                "max_points": 4096, "track_regain": 1},  # fmt: skip; the default since 2026-12-24
+    "track5": dict(camera=None, track_iterations=5),  # track's own default; measured, not adopted
     "today": dict(camera=None),
 }
 

@@ -74,11 +74,13 @@ class EpisodeConfig(NamedTuple):
     max_points: int = 4096  # rows of the downsampled cloud
     compactness: float = 10.0  # SLIC's m, CIELAB units
     spacing: float = 0.04  # SLIC's S: the intended segment size
-    kmeans_iterations: int = 10
+    kmeans_iterations: int = 10  # Lloyd steps of the first look's over-segmentation
     min_points: int = 5  # fewest points of a reliable segment
     reseed: int = DEFAULT_RESEED_ROUNDS  # first look: rounds of re-seeding segments under min_points
     track_passes: int = DEFAULT_TRACK_PASSES  # tracking: motion-propagated passes after the first
     track_regain: int = DEFAULT_TRACK_REGAIN  # tracking: rounds of re-seeding segments a merge emptied
+    track_iterations: int = 10  # tracking: Lloyd steps a pass (5, track's own default: measured, not
+    # adopted: informed ended worse on 4 of 5 seeds; docs/perception.md, "Where missed movement came from")
     workspace_lower: tuple = (0.3, -0.45, -0.05)
     workspace_upper: tuple = (0.95, 0.45, 0.4)
     table_height: float = 0.0  # the table plane z, known from calibration
@@ -194,7 +196,7 @@ def track(cfg: EpisodeConfig, ep: Episode, obs: Observation) -> tuple[Segmentati
         min_points=cfg.min_points,
         up=jnp.asarray(UP),
         viewpoint=obs.viewpoint,
-        iterations=cfg.kmeans_iterations,
+        iterations=cfg.track_iterations,
         passes=cfg.track_passes,
         regain=cfg.track_regain,
     )

@@ -124,7 +124,7 @@ def test_after_push_is_track_then_learn(run):
     seg, seen = jax.jit(lambda e, o: episode.track(CFG, e, o))(ep0, obs)
     tracked = track_traced(
         obs.cloud, ep0.segmentation, CFG.min_points, jnp.asarray(episode.UP), obs.viewpoint,
-        iterations=CFG.kmeans_iterations,
+        iterations=CFG.track_iterations,
     )  # fmt: skip
     np.testing.assert_allclose(seg.centers, tracked.centers, atol=1e-6)
     np.testing.assert_array_equal(

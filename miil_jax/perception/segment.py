@@ -163,7 +163,13 @@ def kmeans_plus_plus(features, valid, hashes, num_segments: int):
 
 
 def _assign(features, valid, centers, active):
-    d2 = jnp.sum((features[:, None, :] - centers[None, :, :]) ** 2, -1)  # (P, K)
+    # |x - c|^2 as |x|^2 - 2 x.c + |c|^2: one (P, F) x (F, K) product instead of a (P, K, F) tensor
+    # (1.4x faster Lloyd steps on a CPU; docs/perception.md, "Speed")
+    d2 = (
+        jnp.sum(features**2, -1)[:, None]
+        - 2.0 * (features @ centers.T)
+        + jnp.sum(centers**2, -1)[None, :]
+    )  # (P, K)
     d2 = jnp.where(active[None, :], d2, jnp.inf)
     labels = jnp.argmin(d2, axis=1).astype(jnp.int32)
     return jnp.where(valid, labels, centers.shape[0])  # invalid points go to a dropped bin
