@@ -32,12 +32,12 @@ MAX_FUNCTION_LINES = 100
 DRIVER_NAMES = re.compile(r"(^|_)(driver|robot|drv)$")
 
 
-def library_files() -> list[pathlib.Path]:
-    return sorted(p for pkg in PACKAGES for p in (ROOT / pkg).rglob("*.py"))
+def library_files(root: pathlib.Path) -> list[pathlib.Path]:
+    return sorted(p for pkg in PACKAGES for p in (root / pkg).rglob("*.py"))
 
 
-def module_name(path: pathlib.Path) -> str:
-    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+def module_name(root: pathlib.Path, path: pathlib.Path) -> str:
+    parts = list(path.relative_to(root).with_suffix("").parts)
     if parts[-1] == "__init__":
         parts.pop()
     return ".".join(parts)
@@ -54,8 +54,8 @@ def _probed_name(node: ast.expr) -> str | None:
     return name if DRIVER_NAMES.search(name.lower()) else None
 
 
-def check_file(path: pathlib.Path) -> list[str]:
-    rel = path.relative_to(ROOT)
+def check_file(root: pathlib.Path, path: pathlib.Path) -> list[str]:
+    rel = path.relative_to(root)
     text = path.read_text()
     breaches = []
     n_lines = len(text.splitlines())
@@ -82,9 +82,9 @@ def class_names(path: pathlib.Path) -> list[str]:
     return [n.name for n in tree.body if isinstance(n, ast.ClassDef)]
 
 
-def contract_modules() -> tuple[set[str], set[str]]:
+def contract_modules(root: pathlib.Path) -> tuple[set[str], set[str]]:
     """The modules the contracts name, and the containers of the layered ones."""
-    config = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["importlinter"]
+    config = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["importlinter"]
     named, all_containers = set(), set()
     for contract in config["contracts"]:
         containers = contract.get("containers", [""])
@@ -117,31 +117,30 @@ def covered(module: str, named: set[str], containers: set[str]) -> bool:
 
 
 def main(argv=None) -> int:
-    global ROOT
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--root", type=pathlib.Path, default=ROOT, help="the checkout to check")
-    ROOT = parser.parse_args(argv).root.resolve()
-    files = library_files()
-    breaches = [b for path in files for b in check_file(path)]
+    root = parser.parse_args(argv).root.resolve()
+    files = library_files(root)
+    breaches = [b for path in files for b in check_file(root, path)]
 
     defined = collections.defaultdict(list)
     for path in files:
         for name in class_names(path):
-            defined[name].append(module_name(path))
+            defined[name].append(module_name(root, path))
     breaches += [f"class     {name} defined in {', '.join(mods)}"
                  for name, mods in sorted(defined.items()) if len(mods) > 1]
 
     by_basename = collections.defaultdict(list)
     for path in files:
         if path.name != "__init__.py":
-            by_basename[path.stem].append(module_name(path))
+            by_basename[path.stem].append(module_name(root, path))
     breaches += [f"module    {name}: {', '.join(mods)}"
                  for name, mods in sorted(by_basename.items()) if len(mods) > 1]
 
-    named, containers = contract_modules()
-    breaches += [f"contract  {module_name(p)} is in no import-linter contract"
+    named, containers = contract_modules(root)
+    breaches += [f"contract  {module_name(root, p)} is in no import-linter contract"
                  for p in files
-                 if p.name != "__init__.py" and not covered(module_name(p), named, containers)]
+                 if p.name != "__init__.py" and not covered(module_name(root, p), named, containers)]
 
     for line in breaches:
         print(line)

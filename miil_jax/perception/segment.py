@@ -164,7 +164,7 @@ def kmeans_plus_plus(features, valid, hashes, num_segments: int):
 
 def _assign(features, valid, centers, active):
     # |x - c|^2 as |x|^2 - 2 x.c + |c|^2: one (P, F) x (F, K) product instead of a (P, K, F) tensor
-    # (1.4x faster Lloyd steps on a CPU; docs/perception.md, "Speed")
+    # (1.5x faster Lloyd steps on a CPU, benchmarks/bench_lloyd.py; docs/perception.md, "Speed")
     d2 = (
         jnp.sum(features**2, -1)[:, None]
         - 2.0 * (features @ centers.T)
