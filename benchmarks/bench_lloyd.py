@@ -1,10 +1,13 @@
-"""Lloyd steps of tracking: the distance as one product (``segment.lloyd``, today) against the
-(P, K, F) difference it replaced, on a study-sized batch (docs/perception.md, "Speed").
+"""Lloyd steps of tracking: the nearest centre as today's fused walk over the centres
+(``segment.lloyd``) against the two forms before it, the (P, F) x (F, K) product with an
+``argmin`` (the morning of 2026-12-24) and the (P, K, F) difference (before), on a study-sized
+batch (docs/perception.md, "Speed").
 
     python benchmarks/bench_lloyd.py [--scenes 200] [--points 4096] [--segments 30] [--iterations 10]
 
-Prints the median time of each form after compilation, their ratio (measured in the same run), and
-how often the two agree on a point's label (they differ only where two centres are equally near).
+Prints the median time of each form after compilation, each one's ratio to today's (measured in
+the same run), and how often each agrees with today's labels (they differ only where two centres
+are equally near to rounding).
 """
 
 from __future__ import annotations
@@ -22,6 +25,14 @@ from miil_jax.perception import segment
 def _assign_difference(features, valid, centers, active):
     """The form before 2026-12-24: |x - c|^2 from a (P, K, F) difference."""
     d2 = jnp.sum((features[:, None, :] - centers[None, :, :]) ** 2, -1)
+    d2 = jnp.where(active[None, :], d2, jnp.inf)
+    labels = jnp.argmin(d2, axis=1).astype(jnp.int32)
+    return jnp.where(valid, labels, centers.shape[0])
+
+
+def _assign_product(features, valid, centers, active):
+    """The form of the morning of 2026-12-24: |x|^2 - 2 x.c + |c|^2 as one product, then argmin."""
+    d2 = jnp.sum(features**2, -1)[:, None] - 2.0 * (features @ centers.T) + jnp.sum(centers**2, -1)[None, :]
     d2 = jnp.where(active[None, :], d2, jnp.inf)
     labels = jnp.argmin(d2, axis=1).astype(jnp.int32)
     return jnp.where(valid, labels, centers.shape[0])
@@ -59,7 +70,8 @@ def main(argv=None) -> None:
     active = jnp.ones((args.scenes, args.segments), bool)
     forms = {
         "difference (before)": lambda f, v, c, a: _lloyd(_assign_difference, f, v, c, a, args.iterations),
-        "product (today)": lambda f, v, c, a: segment.lloyd(f, v, c, a, iterations=args.iterations),
+        "product (morning)": lambda f, v, c, a: _lloyd(_assign_product, f, v, c, a, args.iterations),
+        "fused walk (today)": lambda f, v, c, a: segment.lloyd(f, v, c, a, iterations=args.iterations),
     }
     times, labels = {}, {}
     for name, form in forms.items():
@@ -72,9 +84,12 @@ def main(argv=None) -> None:
             spent.append(time.perf_counter() - t)
         times[name] = float(np.median(spent))
         print(f"{name:20s} {1e3 * times[name]:8.1f} ms")
-    before, today = times.values()
-    agree = float(jnp.mean(labels["difference (before)"] == labels["product (today)"]))
-    print(f"product / difference: {today / before:.2f}; labels equal on {100 * agree:.2f} % of points")
+    today = "fused walk (today)"
+    for name in list(forms)[:-1]:
+        agree = float(jnp.mean(labels[name] == labels[today]))
+        print(
+            f"today / {name}: {times[today] / times[name]:.2f}; labels equal on {100 * agree:.3f} % of points"
+        )
 
 
 if __name__ == "__main__":

@@ -30,6 +30,7 @@ __all__ = [
     "full_precision",
     "plan_push",
     "push_waypoints",
+    "site_jacobian",
     "solve_ik",
     "tool_pose",
     "viewpoint_joints",
@@ -56,22 +57,48 @@ def _axis_rotation(axis, angle):
     return jnp.eye(3) + jnp.sin(angle) * k + (1.0 - jnp.cos(angle)) * (k @ k)
 
 
+def _chain_pass(chain: Chain, q: jax.Array):
+    """One pass down the chain at joints `q` (J,): the tool frame's world position (3,) and rotation
+    (3, 3), and every joint's world origin and unit axis ((3, J) each)."""
+    pos = jnp.asarray(chain.base_pos, q.dtype)
+    rot = jnp.asarray(chain.base_rot, q.dtype)
+    joints = len(chain.axes)
+    origins, axes = [], []
+    for k in range(joints + 1):
+        pos = pos + rot @ jnp.asarray(chain.offsets[k], q.dtype)
+        rot = rot @ jnp.asarray(chain.rotations[k], q.dtype)
+        if k < joints:
+            axis = jnp.asarray(chain.axes[k], q.dtype)
+            origins.append(pos)
+            axes.append(rot @ axis)  # a rotation about the axis leaves it where it is
+            rot = rot @ _axis_rotation(axis, q[k])
+    return pos, rot, jnp.stack(origins, 1), jnp.stack(axes, 1)
+
+
 @full_precision
 def tool_pose(chain: Chain, q: jax.Array):
     """Forward kinematics of the tool frame: world position (3,) and rotation (3, 3).
 
     The same chain as MuJoCo's kinematics (tests compare the two), written out so that IK's
-    Jacobian is a cheap `jax.jacfwd` of a J-joint product instead of a whole-model pass.
+    Jacobian comes from the same pass (`solve_ik`) instead of a whole-model pass.
     """
-    pos = jnp.asarray(chain.base_pos, q.dtype)
-    rot = jnp.asarray(chain.base_rot, q.dtype)
-    joints = len(chain.axes)
-    for k in range(joints + 1):
-        pos = pos + rot @ jnp.asarray(chain.offsets[k], q.dtype)
-        rot = rot @ jnp.asarray(chain.rotations[k], q.dtype)
-        if k < joints:
-            rot = rot @ _axis_rotation(jnp.asarray(chain.axes[k], q.dtype), q[k])
+    pos, rot, _, _ = _chain_pass(chain, q)
     return pos, rot
+
+
+@full_precision
+def site_jacobian(chain: Chain, q: jax.Array, site: str = "rod_tip"):
+    """A site's world position p (3,) and the tool axis a (3,) at joints `q` (J,), with their
+    Jacobians d p / d q and d a / d q ((3, J) each), from one pass down the chain.
+
+    Joint k (world origin o_k, unit axis w_k) moves p by w_k x (p - o_k) and turns a by w_k x a: the
+    numbers `jax.jacfwd` of `forward_kinematics` gives (tests compare them), at about a third of its
+    time inside IK (benchmarks/bench_study_parts.py).
+    """
+    tool_pos, rot, origins, axes = _chain_pass(chain, q)
+    pos = tool_pos + rot @ jnp.asarray(chain.sites[site], q.dtype)
+    axis = rot[:, 2]
+    return pos, axis, jnp.cross(axes, pos[:, None] - origins, axis=0), jnp.cross(axes, axis[:, None], axis=0)
 
 
 @full_precision
@@ -116,8 +143,8 @@ def solve_ik(
 ) -> IKResult:
     """Damped least-squares IK for a site position and the tool axis direction (5 task dimensions).
 
-    Each iteration: the task error `e = [p* - p, a x a*]`, its Jacobian `J` (6, J) (positional
-    part by `jax.jacfwd` of the chain, rotational part from the joint axes), the step
+    Each iteration: the task error `e = [p* - p, a x a*]`, its Jacobian `J` (6, J) (from the joint
+    axes and origins of one pass down the chain), the step
     `dq = J^T (J J^T + damping^2 I)^-1 e`, a null-space pull towards the rest posture, and clipping to
     the joint limits. The roll about the tool axis is left free.
 
@@ -141,11 +168,10 @@ def solve_ik(
         return jnp.concatenate([fk[site], fk["tool_axis"]])
 
     def body(_, q):
-        y, jac_y = task(q), jax.jacfwd(task)(q)
-        pos, axis = y[:3], y[3:]
-        # d(axis)/dq = w x axis, so the angular velocity part of a x a* is -[a]x d(axis)/dq.
-        jac_rot = jnp.cross(axis[:, None], jac_y[3:], axis=0)
-        jac = jnp.concatenate([jac_y[:3], jac_rot], axis=0)  # (6, J)
+        pos, axis, jac_pos, jac_axis = site_jacobian(chain, q, site)
+        # The angular velocity part of a x a* is -[a]x d(axis)/dq.
+        jac_rot = jnp.cross(axis[:, None], jac_axis, axis=0)
+        jac = jnp.concatenate([jac_pos, jac_rot], axis=0)  # (6, J)
         err = jnp.concatenate([target_pos - pos, jnp.cross(axis, target_axis)])
         jjt = jac @ jac.T + damping**2 * eye6
         dq = jac.T @ jnp.linalg.solve(jjt, err)

@@ -246,6 +246,31 @@ def test_the_chain_is_mujocos_kinematics(name):
             np.testing.assert_allclose(np.asarray(fk[key]), data.site_xpos[site], atol=5e-6)
 
 
+@pytest.mark.parametrize("name", ["pa10", "ur5e", "panda"])
+def test_ik_s_jacobian_is_the_derivative_of_the_chain(name):
+    """`site_jacobian` (IK's Jacobian from one pass) against `jax.jacfwd` of `forward_kinematics`,
+    for every site, at random joints inside the limits."""
+    import jax
+    import jax.numpy as jnp
+
+    from robots import kinematics
+
+    arm = description.load(name)
+    chain = description.arm_chain(arm.model())
+    rng = np.random.default_rng(2)
+    for q in rng.uniform(arm.lower, arm.upper, (5, arm.num_joints)):
+        q = jnp.asarray(q, jnp.float32)
+        for site in ("rod_tip", "flange", "camera"):
+            pos, axis, jac_pos, jac_axis = kinematics.site_jacobian(chain, q, site)
+            fk = kinematics.forward_kinematics(chain, q)
+            want = jax.jacfwd(lambda q: kinematics.forward_kinematics(chain, q))(q)  # noqa: B023
+            np.testing.assert_allclose(np.asarray(pos), np.asarray(fk[site]), atol=1e-6)
+            np.testing.assert_allclose(np.asarray(axis), np.asarray(fk["tool_axis"]), atol=1e-6)
+            np.testing.assert_allclose(np.asarray(jac_pos), np.asarray(want[site]), atol=2e-5)
+            np.testing.assert_allclose(np.asarray(jac_axis), np.asarray(want["tool_axis"]), atol=2e-5)
+
+
+
 # The table in front of both arms where pushes happen: the objects' slots and the approach above
 # them (x 0.4-0.75 m, |y| <= 0.35 m, rod tip 0.012-0.2 m up). Neither arm reaches every corner of
 # the envelope's workspace box (0.3-0.95 m, |y| <= 0.45 m; docs/hw.md, "Arms").

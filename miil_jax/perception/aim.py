@@ -348,12 +348,25 @@ def _path_free(contact, u, rel, cloud: Cloud, *, length, approach, aim: Aim):
 
 
 def _occupancy(distance, mask, cell, cells):
-    """(K, cells) bool: cell `floor(distance / cell)` holds a point of `mask` ((K, P) each)."""
+    """(K, cells) bool: cell `floor(distance / cell)` holds a point of `mask` ((K, P) each).
+
+    Each cell is a bit of an int32 word (31 cells a word), set by an OR over the points: a reduction
+    a CPU vectorises, where a scatter into (K, cells) runs point by point (about 7x the time at
+    K = 30, P = 4,096; benchmarks/bench_study_parts.py)."""
     index = jnp.floor(distance / cell).astype(jnp.int32)
-    inside = mask & (index < cells)
-    return jax.vmap(lambda i, m: jnp.zeros(cells, bool).at[jnp.where(m, i, cells)].set(True, mode="drop"))(
-        index, inside
-    )
+    inside = mask & (index >= 0) & (index < cells)
+    words = []
+    for first in range(0, cells, _CELLS_PER_WORD):
+        mine = inside & (index >= first) & (index < first + _CELLS_PER_WORD)
+        bit = jnp.left_shift(jnp.int32(1), jnp.clip(index - first, 0, _CELLS_PER_WORD - 1))
+        words.append(jnp.bitwise_or.reduce(jnp.where(mine, bit, 0), axis=-1))
+    words = jnp.stack(words, -1)  # (K, words)
+    c = np.arange(cells)
+    shift = (c % _CELLS_PER_WORD).reshape((1,) * (words.ndim - 1) + (cells,))
+    return (jnp.right_shift(words[..., c // _CELLS_PER_WORD], shift) & 1).astype(bool)
+
+
+_CELLS_PER_WORD = 31  # bits of an int32 used by `_occupancy` (the sign bit left alone)
 
 
 def _first_gap(occupied, aim: Aim):

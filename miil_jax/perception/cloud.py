@@ -199,7 +199,8 @@ def voxel_downsample(cloud: Cloud, voxel_size: float, max_points: int) -> Downsa
     a static part of the scene falls in the same voxels in every observation. Rows come in
     voxel order (``z`` slowest), which makes the output independent of the input order.
     When more than ``max_points`` voxels are occupied, the last ones in that order (the
-    highest) are dropped; ``num_voxels`` reports it. The cost is one sort of ``P`` keys.
+    highest) are dropped; ``num_voxels`` reports it. The cost is one sort of ``P`` keys and a
+    binary search of each.
 
     Args:
       cloud: ``(P,)`` input cloud.
@@ -222,11 +223,14 @@ def voxel_downsample(cloud: Cloud, voxel_size: float, max_points: int) -> Downsa
     rel = jnp.clip(cell - lo[None], 0, (dims - 1)[None])
     key = rel[:, 0] + dims[0] * (rel[:, 1] + dims[1] * rel[:, 2])
     key = jnp.where(cloud.valid, key, big)  # invalid points sort last
-    sorted_key, order = lax.sort((key, lax.iota(jnp.int32, num)), num_keys=1)
+    # A point's row is the rank of its voxel among the occupied ones: the keys sorted alone (a CPU
+    # sorts one int32 operand about 6x faster than keys with their indices), each key's rank, and
+    # every point's key found again in the sorted ones (benchmarks/bench_study_parts.py; same rows).
+    sorted_key = lax.sort(key)
     new = jnp.concatenate([jnp.ones((1,), bool), sorted_key[1:] != sorted_key[:-1]])
-    slot_sorted = jnp.cumsum(new.astype(jnp.int32)) - 1
-    slot_sorted = jnp.where(sorted_key == big, max_points, slot_sorted)
-    slot = jnp.zeros((num,), jnp.int32).at[order].set(slot_sorted)
+    rank = jnp.cumsum(new.astype(jnp.int32)) - 1
+    slot = rank[jnp.searchsorted(sorted_key, key, side="left", method="scan")]
+    slot = jnp.where(key == big, max_points, slot)
     counts = jax.ops.segment_sum(jnp.ones((num,), dtype), slot, max_points)
     psum = jax.ops.segment_sum(cloud.points, slot, max_points)
     csum = jax.ops.segment_sum(cloud.colors, slot, max_points)

@@ -163,16 +163,40 @@ def kmeans_plus_plus(features, valid, hashes, num_segments: int):
 
 
 def _assign(features, valid, centers, active):
-    # |x - c|^2 as |x|^2 - 2 x.c + |c|^2: one (P, F) x (F, K) product instead of a (P, K, F) tensor
-    # (1.5x faster Lloyd steps on a CPU, benchmarks/bench_lloyd.py; docs/perception.md, "Speed")
-    d2 = (
-        jnp.sum(features**2, -1)[:, None]
-        - 2.0 * (features @ centers.T)
-        + jnp.sum(centers**2, -1)[None, :]
-    )  # (P, K)
-    d2 = jnp.where(active[None, :], d2, jnp.inf)
-    labels = jnp.argmin(d2, axis=1).astype(jnp.int32)
-    return jnp.where(valid, labels, centers.shape[0])  # invalid points go to a dropped bin
+    """Each valid point's nearest active centre ``(P,)`` (``K`` for invalid points, a dropped bin).
+
+    ``|x - c|^2`` as ``|x|^2 - 2 x.c + |c|^2``, walked centre by centre with the nearest so far
+    kept (the first on ties, as ``argmin``), in blocks of ``_ASSIGN_BLOCK`` centres written out
+    element by element: XLA fuses a block into one pass over the points, where a ``(P, F) x
+    (F, K)`` product and an ``argmin`` over its minor axis of ``K`` are separate passes that a CPU
+    hardly vectorises (about 9x faster Lloyd steps, benchmarks/bench_lloyd.py; docs/perception.md,
+    "Speed"). Blocks keep compilation short at large ``K``.
+    """
+    k, nf = centers.shape
+    points = features.T  # (F, P): each feature a contiguous row
+    x2 = jnp.sum(features**2, -1)
+    c2 = jnp.where(active, jnp.sum(centers**2, -1), jnp.inf)  # an inactive centre is never nearest
+    blocks = -(-k // _ASSIGN_BLOCK)
+    pad = blocks * _ASSIGN_BLOCK - k
+    block_centers = jnp.pad(centers, ((0, pad), (0, 0))).reshape(blocks, _ASSIGN_BLOCK, nf)
+    block_c2 = jnp.pad(c2, (0, pad), constant_values=jnp.inf).reshape(blocks, _ASSIGN_BLOCK)
+
+    def block(b, nearest):
+        best, label = nearest
+        c, cc = block_centers[b], block_c2[b]
+        for j in range(_ASSIGN_BLOCK):
+            d2 = x2 - 2.0 * sum(points[f] * c[j, f] for f in range(nf)) + cc[j]
+            closer = d2 < best
+            best, label = jnp.where(closer, d2, best), jnp.where(closer, b * _ASSIGN_BLOCK + j, label)
+        return best, label
+
+    p = features.shape[0]
+    start = (jnp.full((p,), jnp.inf, features.dtype), jnp.zeros((p,), jnp.int32))
+    _, labels = lax.fori_loop(0, blocks, block, start)
+    return jnp.where(valid, labels, k)  # invalid points go to a dropped bin
+
+
+_ASSIGN_BLOCK = 32  # centres a block of `_assign` (K = 30 in the study: one block, no loop)
 
 
 def lloyd(features, valid, centers, active, iterations: int):
