@@ -170,3 +170,24 @@ def test_world_refuses_bad_worker_counts(setup):
         native.World(setup.config, params, workers=0)
     with pytest.raises(ValueError, match="workers"):
         native.NativeEnv(setup.config, workers=-1)
+
+
+@pytest.mark.parametrize("n", [1, 7, 8, 10])
+def test_stages_over_scenes_run_in_blocks_of_one_size_and_match_vmap(monkeypatch, n):
+    """`_over_scenes` pads the batch to equal blocks of at most `SCENE_BLOCK` (one traced copy of
+    the stage) and returns exactly the vmapped stage's rows, keys and Nones passed through."""
+    monkeypatch.setattr(native, "SCENE_BLOCK", 4)
+    traces = []
+
+    def stage(x, key, none):
+        traces.append(x.shape)
+        return {"sum": jnp.sum(x) + jax.random.uniform(key), "x2": 2 * x, "none": none}
+
+    x = jnp.arange(n * 3, dtype=jnp.float32).reshape(n, 3)
+    keys = jax.random.split(jax.random.key(0), n)
+    got = native._over_scenes(stage)(x, keys, None)
+    want = jax.vmap(lambda a, k: stage(a, k, None))(x, keys)
+    assert len(traces) == 2  # one for the blocks, one for the reference vmap
+    np.testing.assert_array_equal(np.asarray(got["sum"]), np.asarray(want["sum"]))
+    np.testing.assert_array_equal(np.asarray(got["x2"]), np.asarray(want["x2"]))
+    assert got["none"] is None and got["sum"].shape == (n,)

@@ -169,8 +169,8 @@ def _assign(features, valid, centers, active):
     kept (the first on ties, as ``argmin``), in blocks of ``_ASSIGN_BLOCK`` centres written out
     element by element: XLA fuses a block into one pass over the points, where a ``(P, F) x
     (F, K)`` product and an ``argmin`` over its minor axis of ``K`` are separate passes that a CPU
-    hardly vectorises (about 9x faster Lloyd steps, benchmarks/bench_lloyd.py; docs/perception.md,
-    "Speed"). Blocks keep compilation short at large ``K``.
+    hardly vectorises (Lloyd steps several times faster, benchmarks/bench_lloyd.py; docs/perception.md,
+    "Speed"). Blocks keep compilation short at any ``K``.
     """
     k, nf = centers.shape
     points = features.T  # (F, P): each feature a contiguous row
@@ -196,7 +196,9 @@ def _assign(features, valid, centers, active):
     return jnp.where(valid, labels, k)  # invalid points go to a dropped bin
 
 
-_ASSIGN_BLOCK = 32  # centres a block of `_assign` (K = 30 in the study: one block, no loop)
+# Centres a block of `_assign` (a fori_loop over blocks): 8 compiles in about half the time of 32 and
+# ran the default study's stage after a push as fast (docs/perception.md, "Speed").
+_ASSIGN_BLOCK = 8
 
 
 def lloyd(features, valid, centers, active, iterations: int):

@@ -471,8 +471,25 @@ SCENE_BLOCK = 32
 
 
 def _over_scenes(fn):
-    """`fn` of one scene, jitted over a batch of scenes in blocks of `SCENE_BLOCK` (vmapped)."""
-    return jax.jit(lambda *args: jax.lax.map(lambda a: fn(*a), args, batch_size=SCENE_BLOCK))
+    """`fn` of one scene, jitted over a batch of n scenes in blocks of at most `SCENE_BLOCK`
+    (vmapped), all of one size: ceil(n / SCENE_BLOCK) blocks, the batch padded with copies of its
+    last scene to fill them and the copies dropped after. (`jax.lax.map`'s `batch_size` would run a
+    smaller last block, a second copy of the stage for XLA to compile: 200 scenes, 6 blocks of 32
+    and one of 8, compiled each stage twice, tens of seconds of a study's start; docs/physics.md.)"""
+
+    def over(*args):
+        n = jax.tree.leaves(args)[0].shape[0]
+        blocks = -(-n // SCENE_BLOCK)
+        size = -(-n // blocks)
+
+        def blocked(x):
+            x = jnp.concatenate([x, jnp.repeat(x[-1:], blocks * size - n, axis=0)])
+            return x.reshape((blocks, size) + x.shape[1:])
+
+        out = jax.lax.map(lambda a: jax.vmap(fn)(*a), jax.tree.map(blocked, args))
+        return jax.tree.map(lambda x: x.reshape((blocks * size,) + x.shape[2:])[:n], out)
+
+    return jax.jit(over)
 
 
 def _without_physics(carry):
