@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import base64
 import contextlib
+import dataclasses
 import json
 import threading
 import time
@@ -855,10 +856,15 @@ def test_a_message_too_large_to_read_is_answered_and_the_link_stays(bridge, raw)
 
 
 def test_roslibpy_is_told_why_its_trajectory_was_not_read(bridge, client):
-    """Case 12 through RosDriver (roslibpy): ``trajectory_refused()`` says why, the link stays up."""
-    h = bridge(FakeArm())
+    """Case 12 through RosDriver (roslibpy): ``trajectory_refused()`` says why, the link stays up.
+
+    The bridge's limit is lowered to 64 KiB so that a trajectory of 2,000 points exceeds it: one
+    over the default 4 MiB (100,000 points) took the driver's thread long enough to build that, on a
+    loaded 2-core CI machine, the joint states it had not read made the link stale (0.5 s) before it
+    sent, and the test failed for that instead of the refusal."""
+    h = bridge(FakeArm(), dataclasses.replace(CFG, max_message_bytes=64 * 1024))
     ros = client(h.port)
-    ros.send_trajectory(np.tile(0.1 * np.arange(7), (100_000, 1)), 0.5 + 0.01 * np.arange(100_000))
+    ros.send_trajectory(np.tile(0.1 * np.arange(7), (2_000, 1)), 0.5 + 0.01 * np.arange(2_000))
     wait_until(lambda: ros.trajectory_refused() != "", 10.0, "the refusal")
     assert "larger than max_message_bytes" in ros.trajectory_refused()
     assert ros.connected
