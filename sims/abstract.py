@@ -249,26 +249,32 @@ class _CellInputs(NamedTuple):
     initial_error: np.ndarray  # (trials,) average error per edge before any action
 
 
+@functools.partial(jax.jit, static_argnames=("trials", "objects", "segments", "by_object"))
+def _draws(key, stuck_fraction, state, *, trials: int, objects: int, segments: int, by_object: bool):
+    """A cell's random draws and its error before any action, in one compiled call (drawn op by op,
+    they were 46 small compilations, 2.6 s of the default study's start: docs/benchmarks.md)."""
+    key_scenes, key_actions = jax.random.split(key)
+    labels = jax.vmap(lambda k: sample_scene(k, objects, segments))(jax.random.split(key_scenes, trials))
+    # Its own stream (fold_in), so that stuck = 0 leaves the scenes and actions of earlier runs as they were.
+    stuck = jax.vmap(lambda k, lab: sample_stuck(k, segments, stuck_fraction, lab if by_object else None))(
+        jax.random.split(jax.random.fold_in(key, 1), trials), labels
+    )
+    return labels, stuck, key_actions, jax.vmap(lambda lab: _initial_error(state, lab))(labels)
+
+
 def _cell_inputs(cfg: StudyConfig) -> _CellInputs:
     """A cell's scenes, stuck segments, action key, starting state and error before any action."""
-    key = jax.random.PRNGKey(cfg.seed)
-    key_scenes, key_actions = jax.random.split(key)
-    labels = jax.vmap(lambda k: sample_scene(k, cfg.objects, cfg.segments))(
-        jax.random.split(key_scenes, cfg.trials)
-    )
-    # Its own stream (fold_in), so that stuck = 0 leaves the scenes and actions of earlier runs as they were.
-    by_object = cfg.stuck_by == "object"
-    stuck = jax.vmap(lambda k, lab: sample_stuck(k, cfg.segments, cfg.stuck, lab if by_object else None))(
-        jax.random.split(jax.random.fold_in(key, 1), cfg.trials), labels
-    )
     state = planner.init(cfg.segments, cfg.learning.start())
-    e0 = np.asarray(jax.vmap(lambda lab: _initial_error(state, lab))(labels))
+    labels, stuck, key_actions, e0 = _draws(
+        jax.random.PRNGKey(cfg.seed), cfg.stuck, state, trials=cfg.trials,
+        objects=cfg.objects, segments=cfg.segments, by_object=cfg.stuck_by == "object",
+    )  # fmt: skip
     return _CellInputs(
         labels=np.asarray(labels),
         stuck=np.asarray(stuck),
         key_actions=np.asarray(key_actions),
         state=state,
-        initial_error=e0,
+        initial_error=np.asarray(e0),
     )
 
 

@@ -54,6 +54,27 @@ def test_stuck_by_object_sticks_whole_objects():
         abstract.validate_config(abstract.StudyConfig(stuck=0.3, stuck_by="part"))
 
 
+def test_a_cells_draws_compile_once_and_are_the_functions_draws():
+    """`_cell_inputs` draws every trial's scene and stuck segments in one compiled call, once for
+    any seed or stuck fraction of a size, with the numbers `sample_scene` and `sample_stuck` give."""
+    import jax
+
+    before = abstract._draws._cache_size()
+    for seed, stuck in ((5, 0.0), (6, 0.3), (2**31 + 5, 0.3)):
+        cfg = abstract.StudyConfig(seed=seed, trials=3, objects=4, segments=9, stuck=stuck, stuck_by="object")
+        cell = abstract._cell_inputs(cfg)
+        key_scenes, key_actions = jax.random.split(jax.random.PRNGKey(seed))
+        for t, k in enumerate(jax.random.split(key_scenes, 3)):
+            labels = np.asarray(abstract.sample_scene(k, 4, 9))
+            np.testing.assert_array_equal(cell.labels[t], labels)
+            k_stuck = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), 1), 3)[t]
+            np.testing.assert_array_equal(
+                cell.stuck[t], np.asarray(abstract.sample_stuck(k_stuck, 9, stuck, labels))
+            )
+        np.testing.assert_array_equal(cell.key_actions, np.asarray(key_actions))
+    assert abstract._draws._cache_size() == before + 1
+
+
 def test_success_weighting_stops_the_planner_pushing_stuck_segments():
     """With 30 % of segments stuck, plain informed pushes them far more often than chance (their
     gain never drops); weighted by the estimated push success it pushes them about as often as
