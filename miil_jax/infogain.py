@@ -133,13 +133,15 @@ def expected_info_gain_traced(counts, params, precision="highest"):
     The fused form: the log-sigmoids of the current log-odds are computed once (one exponential and
     one ``log1p`` per edge) and shared by the four KL terms (one more of each per term and edge),
     the pushed edges' terms are reduced where they are made, and ``[A | B]`` is written as one
-    ``(K, 2K)`` array straight into the product ``R @ [A | B]``. Equal to
+    ``(K, 2K)`` array straight into the product ``R @ [A | B]``; on a CPU at large ``K`` the terms are
+    held before the sums and the product that read them (``_held``). Equal to
     ``expected_info_gain_reference_traced`` to rounding (docs/model.md, section 5).
     """
     K = counts.shape[0]
+    held = _held if K >= _HOLD_FROM and jax.default_backend() == "cpu" else (lambda x: x)
     w, b = model.log_odds_weights(params)
     logit = counts @ w + b  # (K, K)
-    e, t = _softplus_parts(logit)
+    logit, e, t = held((logit, *_softplus_parts(logit)))
     off = ~jnp.eye(K, dtype=bool)
     q = jnp.where(logit >= 0, 1.0, e) / (1 + e)
     r = jnp.where(off, q * params.theta[1, 0] + (1 - q) * params.theta[0, 0], 0.0)
@@ -152,11 +154,24 @@ def expected_info_gain_traced(counts, params, precision="highest"):
     # the reference at K = 1024 on XLA's CPU backend: benchmarks/bench_core.py at commit e85c1a0.)
     a = jnp.where(off, _kl_shifted(logit, e, t, w[3]), 0.0)  # M + 1
     b_ = jnp.where(off, _kl_shifted(logit, e, t, w[2] + w[3]), 0.0)  # M + 1, m + 1
-    rab = jnp.matmul(r, jnp.concatenate([a, b_], axis=1), precision=precision)
+    r, rhs = held((r, jnp.concatenate([a, b_], axis=1)))
+    rab = jnp.matmul(r, rhs, precision=precision)
     s = jnp.where(off, 1 - r, 0.0)
     one_moved = jnp.sum(s * rab[:, :K], axis=1)
     both_moved = 0.5 * jnp.sum(r * rab[:, K:], axis=1)
     return pushed + one_moved + both_moved
+
+
+def _held(x):
+    """``x`` computed where it stands (``lax.optimization_barrier``): on XLA's CPU backend, from
+    about K = 1,024, a row sum or product that fuses the log-sigmoids and KL terms feeding it
+    recomputes them in a slow loop (one KL term summed: 13 ms against 2.6 ms written out first);
+    holding them makes the fused gain 18.3 ms against 28.7 ms at K = 1,024, the same numbers bit for
+    bit, and would slow it at K = 240 (1.35 against 0.94 ms; docs/benchmarks.md)."""
+    return jax.lax.optimization_barrier(x)
+
+
+_HOLD_FROM = 768  # K from which the CPU's fused gain holds its terms (`_held`): equal at 512, faster at 1,024
 
 
 METHODS = ("fused", "reference")

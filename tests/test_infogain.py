@@ -164,6 +164,22 @@ def test_fused_gain_equals_the_reference_in_float32(rng):
         assert np.all(np.isfinite(fused)) and np.all(fused >= 0)
 
 
+def test_held_terms_give_the_fused_gain_bit_for_bit(rng, monkeypatch):
+    """The CPU's large-K path (`infogain._held`, from `_HOLD_FROM` segments) changes where terms
+    are computed, not what: forced at K = 40, the same numbers as without it; at K = 800, where it
+    is on by default, the reference form's to rounding."""
+    counts, params = random_counts(rng, 40, 12), random_params(rng)
+    plain = np.asarray(jax.jit(infogain.expected_info_gain_traced)(counts, params))
+    monkeypatch.setattr(infogain, "_HOLD_FROM", 0)
+    held = np.asarray(jax.jit(infogain.expected_info_gain_traced)(counts, params))
+    np.testing.assert_array_equal(held, plain)
+    monkeypatch.undo()
+    big_counts, big_params = random_counts(rng, 800, 10), random_params(rng)
+    fused = np.asarray(infogain.expected_info_gain(big_counts, big_params))
+    ref = np.asarray(infogain.expected_info_gain(big_counts, big_params, method="reference"))
+    np.testing.assert_allclose(fused, ref, rtol=2e-5, atol=1e-6)
+
+
 @pytest.mark.parametrize("method", infogain.METHODS)
 def test_both_forms_match_full_enumeration(rng, method):
     counts, params = random_counts(rng, 6, 6), random_params(rng)
