@@ -24,7 +24,7 @@ import numpy as np
 from jax import lax
 
 from miil_jax import episode
-from miil_jax.perception import aim, cloud, prepare
+from miil_jax.perception import aim, cloud
 from robots import kinematics
 from sims.physics import camera, loop, native
 from sims.physics.env import EnvConfig
@@ -50,33 +50,20 @@ def _site_jacobian_jacfwd(chain, q, site="rod_tip"):
     return y[:3], y[3:], jac[:3], jac[3:]
 
 
-def _voxel_downsample_paired(points: cloud.Cloud, voxel_size, max_points):
-    """`cloud.voxel_downsample` before: keys sorted with their indices, rows scattered back."""
-    dtype, num = points.points.dtype, points.points.shape[0]
-    cell = jnp.floor(points.points / voxel_size).astype(jnp.int32)
-    big = jnp.iinfo(jnp.int32).max
-    lo = jnp.min(jnp.where(points.valid[:, None], cell, big), 0)
-    hi = jnp.max(jnp.where(points.valid[:, None], cell, -big), 0)
-    any_valid = jnp.any(points.valid)
-    lo, hi = jnp.where(any_valid, lo, 0), jnp.where(any_valid, hi, 0)
-    dims = jnp.maximum(hi - lo + 1, 1)
-    rel = jnp.clip(cell - lo[None], 0, (dims - 1)[None])
-    key = jnp.where(points.valid, rel[:, 0] + dims[0] * (rel[:, 1] + dims[1] * rel[:, 2]), big)
+def _voxel_slots_paired(key, max_points: int):
+    """`cloud._voxel_slots` before: keys sorted with their indices, rows scattered back."""
+    big, num = jnp.iinfo(jnp.int32).max, key.shape[0]
     sorted_key, order = lax.sort((key, lax.iota(jnp.int32, num)), num_keys=1)
     new = jnp.concatenate([jnp.ones((1,), bool), sorted_key[1:] != sorted_key[:-1]])
     slot_sorted = jnp.where(sorted_key == big, max_points, jnp.cumsum(new.astype(jnp.int32)) - 1)
     slot = jnp.zeros((num,), jnp.int32).at[order].set(slot_sorted)
-    counts = jax.ops.segment_sum(jnp.ones((num,), dtype), slot, max_points)
-    denom = jnp.maximum(counts, 1.0)[:, None]
-    psum = jax.ops.segment_sum(points.points, slot, max_points)
-    csum = jax.ops.segment_sum(points.colors, slot, max_points)
-    out = cloud.Cloud(psum / denom, jnp.clip(csum / denom, 0.0, 1.0), counts > 0)
-    num_voxels = jnp.sum(new & (sorted_key != big)).astype(jnp.int32)
-    return cloud.Downsampled(out, jnp.where(slot < max_points, slot, -1), num_voxels)
+    return slot, jnp.sum(new & (sorted_key != big)).astype(jnp.int32)
 
 
 @contextlib.contextmanager
 def _swapped(module, name, value):
+    """`module.name` set to `value` inside the block: the form a helper replaced, timed inside the
+    real stage around it (the helpers are private; only this benchmark swaps them, by name)."""
     saved = getattr(module, name)
     setattr(module, name, value)
     try:
@@ -175,7 +162,7 @@ def main(argv=None) -> None:
              f"{float(np.max(np.where(reached & before, dq, 0.0))):.1e} rad")  # fmt: skip
     rows.append(("reachability", "jacfwd", "one pass", t_before, t_today, agree))
 
-    with _swapped(prepare, "voxel_downsample", _voxel_downsample_paired):
+    with _swapped(cloud, "_voxel_slots", _voxel_slots_paired):
         obs_before, t_before = _time(looks, (images, keys), args.repeats)
     obs, t_today = _time(looks, (images, keys), args.repeats)
     rows.append(

@@ -211,32 +211,42 @@ def voxel_downsample(cloud: Cloud, voxel_size: float, max_points: int) -> Downsa
       A :class:`Downsampled`. The grid over the valid points' bounding box must have fewer
       than 2^31 cells (about 12 m on a side at 1 cm).
     """
-    dtype = cloud.points.dtype
+    key = _voxel_keys(cloud, voxel_size)
+    slot, num_voxels = _voxel_slots(key, max_points)
     num = cloud.points.shape[0]
+    counts = jax.ops.segment_sum(jnp.ones((num,), cloud.points.dtype), slot, max_points)
+    psum = jax.ops.segment_sum(cloud.points, slot, max_points)
+    csum = jax.ops.segment_sum(cloud.colors, slot, max_points)
+    denom = jnp.maximum(counts, 1.0)[:, None]
+    out = Cloud(psum / denom, jnp.clip(csum / denom, 0.0, 1.0), counts > 0)
+    return Downsampled(out, jnp.where(slot < max_points, slot, -1), num_voxels)
+
+
+_BIG = jnp.iinfo(jnp.int32).max  # the key of an invalid point (`_voxel_keys`): it sorts last
+
+
+def _voxel_keys(cloud: Cloud, voxel_size) -> jax.Array:
+    """(P,) int32 each point's voxel as one number over the valid points' bounding box (``z``
+    slowest); ``_BIG`` for invalid points."""
     cell = jnp.floor(cloud.points / voxel_size).astype(jnp.int32)
-    big = jnp.iinfo(jnp.int32).max
-    lo = jnp.min(jnp.where(cloud.valid[:, None], cell, big), 0)
-    hi = jnp.max(jnp.where(cloud.valid[:, None], cell, -big), 0)
+    lo = jnp.min(jnp.where(cloud.valid[:, None], cell, _BIG), 0)
+    hi = jnp.max(jnp.where(cloud.valid[:, None], cell, -_BIG), 0)
     any_valid = jnp.any(cloud.valid)
     lo, hi = jnp.where(any_valid, lo, 0), jnp.where(any_valid, hi, 0)
     dims = jnp.maximum(hi - lo + 1, 1)
     rel = jnp.clip(cell - lo[None], 0, (dims - 1)[None])
     key = rel[:, 0] + dims[0] * (rel[:, 1] + dims[1] * rel[:, 2])
-    key = jnp.where(cloud.valid, key, big)  # invalid points sort last
-    # A point's row is the rank of its voxel among the occupied ones: the keys sorted alone (a CPU
-    # sorts one int32 operand about 6x faster than keys with their indices), each key's rank, and
-    # every point's key found again in the sorted ones (benchmarks/bench_study_parts.py; same rows).
+    return jnp.where(cloud.valid, key, _BIG)
+
+
+def _voxel_slots(key, max_points: int):
+    """((P,) int32 each point's output row, ``max_points`` and above dropped; () int32 occupied
+    voxels). A point's row is the rank of its voxel among the occupied ones: the keys sorted alone (a
+    CPU sorts one int32 operand about 6x faster than keys with their indices), each key's rank, and
+    every point's key found again in the sorted ones (benchmarks/bench_study_parts.py; same rows)."""
     sorted_key = lax.sort(key)
     new = jnp.concatenate([jnp.ones((1,), bool), sorted_key[1:] != sorted_key[:-1]])
     rank = jnp.cumsum(new.astype(jnp.int32)) - 1
     slot = rank[jnp.searchsorted(sorted_key, key, side="left", method="scan")]
-    slot = jnp.where(key == big, max_points, slot)
-    counts = jax.ops.segment_sum(jnp.ones((num,), dtype), slot, max_points)
-    psum = jax.ops.segment_sum(cloud.points, slot, max_points)
-    csum = jax.ops.segment_sum(cloud.colors, slot, max_points)
-    occupied = counts > 0
-    denom = jnp.maximum(counts, 1.0)[:, None]
-    out = Cloud(psum / denom, jnp.clip(csum / denom, 0.0, 1.0), occupied)
-    num_voxels = jnp.sum(new & (sorted_key != big)).astype(jnp.int32)
-    index = jnp.where(slot < max_points, slot, -1)
-    return Downsampled(out, index, num_voxels)
+    num_voxels = jnp.sum(new & (sorted_key != _BIG)).astype(jnp.int32)
+    return jnp.where(key == _BIG, max_points, slot), num_voxels
