@@ -232,9 +232,8 @@ class _Edges(NamedTuple):
     """A refit's counts as the list of its edges ``i < j`` (``implementation`` ``"edges"`` and
     ``"compact"``): each EM step reads ``E = K (K - 1) / 2`` edges, not the dense ``K^2``."""
 
-    counts: jax.Array  # (4, E) n, N, m, M of every edge i < j, one row per count
-    seen: jax.Array  # (E,) 1.0 where N + M > 0 (pi's M-step over the edges with data)
-    num_seen: jax.Array  # () the number of such edges
+    rows: jax.Array  # (5, E) n, N, m, M of every edge i < j, then 1.0 where N + M > 0 (seen)
+    num_seen: jax.Array  # () the edges seen (pi's M-step over the edges with data)
     total: jax.Array  # (4,) the counts summed over the edges
 
 
@@ -243,21 +242,29 @@ def _edges(counts) -> _Edges:
     i, j = np.triu_indices(counts.shape[0], 1)
     c = counts[i, j].T  # (4, E)
     seen = ((c[1] + c[3]) > 0).astype(c.dtype)
-    return _Edges(counts=c, seen=seen, num_seen=jnp.sum(seen), total=jnp.sum(c, axis=1))
+    rows = jnp.concatenate([c, seen[None]])
+    return _Edges(rows=rows, num_seen=jnp.sum(seen), total=jnp.sum(c, axis=1))
 
 
 def _edge_map(edges: _Edges, params, prior, pi_update="all", labels="relabel"):
     """``_em_map`` over the edge list: the same EM step and objective, with one exponential and one
-    ``log1p`` per edge for both the E-step's ``q = sigmoid(L)`` and the objective's ``softplus(L)``.
-    Equal to the dense form to float rounding (the sums run in another order)."""
-    c = edges.counts
+    ``log1p`` per edge for both the E-step's ``q = sigmoid(L)`` and the objective's ``softplus(L)``,
+    and the M-step's sums as two matrix-vector products, ``rows @ q`` and ``counts @ (1 - q)`` (on
+    XLA's CPU backend 2x faster than the weighted sums written out in a batch of 100, 10x in a batch
+    of one; docs/benchmarks.md). Equal to the dense form to float rounding (the sums run in another
+    order)."""
+    rows = edges.rows
+    c = rows[:4]
     w, b = model.log_odds_weights(params)
     logit = w[0] * c[0] + w[1] * c[1] + w[2] * c[2] + w[3] * c[3] + b  # (E,)
     e = jnp.exp(-jnp.abs(logit))
     q = jnp.where(logit >= 0, 1.0, e) / (1 + e)
-    sums = jnp.stack([jnp.sum((1 - q)[None] * c, axis=1), jnp.sum(q[None] * c, axis=1)])  # (2, 4) per h
+    highest = jax.lax.Precision.HIGHEST  # full float32 also where a product may run in TF32 (GPUs)
+    by_q = jnp.matmul(rows, q, precision=highest)  # (5,): the counts and the seen edges weighted by q
+    by_1mq = jnp.matmul(c, 1 - q, precision=highest)  # (4,)
+    sums = jnp.stack([by_1mq, by_q[:4]])  # (2, 4) per h
     if pi_update == "observed":
-        q_sum, num_edges = jnp.sum(q * edges.seen), edges.num_seen
+        q_sum, num_edges = by_q[4], edges.num_seen
     else:
         q_sum, num_edges = jnp.sum(q), jnp.asarray(c.shape[1], q.dtype)
     new = _m_step_from_sums(sums, q_sum, num_edges, params, prior, labels)
