@@ -267,9 +267,37 @@ def bench_gain(K: int, repeats: int, trials: int = 1) -> dict:
         out[f"{key}_matmul_share"] = t_mm / out[f"{key}_seconds_per_trial"]
         values[key] = np.asarray(gain(counts, params))
     out["ratio_fused_to_reference"] = out["fused_seconds_per_trial"] / out["reference_seconds_per_trial"]
+    out["elementwise_costs_per_trial"] = elementwise_costs(counts, params, repeats, trials)
     ref = values["reference"]
     out["max_relative_difference"] = float(np.max(np.abs(values["fused"] - ref) / np.abs(ref)))
     return out
+
+
+def elementwise_costs(counts, params, repeats: int, trials: int = 1) -> dict:
+    """Seconds (per trial) of what any form of the gain does besides its product, on ``(K, K)``
+    arrays of this size: ``floor``, a pass that reads the counts and writes the product's operands
+    ``R`` ``(K, K)`` and ``[A | B]`` ``(K, 2K)`` with no other work (memory traffic alone), and one
+    exponential, one ``log1p``, one ``log`` and one division per pair. The product's share of the
+    gain is at most ``matmul / (matmul + floor + the elementwise work)`` whatever the form: the fused
+    form does 5 exponentials, 5 ``log1p`` and 5 divisions per pair (docs/benchmarks.md)."""
+    batch = (lambda f: jax.vmap(f)) if trials > 1 else (lambda f: f)
+
+    def floor(counts, params):
+        w, b = model.log_odds_weights(params)
+        logit = counts @ w + b
+        return logit * 0.5, jnp.concatenate([logit, logit * 2.0], axis=-1)
+
+    w, b = model.log_odds_weights(jax.tree_util.tree_map(lambda x: x[0] if trials > 1 else x, params))
+    x = jnp.abs((counts[0] if trials > 1 else counts) @ w + b) + 0.5  # a (K, K) array of the gain's size
+    x = jnp.broadcast_to(x, (trials, *x.shape)) if trials > 1 else x
+    ops = {
+        "floor": (jax.jit(batch(floor)), (counts, params)),
+        "exp": (jax.jit(jnp.exp), (-x,)),
+        "log1p": (jax.jit(jnp.log1p), (x,)),
+        "log": (jax.jit(jnp.log), (x,)),
+        "division": (jax.jit(lambda y: 1 / (1 + y)), (x,)),
+    }
+    return {name: timed(fn, *args, repeats=repeats) / trials for name, (fn, args) in ops.items()}
 
 
 def bench_study_compute(trials: int, actions: int, K: int = 60) -> dict:
