@@ -250,9 +250,9 @@ def _edge_map(edges: _Edges, params, prior, pi_update="all", labels="relabel"):
     """``_em_map`` over the edge list: the same EM step and objective, with one exponential and one
     ``log1p`` per edge for both the E-step's ``q = sigmoid(L)`` and the objective's ``softplus(L)``,
     and the M-step's sums as two matrix-vector products, ``rows @ q`` and ``counts @ (1 - q)`` (on
-    XLA's CPU backend 2x faster than the weighted sums written out in a batch of 100, 10x in a batch
-    of one; docs/benchmarks.md). Equal to the dense form to float rounding (the sums run in another
-    order)."""
+    XLA's CPU backend a SQUAREM cycle 1.5-2.2x faster than with the weighted sums written out, in a
+    batch of 100, and 7x in a batch of one; docs/benchmarks.md). Equal to the dense form to float
+    rounding (the sums run in another order)."""
     rows = edges.rows
     c = rows[:4]
     w, b = model.log_odds_weights(params)
