@@ -87,7 +87,8 @@ def _same_to_rounding(rows, other, tol=1e-5):
     """Rows equal, their floats to within ``tol``. A cell's numbers do not depend on the other cells
     of its batch beyond float32's last bits: under the default learning's SQUAREM a batch of other
     size moved a cell's errors by up to 5e-6 on this CPU, with the same pushes (under plain EM they
-    were equal bit for bit)."""
+    were equal bit for bit until EM's sums became matrix-vector products, whose CPU code depends on
+    the batch's width: docs/sweeps.md)."""
     assert len(rows) == len(other)
     for a, b in zip(rows, other, strict=True):
         assert len(a) == len(b), (a, b)
@@ -225,10 +226,12 @@ def test_an_interrupt_loses_no_committed_cell_and_resume_finishes(reference, con
 
     assert _sweep(config_file, "--out", out, "--resume", "--no-figures") == 0
     assert "4 computed, 2 already there" in capsys.readouterr().out
-    assert _trials(db) == _trials(reference)
-    for table in ("curves", "tests"):
+    # The resumed cells ran in other batches than the reference's: the same pushes, the errors to
+    # float32 rounding, the t-tests of four trials to 1e-3.
+    _same_to_rounding(_trials(db), _trials(reference))
+    for table, tol in (("curves", 1e-5), ("tests", 1e-3)):
         sql = f"SELECT * FROM {table} ORDER BY ALL"
-        assert _query(db, sql) == _query(reference, sql), table
+        _same_to_rounding(_query(db, sql), _query(reference, sql), tol=tol)
 
     assert _sweep(config_file, "--out", out, "--resume", "--no-figures") == 0
     assert "0 computed, 6 already there" in capsys.readouterr().out
@@ -696,8 +699,9 @@ def test_the_ablation_table_reads_a_replicated_sweep(replicated, tmp_path):
 
 
 def test_a_replicated_cell_equals_miil_study_with_its_seed(replicated, tmp_path):
-    """Cell 5 (flip 0.2, seed 9) ran beside the other seeds and flip; its numbers are bit for bit
-    those of `miil study --seed 9` alone."""
+    """Cell 5 (flip 0.2, seed 9) ran beside the other seeds and flip; its numbers are those of
+    `miil study --seed 9` alone: the same pushes, the errors to float32 rounding (a batch of another
+    width; ``_same_to_rounding``), the t-tests to 1e-3."""
     db = replicated
     (argv,) = _query(db, "SELECT argv FROM cells WHERE cell_id = 5")[0]
     words = shlex.split(argv)
@@ -715,12 +719,19 @@ def test_a_replicated_cell_equals_miil_study_with_its_seed(replicated, tmp_path)
         curve = np.full((3, 9), np.nan)
         for trial, action, error in rows:
             curve[trial, action] = error
-        assert np.array_equal(curve, alone[policy]), policy
-    head = _query(db, "SELECT t, p, mean_difference FROM tests WHERE cell_id = 5 AND kind = 'headline'")[0]
+        np.testing.assert_allclose(curve, alone[policy], rtol=0, atol=1e-5, err_msg=policy)
+        pushed = _query(
+            db,
+            "SELECT trial, action, pushed FROM trials WHERE cell_id = 5 AND policy = ? AND action > 0 "
+            "ORDER BY trial, action",
+            (policy,),
+        )
+        assert [p for _, _, p in pushed] == alone[f"pushed_{policy}"].reshape(-1).tolist(), policy
+    head = _query(db, "SELECT t, p, mean_difference FROM tests WHERE cell_id = 5 AND kind = 'headline'")
     lone = summary["paired_ttest"]
-    assert head == (lone["t"], lone["p"], lone["mean_difference"])
+    _same_to_rounding(head, [(lone["t"], lone["p"], lone["mean_difference"])], tol=1e-3)
     t = _query(db, "SELECT t FROM tests WHERE cell_id = 5 AND kind = 'equal' ORDER BY informed_actions")
-    assert [x for (x,) in t] == [e["t"] for e in summary["paired_ttest_equal_actions"]]
+    _same_to_rounding(t, [(e["t"],) for e in summary["paired_ttest_equal_actions"]], tol=1e-3)
 
 
 def _by_hand(db: Path, sql: str) -> dict:
