@@ -99,16 +99,27 @@ def _same_to_rounding(rows, other, tol=1e-5):
                 assert x == y, (a, b)
 
 
-def _curve(db: Path, cell_id: int, policy: str) -> np.ndarray:
+def _per_trial(db: Path, cell_id: int, policy: str, column: str, first_action: int = 0) -> np.ndarray:
+    """``(trials, actions)`` of one column of a cell's trials table, from ``first_action`` on."""
     rows = _query(
         db,
-        "SELECT trial, action, error FROM trials WHERE cell_id = ? AND policy = ? ORDER BY trial, action",
-        (cell_id, policy),
+        f"SELECT trial, action, {column} FROM trials WHERE cell_id = ? AND policy = ? AND action >= ?",
+        (cell_id, policy, first_action),
     )
-    out = np.full((TRIALS, ACTIONS + 1), np.nan)
-    for trial, action, error in rows:
-        out[trial, action] = error
+    out = np.full((1 + max(r[0] for r in rows), 1 + max(r[1] for r in rows) - first_action), np.nan)
+    for trial, action, value in rows:
+        out[trial, action - first_action] = value
     return out
+
+
+def _curve(db: Path, cell_id: int, policy: str) -> np.ndarray:
+    """A cell's per-trial error curves ``(trials, actions + 1)``."""
+    return _per_trial(db, cell_id, policy, "error")
+
+
+def _pushes(db: Path, cell_id: int, policy: str) -> np.ndarray:
+    """A cell's pushed segments ``(trials, actions)`` (action 0, before any push, has none)."""
+    return _per_trial(db, cell_id, policy, "pushed", first_action=1)
 
 
 @pytest.fixture(scope="module")
@@ -183,15 +194,7 @@ def test_a_cell_equals_miil_study_alone(reference, tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     for policy in ("informed", "random"):
         np.testing.assert_allclose(_curve(db, 5, policy), alone[policy], rtol=0, atol=1e-5, err_msg=policy)
-        pushed = _query(
-            db,
-            "SELECT pushed FROM trials WHERE cell_id = 5 AND policy = ? AND action > 0 "
-            "ORDER BY trial, action",
-            (policy,),
-        )
-        assert np.array_equal(
-            np.array([p for (p,) in pushed]).reshape(TRIALS, ACTIONS), alone[f"pushed_{policy}"]
-        )
+        assert np.array_equal(_pushes(db, 5, policy), alone[f"pushed_{policy}"])
         means = _query(
             db, "SELECT mean FROM curves WHERE cell_id = 5 AND policy = ? ORDER BY action", (policy,)
         )
@@ -711,22 +714,8 @@ def test_a_replicated_cell_equals_miil_study_with_its_seed(replicated, tmp_path)
     alone = _arrays(out / "curves.npz")
     summary = json.loads((out / "summary.json").read_text())
     for policy in ("informed", "random"):
-        rows = _query(
-            db,
-            "SELECT trial, action, error FROM trials WHERE cell_id = 5 AND policy = ? ORDER BY trial, action",
-            (policy,),
-        )
-        curve = np.full((3, 9), np.nan)
-        for trial, action, error in rows:
-            curve[trial, action] = error
-        np.testing.assert_allclose(curve, alone[policy], rtol=0, atol=1e-5, err_msg=policy)
-        pushed = _query(
-            db,
-            "SELECT trial, action, pushed FROM trials WHERE cell_id = 5 AND policy = ? AND action > 0 "
-            "ORDER BY trial, action",
-            (policy,),
-        )
-        assert [p for _, _, p in pushed] == alone[f"pushed_{policy}"].reshape(-1).tolist(), policy
+        np.testing.assert_allclose(_curve(db, 5, policy), alone[policy], rtol=0, atol=1e-5, err_msg=policy)
+        assert np.array_equal(_pushes(db, 5, policy), alone[f"pushed_{policy}"]), policy
     head = _query(db, "SELECT t, p, mean_difference FROM tests WHERE cell_id = 5 AND kind = 'headline'")
     lone = summary["paired_ttest"]
     _same_to_rounding(head, [(lone["t"], lone["p"], lone["mean_difference"])], tol=1e-3)
